@@ -1,0 +1,268 @@
+"""Design of the boom geometry that the thesis leaves open (REFERENCE 1; thesis 5.1, 6.1.9, 7.1, 7.2).
+
+App. C's dimensioned figure of the mechanism is missing, so the link lengths, the base joint, the four
+cylinder attachment points and the circle are chosen here to meet the thesis's observable facts:
+
+  1. both step-test points and the whole circle inside both strokes (>= 20 mm margin), one elbow branch;
+  2. with 200 kg the lowest natural frequency (eq. 10) is ~2.6 Hz at [2.0, 0.8] m, the lowest of the
+     circle and the test points, and highest near [0.9, -1.1] m (5.1, Fig. 24, 7.1);
+  3. 300 kg held statically at <= 13 MPa in the loaded chamber (15 MPa limit of 7.2, margin for dynamics);
+  4. the lift cylinder pushes; the tilt load torque changes sign over the circle (pendulum-like, 7.2);
+  5. the fast circle needs peak cylinder inflow just below the DHPMS's maximum flow (6.1.9).
+
+``python -m plant_rt.boom_design`` prints the figures of the geometry in ``hil/data/boom.toml``;
+``--optimise`` runs a differential-evolution search from scratch and prints the geometry it finds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import math
+
+import numba
+import numpy as np
+import scipy.optimize
+
+from hil import params
+from plant_rt import boom
+
+LPM = 6e4  # (l/min) per (m^3/s)
+
+# Search variables: name, (low, high). Points as in boom.toml: lift base point in the fixed frame from O,
+# lift link point in the lift-link frame from O, tilt points in their link frames from the tilt joint.
+VARIABLES = [
+    ("lift_length_m", (1.2, 2.0)),
+    ("tilt_length_m", (0.6, 1.4)),
+    ("base_x", (-0.6, 0.6)),
+    ("base_y", (-0.6, 0.8)),
+    ("lift_base_x", (-0.6, 0.6)),
+    ("lift_base_y", (-0.9, 0.0)),
+    ("lift_link_s", (0.2, 1.8)),
+    ("lift_link_n", (-0.4, 0.3)),
+    ("tilt_lift_s", (-1.3, 0.0)),
+    ("tilt_lift_n", (-0.1, 0.5)),
+    ("tilt_tilt_s", (-0.5, 0.5)),
+    ("tilt_tilt_n", (-0.5, 0.5)),
+    ("centre_x", (1.0, 1.9)),
+    ("centre_y", (-0.7, 0.4)),
+    ("radius", (0.4, 1.0)),
+]
+
+
+def with_design(P: dict, z) -> dict:
+    """A copy of P whose ``boom`` geometry is the search vector z (see VARIABLES)."""
+    Q = dict(P)
+    Q["boom"] = b = copy.deepcopy(P["boom"])
+    v = dict(zip((name for name, _ in VARIABLES), (float(t) for t in z)))
+    b["links"]["lift_length_m"] = v["lift_length_m"]
+    b["links"]["tilt_length_m"] = v["tilt_length_m"]
+    b["links"]["base_joint_m"] = [v["base_x"], v["base_y"]]
+    b["lift_cylinder"]["base_point_m"] = [v["lift_base_x"], v["lift_base_y"]]
+    b["lift_cylinder"]["link_point_m"] = [v["lift_link_s"], v["lift_link_n"]]
+    b["tilt_cylinder"]["lift_link_point_m"] = [v["tilt_lift_s"], v["tilt_lift_n"]]
+    b["tilt_cylinder"]["tilt_link_point_m"] = [v["tilt_tilt_s"], v["tilt_tilt_n"]]
+    b["circle"]["centre_m"] = [v["centre_x"], v["centre_y"]]
+    b["circle"]["radius_m"] = v["radius"]
+    return Q
+
+
+def design_vector(P: dict) -> np.ndarray:
+    """The search vector z of the geometry in P (inverse of :func:`with_design`)."""
+    b = P["boom"]
+    return np.array([
+        b["links"]["lift_length_m"], b["links"]["tilt_length_m"], *b["links"]["base_joint_m"],
+        *b["lift_cylinder"]["base_point_m"], *b["lift_cylinder"]["link_point_m"],
+        *b["tilt_cylinder"]["lift_link_point_m"], *b["tilt_cylinder"]["tilt_link_point_m"],
+        *b["circle"]["centre_m"], b["circle"]["radius_m"],
+    ])
+
+
+@numba.njit(cache=True)
+def _pose_figures(g, pts, hyd, m_freq, m_max, omega_circle, n_circle, cx, cy):
+    """Per tip point: cos q2, x1, r1, x2, r2, f_low [Hz], p1, p2 [Pa] (m_max), F1 (no load) [N],
+    horizontal offset of the tip from the tilt joint [m], and for circle points the peak inflow [m^3/s]
+    of the two directions at the circle's angular speed omega_circle."""
+    stroke1, stroke2, area_a, area_b, v_dead, v_hose, b_oil, b_hose = hyd
+    out = np.empty((pts.shape[0], 11))
+    for k in range(pts.shape[0]):
+        x, y = pts[k, 0], pts[k, 1]
+        dx, dy = x - g[boom.OX], y - g[boom.OY]
+        out[k, 0] = (dx * dx + dy * dy - g[boom.L1] ** 2 - g[boom.L2] ** 2) / (2.0 * g[boom.L1] * g[boom.L2])
+        q1, q2 = boom.tip_inverse(g, x, y)
+        x1, r1, x2, r2 = boom.cylinder_positions(g, q1, q2)
+        out[k, 1], out[k, 2], out[k, 3], out[k, 4] = x1, r1, x2, r2
+        k1 = boom.cylinder_stiffness(x1, stroke1, area_a, area_b, v_dead, v_hose, b_oil, b_hose) * r1 * r1
+        k2 = boom.cylinder_stiffness(x2, stroke2, area_a, area_b, v_dead, v_hose, b_oil, b_hose) * r2 * r2
+        m11, m12, m22 = boom.mass_matrix(g, q2, m_freq)
+        a = m11 * m22 - m12 * m12
+        b = k1 * m22 + k2 * m11
+        lam = (b - math.sqrt(max(b * b - 4.0 * a * k1 * k2, 0.0))) / (2.0 * a)
+        out[k, 5] = math.sqrt(max(lam, 0.0)) / (2.0 * math.pi)
+        h1, h2 = boom.bias_torques(g, q1, q2, 0.0, 0.0, m_max)
+        f1, f2 = h1 / r1, h2 / r2
+        out[k, 6] = f1 / area_a if f1 >= 0.0 else -f1 / area_b
+        out[k, 7] = f2 / area_a if f2 >= 0.0 else -f2 / area_b
+        h1, h2 = boom.bias_torques(g, q1, q2, 0.0, 0.0, 0.0)
+        out[k, 8] = h1 / r1
+        out[k, 9] = g[boom.L2] * math.cos(q1 + q2)
+        out[k, 10] = 0.0
+        if k < n_circle:
+            vx, vy = -omega_circle * (y - cy), omega_circle * (x - cx)
+            s1, c1, s12, c12 = math.sin(q1), math.cos(q1), math.sin(q1 + q2), math.cos(q1 + q2)
+            j11, j12 = -g[boom.L1] * s1 - g[boom.L2] * s12, -g[boom.L2] * s12
+            j21, j22 = g[boom.L1] * c1 + g[boom.L2] * c12, g[boom.L2] * c12
+            det = j11 * j22 - j12 * j21
+            qd1, qd2 = (j22 * vx - j12 * vy) / det, (-j21 * vx + j11 * vy) / det
+            peak = 0.0
+            for sgn in (1.0, -1.0):
+                q = 0.0
+                for xd in (sgn * r1 * qd1, sgn * r2 * qd2):
+                    q += area_a * xd if xd >= 0.0 else -area_b * xd
+                peak = max(peak, q)
+            out[k, 10] = peak
+    return out
+
+
+def _hyd(P: dict) -> np.ndarray:
+    c = P["cylinders"]
+    area_a, area_b = boom.cylinder_areas(P)
+    return np.array([c["lift"]["stroke_m"], c["tilt"]["stroke_m"], area_a, area_b,
+                     c["common"]["dead_volume_m3"], c["common"]["hose_volume_m3"],
+                     P["fluid"]["oil"]["bulk_modulus_Pa"], c["common"]["hose_bulk_modulus_Pa"]])
+
+
+def dhpms_max_flow(P: dict) -> float:
+    """Geometric maximum flow of the DHPMS [m^3/s]: N pistons x displacement x shaft speed (4.1, App. C)."""
+    p = P["dhpms"]["pistons"]
+    disp = math.pi / 4.0 * p["diameter_m"] ** 2 * p["stroke_m"]
+    return p["count"] * disp * P["dhpms"]["shaft"]["speed_rpm"] / 60.0
+
+
+def figures(P: dict, n_circle: int = 180) -> dict:
+    """The design's achieved figures for constraints 1-5 (see the module docstring)."""
+    b = P["boom"]
+    g = boom.geometry_vector(P)
+    pts = np.vstack([boom.circle_points(P, n_circle), b["test_points"]["high_frequency_m"],
+                     b["test_points"]["low_frequency_m"]])
+    d = b["design"]
+    omega = 2.0 * math.pi / b["circle"]["fast_period_s"]
+    cx, cy = b["circle"]["centre_m"]
+    t = _pose_figures(g, pts, _hyd(P), d["frequency_load_kg"], d["max_load_kg"], omega, n_circle, cx, cy)
+    c = P["cylinders"]
+    s1, s2 = c["lift"]["stroke_m"], c["tilt"]["stroke_m"]
+    lengths = []
+    for which, lmin, stroke in (("LIFT", c["lift"]["min_length_m"], s1), ("TILT", c["tilt"]["min_length_m"], s2)):
+        a, r = g[getattr(boom, which + "_A")], g[getattr(boom, which + "_B")]
+        lengths.append([float((a * a + r * r - l * l) / (2 * a * r)) for l in (lmin, lmin + stroke)])
+    f = t[:, 5]
+    return {
+        "cos_q2_max": float(np.max(np.abs(t[:, 0]))),
+        "lift_margin_m": float(min(t[:, 1].min(), s1 - t[:, 1].max())),
+        "tilt_margin_m": float(min(t[:, 3].min(), s2 - t[:, 3].max())),
+        "lift_x_range_m": (float(t[:, 1].min()), float(t[:, 1].max())),
+        "tilt_x_range_m": (float(t[:, 3].min()), float(t[:, 3].max())),
+        "lift_arm_range_m": (float(t[:, 2].min()), float(t[:, 2].max())),
+        "tilt_arm_range_m": (float(t[:, 4].min()), float(t[:, 4].max())),
+        "full_stroke_cos": lengths,
+        "f_low_hz": float(f[-1]),
+        "f_high_hz": float(f[-2]),
+        "f_circle_range_hz": (float(f[:n_circle].min()), float(f[:n_circle].max())),
+        "f_min_point": pts[int(np.argmin(f))].tolist(),
+        "f_max_point": pts[int(np.argmax(f))].tolist(),
+        "p_lift_max_Pa": float(t[:, 6].max()),
+        "p_tilt_max_Pa": float(t[:, 7].max()),
+        "F_lift_unloaded_min_N": float(t[:, 8].min()),
+        "tilt_offset_range_m": (float(t[:n_circle, 9].min()), float(t[:n_circle, 9].max())),
+        "peak_inflow_lpm": float(t[:n_circle, 10].max() * LPM),
+        "circle_bottom_m": b["circle"]["centre_m"][1] - b["circle"]["radius_m"],
+        "floor_y_m": b["test_points"]["high_frequency_m"][1],
+        "dhpms_max_lpm": dhpms_max_flow(P) * LPM,
+    }
+
+
+def shortfalls(fig: dict, P: dict) -> dict:
+    """Scaled violations of the hard design constraints (each <= 0 when met, with the search's margin)."""
+    d = P["boom"]["design"]
+    margin = 2.0 * d["stroke_margin_m"]
+    lo_arm = min(abs(v) for v in fig["lift_arm_range_m"] + fig["tilt_arm_range_m"])
+    out = {
+        "frequency_band": abs(fig["f_low_hz"] - d["target_frequency_hz"]) / 0.1 - 1.0,
+        "lowest_at_low_point": (fig["f_low_hz"] - fig["f_circle_range_hz"][0]) / 0.01,
+        "highest_at_high_point": (fig["f_circle_range_hz"][1] - fig["f_high_hz"]) / 0.01,
+        "reach": (fig["cos_q2_max"] - math.cos(math.radians(15.0))) / 0.01,
+        "lift_stroke": (margin - fig["lift_margin_m"]) / 0.005,
+        "tilt_stroke": (margin - fig["tilt_margin_m"]) / 0.005,
+        "full_stroke": (max(abs(c) for pair in fig["full_stroke_cos"] for c in pair) - 0.995) / 0.002,
+        "arm_size": (0.08 - lo_arm) / 0.01,
+        "lift_arm_sign": -fig["lift_arm_range_m"][0] * fig["lift_arm_range_m"][1] / 1e-4,
+        "tilt_arm_sign": -fig["tilt_arm_range_m"][0] * fig["tilt_arm_range_m"][1] / 1e-4,
+        "pressure": (max(fig["p_lift_max_Pa"], fig["p_tilt_max_Pa"]) - 0.97 * d["static_pressure_max_Pa"]) / 0.1e6,
+        "lift_pushes": (2000.0 - fig["F_lift_unloaded_min_N"]) / 200.0,
+        "tilt_under": (fig["tilt_offset_range_m"][0] + 0.15) / 0.02,
+        "tilt_over": (0.15 - fig["tilt_offset_range_m"][1]) / 0.02,
+        "above_floor": (fig["floor_y_m"] - fig["circle_bottom_m"]) / 0.01,
+        "flow": (fig["peak_inflow_lpm"] / fig["dhpms_max_lpm"] - 0.98) / 0.005,
+    }
+    return out
+
+
+def penalty(fig: dict, P: dict) -> float:
+    """Heavily weighted squared constraint violations plus soft targets (2.6 Hz, 95 % of the DHPMS flow)."""
+    hard = sum(max(0.0, v) ** 2 for v in shortfalls(fig, P).values())
+    soft = ((fig["f_low_hz"] - P["boom"]["design"]["target_frequency_hz"]) / 0.05) ** 2
+    soft += sum(max(0.0, 0.1 - fig[k]) / 0.05 for k in ("lift_margin_m", "tilt_margin_m")) ** 2
+    soft += ((fig["peak_inflow_lpm"] / fig["dhpms_max_lpm"] - 0.95) / 0.02) ** 2
+    return 100.0 * hard + soft
+
+
+def _objective(z, P):
+    Q = with_design(P, z)
+    try:
+        fig = figures(Q, n_circle=72)
+    except (ValueError, ZeroDivisionError):
+        return 1e9
+    if not all(np.isfinite(v).all() for v in map(np.asarray, fig.values())):
+        return 1e9
+    return penalty(fig, Q)
+
+
+def _extra_geometry_penalty(z) -> float:
+    v = dict(zip((name for name, _ in VARIABLES), z))
+    # The lift cylinder's link point must lie on the lift link.
+    return (max(0.0, v["lift_link_s"] - (v["lift_length_m"] - 0.1)) / 0.01) ** 2
+
+
+def optimise(P: dict, seed: int = 1, maxiter: int = 400) -> np.ndarray:
+    """Differential-evolution search of the VARIABLES minimising :func:`penalty`."""
+    res = scipy.optimize.differential_evolution(
+        lambda z: _objective(z, P) + _extra_geometry_penalty(z), [b for _, b in VARIABLES],
+        seed=seed, maxiter=maxiter, popsize=40, tol=1e-10, polish=True, workers=1)
+    return res.x
+
+
+def report(fig: dict) -> str:
+    """The figures as comment lines for boom.toml."""
+    lines = [f"{k} = {v}" for k, v in fig.items()]
+    return "\n".join("# " + s for s in lines)
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--optimise", action="store_true", help="search a geometry from scratch")
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--maxiter", type=int, default=400)
+    args = parser.parse_args(argv)
+    P = params.load()
+    if args.optimise:
+        z = optimise(P, args.seed, args.maxiter)
+        for (name, _), value in zip(VARIABLES, z):
+            print(f"{name} = {value:.4f}")
+        P = with_design(P, z)
+        print("penalty", penalty(figures(P), P))
+        print({k: round(v, 3) for k, v in shortfalls(figures(P), P).items() if v > 0})
+    print(report(figures(P)))
+
+
+if __name__ == "__main__":
+    main()
