@@ -35,7 +35,7 @@ VARIABLES = [
     ("lift_length_m", (1.2, 2.0)),
     ("tilt_length_m", (0.6, 1.4)),
     ("base_x", (-0.6, 0.6)),
-    ("base_y", (-0.6, 0.8)),
+    ("base_y", (-0.8, 0.8)),
     ("lift_base_x", (-0.6, 0.6)),
     ("lift_base_y", (-0.9, 0.0)),
     ("lift_link_s", (0.2, 1.8)),
@@ -233,11 +233,11 @@ def _extra_geometry_penalty(z) -> float:
     return (max(0.0, v["lift_link_s"] - (v["lift_length_m"] - 0.1)) / 0.01) ** 2
 
 
-def optimise(P: dict, seed: int = 1, maxiter: int = 400) -> np.ndarray:
-    """Differential-evolution search of the VARIABLES minimising :func:`penalty`."""
+def optimise(P: dict, seed: int = 1, maxiter: int = 400, x0=None) -> np.ndarray:
+    """Differential-evolution search of the VARIABLES minimising :func:`penalty` (x0: a start member)."""
     res = scipy.optimize.differential_evolution(
         lambda z: _objective(z, P) + _extra_geometry_penalty(z), [b for _, b in VARIABLES],
-        seed=seed, maxiter=maxiter, popsize=40, tol=1e-10, polish=True, workers=1)
+        seed=seed, maxiter=maxiter, popsize=40, tol=1e-10, polish=True, workers=1, x0=x0)
     return res.x
 
 
@@ -252,10 +252,11 @@ def main(argv=None) -> None:
     parser.add_argument("--optimise", action="store_true", help="search a geometry from scratch")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--maxiter", type=int, default=400)
+    parser.add_argument("--from-toml", action="store_true", help="start the search from boom.toml's geometry")
     args = parser.parse_args(argv)
     P = params.load()
     if args.optimise:
-        z = optimise(P, args.seed, args.maxiter)
+        z = optimise(P, args.seed, args.maxiter, design_vector(P) if args.from_toml else None)
         for (name, _), value in zip(VARIABLES, z):
             print(f"{name} = {value:.4f}")
         P = with_design(P, z)

@@ -45,9 +45,9 @@ def friction(v, prm):
 
 
 @njit(cache=True)
-def dh_flows(p, pa, pb, pt, y0, y1, y2, prm):
-    """Flows into a DHPMS chamber at gauge pressure p from line A, line B and tank, and out through the
-    piston leak and relief; returns (qa, qb, qt, q_leak_out, q_relief_out, dQnet/dp)."""
+def dh_flows(p, pa, pb, pt, y0, y1, y2, prm, out):
+    """Flows of a DHPMS chamber at gauge pressure p into ``out``: [from line A, from line B, from tank,
+    piston leak out, relief out]; returns (net inflow, its slope dQ/dp)."""
     kv = prm[P_KV_PORT]
     dt = prm[P_DT]
     gcl = prm[P_DH_LEAK] * prm[P_LOSSES]
@@ -64,7 +64,8 @@ def dh_flows(p, pa, pb, pt, y0, y1, y2, prm):
     if p > prm[P_DH_RCRACK]:
         qr = prm[P_DH_RGRAD] * (p - prm[P_DH_RCRACK])
         dq -= prm[P_DH_RGRAD]
-    return qa, qb, qt, ql, qr, dq
+    out[0], out[1], out[2], out[3], out[4] = qa, qb, qt, ql, qr
+    return qa + qb + qt - ql - qr, dq
 
 
 @njit(cache=True)
@@ -82,10 +83,11 @@ def spool_kv(spool, c, prm):
 
 
 @njit(cache=True)
-def cyl_flows(p, ps, pt, a, c, s, u, rows, prm):
+def cyl_flows(p, ps, pt, a, c, s, rows, prm, out):
     """Flows of cylinder chamber c (0 A, 1 B) of actuator a at gauge pressure p.
 
-    Returns (q_in, q_out, q_leak_in, q_leak_out, q_anticav, q_relief, dQnet/dp, p_comp) where q_in comes
+    Writes [q_in, q_out, q_leak_in, q_leak_out, q_anticav, q_relief, p_comp] into ``out`` and returns
+    (net inflow, its slope dQ/dp). q_in comes
     from the supply line through the P-side notch (DFCU PA/PB or spool P->A/P->B with its compensator),
     q_out goes to tank through the T-side notch (DFCU AT/BT or spool A->T/B->T), leaks are the spool's
     laminar land leakage (line->chamber, chamber->tank), q_anticav the make-up check valve from tank and
@@ -142,48 +144,40 @@ def cyl_flows(p, ps, pt, a, c, s, u, rows, prm):
     if p > prm[P_C_RCRACK]:
         q_rel = prm[P_C_RGRAD] * (p - prm[P_C_RCRACK])
         dq -= prm[P_C_RGRAD]
-    return q_in, q_out, ql_in, ql_out, q_ac, q_rel, dq, p_comp
-
-
-@njit(cache=True)
-def dh_net(p, pa, pb, pt, y0, y1, y2, prm):
-    qa, qb, qt, ql, qr, dq = dh_flows(p, pa, pb, pt, y0, y1, y2, prm)
-    return qa + qb + qt - ql - qr, dq
-
-
-@njit(cache=True)
-def cyl_net(p, ps, pt, a, c, s, u, rows, prm):
-    q_in, q_out, ql_in, ql_out, q_ac, q_rel, dq, pc = cyl_flows(p, ps, pt, a, c, s, u, rows, prm)
+    out[0], out[1], out[2], out[3], out[4], out[5], out[6] = q_in, q_out, ql_in, ql_out, q_ac, q_rel, p_comp
     return q_in - q_out + ql_in - ql_out + q_ac - q_rel, dq
 
 
 @njit(cache=True)
-def solve_node(kind, w0, v, k, p_guess, lo, hi, h, args_f, a, c, s, u, rows, prm):
+def node_flows(kind, p, args, a, c, s, rows, prm, out):
+    if kind == 0:
+        return dh_flows(p, args[0], args[1], args[2], args[3], args[4], args[5], prm, out)
+    return cyl_flows(p, args[0], args[1], a, c, s, rows, prm, out)
+
+
+@njit(cache=True)
+def solve_node(kind, w0, v, k, p_guess, lo, hi, h, args, a, c, s, rows, prm, out):
     """Backward-Euler oil balance of one chamber: find p with W(p, V) = W0 + h Q(p), neighbours held.
 
     The residual r(p) = W0 + h Q(p) - W(p) falls monotonically in p, so the root lies between the
     lowest and the highest neighbour/free pressure [lo, hi]; Newton steps that leave the bracket are
     replaced by bisection, and it stops on the residual (oil volume) not on the step. If even the vapour
-    floor leaves too little oil, the chamber sits at the floor with a vapour volume. Returns p.
+    floor leaves too little oil, the chamber sits at the floor with a vapour volume. Returns (p, net
+    inflow) with the component flows of that pressure in ``out``.
     """
     bulk = prm[P_BULK]
     pvap = prm[P_PVAP]
     tol = prm[P_TOL]
     if lo <= pvap:
         lo = pvap
-        if kind == 0:
-            qn, dq = dh_net(pvap, args_f[0], args_f[1], args_f[2], args_f[3], args_f[4], args_f[5], prm)
-        else:
-            qn, dq = cyl_net(pvap, args_f[0], args_f[1], a, c, s, u, rows, prm)
+        qn, dq = node_flows(kind, pvap, args, a, c, s, rows, prm, out)
         wv, dw = oil_for_pressure(pvap, v, k, bulk)
         if w0 + h * qn - wv <= 0.0:
-            return pvap
+            return pvap, qn
     p = min(max(p_guess, lo), hi)
+    qn = 0.0
     for _ in range(int(prm[P_MAXIT])):
-        if kind == 0:
-            qn, dq = dh_net(p, args_f[0], args_f[1], args_f[2], args_f[3], args_f[4], args_f[5], prm)
-        else:
-            qn, dq = cyl_net(p, args_f[0], args_f[1], a, c, s, u, rows, prm)
+        qn, dq = node_flows(kind, p, args, a, c, s, rows, prm, out)
         w, dw = oil_for_pressure(p, v, k, bulk)
         r = w0 + h * qn - w
         if abs(r) < tol:
@@ -196,10 +190,10 @@ def solve_node(kind, w0, v, k, p_guess, lo, hi, h, args_f, a, c, s, u, rows, prm
         if pn < lo or pn > hi:
             pn = 0.5 * (lo + hi)
         if hi - lo < 1e-9 * (1.0 + abs(p)):
-            p = pn
-            break
+            qn, dq = node_flows(kind, pn, args, a, c, s, rows, prm, out)
+            return pn, qn
         p = pn
-    return p
+    return p, qn
 
 
 @njit(cache=True)
@@ -260,10 +254,9 @@ def advance(s, u, prm, rows, g):
     qact_acc = np.zeros(2)
     args = np.zeros(6)
     p_ch_old = np.zeros(N_PIST)
-    q_ch = np.zeros((N_PIST, 5))     # qa, qb, qt, leak, relief
+    q_ch = np.zeros((N_PIST, 5))     # from A, from B, from T, leak out, relief out
     p_cyl_old = np.zeros(N_CYL_CH)
-    q_cy = np.zeros((N_CYL_CH, 6))   # q_in, q_out, leak_in, leak_out, anticav, relief
-    pcomp = np.zeros(N_CYL_CH)
+    q_cy = np.zeros((N_CYL_CH, 7))   # in, out, leak in, leak out, anticav, relief, p_comp
     q_act = np.zeros(2)
     q_rel_l = np.zeros(2)
     q_leak_l = np.zeros(2)
@@ -297,6 +290,9 @@ def advance(s, u, prm, rows, g):
 
         # ---------------- 2. valve actuation ----------------
         for v in range(N_DVS):
+            if (u[U_COIL_V + v] == 0.0 and s[S_COIL_I + v] == 0.0 and s[S_DV_TIMER + v] <= 0.0
+                    and s[S_DV_Y + v] == 0.0 and u[U_STUCK + v] < 0.0):
+                continue                                    # closed, de-energised, at rest
             y, tgt, timer = armature_step(s[S_DV_Y + v], s[S_DV_TGT + v], s[S_DV_PEND + v], s[S_DV_TIMER + v],
                                           h, rate_o, rate_c)
             i0 = s[S_COIL_I + v]
@@ -465,13 +461,11 @@ def advance(s, u, prm, rows, g):
             lo = min(min(pl0, pl1), min(pt, p_free))
             hi = max(max(pl0, pl1), max(pt, p_free))
             args[0], args[1], args[2], args[3], args[4], args[5] = pl0, pl1, pt, y0, y1, y2
-            p = solve_node(0, w_old, v_new, 0.0, p0, lo, hi, h, args, 0, 0, s, u, rows, prm)
-            qa, qb, qt, ql, qr, dq = dh_flows(p, pl0, pl1, pt, y0, y1, y2, prm)
-            w_new = w_old + h * (qa + qb + qt - ql - qr)
+            p, qn = solve_node(0, w_old, v_new, 0.0, p0, lo, hi, h, args, 0, 0, s, rows, prm, q_ch[i])
+            w_new = w_old + h * qn
             s[S_W_CH + i] = w_new
             p_new = pressure_of(w_new, v_new, 0.0, bulk, pvap)
             s[S_P_CH + i] = p_new
-            q_ch[i, 0], q_ch[i, 1], q_ch[i, 2], q_ch[i, 3], q_ch[i, 4] = qa, qb, qt, ql, qr
             pm = 0.5 * (p0 + p_new)
             e_piston -= pm * (v_new - v_old)
             tq_p += p_new * prm[P_AP] * dxdth
@@ -491,17 +485,13 @@ def advance(s, u, prm, rows, g):
                 lo = min(min(ps, pt), p_free)
                 hi = max(max(ps, pt), p_free)
                 args[0], args[1] = ps, pt
-                p = solve_node(1, w_old, vol, khose, p0, lo, hi, h, args, a, c, s, u, rows, prm)
-                q_in, q_out, ql_in, ql_out, q_ac, q_rel, dq, pc = cyl_flows(p, ps, pt, a, c, s, u, rows, prm)
-                w_new = w_old + h * (q_in - q_out + ql_in - ql_out + q_ac - q_rel)
+                p, qn = solve_node(1, w_old, vol, khose, p0, lo, hi, h, args, a, c, s, rows, prm, q_cy[n])
+                w_new = w_old + h * qn
                 s[S_W_CYL + n] = w_new
                 p_new = pressure_of(w_new, vol, khose, bulk, pvap)
                 s[S_P_CYL + n] = p_new
                 if p_new <= pvap:
                     s[S_CAV + n] += h
-                q_cy[n, 0], q_cy[n, 1], q_cy[n, 2], q_cy[n, 3], q_cy[n, 4], q_cy[n, 5] = (
-                    q_in, q_out, ql_in, ql_out, q_ac, q_rel)
-                pcomp[n] = pc
 
         # ---------------- 6. supply lines ----------------
         pl_old0 = s[S_P_LINE]
@@ -581,7 +571,7 @@ def advance(s, u, prm, rows, g):
                                                            q_cy[n, 4], q_cy[n, 5])
                 d_in = L_NOTCH + 4 * a + 2 * c
                 if prm[P_VALVES] == 1.0 and q_in != 0.0:
-                    hcp = enthalpy(pcomp[n], bulk)
+                    hcp = enthalpy(q_cy[n, 6], bulk)
                     s[S_LOSS + L_COMP + a] += h * q_in * (hs - hcp)
                     s[S_LOSS + d_in] += h * q_in * (hcp - hc)
                 else:

@@ -82,6 +82,7 @@ class Plant:
         self.state = _View(self.s, L.STATE_FIELDS)
         self.inputs = _View(self.u, L.INPUT_FIELDS)
         self._initial_state(P, cfg)
+        self.initial_stored = self.stored_energy()
 
     # ------------------------------------------------------------------ construction
     @staticmethod
