@@ -1,0 +1,60 @@
+"""Proportional valves with hydro-mechanical pressure compensators (sections 4.3, 5.2, 7.2)."""
+
+import math
+
+import pytest
+
+from hil import params
+from plant_rt import layout as L
+from plant_rt.plant import Plant, PlantConfig
+from tests.test_cylinder import AA, hold_line
+
+P = params.load()
+SP, CP = P["proportional"]["spool"], P["proportional"]["compensator"]
+RHO = P["fluid"]["oil"]["density_kg_m3"]
+
+
+def run(spool_lift, ps, load_kg=100.0, periods=1200):
+    p = Plant(PlantConfig(valves="proportional", load_kg=load_kg))
+    for _ in range(periods):
+        p.inputs.spool_command = [spool_lift, 0.0]
+        p.step()
+        hold_line(p, 0, ps)
+        hold_line(p, 1, ps)
+    return p
+
+
+@pytest.mark.parametrize("ps", [8e6, 12e6])
+def test_compensator_makes_the_flow_load_and_supply_independent(ps):
+    spool = 0.6
+    p = run(spool, ps)
+    c = p.cylinders()
+    # meter-in P->A at the compensator's dp setting: Q = Cd A(s) sqrt(2 dp / rho), A(s) from the spool law
+    u = (spool - SP["overlap"]) / (1 - SP["overlap"])
+    area = SP["area_PA_m2"] * u ** SP["shape"]
+    q = SP["discharge_coefficient"] * area * math.sqrt(2 * CP["dp_set_Pa"] / RHO)
+    leak = SP["leak_m3_s_Pa"] * (ps - c["pA"][0])
+    v_expected = (q + leak) / AA
+    assert c["v"][0] == pytest.approx(v_expected, rel=0.03), f"v {c['v'][0] * 1e3:.2f} vs {v_expected * 1e3:.2f} mm/s"
+    assert 0.0 < p.s[L.S_COMP] < 1.0                                   # compensator throttling
+    assert p.energy()["losses"]["lift_compensator"] > 0.0
+
+
+def test_closed_spool_leaks_a_little():
+    p = run(0.0, 10e6, periods=500)
+    assert abs(p.cylinders()["v"][0]) < 1e-3
+
+
+def test_anti_cavitation_feeds_a_chamber_from_the_return_line():
+    # tilt retracts under its overrunning load with the spool wide open on a low supply pressure:
+    # the B side inflow cannot follow and the make-up check valve opens
+    p = Plant(PlantConfig(valves="proportional", load_kg=300.0))
+    for _ in range(800):
+        p.inputs.spool_command = [0.0, -1.0]
+        p.step()
+        hold_line(p, 0, 3e6)
+        hold_line(p, 1, 3e6)
+    c = p.cylinders()
+    assert c["v"][1] < -0.05                                            # the load pulls it in
+    assert c["pB"][1] >= P["fluid"]["ambient"]["p_vapour_abs_Pa"] - P["fluid"]["ambient"]["p_atm_Pa"]
+    assert p.energy()["losses"]["anti_cavitation"] > 0.0               # make-up flow from the return line
