@@ -35,7 +35,7 @@ VARIABLES = [
     ("lift_length_m", (1.2, 2.0)),
     ("tilt_length_m", (0.6, 1.4)),
     ("base_x", (-0.6, 0.6)),
-    ("base_y", (-0.8, 0.8)),
+    ("base_y", (-0.9, 0.8)),
     ("lift_base_x", (-0.6, 0.6)),
     ("lift_base_y", (-0.9, 0.0)),
     ("lift_link_s", (0.2, 1.8)),
@@ -177,6 +177,7 @@ def figures(P: dict, n_circle: int = 180) -> dict:
         "peak_inflow_lpm": float(t[:n_circle, 10].max() * LPM),
         "circle_bottom_m": b["circle"]["centre_m"][1] - b["circle"]["radius_m"],
         "floor_y_m": b["test_points"]["high_frequency_m"][1],
+        "lift_base_pivot_y_m": b["links"]["base_joint_m"][1] + b["lift_cylinder"]["base_point_m"][1],
         "dhpms_max_lpm": dhpms_max_flow(P) * LPM,
     }
 
@@ -188,8 +189,8 @@ def shortfalls(fig: dict, P: dict) -> dict:
     lo_arm = min(abs(v) for v in fig["lift_arm_range_m"] + fig["tilt_arm_range_m"])
     out = {
         "frequency_band": abs(fig["f_low_hz"] - d["target_frequency_hz"]) / 0.1 - 1.0,
-        "lowest_at_low_point": (fig["f_low_hz"] - fig["f_circle_range_hz"][0]) / 0.01,
-        "highest_at_high_point": (fig["f_circle_range_hz"][1] - fig["f_high_hz"]) / 0.01,
+        "lowest_at_low_point": (fig["f_low_hz"] + 0.02 - fig["f_circle_range_hz"][0]) / 0.01,
+        "highest_at_high_point": (fig["f_circle_range_hz"][1] + 0.02 - fig["f_high_hz"]) / 0.01,
         "reach": (fig["cos_q2_max"] - math.cos(math.radians(15.0))) / 0.01,
         "lift_stroke": (margin - fig["lift_margin_m"]) / 0.005,
         "tilt_stroke": (margin - fig["tilt_margin_m"]) / 0.005,
@@ -197,11 +198,12 @@ def shortfalls(fig: dict, P: dict) -> dict:
         "arm_size": (0.08 - lo_arm) / 0.01,
         "lift_arm_sign": -fig["lift_arm_range_m"][0] * fig["lift_arm_range_m"][1] / 1e-4,
         "tilt_arm_sign": -fig["tilt_arm_range_m"][0] * fig["tilt_arm_range_m"][1] / 1e-4,
-        "pressure": (max(fig["p_lift_max_Pa"], fig["p_tilt_max_Pa"]) - 0.97 * d["static_pressure_max_Pa"]) / 0.1e6,
+        "pressure": (max(fig["p_lift_max_Pa"], fig["p_tilt_max_Pa"]) - 0.985 * d["static_pressure_max_Pa"]) / 0.1e6,
         "lift_pushes": (2000.0 - fig["F_lift_unloaded_min_N"]) / 200.0,
         "tilt_under": (fig["tilt_offset_range_m"][0] + 0.15) / 0.02,
         "tilt_over": (0.15 - fig["tilt_offset_range_m"][1]) / 0.02,
-        "above_floor": (fig["floor_y_m"] - fig["circle_bottom_m"]) / 0.01,
+        "circle_above_floor": (fig["floor_y_m"] - fig["circle_bottom_m"]) / 0.01,
+        "lift_pivot_above_floor": (P["boom"]["design"]["floor_y_m"] - fig["lift_base_pivot_y_m"]) / 0.01,
         "flow": (fig["peak_inflow_lpm"] / fig["dhpms_max_lpm"] - 0.98) / 0.005,
     }
     return out

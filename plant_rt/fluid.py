@@ -22,7 +22,7 @@ import math
 from numba import njit
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def oil_for_pressure(p, v, k, bulk):
     """Reference volume W of oil that fills container V (wall compliance k) at gauge pressure p, and dW/dp."""
     vo = v + k * p
@@ -30,7 +30,7 @@ def oil_for_pressure(p, v, k, bulk):
     return w, k * (1.0 + p / bulk) + vo / bulk
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def pressure_of(w, v, k, bulk, p_vap):
     """Gauge pressure of W in container V: the root of (V + k p)(1 + p/B) = W, floored at p_vap."""
     if k == 0.0:
@@ -45,7 +45,7 @@ def pressure_of(w, v, k, bulk, p_vap):
     return p
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def enthalpy(p, bulk):
     """Energy carried per unit reference volume of oil at gauge pressure p: B ln(1 + p/B) [J/m^3].
 

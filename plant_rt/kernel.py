@@ -32,7 +32,7 @@ from plant_rt.valves import armature_step, coil_step, crossing_time
 TWO_PI = 2.0 * math.pi
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def friction(v, prm):
     """Cylinder friction eq. 6 and its slope dF/dv (negative Stribeck slope clipped to 0 for stability)."""
     K = prm[P_FK]
@@ -44,16 +44,20 @@ def friction(v, prm):
     return f, (df if df > 0.0 else 0.0)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def dh_flows(p, pa, pb, pt, y0, y1, y2, prm, out):
     """Flows of a DHPMS chamber at gauge pressure p into ``out``: [from line A, from line B, from tank,
     piston leak out, relief out]; returns (net inflow, its slope dQ/dp)."""
     kv = prm[P_KV_PORT]
     dt = prm[P_DT]
     gcl = prm[P_DH_LEAK] * prm[P_LOSSES]
-    qa, da = sqrt_orifice(pa, p, y0 * kv, dt)
-    qb, db = sqrt_orifice(pb, p, y1 * kv, dt)
-    qt, dtk = sqrt_orifice(pt, p, y2 * kv, dt)
+    qa = qb = qt = da = db = dtk = 0.0
+    if y0 > 0.0:
+        qa, da = sqrt_orifice(pa, p, y0 * kv, dt)
+    if y1 > 0.0:
+        qb, db = sqrt_orifice(pb, p, y1 * kv, dt)
+    if y2 > 0.0:
+        qt, dtk = sqrt_orifice(pt, p, y2 * kv, dt)
     qa += gcl * (1.0 - y0) * (pa - p)
     qb += gcl * (1.0 - y1) * (pb - p)
     qt += gcl * (1.0 - y2) * (pt - p)
@@ -68,7 +72,7 @@ def dh_flows(p, pa, pb, pt, y0, y1, y2, prm, out):
     return qa + qb + qt - ql - qr, dq
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def spool_kv(spool, c, prm):
     """Flow coefficients (Cd A sqrt(2/rho)) of the P-side and T-side notches of chamber c at a spool position."""
     ov = prm[P_SP_OVL]
@@ -83,6 +87,37 @@ def spool_kv(spool, c, prm):
 
 
 @njit(cache=True)
+def compensator_step(z0, dp_total, kv_in, h, prm):
+    """Pre-compensator spool opening after one step (backward Euler).
+
+    The spring (preload dp_set, rate dp_band over the travel) balances the meter-in notch dp, and the
+    spool lags its balance by the time constant: dz/dt = (z_eq(z) - z)/tau, z_eq = 1 - (dp_n(z) - dp_set)
+    / dp_band, with dp_n(z) = dp_total kc^2/(kc^2 + kv^2), kc = z kc_max (series orifices). The loop gain
+    is in the hundreds, so its closed-loop time constant is microseconds: hence implicit. g(z) =
+    z - z0 - h/tau (z_eq(z) - z) rises monotonically on [0, 1]; bisection to 1e-9.
+    """
+    a = h / prm[P_CP_TAU]
+    kcm = prm[P_CP_KV]
+    lo = 0.0
+    hi = 1.0
+    for _ in range(40):
+        z = 0.5 * (lo + hi)
+        dpn = dp_total
+        if kv_in > 0.0 and dp_total > 0.0:
+            kc = z * kcm
+            dpn = dp_total * kc * kc / (kc * kc + kv_in * kv_in)
+        z_eq = 1.0 - (dpn - prm[P_CP_DP]) / prm[P_CP_BAND]
+        z_eq = 1.0 if z_eq > 1.0 else (0.0 if z_eq < 0.0 else z_eq)
+        if z - z0 - a * (z_eq - z) > 0.0:
+            hi = z
+        else:
+            lo = z
+        if hi - lo < 1e-9:
+            break
+    return 0.5 * (lo + hi)
+
+
+@njit(cache=True, inline="always")
 def cyl_flows(p, ps, pt, a, c, s, rows, prm, out):
     """Flows of cylinder chamber c (0 A, 1 B) of actuator a at gauge pressure p.
 
@@ -108,12 +143,12 @@ def cyl_flows(p, ps, pt, a, c, s, rows, prm, out):
         for k in range(6):
             y = s[S_DV_Y + base_in + k]
             if y > 0.0:
-                q, d1, d2 = eq3(ps + patm, p + patm, rows[base_in + k], dt)
+                q, d1, d2 = eq3(ps + patm, p + patm, rows, base_in + k, dt)
                 q_in += y * q
                 dq += y * d2
             y = s[S_DV_Y + base_out + k]
             if y > 0.0:
-                q, d1, d2 = eq3(p + patm, pt + patm, rows[base_out + k], dt)
+                q, d1, d2 = eq3(p + patm, pt + patm, rows, base_out + k, dt)
                 q_out += y * q
                 dq -= y * d1
         if prm[P_ANTICAV_DVS] > 0.0 and pt - p > prm[P_AC_CRACK]:
@@ -148,7 +183,29 @@ def cyl_flows(p, ps, pt, a, c, s, rows, prm, out):
     return q_in - q_out + ql_in - ql_out + q_ac - q_rel, dq
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
+def dh_guess(w0, v, h, args, prm, p_old):
+    """Start for a DHPMS chamber's Newton: the closed-form backward-Euler pressure with only its most open
+    port valve (a quadratic in z = sqrt|dp|, LIBRARY-NOTES: Newton must not start across the square-root
+    singularity). A chamber moves by megapascals in one step when a valve opens; p_old is then useless."""
+    best = 0.0
+    pl = 0.0
+    for j in range(3):
+        g = args[3 + j]
+        if g > best:
+            best = g
+            pl = args[j]
+    if best <= 0.0:
+        return p_old
+    kv = best * prm[P_KV_PORT]
+    a = v / prm[P_BULK]
+    hk = h * kv
+    excess = w0 - v * (1.0 + pl / prm[P_BULK])
+    z = (-hk + math.sqrt(hk * hk + 4.0 * a * abs(excess))) / (2.0 * a)
+    return pl + z * z if excess > 0.0 else pl - z * z
+
+
+@njit(cache=True, inline="always")
 def node_flows(kind, p, args, a, c, s, rows, prm, out):
     if kind == 0:
         return dh_flows(p, args[0], args[1], args[2], args[3], args[4], args[5], prm, out)
@@ -161,7 +218,8 @@ def solve_node(kind, w0, v, k, p_guess, lo, hi, h, args, a, c, s, rows, prm, out
 
     The residual r(p) = W0 + h Q(p) - W(p) falls monotonically in p, so the root lies between the
     lowest and the highest neighbour/free pressure [lo, hi]; Newton steps that leave the bracket are
-    replaced by bisection, and it stops on the residual (oil volume) not on the step. If even the vapour
+    replaced by bisection, and it stops when the residual, scaled by its slope (the Newton correction
+    it implies, not the last step taken), is below ``newton_tol_Pa``. If even the vapour
     floor leaves too little oil, the chamber sits at the floor with a vapour volume. Returns (p, net
     inflow) with the component flows of that pressure in ``out``.
     """
@@ -174,19 +232,22 @@ def solve_node(kind, w0, v, k, p_guess, lo, hi, h, args, a, c, s, rows, prm, out
         wv, dw = oil_for_pressure(pvap, v, k, bulk)
         if w0 + h * qn - wv <= 0.0:
             return pvap, qn
+    if kind == 0:
+        p_guess = dh_guess(w0, v, h, args, prm, p_guess)
     p = min(max(p_guess, lo), hi)
     qn = 0.0
     for _ in range(int(prm[P_MAXIT])):
         qn, dq = node_flows(kind, p, args, a, c, s, rows, prm, out)
         w, dw = oil_for_pressure(p, v, k, bulk)
         r = w0 + h * qn - w
-        if abs(r) < tol:
+        step = r / (dw - h * dq)
+        if abs(step) < tol:
             break
         if r > 0.0:
             lo = p
         else:
             hi = p
-        pn = p - r / (h * dq - dw)
+        pn = p + step
         if pn < lo or pn > hi:
             pn = 0.5 * (lo + hi)
         if hi - lo < 1e-9 * (1.0 + abs(p)):
@@ -196,7 +257,7 @@ def solve_node(kind, w0, v, k, p_guess, lo, hi, h, args, a, c, s, rows, prm, out
     return p, qn
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def piston_volume(theta, i, prm):
     """DHPMS chamber i volume (eq. 8: x = s/2 sin(theta + 2 pi i / N) + s/2, V = V0 + A (s - x)) and dx/dtheta."""
     ph = theta + TWO_PI * i / N_PIST
@@ -205,7 +266,7 @@ def piston_volume(theta, i, prm):
     return prm[P_V0] + prm[P_AP] * (prm[P_STROKE] - x), half * math.cos(ph)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def dh_command(theta_mod, mode, on, off):
     """Port valve command (0/1) from its mode: 0 closed, 1 open, 2 open inside the window [on, off)."""
     if mode < 0.5:
@@ -362,15 +423,10 @@ def advance(s, u, prm, rows, g):
                     sp, sv = -1.0, 0.0
                 s[S_SPOOL + a] = sp
                 s[S_SPOOL_V + a] = sv
-                # compensator: integrates the error of the meter-in notch dp against its setting
                 c_in = 0 if sp > 0.0 else 1
                 kv_in, kv_out = spool_kv(sp, c_in, prm)
-                dpn = s[S_P_LINE + (0 if common else a)] - s[S_P_CYL + 2 * a + c_in]
-                kc = prm[P_CP_KV] * s[S_COMP + a]
-                if kv_in > 0.0 and dpn > 0.0:
-                    dpn *= kc * kc / (kc * kc + kv_in * kv_in)
-                z = s[S_COMP + a] + h / prm[P_CP_TAU] * (prm[P_CP_DP] - dpn) / prm[P_CP_DP]
-                s[S_COMP + a] = 1.0 if z > 1.0 else (0.0 if z < 0.0 else z)
+                dp_total = s[S_P_LINE + (0 if common else a)] - s[S_P_CYL + 2 * a + c_in]
+                s[S_COMP + a] = compensator_step(s[S_COMP + a], dp_total, kv_in, h, prm)
 
         # ---------------- 3. boom ----------------
         q1, q2 = s[S_Q], s[S_Q + 1]

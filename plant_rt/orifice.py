@@ -42,7 +42,7 @@ def valve_rows(kv1, x1, b1, kv2, x2, b2, dt: float) -> np.ndarray:
     return rows
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def power_law(d, kv, x, kd, ks, dt):
     """Kv d^x for d >= dt, joined below dt by Kv dt^x (a u + b u^3), u = d/dt; returns (Q, dQ/dd).
 
@@ -57,32 +57,33 @@ def power_law(d, kv, x, kd, ks, dt):
     return kd * (a * u + b * u * u * u), ks * (a + 3.0 * b * u * u)
 
 
-@njit(cache=True)
-def eq3(p1, p2, row, dt):
-    """Eq. 3 flow p1 -> p2 of one valve, fully open; returns (Q, dQ/dp1, dQ/dp2).
+@njit(cache=True, inline="always")
+def eq3(p1, p2, rows, i, dt):
+    """Eq. 3 flow p1 -> p2 of valve ``rows[i]``, fully open; returns (Q, dQ/dp1, dQ/dp2).
 
     Forward (p1 >= p2): Q = Kv1 (p1 - p2)^x1, choked at Kv1 ((1 - b1) p1)^x1 once p2 <= b1 p1.
     Reverse: Q = -Kv2 (p2 - p1)^x2, choked at -Kv2 ((1 - b2) p2)^x2 once p1 <= b2 p2.
     Choking is the same law evaluated at min(dp, (1 - b) p_upstream), which keeps Q continuous.
+    (The row index is passed rather than a row view: it keeps the compiled inner loop free of views.)
     """
     if p1 >= p2:
         d = p1 - p2
-        dc = (1.0 - row[B1]) * p1
+        dc = (1.0 - rows[i, B1]) * p1
         if d <= dc:
-            q, dq = power_law(d, row[KV1], row[X1], row[KD1], row[KS1], dt)
+            q, dq = power_law(d, rows[i, KV1], rows[i, X1], rows[i, KD1], rows[i, KS1], dt)
             return q, dq, -dq
-        q, dq = power_law(dc, row[KV1], row[X1], row[KD1], row[KS1], dt)
-        return q, dq * (1.0 - row[B1]), 0.0
+        q, dq = power_law(dc, rows[i, KV1], rows[i, X1], rows[i, KD1], rows[i, KS1], dt)
+        return q, dq * (1.0 - rows[i, B1]), 0.0
     d = p2 - p1
-    dc = (1.0 - row[B2]) * p2
+    dc = (1.0 - rows[i, B2]) * p2
     if d <= dc:
-        q, dq = power_law(d, row[KV2], row[X2], row[KD2], row[KS2], dt)
+        q, dq = power_law(d, rows[i, KV2], rows[i, X2], rows[i, KD2], rows[i, KS2], dt)
         return -q, dq, -dq
-    q, dq = power_law(dc, row[KV2], row[X2], row[KD2], row[KS2], dt)
-    return -q, 0.0, -dq * (1.0 - row[B2])
+    q, dq = power_law(dc, rows[i, KV2], rows[i, X2], rows[i, KD2], rows[i, KS2], dt)
+    return -q, 0.0, -dq * (1.0 - rows[i, B2])
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def sqrt_orifice(p1, p2, kv, dt):
     """Eq. 7 square-root orifice p1 -> p2 (both directions, laminar joint below dt); (Q, dQ/dp1).
 

@@ -104,7 +104,7 @@ class Plant:
         prm[L.P_PVAP] = fl["ambient"]["p_vapour_abs_Pa"] - patm
         prm[L.P_BULK] = bulk
         prm[L.P_DT] = fl["orifice"]["laminar_dp_Pa"]
-        prm[L.P_TOL] = integ["newton_tol_m3"]
+        prm[L.P_TOL] = integ["newton_tol_Pa"]
         prm[L.P_MAXIT] = integ["newton_max_iter"]
         prm[L.P_COMMON] = 1.0 if cfg.supply == "common" else 0.0
         prm[L.P_VALVES] = 1.0 if cfg.valves == "proportional" else 0.0
@@ -169,6 +169,7 @@ class Plant:
         prm[L.P_SP_RATE] = sp["max_rate_per_s"]
         prm[L.P_SP_LEAK] = sp["leak_m3_s_Pa"]
         prm[L.P_CP_DP] = cp["dp_set_Pa"]
+        prm[L.P_CP_BAND] = cp["dp_band_Pa"]
         prm[L.P_CP_KV] = k * cp["area_max_m2"]
         prm[L.P_CP_TAU] = cp["time_constant_s"]
         prm[L.P_AC_CRACK] = ac["crack_Pa"]

@@ -16,7 +16,7 @@ import math
 from numba import njit
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def ramp(y, target, dt, rate_open, rate_close):
     """Armature opening after moving for dt toward target (1 open, 0 closed) at the rate limits."""
     if dt <= 0.0:
@@ -28,7 +28,7 @@ def ramp(y, target, dt, rate_open, rate_close):
     return 0.0 if y < 0.0 else y
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def armature_step(y, target, pending, timer, h, rate_open, rate_close):
     """Move the armature over one step h; a running delay (timer > 0) ends inside the step at t = timer.
 
@@ -44,7 +44,7 @@ def armature_step(y, target, pending, timer, h, rate_open, rate_close):
     return ramp(y, target, h, rate_open, rate_close), target, timer
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def coil_step(i0, volts, decay, resistance, flyback):
     """Coil current after one step with the driver's voltage held: the exact exponential of
     L di/dt = V - R i, ``decay`` = exp(-h R / L). With the driver off the current decays through the

@@ -50,9 +50,10 @@ def drive(p, on_valves, periods, ps=10e6):
         hold_line(p, 1, ps)
 
 
-@pytest.mark.parametrize("pa_bit,bt_bit", [(3, 4), (2, 5)])
+@pytest.mark.parametrize("pa_bit,bt_bit", [(3, 4), (2, 5), (4, 2)])   # choked, choked, unchoked PA
 def test_steady_extension_velocity_equals_orifice_equations_solved_by_hand(pa_bit, bt_bit):
     p = Plant(PlantConfig(load_kg=100.0))
+    p.set_pose(*boom.joints_from_cylinders(p.geometry, 0.40, 0.35))   # mid-stroke: the load changes slowly
     ps, pt = 10e6, p.u[L.U_TANK]
     valves = (0 * 24 + 0 * 6 + pa_bit, 0 * 24 + 3 * 6 + bt_bit)      # lift PA bit, lift BT bit: PTe
     drive(p, valves, 1000, ps)                                      # past the start-up oscillation
@@ -63,18 +64,23 @@ def test_steady_extension_velocity_equals_orifice_equations_solved_by_hand(pa_bi
     f_load = boom.static_cylinder_forces(P, p.s[L.S_Q], p.s[L.S_Q + 1], 100.0)[0]
     pa_set, bt_set = P["valves"]["lift"]["PA"], P["valves"]["lift"]["BTs"]   # atmospheric-ish tank line
 
-    def pressures(v):
-        pa = brentq(lambda x: q_eq3(pa_set, pa_bit, ps, x) - AA * v, pt, ps)
-        pb = brentq(lambda x: q_eq3(bt_set, bt_bit, x, pt) - AB * v, pt + 1e-3, 40e6)
-        return pa, pb
+    def pb_for(v):
+        return brentq(lambda x: q_eq3(bt_set, bt_bit, x, pt) - AB * v, pt + 1e-3, 40e6)
 
-    def force_error(v):
-        pa, pb = pressures(v)
-        return pa * AA - pb * AB - f_load - friction(v)
+    def pa_for(v):
+        return brentq(lambda x: q_eq3(pa_set, pa_bit, ps, x) - AA * v, pt, ps)
 
-    v_max = q_eq3(pa_set, pa_bit, ps, pt) / AA * (1 - 1e-9)      # the PA notch fully choked
-    v_hand = brentq(force_error, 1e-4, v_max)
-    pa_h, pb_h = pressures(v_hand)
+    # choked PA notch (p_A <= b1 p_S, absolute): the inflow, hence v, is fixed; p_A follows from the forces
+    v_hand = q_eq3(pa_set, pa_bit, ps, pt) / AA
+    pb_h = pb_for(v_hand)
+    pa_h = (f_load + friction(v_hand) + pb_h * AB) / AA
+    if pa_h + PATM > pa_set["b1"][pa_bit] * (ps + PATM):      # not choked: solve the three equations
+        def force_error(v):
+            return pa_for(v) * AA - pb_for(v) * AB - f_load - friction(v)
+        v_hand = brentq(force_error, 1e-4, v_hand * (1 - 1e-9))
+        pa_h, pb_h = pa_for(v_hand), pb_for(v_hand)
+    print(f"PA bit {pa_bit}, BT bit {bt_bit}: hand v {v_hand * 1e3:.2f} mm/s pA {pa_h / 1e6:.3f} pB {pb_h / 1e6:.3f} MPa; "
+          f"plant v {v_plant * 1e3:.2f} mm/s pA {c['pA'][0] / 1e6:.3f} pB {c['pB'][0] / 1e6:.3f} MPa")
     assert v_plant == pytest.approx(v_hand, rel=0.02), f"plant {v_plant * 1e3:.2f} mm/s, hand {v_hand * 1e3:.2f} mm/s"
     assert c["pA"][0] == pytest.approx(pa_h, rel=0.02, abs=0.05e6)
     assert c["pB"][0] == pytest.approx(pb_h, rel=0.02, abs=0.05e6)
@@ -96,6 +102,6 @@ def test_end_stops_are_not_penetrated():
     drive(p, [1 * 24 + 0 * 6 + b for b in range(6)] + [1 * 24 + 3 * 6 + b for b in range(6)], 3000, ps=12e6)
     x = p.cylinders()["x"][1]
     stroke = P["cylinders"]["tilt"]["stroke_m"]
-    assert 0.0 <= x <= stroke
+    assert 0.0 <= x <= stroke + 1e-12
     assert x == pytest.approx(stroke, abs=1e-6)
     assert p.energy()["losses"]["tilt_end_stop"] > 0.0

@@ -15,7 +15,7 @@ MPA = 1e6
 def row(act, notch, bit):
     v = P["valves"][act][notch]
     return valve_rows([v["Kv1"][bit]], [v["x1"][bit]], [v["b1"][bit]],
-                      [v["Kv2"][bit]], [v["x2"][bit]], [v["b2"][bit]], DT)[0]
+                      [v["Kv2"][bit]], [v["x2"][bit]], [v["b2"][bit]], DT)
 
 
 @pytest.mark.parametrize("act,notch,bit,kv1,x1,b1", [
@@ -32,17 +32,17 @@ def test_eq3_forward_unchoked_and_choked(act, notch, bit, kv1, x1, b1):
     # unchoked: p2 above b1 p1
     p2 = 8 * MPA
     assert p2 > b1 * p1
-    q, dq1, dq2 = eq3(p1, p2, r, DT)
+    q, dq1, dq2 = eq3(p1, p2, r, 0, DT)
     assert q == pytest.approx(kv1 * (p1 - p2) ** x1, rel=1e-9)
     assert dq2 == pytest.approx(-x1 * kv1 * (p1 - p2) ** (x1 - 1), rel=1e-9)
     # choked: p2 below b1 p1 gives the flow at (1 - b1) p1, independent of p2
     for p2 in (0.2 * b1 * p1, 0.9 * b1 * p1):
-        q, dq1, dq2 = eq3(p1, p2, r, DT)
+        q, dq1, dq2 = eq3(p1, p2, r, 0, DT)
         assert q == pytest.approx(kv1 * ((1 - b1) * p1) ** x1, rel=1e-9)
         assert dq2 == 0.0
     # continuity at the choking boundary
-    qa = eq3(p1, b1 * p1 * (1 + 1e-9), r, DT)[0]
-    qb = eq3(p1, b1 * p1 * (1 - 1e-9), r, DT)[0]
+    qa = eq3(p1, b1 * p1 * (1 + 1e-9), r, 0, DT)[0]
+    qb = eq3(p1, b1 * p1 * (1 - 1e-9), r, 0, DT)[0]
     assert qa == pytest.approx(qb, rel=1e-6)
 
 
@@ -51,28 +51,28 @@ def test_eq3_reverse_uses_second_parameter_set():
     r = row("lift", "PA", 2)
     kv2, x2, b2 = 2.47e-08 * 1.1, 0.54, 0.29
     p1, p2 = 6 * MPA, 9 * MPA            # flow A -> P (p2 > p1)
-    q, _, _ = eq3(p1, p2, r, DT)
+    q, _, _ = eq3(p1, p2, r, 0, DT)
     assert q == pytest.approx(-kv2 * (p2 - p1) ** x2, rel=1e-9)
     p1 = 0.1 * b2 * p2                    # choked reverse: p1 <= b2 p2
-    q, _, _ = eq3(p1, p2, r, DT)
+    q, _, _ = eq3(p1, p2, r, 0, DT)
     assert q == pytest.approx(-kv2 * ((1 - b2) * p2) ** x2, rel=1e-9)
 
 
 def test_eq3_square_root_special_case():
     # x = 0.5, b = 0 is the square-root model (section 5.4.1)
-    r = valve_rows([1e-7], [0.5], [0.0], [1e-7], [0.5], [0.0], DT)[0]
-    q, _, _ = eq3(5 * MPA, 1 * MPA, r, DT)
+    r = valve_rows([1e-7], [0.5], [0.0], [1e-7], [0.5], [0.0], DT)
+    q, _, _ = eq3(5 * MPA, 1 * MPA, r, 0, DT)
     assert q == pytest.approx(1e-7 * math.sqrt(4 * MPA), rel=1e-12)
     assert sqrt_orifice(5 * MPA, 1 * MPA, 1e-7, DT)[0] == pytest.approx(q, rel=1e-12)
 
 
 def test_laminar_joint_is_continuous_monotone_and_passes_zero():
     r = row("tilt", "AT", 4)
-    qs = [eq3(1 * MPA + d, 1 * MPA, r, DT)[0] for d in (-2 * DT, -DT, -0.5 * DT, 0.0, 0.5 * DT, DT, 2 * DT)]
+    qs = [eq3(1 * MPA + d, 1 * MPA, r, 0, DT)[0] for d in (-2 * DT, -DT, -0.5 * DT, 0.0, 0.5 * DT, DT, 2 * DT)]
     assert qs[3] == 0.0
     assert all(a < b for a, b in zip(qs, qs[1:]))
-    below = eq3(1 * MPA + DT * (1 - 1e-9), 1 * MPA, r, DT)
-    above = eq3(1 * MPA + DT * (1 + 1e-9), 1 * MPA, r, DT)
+    below = eq3(1 * MPA + DT * (1 - 1e-9), 1 * MPA, r, 0, DT)
+    above = eq3(1 * MPA + DT * (1 + 1e-9), 1 * MPA, r, 0, DT)
     assert below[0] == pytest.approx(above[0], rel=1e-6)
     assert below[2] == pytest.approx(above[2], rel=1e-5)
 

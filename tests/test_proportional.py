@@ -3,8 +3,10 @@
 import math
 
 import pytest
+from scipy.optimize import brentq
 
 from hil import params
+from plant_rt import boom
 from plant_rt import layout as L
 from plant_rt.plant import Plant, PlantConfig
 from tests.test_cylinder import AA, hold_line
@@ -16,6 +18,7 @@ RHO = P["fluid"]["oil"]["density_kg_m3"]
 
 def run(spool_lift, ps, load_kg=100.0, periods=1200):
     p = Plant(PlantConfig(valves="proportional", load_kg=load_kg))
+    p.set_pose(*boom.joints_from_cylinders(p.geometry, 0.40, 0.35))   # mid-stroke
     for _ in range(periods):
         p.inputs.spool_command = [spool_lift, 0.0]
         p.step()
@@ -24,20 +27,36 @@ def run(spool_lift, ps, load_kg=100.0, periods=1200):
     return p
 
 
-@pytest.mark.parametrize("ps", [8e6, 12e6])
-def test_compensator_makes_the_flow_load_and_supply_independent(ps):
+def notch_dp(dp_total, kv_in):
+    """Steady meter-in notch dp of the pre-compensator: its spool balance z = 1 - (dp_n - dp_set)/band and the
+    series orifices dp_n = dp_total kc^2 / (kc^2 + kv^2), kc = z kc_max, solved together."""
+    kc_max = SP["discharge_coefficient"] * CP["area_max_m2"] * math.sqrt(2 / RHO)
+
+    def err(dpn):
+        z = min(1.0, max(0.0, 1 - (dpn - CP["dp_set_Pa"]) / CP["dp_band_Pa"]))
+        kc = z * kc_max
+        return dp_total * kc ** 2 / (kc ** 2 + kv_in ** 2) - dpn
+    return brentq(err, 1.0, dp_total)
+
+
+@pytest.mark.parametrize("ps,load", [(8e6, 100.0), (12e6, 100.0), (12e6, 250.0)])
+def test_compensator_makes_the_flow_load_and_supply_independent(ps, load):
     spool = 0.6
-    p = run(spool, ps)
+    p = run(spool, ps, load_kg=load)
     c = p.cylinders()
-    # meter-in P->A at the compensator's dp setting: Q = Cd A(s) sqrt(2 dp / rho), A(s) from the spool law
+    # meter-in P->A: Q = Cd A(s) sqrt(2 dp_n / rho), A(s) from the spool law, dp_n from the compensator
     u = (spool - SP["overlap"]) / (1 - SP["overlap"])
-    area = SP["area_PA_m2"] * u ** SP["shape"]
-    q = SP["discharge_coefficient"] * area * math.sqrt(2 * CP["dp_set_Pa"] / RHO)
+    kv_in = SP["discharge_coefficient"] * SP["area_PA_m2"] * u ** SP["shape"] * math.sqrt(2 / RHO)
+    dpn = notch_dp(ps - c["pA"][0], kv_in)
+    assert CP["dp_set_Pa"] <= dpn <= CP["dp_set_Pa"] + CP["dp_band_Pa"]
     leak = SP["leak_m3_s_Pa"] * (ps - c["pA"][0])
-    v_expected = (q + leak) / AA
-    assert c["v"][0] == pytest.approx(v_expected, rel=0.03), f"v {c['v'][0] * 1e3:.2f} vs {v_expected * 1e3:.2f} mm/s"
+    v_expected = (kv_in * math.sqrt(dpn) + leak) / AA
+    assert c["v"][0] == pytest.approx(v_expected, rel=0.02), f"v {c['v'][0] * 1e3:.2f} vs {v_expected * 1e3:.2f} mm/s"
     assert 0.0 < p.s[L.S_COMP] < 1.0                                   # compensator throttling
     assert p.energy()["losses"]["lift_compensator"] > 0.0
+    # load independence: within the compensator band of the flow at dp_set
+    v_set = kv_in * math.sqrt(CP["dp_set_Pa"]) / AA
+    assert v_set <= c["v"][0] * (1 + 1e-3) <= v_set * math.sqrt(1 + CP["dp_band_Pa"] / CP["dp_set_Pa"]) * 1.01
 
 
 def test_closed_spool_leaks_a_little():

@@ -42,6 +42,7 @@ line reference. If no candidate is feasible, the actual mode is stop: it waits f
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from .config import Limits
@@ -90,16 +91,19 @@ def supply_flows(m: ModeSpec, speed: float, A_A: float, A_B: float) -> tuple[flo
     return qs * speed, qt * speed
 
 
-def supply_interval(m: ModeSpec, F: float, pT: float, lim: Limits, A_A: float, A_B: float):
+def supply_interval(m: ModeSpec, F: float, pT: float, lim: Limits, A_A: float, A_B: float,
+                    reference: bool = True):
     """Interval (lo, hi) of feasible supply pressures of mode m, or None if infeasible.
 
     Constraints on the inlet pressure p_in, max(L1, L2) <= min(U1, U2):
       L1 = p_chamber_min, L2 = ((p_sink + dp_out) a_out + G)/a_in   (outlet notch keeps dp_out)
       U1 = p_source - dp_in,  U2 = (p_max a_out + G)/a_in             (outlet chamber <= p_max)
-    each pair written as c1 pS + c0 <= 0, plus pS_min <= pS <= pS_max.
+    each pair written as c1 pS + c0 <= 0. With ``reference`` (choosing a supply reference) also
+    pS_min <= pS <= pS_max; without it (checking a measured supply pressure) only the physical
+    constraints count, so a mode that does not use the supply (TTe, TTr) accepts any supply pressure.
     """
     if m.is_stop:
-        return (lim.pS_min, lim.pS_max)
+        return (lim.pS_min, lim.pS_max) if reference else (-math.inf, math.inf)
     a_in, a_out, src_S, snk_S = _sides(m, A_A, A_B)
     G = F if m.direction > 0 else -F
     dp_in = lim.dp_in_supply if src_S else lim.dp_in_tank
@@ -107,7 +111,7 @@ def supply_interval(m: ModeSpec, F: float, pT: float, lim: Limits, A_A: float, A
     sk, tk = (1.0, 0.0) if snk_S else (0.0, pT)  # p_snk = sk pS + tk
     r = a_out / a_in
     U2 = (lim.p_max * a_out + G) / a_in
-    lo, hi = lim.pS_min, lim.pS_max
+    lo, hi = (lim.pS_min, lim.pS_max) if reference else (-math.inf, math.inf)
     cons = (
         (-ss, lim.p_chamber_min + dp_in - ts),  # L1 <= U1
         (0.0, lim.p_chamber_min - U2),  # L1 <= U2
@@ -276,7 +280,7 @@ class ActualModeLogic:
     def feasible(self, name: str, F: float, pS: float, pT: float) -> bool:
         cfg = self.cfg
         lim = cfg.lim_stay if name == self.current else cfg.lim_reach
-        iv = supply_interval(MODES[name], F, pT, lim, cfg.A_A, cfg.A_B)
+        iv = supply_interval(MODES[name], F, pT, lim, cfg.A_A, cfg.A_B, reference=False)
         return iv is not None and iv[0] <= pS <= iv[1]
 
     def update(self, target: str, pS_line_ref: float, F: float, pS: float, pT: float) -> str:
