@@ -5,7 +5,8 @@
 Synthetic but representative inputs: sinusoidal velocity references on both actuators (motion enabled
 most of the time, both directions, mode changes), chamber pressures consistent with a slowly varying load
 force, supply pressures near the controller's own references. The 20 process() calls between steps
-(20 ms at 1 ms) are timed separately. Prints median and p99 in microseconds.
+(20 ms at 1 ms) are timed separately. Prints median and p99 in microseconds, of wall-clock time and of
+the thread's CPU time (on a shared machine the wall-clock tail shows preemption by other processes).
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ def run(variant: str, supply: str, steps: int, tank_Pa: float) -> dict:
     AA, AB = c.cfg.A_A, c.cfg.A_B
     n_sub = int(round(c.motion_dt / c.signal_dt))
     pS = [5e6, 5e6]
-    t_step, t_proc = [], []
+    t_step, c_step, t_proc = [], [], []
     modes = set()
     k = 0
     for s in range(steps + 50):
@@ -47,16 +48,19 @@ def run(variant: str, supply: str, steps: int, tank_Pa: float) -> dict:
             c.process(meas, k * 1e-3)
             t_proc.append(time.perf_counter() - t0)
             k += 1
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         out = c.step(v, t)
-        dt = time.perf_counter() - t0
+        dt, dc = time.perf_counter() - t0, time.thread_time() - c0
         if s >= 50:  # after the numba compile / warm-up
             t_step.append(dt)
+            c_step.append(dc)
         pS = [0.7 * pS[i] + 0.3 * out.pS_ref_line[i] for i in range(2)]
         modes.add((out.lift.mode_actual_name, out.tilt.mode_actual_name))
     ts = np.array(t_step) * 1e6
+    cs = np.array(c_step) * 1e6
     tp = np.array(t_proc[50 * n_sub:]) * 1e6
     return {"step_median_us": float(np.median(ts)), "step_p99_us": float(np.percentile(ts, 99)),
+            "step_cpu_median_us": float(np.median(cs)), "step_cpu_p99_us": float(np.percentile(cs, 99)),
             "process_median_us": float(np.median(tp)), "process_p99_us": float(np.percentile(tp, 99)),
             "modes": sorted(modes)}
 
@@ -72,9 +76,10 @@ def main(argv=None):
         supply = "common" if var == "MBC_TwoActMod" else args.supply
         tank = 1e6 if var == "MBC_PresTankMod" else 0.0
         r = run(var, supply, args.steps, tank)
-        print(f"{var:16s} supply={supply:11s} step of both actuators: median {r['step_median_us']:7.1f} us,"
-              f" p99 {r['step_p99_us']:7.1f} us | process(): median {r['process_median_us']:5.1f} us,"
-              f" p99 {r['process_p99_us']:6.1f} us | {len(r['modes'])} mode pairs seen")
+        print(f"{var:16s} supply={supply:11s} step of both actuators: wall median {r['step_median_us']:6.1f} us,"
+              f" p99 {r['step_p99_us']:7.1f} us; CPU median {r['step_cpu_median_us']:6.1f} us,"
+              f" p99 {r['step_cpu_p99_us']:6.1f} us | process(): median {r['process_median_us']:5.1f} us,"
+              f" p99 {r['process_p99_us']:6.1f} us | {len(r['modes'])} mode pairs")
 
 
 if __name__ == "__main__":

@@ -156,7 +156,10 @@ def figures(P: dict, n_circle: int = 180) -> dict:
         a, r = g[getattr(boom, which + "_A")], g[getattr(boom, which + "_B")]
         lengths.append([float((a * a + r * r - l * l) / (2 * a * r)) for l in (lmin, lmin + stroke)])
     f = t[:, 5]
+    ends = [boom.joints_from_cylinders(g, x1, x2) for x1, x2 in ((0.0, 0.0), (s1, s2))]
     return {
+        "q1_full_stroke_deg": tuple(float(math.degrees(q[0])) for q in ends),
+        "q2_full_stroke_deg": tuple(float(math.degrees(q[1])) for q in ends),
         "cos_q2_max": float(np.max(np.abs(t[:, 0]))),
         "lift_margin_m": float(min(t[:, 1].min(), s1 - t[:, 1].max())),
         "tilt_margin_m": float(min(t[:, 3].min(), s2 - t[:, 3].max())),
@@ -204,6 +207,9 @@ def shortfalls(fig: dict, P: dict) -> dict:
         "tilt_over": (0.15 - fig["tilt_offset_range_m"][1]) / 0.02,
         "circle_above_floor": (fig["floor_y_m"] - fig["circle_bottom_m"]) / 0.01,
         "lift_pivot_above_floor": (P["boom"]["design"]["floor_y_m"] - fig["lift_base_pivot_y_m"]) / 0.01,
+        "lift_range": (max(abs(q) for q in fig["q1_full_stroke_deg"]) - 150.0) / 1.0,
+        "tilt_range": (max(abs(abs(q) - 90.0) for q in fig["q2_full_stroke_deg"]) - 80.0) / 1.0,
+        "tilt_branch": -min(q * P["boom"]["links"]["elbow"] for q in fig["q2_full_stroke_deg"]),
         "flow": (fig["peak_inflow_lpm"] / fig["dhpms_max_lpm"] - 0.98) / 0.005,
     }
     return out
@@ -237,9 +243,13 @@ def _extra_geometry_penalty(z) -> float:
 
 def optimise(P: dict, seed: int = 1, maxiter: int = 400, x0=None) -> np.ndarray:
     """Differential-evolution search of the VARIABLES minimising :func:`penalty` (x0: a start member)."""
-    res = scipy.optimize.differential_evolution(
-        lambda z: _objective(z, P) + _extra_geometry_penalty(z), [b for _, b in VARIABLES],
-        seed=seed, maxiter=maxiter, popsize=40, tol=1e-10, polish=True, workers=1, x0=x0)
+    def cost(z):
+        return _objective(z, P) + _extra_geometry_penalty(z)
+
+    res = scipy.optimize.differential_evolution(cost, [b for _, b in VARIABLES], seed=seed, maxiter=maxiter,
+                                                popsize=40, tol=1e-10, polish=False, workers=1, x0=x0)
+    res = scipy.optimize.minimize(cost, res.x, method="Nelder-Mead",
+                                  options={"maxiter": 20000, "xatol": 1e-5, "fatol": 1e-8})
     return res.x
 
 

@@ -140,12 +140,19 @@ def cyl_flows(p, ps, pt, a, c, s, rows, prm, out):
     if prm[P_VALVES] == 0.0:
         base_in = a * 24 + (2 * c) * 6        # PA (c=0) or PB (c=1)
         base_out = a * 24 + (2 * c + 1) * 6   # AT or BT
+        # optional ideal pressure compensator ahead of the P-side DFCU (6.1.5, the emulated proportional
+        # valve): it throttles the supply down to p + dp_comp, so the DFCU sees a load-independent dp
+        comp = prm[P_DVS_COMP]
+        p_up = ps
+        if comp > 0.0 and ps > p + comp:
+            p_up = p + comp
+            p_comp = p_up
         for k in range(6):
             y = s[S_DV_Y + base_in + k]
             if y > 0.0:
-                q, d1, d2 = eq3(ps + patm, p + patm, rows, base_in + k, dt)
+                q, d1, d2 = eq3(p_up + patm, p + patm, rows, base_in + k, dt)
                 q_in += y * q
-                dq += y * d2
+                dq += y * (d2 + d1 if p_up != ps else d2)
             y = s[S_DV_Y + base_out + k]
             if y > 0.0:
                 q, d1, d2 = eq3(p + patm, pt + patm, rows, base_out + k, dt)
@@ -626,7 +633,7 @@ def advance(s, u, prm, rows, g):
                 q_in, q_out, ql_in, ql_out, q_ac, q_rel = (q_cy[n, 0], q_cy[n, 1], q_cy[n, 2], q_cy[n, 3],
                                                            q_cy[n, 4], q_cy[n, 5])
                 d_in = L_NOTCH + 4 * a + 2 * c
-                if prm[P_VALVES] == 1.0 and q_in != 0.0:
+                if q_in != 0.0 and q_cy[n, 6] != s[S_P_LINE + (0 if common else a)]:
                     hcp = enthalpy(q_cy[n, 6], bulk)
                     s[S_LOSS + L_COMP + a] += h * q_in * (hs - hcp)
                     s[S_LOSS + d_in] += h * q_in * (hcp - hc)

@@ -188,5 +188,6 @@ P_CP_TAU = _p("comp_tau")
 P_AC_CRACK = _p("anticav_crack")
 P_AC_KV = _p("anticav_kv")
 P_ANTICAV_DVS = _p("dvs_anticav")
+P_DVS_COMP = _p("dvs_ideal_compensator_dp")
 N_PARAM = _p.n
 PARAM_FIELDS = dict(_p.names)

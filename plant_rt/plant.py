@@ -40,6 +40,7 @@ class PlantConfig:
     step_s: float | None = None         # None: simulation.integration.step_s
     line_gauge_Pa: float | None = None  # initial supply line pressure; None: supply.lines.initial_gauge_Pa
     tip_m: tuple[float, float] | None = None  # initial tip position; None: first point of the circle
+    dvs_compensator_dp_Pa: float = 0.0  # > 0: ideal pressure compensator ahead of the DVS P-side DFCUs (6.1.5)
 
 
 class _View:
@@ -157,6 +158,7 @@ class Plant:
         prm[L.P_DV_ROPEN] = 1.0 / dyn["move_open_s"]
         prm[L.P_DV_RCLOSE] = 1.0 / dyn["move_close_s"]
         prm[L.P_ANTICAV_DVS] = 1.0 if dv["check"]["anti_cavitation"] else 0.0
+        prm[L.P_DVS_COMP] = cfg.dvs_compensator_dp_Pa
         sp, cp, ac = pr["spool"], pr["compensator"], pr["anti_cavitation"]
         rho = fl["oil"]["density_kg_m3"]
         k = sp["discharge_coefficient"] * math.sqrt(2.0 / rho)

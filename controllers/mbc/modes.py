@@ -27,7 +27,8 @@ use the supply (TTe, TTr).
 
 Target mode (5.3.2, Fig. 31; thesis silent on the details, project rule): among the variant's modes of
 the commanded direction, the feasible ones (pressures within p_max - enter_margin with the target dp; the
-current target only needs p_max and the minimum allowed dp: switching hysteresis on the limits) are
+current target only needs p_max and the minimum allowed dp: switching hysteresis on the limits; a
+target kept only by that hysteresis gets the middle of its feasible interval as reference) are
 ranked by the estimated supply power p_S,ref Q_S + p_T Q_T + flow_penalty |Q_S| (Q at |v_ref|); the
 current target is kept unless another mode is cheaper by max(hysteresis_W, hysteresis_rel |cost|).
 No feasible mode: target = stop (the load cannot be handled within the limits).
@@ -182,7 +183,10 @@ def evaluate_modes(names, current: str, F: float, pT: float, speed: float, cfg) 
             continue
         riv = supply_interval(m, F, pT, cfg.lim_ref, cfg.A_A, cfg.A_B)
         if riv is None:
-            riv = iv
+            # kept only by the hysteresis (target dp no longer possible): the middle of the feasible
+            # interval shares the margin between the inlet and the outlet notch
+            mid = 0.5 * (iv[0] + iv[1])
+            riv = (mid, mid)
         pS_ref = reference_supply(m, riv, cfg.A_A, cfg.A_B)
         qs, qt = supply_flows(m, speed, cfg.A_A, cfg.A_B)
         cost = pS_ref * qs + pT * qt + cfg.flow_penalty * abs(qs)
@@ -238,7 +242,8 @@ def choose_pair(lists, currents, pT: tuple, cfg):
     actuator that does not move (mode STOP, no constraint, no flow). Every pair of feasible modes (at most
     4 x 4 = 16 combinations of the four modes) gets the common supply interval (intersection), the common
     reference lo (net supply flow drawn) or hi (net flow returned), kept inside the intersection of the
-    reference intervals when that is not empty, and the cost p_S Q_S + sum p_T Q_T + flow_penalty |Q_S|.
+    reference intervals when that is not empty (else the middle of the feasible intersection), and the
+    cost p_S Q_S + sum p_T Q_T + flow_penalty |Q_S|.
     Returns (names, pS_common, table) or (None, None, table) when no pair is feasible.
     """
     opts = [lst if lst is not None else [None] for lst in lists]
@@ -254,10 +259,11 @@ def choose_pair(lists, currents, pT: tuple, cfg):
                 continue
             rlo = max(lo, max(e.ref_interval[0] for e in es))
             rhi = min(hi, min(e.ref_interval[1] for e in es))
-            if rlo <= rhi:
-                lo, hi = rlo, rhi
             qs = sum(e.Q_S for e in es)
-            pS = hi if qs < 0.0 else lo
+            if rlo <= rhi:
+                pS = rhi if qs < 0.0 else rlo
+            else:  # no common pressure with the target dp everywhere: middle of the feasible one
+                pS = 0.5 * (lo + hi)
             cost = pS * qs + sum(pT[i] * e.Q_T for i, e in enumerate((e0, e1)) if e is not None)
             cost += cfg.flow_penalty * abs(qs)
             key = (e0.mode.name if e0 else "STOP", e1.mode.name if e1 else "STOP")

@@ -87,31 +87,40 @@ def _residual(pA, u0, u1, u2, u3, pS, pT, F, AA, AB, kv1, kv2, x1, x2, b1, b2, p
 @njit(cache=True)
 def steady_state(u0, u1, u2, u3, pS, pT, F, pA0, AA, AB, kv1, kv2, x1, x2, b1, b2, p_atm, dt,
                  tol_v, tol_p, max_iter):
-    """Steady state (pA, pB, v) of a DVS state; returns (pA, pB, v, qPA, qAT, qPB, qBT, iterations)."""
+    """Steady state (pA, pB, v) of a DVS state; returns (pA, pB, v, qPA, qAT, qPB, qBT, iterations).
+
+    Safeguarded Newton (Numerical Recipes' rtsafe): a bisection step replaces the Newton step when
+    that would leave the bracket or would not halve the step before it (no ping-pong in kinks).
+    """
     p_low = min(pS, pT)
     p_high = max(pS, pT)
     lo = min(p_low, (p_low * AB + F) / AA)
     hi = max(p_high, (p_high * AB + F) / AA)
     x = min(max(pA0, lo), hi)
+    dx_old = hi - lo
+    dx = dx_old
     it = 0
+    g, dg, pB, qA, qB, qPA, qAT, qPB, qBT = _residual(x, u0, u1, u2, u3, pS, pT, F, AA, AB,
+                                                      kv1, kv2, x1, x2, b1, b2, p_atm, dt)
     for it in range(1, max_iter + 1):
-        g, dg, pB, qA, qB, qPA, qAT, qPB, qBT = _residual(x, u0, u1, u2, u3, pS, pT, F, AA, AB,
-                                                          kv1, kv2, x1, x2, b1, b2, p_atm, dt)
         if abs(g) <= tol_v:
             break
         if g > 0.0:
             lo = x
         else:
             hi = x
-        xn = x - g / dg if dg < 0.0 else 0.5 * (lo + hi)
-        if not (lo < xn < hi):
-            xn = 0.5 * (lo + hi)
-        if abs(xn - x) <= tol_p:
-            x = xn
+        if dg >= 0.0 or ((x - hi) * dg - g) * ((x - lo) * dg - g) > 0.0 or abs(2.0 * g) > abs(dx_old * dg):
+            dx_old = dx
+            dx = 0.5 * (hi - lo)
+            x = lo + dx
+        else:
+            dx_old = dx
+            dx = g / dg
+            x = x - dx
+        g, dg, pB, qA, qB, qPA, qAT, qPB, qBT = _residual(x, u0, u1, u2, u3, pS, pT, F, AA, AB,
+                                                          kv1, kv2, x1, x2, b1, b2, p_atm, dt)
+        if abs(dx) <= tol_p:
             break
-        x = xn
-    g, dg, pB, qA, qB, qPA, qAT, qPB, qBT = _residual(x, u0, u1, u2, u3, pS, pT, F, AA, AB,
-                                                      kv1, kv2, x1, x2, b1, b2, p_atm, dt)
     v = 0.5 * (qA / AA - qB / AB)
     return x, pB, v, qPA, qAT, qPB, qBT, it
 

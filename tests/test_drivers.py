@@ -1,0 +1,406 @@
+"""The drivers (drivers/): decoding and estimation checked against the plant's truth and hand calculations.
+
+A real Plant + MockIOBoard + SensorBoard + InMemoryIO where motion is needed; the plant's truth is read only
+by the tests, never by the drivers. Supply lines are held at a pressure by refilling their oil after each
+period (an ideal source, as in tests/test_cylinder.py) where a test needs a steady supply.
+"""
+
+import math
+import types
+
+import numpy as np
+import pytest
+
+from drivers import base
+from drivers import channels as ch
+from drivers.calibration import Calibration
+from drivers.estimators import CounterUnwrap, EdgeRate
+from drivers.memory import InMemoryIO
+from hil import params
+from plant_rt import boom
+from plant_rt import layout as L
+from plant_rt import sensors
+from plant_rt.board import MockIOBoard
+from plant_rt.exercise import dhpms_windows
+from plant_rt.fluid import oil_for_pressure
+from plant_rt.plant import Plant, PlantConfig
+from plant_rt.sensors import SensorBoard
+
+P = params.load()
+S = P["sensors"]
+T = P["simulation"]["integration"]["io_period_s"]
+QUIET = params.load({"sensors.pressure.noise_sigma_Pa": 0.0, "sensors.torque.noise_sigma_Nm": 0.0,
+                     "sensors.temperature.noise_sigma_C": 0.0, "sensors.coil_current.noise_sigma_A": 0.0})
+ENC_RES = 0.2 / (2500 * 4)                   # m per count: 200 mm drum, 2500 ppr, 4-fold
+FLOW_RES = 1e-6 / 4                          # m^3 per count: VC 1, 4-fold
+SHAFT_RES = 2 * math.pi / (1024 * 4)         # rad per count
+
+
+def hold_line(p, line, gauge):
+    p.s[L.S_W_LINE + line] = oil_for_pressure(gauge, p.prm[L.P_V_LINE + line], 0.0, p.prm[L.P_BULK])[0]
+    p.s[L.S_P_LINE + line] = gauge
+
+
+def rig(seed=1, Pz=P, pose=(0.40, 0.35), **cfg):
+    plant = Plant(PlantConfig(**{"load_kg": 100.0, **cfg}))
+    if pose is not None:
+        plant.set_pose(*boom.joints_from_cylinders(plant.geometry, *pose))
+    board = MockIOBoard(plant, SensorBoard(Pz, seed))
+    return plant, board, InMemoryIO(board)
+
+
+def run(plant, board, io, n, ps=10e6, each=None):
+    for _ in range(n):
+        board.step()
+        if ps is not None:
+            hold_line(plant, 0, ps)
+            hold_line(plant, 1, ps)
+        io.poll()
+        if each is not None:
+            each()
+
+
+def extend_lift(io):
+    io.valves.set("lift.PA.3", True)       # PA + BT: the PTe extension of tests/test_cylinder.py (choked PA)
+    io.valves.set("lift.BT.4", True)
+
+
+# ---- the contract ------------------------------------------------------------------------------------------
+def test_the_driver_catalogue_matches_the_board():
+    assert ch.SENSOR_NAMES == sensors.SENSOR_NAMES
+    assert (ch.PRESSURE_NAMES, ch.ENCODER_NAMES, ch.FLOW_NAMES, ch.COIL_NAMES) == \
+        (sensors.PRESSURE_NAMES, sensors.ENCODER_NAMES, sensors.FLOW_NAMES, sensors.COIL_NAMES)
+    assert ch.N_VALVES == L.N_DVS and ch.N_PORT_VALVES == L.N_DHV
+    assert ch.valve_index("tilt", "PB", 5) == 1 * 24 + 2 * 6 + 5 and ch.port_index(4, "T") == 4 * 3 + 2
+
+
+class CodePressures(base.PressureTransducers):
+    """A second backend: codes handed in directly (what a CAN backend would unpack from a frame)."""
+
+    def __init__(self, codes):
+        super().__init__(S)
+        self.codes = codes
+        self.t = 0
+
+    def _read_codes(self):
+        self.t += 1000                                   # a new sample on every read
+        return self.t, np.asarray(self.codes)
+
+
+def by_hand_code(p):
+    lsb = 20.0 / 2 ** 16
+    return int(min(max(round((min(max(p / 25e6 * 10.0, 0.0), 10.5) + 10.0) / lsb), 0), 65535)) - 32768
+
+
+def test_pressure_adc_round_trip_and_step():
+    q = 25e6 / 2 ** 15                                   # 10 V of the +-10 V 16-bit ADC span 250 bar
+    assert Calibration.from_datasheet(S).pressure_step_Pa == pytest.approx(q)
+    ps = np.linspace(0.0, 24.99e6, 7)
+    drv = CodePressures([by_hand_code(p) for p in ps])
+    assert np.all(np.abs(drv.read_array() - ps) <= q / 2 + 1e-6)
+    drv.codes = [0, 1, 2, 13107, 13108, 32766, 32767]
+    got = drv.read_array()
+    assert got[:3] == pytest.approx([0.0, q, 2 * q])
+    assert got[4] - got[3] == pytest.approx(q) and got[6] - got[5] == pytest.approx(q)
+    assert drv.read("lift.A") == got[2] == drv.read("pressure.lift.A") == drv.read_all()["pressure.lift.A"]
+    with pytest.raises(KeyError):
+        drv.read("boom.A")
+
+
+def test_pressures_through_the_memory_backend_match_the_plant():
+    plant, board, io = rig(seed=2)
+    run(plant, board, io, 5)
+    c = plant.cylinders()
+    truth = np.array([plant.s[L.S_P_LINE], plant.s[L.S_P_LINE + 1], c["pA"][0], c["pB"][0], c["pA"][1],
+                      c["pB"][1], plant.u[L.U_TANK]])
+    tol = 5 * S["pressure"]["noise_sigma_Pa"] + 25e6 / 2 ** 15
+    assert np.all(np.abs(io.pressures.read_array() - truth) < tol)
+    assert io.pressures.timestamp == pytest.approx(plant.t)
+
+
+# ---- encoders ----------------------------------------------------------------------------------------------
+def test_encoder_position_is_counts_times_scale_from_the_reference():
+    plant, board, io = rig(seed=3)
+    x0 = plant.cylinders()["x"]
+    assert not io.encoders.is_referenced("lift")
+    io.encoders.set_reference("lift", x0[0])            # homing: the cylinder is at x0 now
+    io.encoders.set_reference("encoder.tilt", x0[1])
+    c0 = io.encoders.counts("lift")
+    extend_lift(io)
+    run(plant, board, io, 400)
+    x = plant.cylinders()["x"]
+    dc = io.encoders.counts("lift") - c0
+    assert x[0] - x0[0] > 0.01 and isinstance(dc, int)
+    assert io.encoders.position("lift") == pytest.approx(x0[0] + dc * ENC_RES, abs=1e-12)
+    assert abs(io.encoders.position("lift") - x[0]) <= ENC_RES
+    assert abs(io.encoders.position("tilt") - x[1]) <= ENC_RES
+
+
+def test_encoder_velocity_at_constant_speed_within_1_percent():
+    plant, board, io = rig(seed=4)
+    extend_lift(io)
+    run(plant, board, io, 600)                           # past the start-up transient
+    errors = []
+
+    def check():
+        v = plant.cylinders()["v"][0]
+        errors.append(io.encoders.velocity("lift") / v - 1.0)
+
+    run(plant, board, io, 300, each=check)
+    assert plant.cylinders()["v"][0] > 0.05
+    assert np.max(np.abs(errors)) < 0.01
+
+
+class FrameEncoders(base.Encoders):
+    """Encoders read from a SensorBoard frame directly (no MockIOBoard): a stub plant moves exactly."""
+
+    def __init__(self):
+        super().__init__(S)
+        self.frame = None
+
+    def _read_counters(self):
+        return self.frame.t_us, self.frame.encoder_count, self.frame.encoder_edge_us
+
+
+class Mover:
+    def __init__(self, v):
+        self.s = np.zeros(L.N_STATE)
+        self.u = np.zeros(L.N_INPUT)
+        self.v = np.asarray(v, dtype=float)
+
+    @property
+    def t(self):
+        return float(self.s[L.S_T])
+
+    def cylinders(self):
+        return {"x": np.array([0.3, 0.2]) + self.v * self.t}
+
+
+@pytest.mark.parametrize("v", [0.5e-3, 3e-3, 0.02, 0.4])
+def test_encoder_velocity_window_widens_at_low_speed(v):
+    """From 0.5 mm/s (a count every 40 ms, 8 windows) to 0.4 m/s (20 counts per period): within 1 %."""
+    mover, board, enc = Mover([v, -v]), SensorBoard(P, seed=5), FrameEncoders()
+    got = []
+    for k in range(600):
+        enc.frame = board.sample(mover)
+        enc.poll()
+        if k >= 300:
+            got.append(enc.velocities())
+        mover.s[L.S_T] += T
+    got = np.array(got)
+    assert np.max(np.abs(got[:, 0] / v - 1.0)) < 0.01 and np.max(np.abs(got[:, 1] / -v - 1.0)) < 0.01
+
+
+def test_encoder_velocity_decays_and_is_zero_after_the_timeout_at_rest():
+    plant, board, io = rig(seed=6)
+    extend_lift(io)
+    run(plant, board, io, 400)
+    io.valves.close_all()
+    ring = []
+
+    def bound():                                         # while no edge comes: at most 1 count / time since it
+        since = plant.t - board.raw.encoder_edge_us[0] * 1e-6
+        ring.append(abs(io.encoders.velocity("lift")) * since <= ENC_RES * (1 + 1e-9) or since == 0.0)
+
+    run(plant, board, io, 1000, each=bound)              # the boom rings down and comes to rest
+    assert all(ring)
+    assert abs(plant.cylinders()["v"][0]) < 1e-4
+    last = io.encoders.counts("lift")
+    trace = []
+    run(plant, board, io, 300, each=lambda: trace.append((io.encoders.counts("lift"), io.encoders.velocity("lift"))))
+    counts, vel = np.array(trace).T
+    timeout = S["estimation"]["encoder"]["timeout_s"]
+    still = np.nonzero(np.diff(np.concatenate([[last], counts])) != 0)[0]
+    first_quiet = (still[-1] + 1) if still.size else 0
+    assert first_quiet + round(timeout / T) < len(vel)
+    assert np.all(vel[first_quiet + round(timeout / T) + 1:] == 0.0)
+    # just after the valves close the estimate follows the stopping cylinder down (no held value)
+
+
+# ---- flow meters -------------------------------------------------------------------------------------------
+def pumping_rig(seed=7):
+    plant, board, io = rig(seed=seed, pose=None, line_gauge_Pa=10e6)
+    w = types.SimpleNamespace(u=np.zeros(L.N_INPUT))
+    dhpms_windows(w)                                     # fixed port valve windows: pump into both lines
+    k = slice(L.U_DH_MODE, L.U_DH_MODE + 18)
+    io.dhpms.set_windows(w.u[k], w.u[L.U_DH_ON:L.U_DH_ON + 18], w.u[L.U_DH_OFF:L.U_DH_OFF + 18])
+    return plant, board, io
+
+
+def test_flow_meter_mean_over_one_second_equals_the_true_mean_flow():
+    plant, board, io = pumping_rig()
+    times, volume = [plant.t], [np.zeros(2)]
+
+    def add():                                           # true volume: the mean DHPMS -> line flow of each period
+        times.append(plant.t)
+        volume.append(volume[-1] + plant.s[L.S_QL_DH:L.S_QL_DH + 2] * T)
+
+    run(plant, board, io, 200, each=add)
+    v0, w0 = io.flow.volumes(), volume[-1].copy()
+    run(plant, board, io, 1000, each=add)
+    truth = (volume[-1] - w0) / 1.0
+    assert np.all(truth > 5.0 / 60000)                  # more than 5 l/min through each meter
+    mean_counts = (io.flow.volumes() - v0) / 1.0
+    assert np.all(np.abs(mean_counts - truth) < FLOW_RES / 1.0)          # within one count per second
+    # the M/T flow over a 1 s window: the mean of the second before each meter's last edge (raw frame)
+    times, volume = np.array(times), np.array(volume)
+    for i in range(2):
+        t_last = board.raw.flow_edge_us[i] * 1e-6
+        v = np.interp([t_last - 1.0, t_last], times, volume[:, i])
+        assert io.flow.flows(window_s=1.0)[i] == pytest.approx(v[1] - v[0], abs=2 * FLOW_RES / 1.0)
+    assert io.flow.flow("A") == pytest.approx(io.flow.flows()[0])
+
+
+# ---- torque flange -----------------------------------------------------------------------------------------
+def test_torque_speed_and_shaft_angle_decode():
+    plant, board, io = rig(seed=8, pose=None)
+    assert math.isnan(io.torque_speed.angle())           # no reference pulse yet
+    seen_nan = []
+    run(plant, board, io, 70, ps=None, each=lambda: seen_nan.append(math.isnan(io.torque_speed.angle())))
+    assert all(seen_nan[:59]) and not seen_nan[-1]       # the first mark comes after one turn (60 ms)
+    torque, truth, speed, angle_err = [], [], [], []
+
+    def check():
+        torque.append(io.torque_speed.torque())
+        truth.append(plant.s[L.S_TORQUE])
+        speed.append(io.torque_speed.speed() / plant.s[L.S_OMEGA] - 1.0)
+        d = (io.torque_speed.angle() - plant.s[L.S_THETA]) % (2 * math.pi)
+        angle_err.append(min(d, 2 * math.pi - d))
+
+    run(plant, board, io, 300, ps=None, each=check)
+    assert abs(np.mean(torque) - np.mean(truth)) < 0.03                    # noise 0.1 N m, 300 samples
+    assert np.std(np.array(torque) - np.array(truth)) < 2 * S["torque"]["noise_sigma_Nm"]
+    assert np.max(np.abs(speed)) < 1e-3
+    assert np.max(angle_err) <= SHAFT_RES + 1e-9
+    assert io.torque_speed.travelled() == pytest.approx(plant.s[L.S_THETA], abs=SHAFT_RES)
+
+
+def test_torque_code_decodes_by_hand():
+    class Codes(base.TorqueSpeedSensor):
+        def _read_raw(self):
+            return 1, 16384, 0, -1, 0, -1           # a quarter of the ADC span: 5 V = 100 N m
+
+    assert Codes(S).torque() == pytest.approx(5.0 / 10.0 * 200.0)
+
+
+# ---- thermometers ------------------------------------------------------------------------------------------
+def test_thermometers_read_the_oil_temperature():
+    plant, board, io = rig(seed=9, Pz=QUIET, pose=None)
+    run(plant, board, io, 3, ps=None)
+    res_C = 400.0 / 2 ** 15 / (100.0 * 3.9083e-3)        # one code in kelvin, near 28 C
+    assert io.thermometers.temperatures() == pytest.approx([28.0, 28.0], abs=res_C)
+    assert io.thermometers.temperature("tank") == io.thermometers.temperatures()[0]
+
+
+# ---- valve drivers -----------------------------------------------------------------------------------------
+def test_valve_driver_reads_back_boost_then_hold():
+    plant, board, io = rig(seed=10)
+    valve = "lift.PA.3"
+    io.valves.set(valve, True)
+    states, amps = [], []
+    run(plant, board, io, 40, each=lambda: (states.append(io.valves.state(valve)), amps.append(io.valves.current(valve))))
+    boost = round(P["dvs"]["coil"]["boost_s"] / T)
+    assert states[:boost] == [base.ValveState.BOOST] * boost
+    assert states[boost:] == [base.ValveState.HOLD] * (40 - boost)
+    tau, r = 0.030 / 12.0, 12.0                          # R-L coil of hil/data/dvs.toml: 2.5 ms
+    i_boost_end = 48.0 / r * (1 - math.exp(-boost * T / tau))
+    assert amps[boost - 1] == pytest.approx(i_boost_end, abs=0.06)                 # ~3.2 A, above i_pull
+    assert np.all(np.diff(amps[:boost]) > 0) and amps[boost - 1] > P["dvs"]["coil"]["i_pull_A"]
+    assert amps[-1] == pytest.approx(12.0 / r, abs=0.03)                             # 1 A hold
+    others = np.delete(io.valves.states(), ch.valve_index("lift", "PA", 3))
+    assert np.all(others == base.ValveState.OFF)
+    io.valves.set(valve, False)
+    run(plant, board, io, 10)
+    assert io.valves.state(valve) == base.ValveState.OFF and io.valves.current(valve) < 0.05
+
+
+@pytest.mark.parametrize("fault", ["no_boost", "hold_lost"])
+def test_valve_driver_reports_driver_stage_faults(fault):
+    plant, board, io = rig(seed=11)
+    k = ch.valve_index("tilt", "AT", 2)
+    getattr(board.coils, fault)[k] = True               # a fault of the board's driver stage
+    io.valves.set(k, True)
+    states = []
+    run(plant, board, io, 30, each=lambda: states.append(io.valves.state(k)))
+    assert states[:4] == [base.ValveState.BOOST] * 4
+    assert states[-1] == base.ValveState.FAULT
+    assert io.valves.state("tilt.AT.3") == base.ValveState.OFF
+
+
+# ---- fault injection seen through the drivers --------------------------------------------------------------
+def test_injected_bias_gain_and_stuck_change_the_readings_as_specified():
+    plant, board, io = rig(seed=12, Pz=QUIET)
+    q = 25e6 / 2 ** 15
+    run(plant, board, io, 20)
+    p_true = plant.cylinders()["pA"][0]
+    assert io.pressures.read("lift.A") == pytest.approx(p_true, abs=q)
+    board.sensors.inject("pressure.lift.A", bias=2e5, gain=1.05)
+    run(plant, board, io, 10)
+    p_true = plant.cylinders()["pA"][0]
+    assert io.pressures.read("lift.A") == pytest.approx(1.05 * p_true + 2e5, abs=q)
+    board.sensors.inject("pressure.lift.A", stuck=True)
+    held = io.pressures.read("lift.A")
+    extend_lift(io)
+    run(plant, board, io, 200)
+    assert abs(plant.cylinders()["pA"][0] - p_true) > 1e5        # the chamber pressure moved...
+    assert io.pressures.read("lift.A") == held                   # ...the reading did not
+    board.sensors.clear()
+    io.valves.close_all()
+    run(plant, board, io, 300)
+    assert io.pressures.read("lift.A") == pytest.approx(plant.cylinders()["pA"][0], abs=q)
+    board.sensors.inject("encoder.lift", bias=1e-3)             # a 1 mm jump in the wire reading
+    x_before = io.encoders.position("lift")
+    board.step()
+    assert io.encoders.position("lift") - x_before == pytest.approx(1e-3 + plant.cylinders()["v"][0] * T, abs=2 * ENC_RES)
+
+
+# ---- actuator writes ---------------------------------------------------------------------------------------
+def test_actuator_commands_reach_the_board():
+    plant, board, io = rig(seed=13, pose=None)
+    io.prop.set("tilt", -0.4)
+    io.prop.set_all([2.0, 0.25])                         # clipped to -1..1
+    assert board.commands.spool.tolist() == [1.0, 0.25]
+    assert plant.u[L.U_SPOOL:L.U_SPOOL + 2].tolist() == [1.0, 0.25]
+    mode = np.full(18, base.DHPMSPortDrive.WINDOW)
+    on, off = np.linspace(0, 7.0, 18), np.linspace(1, 8.0, 18)
+    io.dhpms.set_windows(mode, on, off)
+    assert np.allclose(plant.u[L.U_DH_ON:L.U_DH_ON + 18], on % (2 * math.pi))
+    assert np.all(plant.u[L.U_DH_MODE:L.U_DH_MODE + 18] == 2.0)
+    io.dhpms.idle()
+    assert plant.u[L.U_DH_MODE:L.U_DH_MODE + 18].tolist() == [0.0, 0.0, 1.0] * 6
+    io.prime_mover.set_rpm(750.0)
+    assert plant.u[L.U_SPEED] == pytest.approx(750 * 2 * math.pi / 60) == io.prime_mover.setpoint
+    assert board.commands.spool.tolist() == [1.0, 0.25]   # one write keeps the other commands
+    io.valves.set("coil.tilt.BT.5", True)
+    assert board.commands.valves_on.nonzero()[0].tolist() == [47]
+    with pytest.raises(ValueError):
+        io.dhpms.set_windows(np.full(18, 3.0))
+    with pytest.raises(ValueError):
+        io.valves.set_all(np.zeros(47, dtype=bool))
+    with pytest.raises(ValueError):
+        io.prime_mover.set_speed(-1.0)
+
+
+# ---- counter processing ------------------------------------------------------------------------------------
+def test_counter_unwrap_across_the_32_bit_wrap():
+    u = CounterUnwrap(32)
+    assert u.update(2 ** 32 - 3) == -3                  # a register that went below 0 at power-up
+    assert u.update(5) == 5
+    assert u.update(2 ** 32 - 1) == -1
+    u2 = CounterUnwrap(32)
+    u2.update(2 ** 31 - 10)
+    assert u2.update((2 ** 31 + 20) % 2 ** 32) == 2 ** 31 + 20
+
+
+def test_edge_rate_by_hand():
+    r = EdgeRate(window_s=5e-3, timeout_s=0.2)
+    assert r.update(0, None, 0.0) == 0.0                 # no edge yet
+    assert r.update(1, 0.0105, 0.011) == 0.0             # a single edge gives no rate
+    assert r.update(2, 0.0205, 0.021) == pytest.approx(1 / 0.010)     # one count per 10 ms
+    assert r.update(2, 0.0205, 0.041) == pytest.approx(1 / (0.041 - 0.0205))   # bounded while no edge
+    assert r.update(2, 0.0205, 0.25) == 0.0              # timeout
+    r.reset()
+    for k in range(1, 40):                               # 7 counts per ms, edges just before each frame
+        r.update(7 * k, k * 1e-3 - 3e-6, k * 1e-3)
+    assert r.rate == pytest.approx(7000.0)
+    assert r.estimate(window_s=0.02) == pytest.approx(7000.0)
