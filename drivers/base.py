@@ -33,6 +33,12 @@ def _calibration(datasheet) -> Calibration:
     return datasheet if isinstance(datasheet, Calibration) else Calibration.from_datasheet(datasheet)
 
 
+def _linear(decode) -> tuple[float, float]:
+    """(k, c) of a linear code -> value decoding, value = k * code + c (a precomputed fast path)."""
+    v0, v1 = (float(np.asarray(decode(np.array([c], dtype=float)))[0]) for c in (0.0, 1.0))
+    return v1 - v0, v0
+
+
 class _Polled(ABC):
     """Keeps the board time of the last raw sample taken."""
 
@@ -55,6 +61,7 @@ class PressureTransducers(_Polled):
     def __init__(self, datasheet):
         super().__init__(datasheet)
         self._p = np.full(len(self.channels), np.nan)
+        self._k, self._c = _linear(lambda code: self.cal.pressure.value(self.cal.pressure_adc.volts(code)))
 
     @abstractmethod
     def _read_codes(self) -> tuple[int, np.ndarray]:
@@ -64,7 +71,7 @@ class PressureTransducers(_Polled):
         t_us, codes = self._read_codes()
         if t_us != self.t_us:
             self.t_us = t_us
-            self._p = self.cal.pressure.value(self.cal.pressure_adc.volts(codes))
+            self._p = self._k * np.asarray(codes, dtype=float) + self._c
 
     def read_array(self) -> np.ndarray:
         self.poll()
@@ -164,6 +171,7 @@ class TorqueSpeedSensor(_Polled):
         self._rate = EdgeRate(w.window_s, w.timeout_s)
         self._torque = math.nan
         self._speed = 0.0
+        self._k, self._c = _linear(lambda code: self.cal.torque.value(self.cal.torque_adc.volts(code)))
         self._count = 0
         self._index = None          # unwrapped count at the last reference pulse
 
@@ -178,7 +186,7 @@ class TorqueSpeedSensor(_Polled):
             return
         self.t_us = t_us
         cal = self.cal
-        self._torque = float(cal.torque.value(cal.torque_adc.volts(code)))
+        self._torque = self._k * code + self._c
         c = self._unwrap.update(raw)
         self._count = c
         rate = self._rate.update(c, edge * 1e-6 if edge >= 0 else None, t_us * 1e-6)
@@ -298,7 +306,10 @@ class Thermometers(_Polled):
         t_us, codes = self._read_codes()
         if t_us != self.t_us:
             self.t_us = t_us
-            self._T = self.cal.rtd.celsius(codes)
+            key = tuple(int(c) for c in codes)
+            if key != getattr(self, "_key", None):       # a converter result every 20 ms: decode only news
+                self._key = key
+                self._T = self.cal.rtd.celsius(codes)
 
     def temperatures(self) -> np.ndarray:
         self.poll()
@@ -334,7 +345,9 @@ class ValveDrivers(_Polled):
         self._seen_boost = np.zeros(n, dtype=bool)
         self._checked = np.zeros(n, dtype=bool)
         self._no_pull_in = np.zeros(n, dtype=bool)
+        self._pending = False                # valves whose boost is still to be checked
         self._i = np.zeros(n)
+        self._ik, self._ic = _linear(self.cal.coil_adc.volts)
 
     @abstractmethod
     def _write_on(self, on: np.ndarray) -> None:
@@ -349,7 +362,9 @@ class ValveDrivers(_Polled):
         if t_us == self.t_us:
             return
         self.t_us = t_us
-        self._i = self.cal.coil_adc.volts(codes)
+        self._i = self._ik * np.asarray(codes, dtype=float) + self._ic
+        if not self._pending:
+            return
         d = self.cal.coil
         age = t_us - self._t_on
         boost_us = round(d.boost_s * 1e6)
@@ -359,6 +374,7 @@ class ValveDrivers(_Polled):
         judge = self._on & (age > boost_us) & self._seen_boost & ~self._checked
         self._no_pull_in |= judge & (self._peak < d.pull_in_min_A)
         self._checked |= judge
+        self._pending = bool(np.any(self._on & ~self._checked & (age <= boost_us)))
 
     # commands
     def set_all(self, on) -> None:
@@ -373,6 +389,7 @@ class ValveDrivers(_Polled):
         self._t_off[falling] = now
         for a in (self._peak, self._seen_boost, self._checked, self._no_pull_in):
             a[rising] = 0
+        self._pending = self._pending or bool(rising.any())
         self._on = on.copy()
         self._write_on(on.copy())
 

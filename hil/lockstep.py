@@ -137,7 +137,7 @@ class ClosedLoop:
                                              "mode_t", "mode_a")}
         rec["moving"] = np.zeros(n, dtype=bool)
         e_meas = {"E_PM": 0.0, "E_IN": np.zeros(2), "E_OUT": np.zeros(2)}
-        prev = None
+        vol_prev = None
         x_ref = np.array(self.traj(0.0))
         v_cst = np.zeros(2)
         modes_t = modes_a = (0, 0)
@@ -154,6 +154,7 @@ class ClosedLoop:
             speed = io.torque_speed.speed()
             angle = io.torque_speed.angle()
             flows = io.flow.flows()
+            volumes = io.flow.volumes()
             torque = io.torque_speed.torque()
             p_line = p[0:2]
             pt = p[6]
@@ -168,9 +169,11 @@ class ClosedLoop:
                 x_ref = np.array(self.traj(t))
                 v_cst = self.position.step(x_ref, x)
                 modes_t, modes_a = self._valve_step(v_cst, x_ref, x, p, t)
-            # measured energies (7.3), rectangle rule at 1 ms on the sampled signals
+            # measured energies (7.3) from the sensors at 1 ms
             e_meas["E_PM"] += torque * speed * dt
-            e_meas["E_IN"] += p_line * flows * dt
+            if vol_prev is not None:                     # counted volume: exact to one pulse count
+                e_meas["E_IN"] += p_line * (volumes - vol_prev)
+            vol_prev = volumes
             force = np.array([p[2] * self.areas[0] - p[3] * self.areas[1], p[4] * self.areas[0] - p[5] * self.areas[1]])
             e_meas["E_OUT"] += force * v * dt
             self.board.step()

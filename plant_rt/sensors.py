@@ -14,8 +14,8 @@ Thesis section 4.4 (Table 1) names the chain; hil/data/sensors.toml holds its nu
 Faults are injected per named sensor (``SENSOR_NAMES``) with ``inject(name, bias=..., gain=..., stuck=...,
 noise=...)``; ``SENSOR_UNITS`` says what each acts on. Drift, spikes and dropouts have their fields in
 ``SensorFault`` already and are refused until implemented. Noise comes from numpy Generators spawned from the
-seed, one per sensor group, and is drawn whether or not it is used: a run is reproducible, and an injected
-fault does not change the noise of the other sensors.
+seed (analogue channels, counters, counter phases), and every channel draws its sample whether or not it is
+used: a run is reproducible, and an injected fault does not change the noise of the other sensors.
 
 The board never decodes: calibration (codes -> physical units) is the drivers' job (drivers/).
 """
@@ -100,142 +100,96 @@ class RawFrame:
     coil_code: np.ndarray           # uint16[48] coil current ADC codes, COIL_NAMES order
 
 
-# ---- channel models ----------------------------------------------------------------------------------------
-class _Faults:
-    """Fault parameters of a group of channels as arrays (rebuilt when a fault changes)."""
-
-    def __init__(self, n: int):
-        self.gain = np.ones(n)
-        self.bias = np.zeros(n)
-        self.extra = np.zeros(n)
-        self.stuck = np.zeros(n, dtype=bool)
-
-    def set(self, i: int, f: SensorFault) -> None:
-        self.gain[i], self.bias[i], self.extra[i], self.stuck[i] = f.gain, f.bias, f.noise, f.stuck
-
-
-class _Analog:
-    """First-order sensor + noise on a group of analogue channels (physical units; codes are made outside)."""
-
-    def __init__(self, n: int, tau_s, sigma, rng: np.random.Generator):
-        self.tau = np.broadcast_to(np.asarray(tau_s, dtype=float), (n,)).copy()
-        self.sigma = np.broadcast_to(np.asarray(sigma, dtype=float), (n,)).copy()
-        self.f = _Faults(n)
-        self.rng = rng
-        self.y = None
-        self.u = None
-        self.held = None
-
-    def measure(self, truth: np.ndarray, dt: float) -> np.ndarray:
-        u = self.f.gain * truth + self.f.bias
-        if self.y is None:
-            self.y = u.copy()                       # a sensor powered up long ago: settled
-        elif dt > 0.0:
-            # exact response of tau y' = u - y to u moving linearly from the last input to this one
-            with np.errstate(divide="ignore", invalid="ignore"):
-                a = np.where(self.tau > 0.0, np.exp(-dt / self.tau), 0.0)
-                slope = (u - self.u) / dt
-                self.y = a * self.y + (1.0 - a) * u + slope * (a * dt - self.tau * (1.0 - a))
-        self.u = u
-        noise = self.rng.standard_normal(self.y.shape)
-        return self.y + np.sqrt(self.sigma ** 2 + self.f.extra ** 2) * noise
-
-    def hold(self, codes: np.ndarray) -> np.ndarray:
-        """Stuck channels keep the code they had when they stuck."""
-        if self.held is None:
-            self.held = codes.copy()
-        stuck = self.f.stuck
-        codes = np.where(stuck, self.held, codes)
-        self.held = codes.copy()
-        return codes
-
-
-class _Counter:
-    """Quadrature counters with last-edge time capture. The measurand m (in counting direction) is relative
-    to its value at power-up; the count is floor(m / resolution + phase), phase a seeded fraction."""
-
-    def __init__(self, resolution, phase: np.ndarray):
-        self.res = np.asarray(resolution, dtype=float)
-        self.phase = np.asarray(phase, dtype=float)
-        n = self.phase.size
-        self.f = _Faults(n)
-        self.count = np.zeros(n, dtype=np.int64)
-        self.lost = np.zeros(n, dtype=np.int64)         # counts missed while stuck
-        self.edge_us = np.full(n, -1, dtype=np.int64)
-        self.z = None                                   # m / res + phase at the last sample
-
-    def advance(self, m: np.ndarray, t0_s: float, dt: float) -> np.ndarray:
-        """New measurand at the end of a period that started at t0_s; returns z = m / res + phase."""
-        z = m / self.res + self.phase
-        level = np.floor(z).astype(np.int64)
-        if self.z is None:
-            self.z = z
-            self.count = level + self.lost
-            return z
-        stuck = self.f.stuck
-        # while stuck the register does not count: the counts missed are lost when it recovers
-        self.lost = np.where(stuck, self.count - level, self.lost)
-        new = level + self.lost
-        changed = (new != self.count) & ~stuck
-        if changed.any():
-            dz = z - self.z
-            up = dz > 0.0
-            boundary = np.where(up, level, level + 1).astype(float)   # the last integer z crossed
-            with np.errstate(divide="ignore", invalid="ignore"):
-                frac = np.where(dz != 0.0, (boundary - self.z) / dz, 1.0)
-            frac = np.clip(frac, 0.0, 1.0)
-            t_edge = np.rint((t0_s + frac * dt) * 1e6).astype(np.int64)
-            self.edge_us = np.where(changed, t_edge, self.edge_us)
-        self.count = np.where(stuck, self.count, new)
-        self.z = z
-        return z
-
-
-def _wrap(count, bits: int):
-    return np.asarray(count, dtype=np.int64) & ((1 << bits) - 1)
+# ---- the board ---------------------------------------------------------------------------------------------
+#: analogue channels in one vector: the linear ones (pressures, torque, coil currents), then the PT100s
+ANALOG_NAMES = PRESSURE_NAMES + (TORQUE_NAME,) + COIL_NAMES + TEMPERATURE_NAMES
+#: counter channels in one vector: encoders, flow meters, the speed pick-up
+COUNTER_NAMES = ENCODER_NAMES + FLOW_NAMES + (SPEED_NAME,)
+_NP, _NC = len(PRESSURE_NAMES), len(COIL_NAMES)
+_TQ = _NP                           # torque index in the analogue vector
+_CO = slice(_NP + 1, _NP + 1 + _NC)  # coil currents
+_NLIN = _NP + 1 + _NC               # channels coded linearly
+_TE = slice(_NLIN, _NLIN + len(TEMPERATURE_NAMES))
+_ENC, _FLOW, _SHAFT = slice(0, 2), slice(2, 4), 4
+_ARRAY_FIELDS = ("pressure_code", "encoder_count", "encoder_edge_us", "flow_count", "flow_edge_us",
+                 "temperature_code", "coil_code")
 
 
 class SensorBoard:
     """The lab's sensors and converter boards, sampled once per I/O period: ``sample(plant) -> RawFrame``.
 
     ``P`` is the parameter tree of ``hil.params.load()`` (``P['sensors']`` is hil/data/sensors.toml);
-    ``seed`` makes the noise and the encoders' initial phases reproducible. ``datasheet`` is the sensors
+    ``seed`` makes the noise and the counters' initial phases reproducible. ``datasheet`` is the sensors
     table as a lab's calibration sheet: what the drivers decode with (faults do not change it).
+
+    Internally all analogue channels form one vector (``ANALOG_NAMES``) and all counters another
+    (``COUNTER_NAMES``), so that a sample costs a few vector operations.
     """
 
     def __init__(self, P: dict, seed: int = 0):
         self.datasheet = ds = copy.deepcopy(P["sensors"])
         self.seed = seed
-        self.counter_bits = int(ds["board"]["counter_bits"])
-        rng = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(8)]
-        pr, tq, tp, cc = ds["pressure"], ds["torque"], ds["temperature"], ds["coil_current"]
-        self._pressure = _Analog(len(PRESSURE_NAMES), pr["time_constant_s"], pr["noise_sigma_Pa"], rng[0])
-        self._torque = _Analog(1, tq["time_constant_s"], tq["noise_sigma_Nm"], rng[1])
-        self._temp = _Analog(len(TEMPERATURE_NAMES), tp["time_constant_s"], tp["noise_sigma_C"], rng[2])
-        self._coil = _Analog(len(COIL_NAMES), cc["time_constant_s"], cc["noise_sigma_A"], rng[3])
+        self.counter_bits = bits = int(ds["board"]["counter_bits"])
+        self._mask = (1 << bits) - 1
+        rng_analog, rng_counter, rng_phase = (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(3))
+        self._rng_a, self._rng_c = rng_analog, rng_counter
+        pr, tq, tp, cc, adc = ds["pressure"], ds["torque"], ds["temperature"], ds["coil_current"], ds["adc"]
+        na = len(ANALOG_NAMES)
+        self._tau = np.empty(na)
+        self._sigma = np.empty(na)
+        for sl, tau, sig in ((slice(0, _NP), pr["time_constant_s"], pr["noise_sigma_Pa"]),
+                             (slice(_TQ, _TQ + 1), tq["time_constant_s"], tq["noise_sigma_Nm"]),
+                             (_CO, cc["time_constant_s"], cc["noise_sigma_A"]),
+                             (_TE, tp["time_constant_s"], tp["noise_sigma_C"])):
+            self._tau[sl], self._sigma[sl] = tau, sig
+        # linear coding of the first _NLIN channels: volts = offset + scale * value, clipped, then a converter
+        n_adc = 2 ** adc["bits"]
+        (p_lo, p_hi), (v0, v1) = pr["range_Pa"], pr["output_V"]
+        k_p = (v1 - v0) / (p_hi - p_lo)
+        i_lo, i_hi = cc["range_A"]
+        n_coil = 2 ** cc["bits"]
+        big = 1e300
+        spec = [(k_p, v0 - p_lo * k_p, *pr["output_limits_V"], adc["range_V"][0],
+                 n_adc / (adc["range_V"][1] - adc["range_V"][0]), n_adc - 1, n_adc // 2 if adc["signed"] else 0)] * _NP
+        spec += [(tq["output_V_at_nominal"] / tq["nominal_Nm"], 0.0, *tq["output_limits_V"], adc["range_V"][0],
+                  n_adc / (adc["range_V"][1] - adc["range_V"][0]), n_adc - 1, n_adc // 2 if adc["signed"] else 0)]
+        spec += [(1.0, 0.0, -big, big, i_lo, n_coil / (i_hi - i_lo), n_coil - 1, 0)] * _NC
+        (self._scale, self._offset, self._v_lo, self._v_hi, self._adc_lo, self._inv_lsb, self._n_max,
+         self._code_off) = (np.array(col, dtype=float) for col in zip(*spec))
+        self._oil = np.asarray(tp["oil_C"], dtype=float)
         en, fl, sp = ds["encoder"], ds["flow"], ds["speed"]
         self.encoder_resolution_m = en["drum_circumference_m"] / (en["pulses_per_rev"] * en["edges_per_pulse"])
         self.flow_resolution_m3 = fl["pulse_volume_m3"] / fl["edges_per_pulse"]
         self.shaft_resolution_rad = 2.0 * math.pi / (sp["pulses_per_rev"] * sp["edges_per_pulse"])
-        phases = rng[4].random(len(ENCODER_NAMES) + len(FLOW_NAMES) + 1)   # where each counter starts in its count
-        self._enc = _Counter(self.encoder_resolution_m, phases[0:2])
-        self._flow = _Counter(self.flow_resolution_m3, phases[2:4])
-        self._shaft = _Counter(self.shaft_resolution_rad, phases[4:5])
+        self._inv_res = 1.0 / np.array([self.encoder_resolution_m] * 2 + [self.flow_resolution_m3] * 2
+                                       + [self.shaft_resolution_rad])
+        self._phase = rng_phase.random(len(COUNTER_NAMES))    # where each counter starts inside its first count
+        self._csigma = np.array([en["noise_sigma_m"]] * 2 + [fl["noise_sigma_m3_s"]] * 2 + [sp["noise_sigma_rad_s"]])
         self._enc_dir = np.asarray(en["direction"], dtype=float)
-        self._rng_enc, self._rng_flow, self._rng_shaft = rng[5], rng[6], rng[7]
-        self._enc_sigma = float(en["noise_sigma_m"])
-        self._flow_sigma = float(fl["noise_sigma_m3_s"])
-        self._shaft_sigma = float(sp["noise_sigma_rad_s"])
         self._index_angle = float(sp["index_angle_rad"])
-        self._x0 = None             # cylinder positions at power-up
-        self._volume = np.zeros(len(FLOW_NAMES))
-        self._theta0 = None         # true shaft angle at power-up
-        self._theta_meas = 0.0      # measured angle travelled since power-up
+        self._temp_period = float(tp["update_period_s"])
+        # fault arrays (healthy), per vector
+        self._a_gain, self._a_bias = np.ones(na), np.zeros(na)
+        self._a_extra, self._a_stuck = np.zeros(na), np.zeros(na, dtype=bool)
+        nc = len(COUNTER_NAMES)
+        self._c_gain, self._c_bias = np.ones(nc), np.zeros(nc)
+        self._c_extra, self._c_stuck = np.zeros(nc), np.zeros(nc, dtype=bool)
+        self._refresh()
+        # state
+        self._y = self._u = None            # analogue sensor outputs and inputs
+        self._dt = None                     # the period the filter coefficients are for
+        self._codes = None                  # last linear codes (held when stuck)
+        self._temp_code = None
+        self._temp_next = None
+        self._x0 = None                     # cylinder positions at power-up
+        self._m = np.zeros(nc)              # counter measurands since power-up (counting direction)
+        self._z = None                      # m * inv_res + phase at the last sample
+        self._count = np.zeros(nc)          # counts (integers held as floats: exact below 2^53)
+        self._lost = np.zeros(nc)           # counts missed while stuck
+        self._edge_us = np.full(nc, -1, dtype=np.int64)
         self._theta_prev = None
         self._index_count = 0
         self._index_us = -1
-        self._temp_code = None
-        self._temp_next = None
         self._t = None
         self._seq = -1
         self._frame = None
@@ -258,7 +212,7 @@ class SensorBoard:
         if not (math.isfinite(f.gain) and math.isfinite(f.bias) and f.noise >= 0.0):
             raise ValueError(f"fault of {name}: gain and bias must be finite and noise >= 0; got {f}")
         self._faults[name] = f
-        self._apply(name, f)
+        self._set(name, f)
         return f
 
     def clear(self, name: str | None = None) -> None:
@@ -267,16 +221,22 @@ class SensorBoard:
             if n not in self._faults:
                 raise KeyError(f"unknown sensor {n!r}")
             self._faults[n] = SensorFault()
-            self._apply(n, self._faults[n])
+            self._set(n, self._faults[n])
 
-    def _apply(self, name: str, f: SensorFault) -> None:
-        for names, group in ((PRESSURE_NAMES, self._pressure.f), ((TORQUE_NAME,), self._torque.f),
-                             (TEMPERATURE_NAMES, self._temp.f), (COIL_NAMES, self._coil.f),
-                             (ENCODER_NAMES, self._enc.f), (FLOW_NAMES, self._flow.f),
-                             ((SPEED_NAME,), self._shaft.f)):
-            if name in names:
-                group.set(names.index(name), f)
-                return
+    def _set(self, name: str, f: SensorFault) -> None:
+        if name in ANALOG_NAMES:
+            i = ANALOG_NAMES.index(name)
+            self._a_gain[i], self._a_bias[i], self._a_extra[i], self._a_stuck[i] = f.gain, f.bias, f.noise, f.stuck
+        else:
+            i = COUNTER_NAMES.index(name)
+            self._c_gain[i], self._c_bias[i], self._c_extra[i], self._c_stuck[i] = f.gain, f.bias, f.noise, f.stuck
+        self._refresh()
+
+    def _refresh(self) -> None:
+        self._a_sig = np.sqrt(self._sigma ** 2 + self._a_extra ** 2)
+        self._c_sig = np.sqrt(self._csigma ** 2 + self._c_extra ** 2)
+        self._a_any_stuck = bool(self._a_stuck.any())
+        self._c_any_stuck = bool(self._c_stuck.any())
 
     # ------------------------------------------------------------------ sampling
     def sample(self, plant) -> RawFrame:
@@ -288,93 +248,118 @@ class SensorBoard:
         t = float(plant.t)
         if self._t is not None and t == self._t:
             return self._frame
-        dt = 0.0 if self._t is None else t - self._t
-        t0 = t if self._t is None else self._t
-        s, u, ds = plant.s, plant.u, self.datasheet
+        first = self._t is None
+        dt = 0.0 if first else t - self._t
+        t0 = t if first else self._t
+        s, u = plant.s, plant.u
         self._seq += 1
-        t_us = int(round(t * 1e6))
 
-        # pressures -> Trafag output voltage -> DS1103 ADC
-        p = np.array([s[L.S_P_LINE], s[L.S_P_LINE + 1], s[L.S_P_CYL], s[L.S_P_CYL + 1], s[L.S_P_CYL + 2],
-                      s[L.S_P_CYL + 3], u[L.U_TANK]])
-        pr = ds["pressure"]
-        (p_lo, p_hi), (v0, v1) = pr["range_Pa"], pr["output_V"]
-        volts = v0 + (self._pressure.measure(p, dt) - p_lo) * (v1 - v0) / (p_hi - p_lo)
-        volts = np.clip(volts, *pr["output_limits_V"])
-        p_code = self._pressure.hold(self._adc(volts)).astype(np.int16)
+        # ---- analogue: truth -> gain/bias -> first-order lag -> noise -----------------------------------
+        truth = np.empty(len(ANALOG_NAMES))
+        truth[0:2] = s[L.S_P_LINE:L.S_P_LINE + 2]
+        truth[2:6] = s[L.S_P_CYL:L.S_P_CYL + 4]
+        truth[6] = u[L.U_TANK]
+        truth[_TQ] = s[L.S_TORQUE]
+        truth[_CO] = s[L.S_COIL_I:L.S_COIL_I + L.N_DVS]
+        truth[_TE] = self._oil
+        x_in = self._a_gain * truth + self._a_bias
+        if first:
+            self._y = x_in.copy()                       # sensors powered up long ago: settled
+        elif dt > 0.0:
+            if dt != self._dt:
+                # exact response of tau y' = x - y to an input moving linearly over the period
+                tau = self._tau
+                with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+                    a = np.where(tau > 0.0, np.exp(-dt / np.where(tau > 0.0, tau, 1.0)), 0.0)
+                self._fa, self._fb, self._fc = a, 1.0 - a, (a * dt - tau * (1.0 - a)) / dt
+                self._dt = dt
+            self._y = self._fa * self._y + self._fb * x_in + self._fc * (x_in - self._u)
+        self._u = x_in
+        y = self._y + self._a_sig * self._rng_a.standard_normal(len(ANALOG_NAMES))
 
-        # torque flange voltage output -> ADC
-        tq = ds["torque"]
-        tv = self._torque.measure(np.array([s[L.S_TORQUE]]), dt) * tq["output_V_at_nominal"] / tq["nominal_Nm"]
-        t_code = int(self._torque.hold(self._adc(np.clip(tv, *tq["output_limits_V"])))[0])
+        # ---- linear channels -> output voltage (limits) -> converter codes -------------------------------
+        volts = np.minimum(np.maximum(self._offset + self._scale * y[:_NLIN], self._v_lo), self._v_hi)
+        codes = np.minimum(np.maximum(np.rint((volts - self._adc_lo) * self._inv_lsb), 0.0), self._n_max) - self._code_off
+        if self._a_any_stuck and self._codes is not None:
+            codes = np.where(self._a_stuck[:_NLIN], self._codes, codes)
+        self._codes = codes
 
-        # coil currents -> shunt amplifier -> 12-bit ADC
-        cc = ds["coil_current"]
-        i_lo, i_hi = cc["range_A"]
-        lsb = (i_hi - i_lo) / 2 ** cc["bits"]
-        amps = self._coil.measure(s[L.S_COIL_I:L.S_COIL_I + L.N_DVS].astype(float), dt)
-        c_code = np.clip(np.rint((amps - i_lo) / lsb), 0, 2 ** cc["bits"] - 1).astype(np.int64)
-        c_code = self._coil.hold(c_code).astype(np.uint16)
-
-        # PT100s: sensor lag every period, a converter result every update_period_s
-        tp = ds["temperature"]
-        temp = self._temp.measure(np.asarray(tp["oil_C"], dtype=float), dt)
+        # ---- PT100s: a converter result every update period ----------------------------------------------
         if self._temp_next is None or t >= self._temp_next - 1e-9:
-            r = self.pt100_resistance(temp)
-            code = np.clip(np.rint(r / tp["reference_ohm"] * 2 ** tp["code_bits"]), 0, 2 ** tp["code_bits"] - 1)
-            self._temp_code = code.astype(np.int64)
-            self._temp_next = t + tp["update_period_s"] if self._temp_next is None else self._temp_next + tp["update_period_s"]
-        temp_code = self._temp.hold(self._temp_code).astype(np.uint16)
+            tp = self.datasheet["temperature"]
+            r = self.pt100_resistance(y[_TE])
+            n = 2 ** tp["code_bits"]
+            code = np.clip(np.rint(r / tp["reference_ohm"] * n), 0, n - 1)
+            if self._a_any_stuck and self._temp_code is not None:
+                code = np.where(self._a_stuck[_TE], self._temp_code, code)
+            self._temp_code = code
+            self._temp_next = t + self._temp_period if self._temp_next is None else self._temp_next + self._temp_period
 
-        # pull-wire encoders
-        x = np.asarray(plant.cylinders()["x"], dtype=float)
+        # ---- counters: encoders (position), flow meters and speed pick-up (integrated rates) -------------
+        noise = self._c_sig * self._rng_c.standard_normal(len(COUNTER_NAMES))
+        g, b = self._c_gain, self._c_bias
+        x = plant.cylinders()["x"]
         if self._x0 is None:
-            self._x0 = x.copy()
-        fe = self._enc.f
-        travel = fe.gain * (x - self._x0) + fe.bias
-        travel = travel + np.sqrt(self._enc_sigma ** 2 + fe.extra ** 2) * self._rng_enc.standard_normal(x.shape)
-        self._enc.advance(self._enc_dir * travel, t0, dt)
-
-        # flow meters: the DHPMS -> line flow of the period, integrated
-        ff = self._flow.f
-        q = s[L.S_QL_DH:L.S_QL_DH + L.N_LINES].astype(float)
-        q = ff.gain * q + ff.bias + np.sqrt(self._flow_sigma ** 2 + ff.extra ** 2) * self._rng_flow.standard_normal(q.shape)
-        self._volume = self._volume + q * dt
-        self._flow.advance(self._volume, t0, dt)
-
-        # speed pick-up and reference pulse
+            self._x0 = np.array(x, dtype=float)
+        m = self._m
+        m[_ENC] = self._enc_dir * (g[_ENC] * (x - self._x0) + b[_ENC] + noise[_ENC])
+        m[_FLOW] += (g[_FLOW] * s[L.S_QL_DH:L.S_QL_DH + L.N_LINES] + b[_FLOW] + noise[_FLOW]) * dt
         theta = float(s[L.S_THETA])
-        fs = self._shaft.f
-        if self._theta0 is None:
-            self._theta0 = self._theta_prev = theta
-        d_theta = theta - self._theta_prev
-        noise = math.sqrt(self._shaft_sigma ** 2 + fs.extra[0] ** 2) * self._rng_shaft.standard_normal()
-        self._theta_meas += fs.gain[0] * d_theta + (fs.bias[0] + noise) * dt
-        z_prev = None if self._shaft.z is None else float(self._shaft.z[0])
-        z = float(self._shaft.advance(np.array([self._theta_meas]), t0, dt)[0])
-        self._reference_pulse(self._theta_prev, theta, z_prev, z, t0, dt)
+        if self._theta_prev is None:
+            self._theta_prev = theta
+        m[_SHAFT] += g[_SHAFT] * (theta - self._theta_prev) + (b[_SHAFT] + noise[_SHAFT]) * dt
+        z_prev = self._z
+        self._advance(m * self._inv_res + self._phase, t0, dt)
+        if z_prev is not None:
+            self._reference_pulse(self._theta_prev, theta, float(z_prev[_SHAFT]), float(self._z[_SHAFT]), t0, dt)
         self._theta_prev = theta
 
         self._t = t
-        bits = self.counter_bits
+        mask = self._mask
+        cnt = self._count.astype(np.int64) & mask
         frame = RawFrame(
-            seq=self._seq, t_us=t_us, pressure_code=p_code,
-            encoder_count=_wrap(self._enc.count, bits).astype(np.uint32), encoder_edge_us=self._enc.edge_us.copy(),
-            flow_count=_wrap(self._flow.count, bits).astype(np.uint32), flow_edge_us=self._flow.edge_us.copy(),
-            torque_code=t_code,
-            shaft_count=int(_wrap(self._shaft.count[0], bits)), shaft_edge_us=int(self._shaft.edge_us[0]),
-            shaft_index_count=int(_wrap(self._index_count, bits)), shaft_index_us=self._index_us,
-            temperature_code=temp_code, coil_code=c_code)
-        for f in fields(RawFrame):
-            v = getattr(frame, f.name)
-            if isinstance(v, np.ndarray):
-                v.setflags(write=False)
+            seq=self._seq, t_us=int(round(t * 1e6)),
+            pressure_code=codes[:_NP].astype(np.int16),
+            encoder_count=cnt[_ENC].astype(np.uint32), encoder_edge_us=self._edge_us[_ENC].copy(),
+            flow_count=cnt[_FLOW].astype(np.uint32), flow_edge_us=self._edge_us[_FLOW].copy(),
+            torque_code=int(codes[_TQ]),
+            shaft_count=int(cnt[_SHAFT]), shaft_edge_us=int(self._edge_us[_SHAFT]),
+            shaft_index_count=self._index_count & mask, shaft_index_us=self._index_us,
+            temperature_code=self._temp_code.astype(np.uint16), coil_code=codes[_CO].astype(np.uint16))
+        for name in _ARRAY_FIELDS:
+            getattr(frame, name).setflags(write=False)
         self._frame = frame
         return frame
 
-    def _reference_pulse(self, th0: float, th1: float, z0, z1: float, t0: float, dt: float) -> None:
+    def _advance(self, z: np.ndarray, t0: float, dt: float) -> None:
+        """Counts floor(z) of the new counter positions; the time of each counter's last edge, with the
+        motion over the period taken as linear. A stuck counter does not count: what it misses is lost."""
+        level = np.floor(z)
+        if self._z is None:
+            self._z = z
+            self._count = level + self._lost
+            return
+        if self._c_any_stuck:
+            stuck = self._c_stuck
+            self._lost = np.where(stuck, self._count - level, self._lost)
+            new = level + self._lost
+            changed = (new != self._count) & ~stuck
+        else:
+            new = level + self._lost
+            changed = new != self._count
+        if changed.any():
+            dz = z - self._z
+            boundary = np.where(dz > 0.0, level, level + 1.0)     # the last integer the counter crossed
+            frac = np.divide(boundary - self._z, dz, out=np.ones_like(dz), where=dz != 0.0)
+            frac = np.minimum(np.maximum(frac, 0.0), 1.0)
+            t_edge = np.rint((t0 + frac * dt) * 1e6).astype(np.int64)
+            self._edge_us = np.where(changed, t_edge, self._edge_us)
+            self._count = np.where(changed, new, self._count)
+        self._z = z
+
+    def _reference_pulse(self, th0: float, th1: float, z0: float, z1: float, t0: float, dt: float) -> None:
         """Latch the count when the true shaft angle passes the reference mark (index_angle + 2 pi k)."""
-        if z0 is None or self._shaft.f.stuck[0]:
+        if self._c_stuck[_SHAFT]:
             return
         two_pi = 2.0 * math.pi
         k0 = math.floor((th0 - self._index_angle) / two_pi)
@@ -384,16 +369,8 @@ class SensorBoard:
         mark = self._index_angle + two_pi * (k1 if k1 > k0 else k0)
         frac = min(1.0, max(0.0, (mark - th0) / (th1 - th0)))
         z = z0 + frac * (z1 - z0)
-        self._index_count = int(math.floor(z)) + int(self._shaft.lost[0])
+        self._index_count = int(math.floor(z) + self._lost[_SHAFT])
         self._index_us = int(round((t0 + frac * dt) * 1e6))
-
-    def _adc(self, volts: np.ndarray) -> np.ndarray:
-        """DS1103 converter: code of each voltage (rounded, clipped to the code range)."""
-        a = self.datasheet["adc"]
-        v_lo, v_hi = a["range_V"]
-        n = 2 ** a["bits"]
-        code = np.clip(np.rint((np.asarray(volts, dtype=float) - v_lo) / ((v_hi - v_lo) / n)), 0, n - 1)
-        return code.astype(np.int64) - (n // 2 if a["signed"] else 0)
 
     def pt100_resistance(self, celsius):
         """IEC 60751 (Callendar-Van Dusen) resistance of the PT100 at ``celsius``."""
