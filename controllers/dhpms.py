@@ -63,6 +63,10 @@ class DHPMSController:
         self.stroke_port = np.full(self.n, T)
         self.stroke_kind = np.array(["pump" if i % 2 else "suck" for i in range(self.n)], dtype=object)
         self.stroke_start = np.zeros(self.n)
+        self.deliver = np.full(self.n, T)                        # port of each piston's delivery stroke
+        self.suck = np.full(self.n, T)                           # port of its suction stroke
+        self.t_x = np.zeros(self.n)                               # pre-compression angle after BDC
+        self.t_s = np.zeros(self.n)                               # decompression angle after TDC
         self._last_theta: float | None = None
         self.decisions = 0
         self.last_modes: tuple[int, int] = (T, T)
@@ -136,37 +140,40 @@ class DHPMSController:
         return changed
 
     def _schedule(self, i: int, port: int, kind: str, p_line, p_tank: float, omega: float) -> None:
-        """Windows of piston i for the stroke starting at its next dead centre, with pressure transition."""
+        """Plan piston i's stroke that starts at its next dead centre and rewrite its three valve windows.
+
+        A piston's revolution is a delivery stroke [BDC, TDC) on port X and a suction stroke [TDC, BDC) on
+        port S. X opens once the chamber is pre-compressed from p_S to p_X (only possible if p_X > p_S: the
+        volume falls), S once it is decompressed from p_X to p_S (only if p_S < p_X); both close at the
+        dead centre; every edge is advanced by the valve delay. X == S keeps that valve open throughout.
+        """
         pressure = {A: p_line[0], B: p_line[0] if self.common else p_line[1], T: p_tank}
-        start = self.bdc(i) if kind == "pump" else (self.bdc(i) + math.pi) % TWO_PI
-        end = (start + math.pi) % TWO_PI
-        prev = self.stroke_port[i]
-        lead = omega * self.t_lead
-        dp = pressure[port] - pressure[prev]
-        if kind == "pump":      # compressing from BDC: can only raise the pressure
-            transition = self._precompression_angle(dp, self.v0 + self.v_disp) if dp > 0 else 0.0
-        else:                   # expanding from TDC: can only lower it
-            transition = self._precompression_angle(-dp, self.v0) if dp < 0 else 0.0
-        off = (end - lead) % TWO_PI
-        m = self.cmd
-        for j in (A, B, T):
-            if j != port and j != prev:
-                m.mode[3 * i + j] = 0.0
-        if port != prev and m.mode[3 * i + prev] == 1.0:
-            m.mode[3 * i + prev] = 2.0
-            m.on[3 * i + prev] = (start - math.pi) % TWO_PI
-            m.off[3 * i + prev] = (start - lead) % TWO_PI
-        if port == prev:
-            k = 3 * i + port
-            m.off[k] = off
-            if m.mode[k] == 1.0:
-                m.on[k] = (start - math.pi) % TWO_PI
-            m.mode[k] = 2.0
+        bdc = self.bdc(i)
+        tdc = (bdc + math.pi) % TWO_PI
+        if kind == "pump":
+            self.deliver[i] = port
+            dp = pressure[port] - pressure[self.suck[i]]
+            self.t_x[i] = self._precompression_angle(dp, self.v0 + self.v_disp) if dp > 0 else 0.0
+            start = bdc
         else:
-            k = 3 * i + port
-            m.mode[k] = 2.0
-            m.on[k] = (start + max(transition, self.min_gap) - lead) % TWO_PI
-            m.off[k] = off
+            self.suck[i] = port
+            dp = pressure[self.deliver[i]] - pressure[port]
+            self.t_s[i] = self._precompression_angle(dp, self.v0) if dp > 0 else 0.0
+            start = tdc
+        lead = omega * self.t_lead
+        m = self.cmd
+        x, sp = self.deliver[i], self.suck[i]
+        for j in (A, B, T):
+            m.mode[3 * i + j] = 0.0
+        if x == sp:
+            m.mode[3 * i + x] = 1.0
+        else:
+            m.mode[3 * i + x] = 2.0
+            m.on[3 * i + x] = (bdc + max(self.t_x[i], self.min_gap) - lead) % TWO_PI
+            m.off[3 * i + x] = (tdc - lead) % TWO_PI
+            m.mode[3 * i + sp] = 2.0
+            m.on[3 * i + sp] = (tdc + max(self.t_s[i], self.min_gap) - lead) % TWO_PI
+            m.off[3 * i + sp] = (bdc - lead) % TWO_PI
         self.stroke_port[i] = port
         self.stroke_kind[i] = kind
         self.stroke_start[i] = start

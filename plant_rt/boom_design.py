@@ -10,8 +10,13 @@ cylinder attachment points and the circle are chosen here to meet the thesis's o
   4. the lift cylinder pushes; the tilt load torque changes sign over the circle (pendulum-like, 7.2);
   5. the fast circle needs peak cylinder inflow just below the DHPMS's maximum flow (6.1.9).
 
-``python -m plant_rt.boom_design`` prints the figures of the geometry in ``hil/data/boom.toml``;
-``--optimise`` runs a differential-evolution search from scratch and prints the geometry it finds.
+Besides, the whole strokes must be usable (no toggle, no elbow or wrap change from end stop to end stop),
+the circle stays above the lower test point and the lift cylinder's base pin above the floor.
+
+``python -m plant_rt.boom_design`` prints the figures of the geometry in ``hil/data/boom.toml`` (the
+comment block there). ``--optimise`` runs a differential-evolution search followed by Nelder-Mead and
+prints the geometry it finds; ``--from-toml`` puts the stored geometry into the initial population. The
+stored geometry came from a chain of such runs, each started from the previous result, rounded to 1 mm.
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ from __future__ import annotations
 import argparse
 import copy
 import math
+import textwrap
 
 import numba
 import numpy as np
@@ -29,11 +35,25 @@ from plant_rt import boom
 
 LPM = 6e4  # (l/min) per (m^3/s)
 
+# Margins the search keeps beyond the constraints (project choices, so that rounding the result to
+# millimetres and the tests' looser limits both hold).
+STROKE_MARGIN_FACTOR = 1.5    # x the [design] stroke margin
+PRESSURE_FACTOR = 0.99        # x the [design] static pressure limit
+FREQUENCY_ORDER_HZ = 0.02     # test points lowest / highest by at least this
+FLOW_TARGET, FLOW_MAX = 0.95, 0.98   # peak inflow of the fast circle / DHPMS maximum flow
+REACH_DEG = 15.0              # elbow angle kept this far from straight and from folded at all points
+TOGGLE_COS = 0.995            # |cos| of a cylinder's included angle at its stroke ends (no toggle, 5.7 deg)
+ARM_MIN_M = 0.08              # smallest moment arm at a design point
+LIFT_PUSH_MIN_N = 2000.0      # lift cylinder push with no load, everywhere
+TILT_OFFSET_M = 0.15          # the tip passes this far to both sides of the tilt joint on the circle
+LIFT_Q_MAX_DEG = 150.0        # |q1| over the whole lift stroke (no wrap of the inverse)
+TILT_Q_DEG = (10.0, 170.0)    # |q2| over the whole tilt stroke: never straight, never folded onto the lift link
+
 # Search variables: name, (low, high). Points as in boom.toml: lift base point in the fixed frame from O,
 # lift link point in the lift-link frame from O, tilt points in their link frames from the tilt joint.
 VARIABLES = [
-    ("lift_length_m", (1.2, 2.0)),
-    ("tilt_length_m", (0.6, 1.4)),
+    ("lift_length_m", (1.2, 2.4)),
+    ("tilt_length_m", (0.6, 1.8)),
     ("base_x", (-0.6, 0.6)),
     ("base_y", (-0.9, 0.8)),
     ("lift_base_x", (-0.6, 0.6)),
@@ -44,7 +64,7 @@ VARIABLES = [
     ("tilt_lift_n", (-0.1, 0.5)),
     ("tilt_tilt_s", (-0.5, 0.5)),
     ("tilt_tilt_n", (-0.5, 0.5)),
-    ("centre_x", (1.0, 1.9)),
+    ("centre_x", (1.0, 2.2)),
     ("centre_y", (-0.7, 0.4)),
     ("radius", (0.4, 1.0)),
 ]
@@ -80,11 +100,11 @@ def design_vector(P: dict) -> np.ndarray:
 
 @numba.njit(cache=True)
 def _pose_figures(g, pts, hyd, m_freq, m_max, omega_circle, n_circle, cx, cy):
-    """Per tip point: cos q2, x1, r1, x2, r2, f_low [Hz], p1, p2 [Pa] (m_max), F1 (no load) [N],
-    horizontal offset of the tip from the tilt joint [m], and for circle points the peak inflow [m^3/s]
-    of the two directions at the circle's angular speed omega_circle."""
+    """Per tip point: cos q2, x1, r1, x2, r2, f_low [Hz] (m_freq), p1, p2 [Pa] (m_max), F1 (no load) [N],
+    horizontal offset of the tip from the tilt joint [m], for circle points the peak inflow [m^3/s] of
+    the two directions at the circle's angular speed omega_circle, F2 (m_max) [N]."""
     stroke1, stroke2, area_a, area_b, v_dead, v_hose, b_oil, b_hose = hyd
-    out = np.empty((pts.shape[0], 11))
+    out = np.empty((pts.shape[0], 12))
     for k in range(pts.shape[0]):
         x, y = pts[k, 0], pts[k, 1]
         dx, dy = x - g[boom.OX], y - g[boom.OY]
@@ -103,6 +123,7 @@ def _pose_figures(g, pts, hyd, m_freq, m_max, omega_circle, n_circle, cx, cy):
         f1, f2 = h1 / r1, h2 / r2
         out[k, 6] = f1 / area_a if f1 >= 0.0 else -f1 / area_b
         out[k, 7] = f2 / area_a if f2 >= 0.0 else -f2 / area_b
+        out[k, 11] = f2
         h1, h2 = boom.bias_torques(g, q1, q2, 0.0, 0.0, 0.0)
         out[k, 8] = h1 / r1
         out[k, 9] = g[boom.L2] * math.cos(q1 + q2)
@@ -152,8 +173,9 @@ def figures(P: dict, n_circle: int = 180) -> dict:
     c = P["cylinders"]
     s1, s2 = c["lift"]["stroke_m"], c["tilt"]["stroke_m"]
     lengths = []
-    for which, lmin, stroke in (("LIFT", c["lift"]["min_length_m"], s1), ("TILT", c["tilt"]["min_length_m"], s2)):
-        a, r = g[getattr(boom, which + "_A")], g[getattr(boom, which + "_B")]
+    for ia, ib, lmin, stroke in ((boom.LIFT_A, boom.LIFT_B, c["lift"]["min_length_m"], s1),
+                                 (boom.TILT_A, boom.TILT_B, c["tilt"]["min_length_m"], s2)):
+        a, r = g[ia], g[ib]
         lengths.append([float((a * a + r * r - l * l) / (2 * a * r)) for l in (lmin, lmin + stroke)])
     f = t[:, 5]
     ends = [boom.joints_from_cylinders(g, x1, x2) for x1, x2 in ((0.0, 0.0), (s1, s2))]
@@ -177,9 +199,10 @@ def figures(P: dict, n_circle: int = 180) -> dict:
         "p_tilt_max_Pa": float(t[:, 7].max()),
         "F_lift_unloaded_min_N": float(t[:, 8].min()),
         "tilt_offset_range_m": (float(t[:n_circle, 9].min()), float(t[:n_circle, 9].max())),
+        "F_tilt_range_N": (float(t[:n_circle, 11].min()), float(t[:n_circle, 11].max())),
         "peak_inflow_lpm": float(t[:n_circle, 10].max() * LPM),
         "circle_bottom_m": b["circle"]["centre_m"][1] - b["circle"]["radius_m"],
-        "floor_y_m": b["test_points"]["high_frequency_m"][1],
+        "lower_test_point_y_m": b["test_points"]["high_frequency_m"][1],
         "lift_base_pivot_y_m": b["links"]["base_joint_m"][1] + b["lift_cylinder"]["base_point_m"][1],
         "dhpms_max_lpm": dhpms_max_flow(P) * LPM,
     }
@@ -188,29 +211,31 @@ def figures(P: dict, n_circle: int = 180) -> dict:
 def shortfalls(fig: dict, P: dict) -> dict:
     """Scaled violations of the hard design constraints (each <= 0 when met, with the search's margin)."""
     d = P["boom"]["design"]
-    margin = 2.0 * d["stroke_margin_m"]
+    margin = STROKE_MARGIN_FACTOR * d["stroke_margin_m"]
     lo_arm = min(abs(v) for v in fig["lift_arm_range_m"] + fig["tilt_arm_range_m"])
     out = {
         "frequency_band": abs(fig["f_low_hz"] - d["target_frequency_hz"]) / 0.1 - 1.0,
-        "lowest_at_low_point": (fig["f_low_hz"] + 0.02 - fig["f_circle_range_hz"][0]) / 0.01,
-        "highest_at_high_point": (fig["f_circle_range_hz"][1] + 0.02 - fig["f_high_hz"]) / 0.01,
-        "reach": (fig["cos_q2_max"] - math.cos(math.radians(15.0))) / 0.01,
+        "lowest_at_low_point": (fig["f_low_hz"] + FREQUENCY_ORDER_HZ - fig["f_circle_range_hz"][0]) / 0.01,
+        "highest_at_high_point": (fig["f_circle_range_hz"][1] + FREQUENCY_ORDER_HZ - fig["f_high_hz"]) / 0.01,
+        "reach": (fig["cos_q2_max"] - math.cos(math.radians(REACH_DEG))) / 0.01,
         "lift_stroke": (margin - fig["lift_margin_m"]) / 0.005,
         "tilt_stroke": (margin - fig["tilt_margin_m"]) / 0.005,
-        "full_stroke": (max(abs(c) for pair in fig["full_stroke_cos"] for c in pair) - 0.995) / 0.002,
-        "arm_size": (0.08 - lo_arm) / 0.01,
+        "full_stroke": (max(abs(c) for pair in fig["full_stroke_cos"] for c in pair) - TOGGLE_COS) / 0.002,
+        "arm_size": (ARM_MIN_M - lo_arm) / 0.01,
         "lift_arm_sign": -fig["lift_arm_range_m"][0] * fig["lift_arm_range_m"][1] / 1e-4,
         "tilt_arm_sign": -fig["tilt_arm_range_m"][0] * fig["tilt_arm_range_m"][1] / 1e-4,
-        "pressure": (max(fig["p_lift_max_Pa"], fig["p_tilt_max_Pa"]) - 0.985 * d["static_pressure_max_Pa"]) / 0.1e6,
-        "lift_pushes": (2000.0 - fig["F_lift_unloaded_min_N"]) / 200.0,
-        "tilt_under": (fig["tilt_offset_range_m"][0] + 0.15) / 0.02,
-        "tilt_over": (0.15 - fig["tilt_offset_range_m"][1]) / 0.02,
-        "circle_above_floor": (fig["floor_y_m"] - fig["circle_bottom_m"]) / 0.01,
-        "lift_pivot_above_floor": (P["boom"]["design"]["floor_y_m"] - fig["lift_base_pivot_y_m"]) / 0.01,
-        "lift_range": (max(abs(q) for q in fig["q1_full_stroke_deg"]) - 150.0) / 1.0,
-        "tilt_range": (max(abs(abs(q) - 90.0) for q in fig["q2_full_stroke_deg"]) - 80.0) / 1.0,
+        "pressure": (max(fig["p_lift_max_Pa"], fig["p_tilt_max_Pa"]) - PRESSURE_FACTOR * d["static_pressure_max_Pa"])
+        / 0.1e6,
+        "lift_pushes": (LIFT_PUSH_MIN_N - fig["F_lift_unloaded_min_N"]) / 200.0,
+        "tilt_under": (fig["tilt_offset_range_m"][0] + TILT_OFFSET_M) / 0.02,
+        "tilt_over": (TILT_OFFSET_M - fig["tilt_offset_range_m"][1]) / 0.02,
+        "circle_above_lower_point": (fig["lower_test_point_y_m"] - fig["circle_bottom_m"]) / 0.01,
+        "lift_pivot_above_floor": (d["floor_y_m"] - fig["lift_base_pivot_y_m"]) / 0.01,
+        "lift_range": max(abs(q) for q in fig["q1_full_stroke_deg"]) - LIFT_Q_MAX_DEG,
+        "tilt_range": max(abs(abs(q) - 0.5 * sum(TILT_Q_DEG)) for q in fig["q2_full_stroke_deg"])
+        - 0.5 * (TILT_Q_DEG[1] - TILT_Q_DEG[0]),
         "tilt_branch": -min(q * P["boom"]["links"]["elbow"] for q in fig["q2_full_stroke_deg"]),
-        "flow": (fig["peak_inflow_lpm"] / fig["dhpms_max_lpm"] - 0.98) / 0.005,
+        "flow": (fig["peak_inflow_lpm"] / fig["dhpms_max_lpm"] - FLOW_MAX) / 0.005,
     }
     return out
 
@@ -220,7 +245,7 @@ def penalty(fig: dict, P: dict) -> float:
     hard = sum(max(0.0, v) ** 2 for v in shortfalls(fig, P).values())
     soft = ((fig["f_low_hz"] - P["boom"]["design"]["target_frequency_hz"]) / 0.05) ** 2
     soft += sum(max(0.0, 0.1 - fig[k]) / 0.05 for k in ("lift_margin_m", "tilt_margin_m")) ** 2
-    soft += ((fig["peak_inflow_lpm"] / fig["dhpms_max_lpm"] - 0.95) / 0.02) ** 2
+    soft += ((fig["peak_inflow_lpm"] / fig["dhpms_max_lpm"] - FLOW_TARGET) / 0.02) ** 2
     return 100.0 * hard + soft
 
 
@@ -248,15 +273,46 @@ def optimise(P: dict, seed: int = 1, maxiter: int = 400, x0=None) -> np.ndarray:
 
     res = scipy.optimize.differential_evolution(cost, [b for _, b in VARIABLES], seed=seed, maxiter=maxiter,
                                                 popsize=40, tol=1e-10, polish=False, workers=1, x0=x0)
-    res = scipy.optimize.minimize(cost, res.x, method="Nelder-Mead",
+    res = scipy.optimize.minimize(cost, res.x, method="Nelder-Mead", bounds=[b for _, b in VARIABLES],
                                   options={"maxiter": 20000, "xatol": 1e-5, "fatol": 1e-8})
     return res.x
 
 
-def report(fig: dict) -> str:
-    """The figures as comment lines for boom.toml."""
-    lines = [f"{k} = {v}" for k, v in fig.items()]
-    return "\n".join("# " + s for s in lines)
+def report(P: dict) -> str:
+    """The achieved figures of the geometry in P, as the comment block of boom.toml."""
+    fig = figures(P)
+    c, b = P["cylinders"], P["boom"]
+    flows = [fig["peak_inflow_lpm"] * b["circle"]["fast_period_s"] / b["circle"][f"{k}_period_s"]
+             for k in ("fast", "medium", "slow")]
+    lines = [
+        "1. piston positions over the circle and both test points: lift {:.3f}..{:.3f} m of {:.1f} m, "
+        "tilt {:.3f}..{:.3f} m of {:.1f} m".format(*fig["lift_x_range_m"], c["lift"]["stroke_m"],
+                                                     *fig["tilt_x_range_m"], c["tilt"]["stroke_m"]),
+        "   smallest margin to an end: lift {:.0f} mm, tilt {:.0f} mm".format(
+            1e3 * fig["lift_margin_m"], 1e3 * fig["tilt_margin_m"]),
+        "   elbow angle |q2| at least {:.0f} deg from straight and from folded (|cos q2| <= {:.3f})".format(
+            math.degrees(math.acos(fig["cos_q2_max"])), fig["cos_q2_max"]),
+        "   whole strokes: q1 {:.1f}..{:.1f} deg, q2 {:.1f}..{:.1f} deg (x = 0 .. stroke); moment arms "
+        "on the design points lift {:.3f}..{:.3f} m, tilt {:.3f}..{:.3f} m".format(
+            *fig["q1_full_stroke_deg"], *fig["q2_full_stroke_deg"], *fig["lift_arm_range_m"],
+            *fig["tilt_arm_range_m"]),
+        "2. lowest natural frequency, {:.0f} kg: {:.3f} Hz ({:.1f} rad/s) at {}, {:.3f} Hz at {}; "
+        "circle {:.3f}..{:.3f} Hz".format(b["design"]["frequency_load_kg"], fig["f_low_hz"],
+                                          2 * math.pi * fig["f_low_hz"], b["test_points"]["low_frequency_m"],
+                                          fig["f_high_hz"], b["test_points"]["high_frequency_m"],
+                                          *fig["f_circle_range_hz"]),
+        "3. static pressure of the loaded chamber, {:.0f} kg: lift {:.2f} MPa, tilt {:.2f} MPa (max over "
+        "circle and test points)".format(b["design"]["max_load_kg"], fig["p_lift_max_Pa"] / 1e6,
+                                        fig["p_tilt_max_Pa"] / 1e6),
+        "4. lift push with no load at least {:.0f} N; tilt force over the circle {:.0f}..{:.0f} N with "
+        "{:.0f} kg; tip {:.3f}..{:.3f} m horizontally from the tilt joint".format(
+            fig["F_lift_unloaded_min_N"], *fig["F_tilt_range_N"], b["design"]["max_load_kg"],
+            *fig["tilt_offset_range_m"]),
+        "5. peak cylinder inflow: fast {:.2f}, medium {:.2f}, slow {:.2f} l/min; DHPMS maximum {:.2f} l/min".format(
+            *flows, fig["dhpms_max_lpm"]),
+    ]
+    out = [w for line in lines for w in textwrap.wrap(line, 104, subsequent_indent="   ")]
+    return "\n".join("# " + s for s in out)
 
 
 def main(argv=None) -> None:
@@ -274,7 +330,7 @@ def main(argv=None) -> None:
         P = with_design(P, z)
         print("penalty", penalty(figures(P), P))
         print({k: round(v, 3) for k, v in shortfalls(figures(P), P).items() if v > 0})
-    print(report(figures(P)))
+    print(report(P))
 
 
 if __name__ == "__main__":

@@ -198,11 +198,18 @@ def test_joints_from_cylinders_inverts_over_the_whole_stroke():
         assert boom.joints_from_cylinders(G, x1, x2) == pytest.approx((q1, q2), abs=1e-9)
 
 
-def test_moment_arms_keep_their_sign_over_the_whole_stroke():
-    arms = np.array([boom.cylinder_positions(G, *boom.joints_from_cylinders(G, x, x * STROKE[1] / STROKE[0]))
-                     for x in np.linspace(0.0, STROKE[0], 101)])[:, [1, 3]]
+def test_whole_strokes_keep_one_branch():
+    """From end stop to end stop: moment arms keep their sign, joint angles change monotonically (no toggle,
+    no wrap of the inverse) and the tilt joint never straightens or folds onto the lift link."""
+    s = np.linspace(0.0, 1.0, 201)
+    q = np.array([boom.joints_from_cylinders(G, u * STROKE[0], u * STROKE[1]) for u in s])
+    arms = np.array([boom.cylinder_positions(G, *qq) for qq in q])[:, [1, 3]]
     assert np.all(arms[:, 0] > 0.0), "the lift cylinder extends as the lift link rises"
     assert np.all(np.sign(arms[:, 1]) == np.sign(arms[0, 1]))
+    assert np.all(np.diff(q[:, 0]) > 0.0)
+    assert np.all(np.sign(np.diff(q[:, 1])) == np.sign(arms[0, 1]))
+    assert np.all(np.sign(q[:, 1]) == B["links"]["elbow"]) and np.all(np.abs(q[:, 1]) < math.radians(175.0)), \
+        f"q2 over the tilt stroke {np.degrees(q[[0, -1], 1])} deg"
 
 
 def test_tip_inverse_inverts_tip_position():

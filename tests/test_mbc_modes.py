@@ -297,18 +297,17 @@ def test_supply_interval_against_brute_force():
 def _feasible_scan(m, F, pS, pT, lim):
     if not (lim.pS_min <= pS <= lim.pS_max):
         return False
-    src = pS if (m.a_on_supply if m.direction > 0 else m.b_on_supply) else pT
-    snk = pS if (m.b_on_supply if m.direction > 0 else m.a_on_supply) else pT
-    dp_in = lim.dp_in_supply if src == pS and (m.a_on_supply if m.direction > 0 else m.b_on_supply) \
-        else lim.dp_in_tank
+    src_on_S = m.a_on_supply if m.direction > 0 else m.b_on_supply  # inlet chamber's line
+    snk_on_S = m.b_on_supply if m.direction > 0 else m.a_on_supply  # outlet chamber's line
+    src, snk = (pS if src_on_S else pT), (pS if snk_on_S else pT)
+    dp_in = lim.dp_in_supply if src_on_S else lim.dp_in_tank
+    p_min = lim.p_chamber_min if src_on_S else lim.p_chamber_min_tank
     for p_in in np.linspace(-1e6, 16e6, 3401):
         if m.direction > 0:
-            pA, pB = p_in, (p_in * AA - F) / AB
-            p_out = pB
+            p_out = (p_in * AA - F) / AB  # B
         else:
-            pB, pA = p_in, (F + p_in * AB) / AA
-            p_out = pA
-        if (lim.p_chamber_min <= p_in <= src - dp_in and snk + lim.dp_out <= p_out <= lim.p_max):
+            p_out = (F + p_in * AB) / AA  # A
+        if p_min <= p_in <= src - dp_in and snk + lim.dp_out <= p_out <= lim.p_max:
             return True
     return False
 

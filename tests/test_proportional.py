@@ -16,7 +16,7 @@ SP, CP = P["proportional"]["spool"], P["proportional"]["compensator"]
 RHO = P["fluid"]["oil"]["density_kg_m3"]
 
 
-def run(spool_lift, ps, load_kg=100.0, periods=1200):
+def run(spool_lift, ps, load_kg=100.0, periods=2000):
     p = Plant(PlantConfig(valves="proportional", load_kg=load_kg))
     p.set_pose(*boom.joints_from_cylinders(p.geometry, 0.40, 0.35))   # mid-stroke
     for _ in range(periods):
@@ -65,15 +65,19 @@ def test_closed_spool_leaks_a_little():
 
 
 def test_anti_cavitation_feeds_a_chamber_from_the_return_line():
-    # tilt retracts under its overrunning load with the spool wide open on a low supply pressure:
-    # the B side inflow cannot follow and the make-up check valve opens
+    # the tilt moves with its load (overrunning) with the spool wide open on a low supply pressure: the
+    # inflow side cannot follow and the make-up check valve opens
     p = Plant(PlantConfig(valves="proportional", load_kg=300.0))
-    for _ in range(800):
-        p.inputs.spool_command = [0.0, -1.0]
+    p.set_pose(*boom.joints_from_cylinders(p.geometry, 0.5, 0.35))
+    f_tilt = boom.static_cylinder_forces(P, p.s[L.S_Q], p.s[L.S_Q + 1], 300.0)[1]
+    direction = -1.0 if f_tilt > 0 else 1.0           # compression load: retracting overruns; tension: extending
+    inflow = 3 if direction < 0 else 2                # chamber fed when retracting: B; extending: A
+    for _ in range(400):
+        p.inputs.spool_command = [0.0, direction]
         p.step()
-        hold_line(p, 0, 3e6)
-        hold_line(p, 1, 3e6)
+        hold_line(p, 0, 1.5e6)
+        hold_line(p, 1, 1.5e6)
     c = p.cylinders()
-    assert c["v"][1] < -0.05                                            # the load pulls it in
-    assert c["pB"][1] >= P["fluid"]["ambient"]["p_vapour_abs_Pa"] - P["fluid"]["ambient"]["p_atm_Pa"]
-    assert p.energy()["losses"]["anti_cavitation"] > 0.0               # make-up flow from the return line
+    assert c["v"][1] * direction > 0.02                                  # the load drives it
+    assert p.s[L.S_P_CYL + inflow] >= P["fluid"]["ambient"]["p_vapour_abs_Pa"] - P["fluid"]["ambient"]["p_atm_Pa"]
+    assert p.energy()["losses"]["anti_cavitation"] > 0.0                 # make-up flow from the return line

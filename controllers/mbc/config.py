@@ -27,7 +27,8 @@ def tank_notch_names(P: dict) -> tuple[str, str]:
 
     Same rule as the plant (supply.toml [tank]): ``notch_set = "auto"`` takes the ATs/BTs sets (fitted
     from p1-ramps into a zero-pressure line, 5.4.2) when the tank line gauge pressure is below
-    ``zero_pressure_below_Pa``, else AT/BT. ``"zero_pressure"`` / ``"pressurised"`` force one of them.
+    ``zero_pressure_below_Pa``, else AT/BT. ``"zero_pressure"`` / ``"pressurized"`` force one of them
+    (the plant's names, plant_rt/plant.py; "pressurised" is accepted too).
     """
     tank = P["supply"]["tank"]
     rule = tank["notch_set"]
@@ -35,11 +36,11 @@ def tank_notch_names(P: dict) -> tuple[str, str]:
         zero = tank["gauge_Pa"] < tank["zero_pressure_below_Pa"]
     elif rule == "zero_pressure":
         zero = True
-    elif rule == "pressurised":
+    elif rule in ("pressurized", "pressurised"):
         zero = False
     else:
         raise ConfigError(
-            f"supply.tank.notch_set = {rule!r}: allowed 'auto', 'zero_pressure', 'pressurised'"
+            f"supply.tank.notch_set = {rule!r}: allowed 'auto', 'zero_pressure', 'pressurized'"
         )
     return ("ATs", "BTs") if zero else ("AT", "BT")
 
@@ -85,7 +86,8 @@ class Limits:
     dp_in_tank: float  # tank -> chamber notch (pressurised tank line)
     dp_out: float  # chamber -> supply or tank notch
     p_max: float  # chamber pressure limit
-    p_chamber_min: float
+    p_chamber_min: float  # inlet chamber fed from the supply
+    p_chamber_min_tank: float  # inlet chamber fed from a (pressurised) tank line
     pS_min: float
     pS_max: float
 
@@ -160,8 +162,8 @@ class MBCConfig:
             raise ConfigError("mbc.dp: need min_allowed <= target - reach_tolerance")
 
         def lim(dp_s, dp_t, dp_o, pmax):
-            return Limits(dp_s, dp_t, dp_o, pmax, pr["chamber_min_Pa"], pr["supply_min_Pa"],
-                          min(pr["supply_max_Pa"], pmax))
+            return Limits(dp_s, dp_t, dp_o, pmax, pr["chamber_min_Pa"], pr["chamber_min_tank_fed_Pa"],
+                          pr["supply_min_Pa"], min(pr["supply_max_Pa"], pmax))
 
         tgt, tgt_t = dp["target_Pa"], dp["tank_inflow_target_Pa"]
         mn, mn_t = dp["min_allowed_Pa"], dp["tank_inflow_min_allowed_Pa"]

@@ -154,6 +154,11 @@ class ActuatorMBC:
     def process(self, m: ActuatorMeasurement, t: float = NAN):
         self.signals.update(m.pS, m.pT, m.pA, m.pB, m.v, t)
 
+    @property
+    def in_target_mode(self) -> bool:
+        """The actuator runs in its target mode (the target's stay hysteresis applies)."""
+        return self.actual.current == self.target.current and self.target.current != "STOP"
+
     def motion(self, v_cst: float):
         """Velocity hysteresis (5.4, 7.1); returns (enabled, direction, speed)."""
         self.v_ref = float(v_cst)
@@ -242,7 +247,7 @@ class MBCController:
                 if not en:
                     lists.append(None)
                     continue
-                lst = a.target.candidates(d, a.signals.F, a.signals.pT, sp)
+                lst = a.target.candidates(d, a.signals.F, a.signals.pT, sp, a.in_target_mode)
                 lists.append(lst if lst else None)
             key, pS_c, _ = choose_pair(lists, [a.target.current for a in acts],
                                        (acts[0].signals.pT, acts[1].signals.pT), cfg)
@@ -254,7 +259,7 @@ class MBCController:
             refs = (line, line)
         else:
             for a, (en, d, sp) in zip(acts, mot):
-                a.target.update(en, d, a.signals.F, a.signals.pT, sp)
+                a.target.update(en, d, a.signals.F, a.signals.pT, sp, a.in_target_mode)
             own = (acts[0].target.pS_ref, acts[1].target.pS_ref)
             refs = (max(own), max(own)) if common else own
         outs = [a.finish(r) for a, r in zip(acts, refs)]

@@ -17,7 +17,8 @@ Chamber pressures of a mode (the rule of MBC_Orig, 6.1.6, applied to every mode)
 the target dp, p_in = p_source - dp_in, the outlet chamber follows from the force balance; any pressure
 the load does not need is throttled at the outlet notch. The outlet notch must keep at least dp_out
 (p_out >= p_sink + dp_out), no chamber may exceed p_max and the inlet chamber may not go below
-p_chamber_min. If p_out would exceed p_max it is held at p_max and the inlet dp grows instead.
+p_chamber_min (p_chamber_min_tank when it is fed from a pressurised tank line). If p_out would exceed
+p_max it is held at p_max and the inlet dp grows instead.
 
 Supply interval. These linear constraints give, for a mode, load force and tank pressure, the interval
 [lo, hi] of supply pressures at which the mode is feasible (empty: infeasible). Its supply pressure
@@ -27,16 +28,19 @@ use the supply (TTe, TTr).
 
 Target mode (5.3.2, Fig. 31; thesis silent on the details, project rule): among the variant's modes of
 the commanded direction, the feasible ones (pressures within p_max - enter_margin with the target dp; the
-current target only needs p_max and the minimum allowed dp: switching hysteresis on the limits; a
-target kept only by that hysteresis gets the middle of its feasible interval as reference) are
+current target, if the actuator is running in it (actual = target), only needs p_max and the minimum
+allowed dp: switching hysteresis on the limits; a target kept only by that hysteresis gets the middle of
+its feasible interval as reference. A target the actuator is not yet in must be enterable, or a
+reference it could never reach would leave the actual mode waiting for ever) are
 ranked by the estimated supply power p_S,ref Q_S + p_T Q_T + flow_penalty |Q_S| (Q at |v_ref|); the
 current target is kept unless another mode is cheaper by max(hysteresis_W, hysteresis_rel |cost|).
 No feasible mode: target = stop (the load cannot be handled within the limits).
 
 Actual mode (5.3.2, Fig. 32; project rule): candidates are the target, then its fallbacks (the less
 efficient modes of the same direction, ending with the inflow-outflow mode). The first candidate that is
-feasible at the MEASURED supply pressure is taken: the current actual mode with the minimum allowed dp
-and p_max, a new one with target dp - reach_tolerance and p_max - enter_margin. A target that returns
+feasible at the MEASURED (filtered) supply pressure is taken, by the physical constraints only (no
+reference range: a tank-side mode accepts any supply pressure): the current actual mode with the minimum
+allowed dp and p_max, a new one with target dp - reach_tolerance and p_max - enter_margin. A target that returns
 flow to the supply is entered only when the measured supply is within recuperation_enter_band of the
 line reference. If no candidate is feasible, the actual mode is stop: it waits for the supply pressure.
 """
@@ -97,7 +101,8 @@ def supply_interval(m: ModeSpec, F: float, pT: float, lim: Limits, A_A: float, A
     """Interval (lo, hi) of feasible supply pressures of mode m, or None if infeasible.
 
     Constraints on the inlet pressure p_in, max(L1, L2) <= min(U1, U2):
-      L1 = p_chamber_min, L2 = ((p_sink + dp_out) a_out + G)/a_in   (outlet notch keeps dp_out)
+      L1 = p_chamber_min (tank-fed inlet: p_chamber_min_tank),
+      L2 = ((p_sink + dp_out) a_out + G)/a_in                       (outlet notch keeps dp_out)
       U1 = p_source - dp_in,  U2 = (p_max a_out + G)/a_in             (outlet chamber <= p_max)
     each pair written as c1 pS + c0 <= 0. With ``reference`` (choosing a supply reference) also
     pS_min <= pS <= pS_max; without it (checking a measured supply pressure) only the physical
@@ -108,14 +113,15 @@ def supply_interval(m: ModeSpec, F: float, pT: float, lim: Limits, A_A: float, A
     a_in, a_out, src_S, snk_S = _sides(m, A_A, A_B)
     G = F if m.direction > 0 else -F
     dp_in = lim.dp_in_supply if src_S else lim.dp_in_tank
+    pmin = lim.p_chamber_min if src_S else lim.p_chamber_min_tank
     ss, ts = (1.0, 0.0) if src_S else (0.0, pT)  # p_src = ss pS + ts
     sk, tk = (1.0, 0.0) if snk_S else (0.0, pT)  # p_snk = sk pS + tk
     r = a_out / a_in
     U2 = (lim.p_max * a_out + G) / a_in
     lo, hi = (lim.pS_min, lim.pS_max) if reference else (-math.inf, math.inf)
     cons = (
-        (-ss, lim.p_chamber_min + dp_in - ts),  # L1 <= U1
-        (0.0, lim.p_chamber_min - U2),  # L1 <= U2
+        (-ss, pmin + dp_in - ts),  # L1 <= U1
+        (0.0, pmin - U2),  # L1 <= U2
         (sk * r - ss, (tk + lim.dp_out) * r + G / a_in + dp_in - ts),  # L2 <= U1
         (sk, tk + lim.dp_out - lim.p_max),  # L2 <= U2
     )
@@ -135,7 +141,8 @@ def chamber_refs(m: ModeSpec, F: float, pS: float, pT: float, lim: Limits, A_A: 
     """Chamber pressure references (pA_ref, pB_ref) of mode m at supply pS (the MBC_Orig rule).
 
     p_in = p_source - dp_in, but not above the value that puts the outlet chamber at p_max, and not
-    below max(p_chamber_min, the value that leaves dp_out over the outlet notch); the p_max bound wins.
+    below max(p_chamber_min (tank-fed: p_chamber_min_tank), the value that leaves dp_out over the outlet
+    notch); the p_max bound wins.
     """
     a_in, a_out, src_S, snk_S = _sides(m, A_A, A_B)
     G = F if m.direction > 0 else -F
@@ -145,7 +152,7 @@ def chamber_refs(m: ModeSpec, F: float, pS: float, pT: float, lim: Limits, A_A: 
     U2 = (lim.p_max * a_out + G) / a_in
     L2 = ((p_snk + lim.dp_out) * a_out + G) / a_in
     p_in = min(p_src - dp_in, U2)
-    p_in = max(p_in, lim.p_chamber_min, L2)
+    p_in = max(p_in, lim.p_chamber_min if src_S else lim.p_chamber_min_tank, L2)
     p_in = min(p_in, U2)
     p_out = (p_in * a_in - G) / a_out
     if m.direction > 0:
@@ -172,12 +179,13 @@ class ModeEval:
     cost: float
 
 
-def evaluate_modes(names, current: str, F: float, pT: float, speed: float, cfg) -> list[ModeEval]:
-    """Feasible modes among ``names`` with their supply reference and cost (enter/stay hysteresis)."""
+def evaluate_modes(names, staying: str | None, F: float, pT: float, speed: float, cfg) -> list[ModeEval]:
+    """Feasible modes among ``names`` with their supply reference and cost; the mode ``staying`` (the
+    one the actuator runs in) is checked with the stay limits, the others with the enter limits."""
     out = []
     for name in names:
         m = MODES[name]
-        lim = cfg.lim_stay if name == current else cfg.lim_enter
+        lim = cfg.lim_stay if name == staying else cfg.lim_enter
         iv = supply_interval(m, F, pT, lim, cfg.A_A, cfg.A_B)
         if iv is None:
             continue
@@ -214,14 +222,16 @@ class TargetModeLogic:
         self.pS_ref = cfg.pS_standby
         self.evals: list[ModeEval] = []
 
-    def candidates(self, direction: int, F: float, pT: float, speed: float) -> list[ModeEval]:
-        return evaluate_modes(self.modes[direction], self.current, F, pT, speed, self.cfg)
+    def candidates(self, direction: int, F: float, pT: float, speed: float, in_mode: bool) -> list[ModeEval]:
+        """ModeEvals of the direction's modes; ``in_mode``: the actual mode equals the current target."""
+        staying = self.current if in_mode else None
+        return evaluate_modes(self.modes[direction], staying, F, pT, speed, self.cfg)
 
-    def update(self, enabled: bool, direction: int, F: float, pT: float, speed: float):
+    def update(self, enabled: bool, direction: int, F: float, pT: float, speed: float, in_mode: bool):
         if not enabled or direction == 0:
             self.current, self.pS_ref, self.evals = "STOP", self.cfg.pS_standby, []
             return self.current, self.pS_ref
-        self.evals = self.candidates(direction, F, pT, speed)
+        self.evals = self.candidates(direction, F, pT, speed, in_mode)
         if not self.evals:
             self.current, self.pS_ref = "STOP", self.cfg.pS_standby
             return self.current, self.pS_ref

@@ -1,0 +1,500 @@
+"""Bench bus frames <-> the board's data: ``plant_rt.sensors.RawFrame`` and ``plant_rt.board.ActuatorCommands``.
+
+The packers are compiled from ``hil/can/catalogue.dbc`` (read with cantools at import): byte-aligned integer
+signals become one precompiled ``struct`` format per frame, runs of other widths (the 12-bit coil currents, the
+1-bit valve commands) are packed with numpy. tests/test_can_codec.py checks them against cantools on random
+data. Everything here works on raw integers as the DBC defines them; scaling is applied only to the command
+signals (spool, angles, speed) with the DBC's own factors.
+
+Received frames that are not in the catalogue, have the wrong length or carry values outside their range
+raise ``FrameError`` (with a ``kind`` the receivers count); nothing is applied from them.
+
+Measurement frames are assembled per I/O period: a ``RawFrame`` is complete when its three frames with the
+same ``Seq`` have arrived (``SensorAssembler``). DHPMS windows are applied as one set when both
+``DhpmsWindows`` frames with the same ``Update`` counter have arrived (``CommandAssembler``).
+
+Quantisation of the commands on the bus: window angles 2 pi / 65536 rad (96 urad), spool commands 1/32767,
+speed setpoint 1e-4 rad/s. Measurements are carried exactly (edge times as ages relative to the board time,
+exact while an edge is less than 71.6 min old; older or none: -1).
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from collections import Counter
+from dataclasses import dataclass
+
+import can
+import numpy as np
+
+from hil.can import catalogue as cat
+
+TWO_PI = 2.0 * math.pi
+N_VALVES = 48
+N_PORT_VALVES = 18
+
+
+class FrameError(ValueError):
+    """A received frame that is not applied. ``kind``: unknown_id, bad_length, bad_value, not_data."""
+
+    def __init__(self, kind: str, text: str):
+        super().__init__(text)
+        self.kind = kind
+
+
+# ---- compiled layouts ----------------------------------------------------------------------------------------
+_STRUCT_CHARS = {(8, False): "B", (8, True): "b", (16, False): "H", (16, True): "h", (32, False): "I",
+                 (32, True): "i", (64, False): "Q", (64, True): "q"}
+
+
+class Layout:
+    """Fast pack/unpack of one DBC message: all signal values as raw integers, in start-bit order."""
+
+    def __init__(self, message):
+        self.name = message.name
+        self.frame_id = message.frame_id
+        self.length = message.length
+        self.is_extended = message.is_extended_frame
+        self.is_fd = message.is_fd
+        sigs = sorted(message.signals, key=lambda s: s.start)
+        self.signals = sigs
+        self.names = [s.name for s in sigs]
+        self.index = {n: i for i, n in enumerate(self.names)}
+        fmt = "<"
+        pos = 0
+        self._items: list[tuple] = []          # ("s", n) scalars or ("p", count, bits, signed) packed runs
+        i = 0
+        while i < len(sigs):
+            s = sigs[i]
+            if s.byte_order != "little_endian" or s.is_float or s.is_multiplexer or s.multiplexer_ids:
+                raise ValueError(f"{self.name}.{s.name}: only little-endian integer signals are supported")
+            if s.start < pos:
+                raise ValueError(f"{self.name}.{s.name}: overlapping signals")
+            if s.start > pos:
+                if pos % 8 or s.start % 8:
+                    raise ValueError(f"{self.name}.{s.name}: gaps must be whole bytes")
+                fmt += "x" * ((s.start - pos) // 8)
+                pos = s.start
+            key = (s.length, bool(s.is_signed))
+            if key in _STRUCT_CHARS and pos % 8 == 0:
+                n = 0
+                while i + n < len(sigs) and (sigs[i + n].length, bool(sigs[i + n].is_signed)) == key and \
+                        sigs[i + n].start == pos + n * s.length and sigs[i + n].byte_order == "little_endian":
+                    n += 1
+                fmt += (str(n) if n > 1 else "") + _STRUCT_CHARS[key]
+                self._items.append(("s", n))
+            else:
+                n = 0
+                while i + n < len(sigs) and (sigs[i + n].length, bool(sigs[i + n].is_signed)) == key and \
+                        sigs[i + n].start == pos + n * s.length and sigs[i + n].byte_order == "little_endian":
+                    n += 1
+                if pos % 8 or (n * s.length) % 8:
+                    raise ValueError(f"{self.name}: a run of {n} x {s.length}-bit signals from bit {pos} "
+                                     "must start and end on a byte boundary")
+                fmt += f"{n * s.length // 8}s"
+                self._items.append(("p", n, s.length, bool(s.is_signed)))
+            pos += n * s.length
+            i += n
+        if pos > 8 * self.length:
+            raise ValueError(f"{self.name}: signals do not fit {self.length} bytes")
+        fmt += "x" * (self.length - (pos + 7) // 8)
+        self.struct = struct.Struct(fmt)
+        assert self.struct.size == self.length, (self.name, fmt)
+        self.n = len(sigs)
+        self._simple = all(it[0] == "s" for it in self._items)
+        self.scale = {s.name: float(s.scale) for s in sigs}
+
+    def slice(self, first: str, count: int) -> slice:
+        i = self.index[first]
+        return slice(i, i + count)
+
+    def unpack(self, data) -> list[int]:
+        """Raw values of all signals (start-bit order). ``data`` must be ``length`` bytes."""
+        vals = self.struct.unpack(data)
+        if self._simple:
+            return list(vals)
+        out: list = []
+        k = 0
+        for it in self._items:
+            if it[0] == "s":
+                out.extend(vals[k:k + it[1]])
+                k += it[1]
+            else:
+                out.extend(_unpack_bits(vals[k], it[1], it[2], it[3]))
+                k += 1
+        return out
+
+    def pack(self, values) -> bytes:
+        """``length`` bytes from raw values of all signals (start-bit order); ValueError if out of range."""
+        if len(values) != self.n:
+            raise ValueError(f"{self.name}: need {self.n} values, got {len(values)}")
+        if self._simple:
+            try:
+                return self.struct.pack(*values)
+            except struct.error as exc:
+                raise ValueError(f"{self.name}: {exc}") from None
+        args: list = []
+        k = 0
+        for it in self._items:
+            if it[0] == "s":
+                args.extend(values[k:k + it[1]])
+                k += it[1]
+            else:
+                args.append(_pack_bits(values[k:k + it[1]], it[1], it[2], it[3], self.name))
+                k += it[1]
+        try:
+            return self.struct.pack(*args)
+        except struct.error as exc:
+            raise ValueError(f"{self.name}: {exc}") from None
+
+
+_SHIFTS: dict[tuple[int, int], list[int]] = {}
+
+
+def _shifts(count: int, bits: int) -> list[int]:
+    sh = _SHIFTS.get((count, bits))
+    if sh is None:
+        sh = _SHIFTS[(count, bits)] = [bits * i for i in range(count)]
+    return sh
+
+
+def _unpack_bits(blob: bytes, count: int, bits: int, signed: bool) -> list[int]:
+    """A run of ``count`` little-endian ``bits``-bit fields (Python ints: faster than numpy for a frame)."""
+    x = int.from_bytes(blob, "little")
+    mask = (1 << bits) - 1
+    v = [(x >> s) & mask for s in _shifts(count, bits)]
+    if signed:
+        half, full = 1 << (bits - 1), 1 << bits
+        v = [a - full if a >= half else a for a in v]
+    return v
+
+
+def _pack_bits(values, count: int, bits: int, signed: bool, name: str) -> bytes:
+    v = values if isinstance(values, list) else [int(a) for a in values]
+    lo, hi = (-(1 << (bits - 1)), (1 << (bits - 1)) - 1) if signed else (0, (1 << bits) - 1)
+    if len(v) != count or (v and (min(v) < lo or max(v) > hi)):
+        raise ValueError(f"{name}: {count} values of {bits} bits in [{lo}, {hi}] needed")
+    mask = (1 << bits) - 1
+    x = 0
+    for a, s in zip(v, _shifts(count, bits)):
+        x |= (a & mask) << s
+    return x.to_bytes(count * bits // 8, "little")
+
+
+# ---- the catalogue's frames ----------------------------------------------------------------------------------
+@dataclass
+class Heartbeat:
+    counter: int
+    state: int
+    watchdog_trips: int = 0
+    rx_errors: int = 0
+
+
+class Codec:
+    """All frames of the catalogue; ``encode_*`` make ``can.Message``s, ``decode`` checks and unpacks."""
+
+    def __init__(self, db=None):
+        db = cat.load() if db is None else db
+        self.db = db
+        self.layouts = {m.name: Layout(m) for m in db.messages}
+        self.by_id = {(lay.frame_id, lay.is_extended): lay for lay in self.layouts.values()}
+        L = self.layouts
+        for name in ("Sync", "ControllerHeartbeat", "BoardHeartbeat", "ValveCommand", "PropCommand",
+                     "SpeedSetpoint", "DhpmsWindows0", "DhpmsWindows1", "MeasPressCount", "MeasFlowTempCoilLift",
+                     "MeasCoilTilt"):
+            if name not in L:
+                raise ValueError(f"the catalogue has no frame {name}")
+        a, b, c = L["MeasPressCount"], L["MeasFlowTempCoilLift"], L["MeasCoilTilt"]
+        self._a = (a.slice("P_line_A", 7), a.index["Torque"], a.slice("EncCount_lift", 2),
+                   a.slice("EncEdgeAge_lift", 2), a.index["ShaftCount"], a.index["ShaftEdgeAge"],
+                   a.index["ShaftIndexCount"], a.index["ShaftIndexAge"], a.index["Seq"], a.index["BoardTime"])
+        self._b = (b.index["Seq"], b.slice("FlowCount_A", 2), b.slice("FlowEdgeAge_A", 2), b.slice("Temp_tank", 2),
+                   b.slice("I_lift_PA_0", 24))
+        self._c = (c.index["Seq"], c.slice("I_tilt_PA_0", 24))
+        self._check_layouts()
+        w = L["DhpmsWindows0"]
+        self.angle_lsb = w.scale["On_P0_A"]
+        self.spool_lsb = L["PropCommand"].scale["Spool_lift"]
+        self.speed_lsb = L["SpeedSetpoint"].scale["Speed"]
+
+    def _check_layouts(self) -> None:
+        """The field order the encoders below rely on (the DBC may move signals, not reorder these)."""
+        a, b, c = (self.layouts[n] for n in ("MeasPressCount", "MeasFlowTempCoilLift", "MeasCoilTilt"))
+        exp_a = (["Seq", "BoardTime"] + [f"P_{n}" for n in cat.PRESSURES] + ["Torque", "EncCount_lift",
+                 "EncCount_tilt", "EncEdgeAge_lift", "EncEdgeAge_tilt", "ShaftCount", "ShaftEdgeAge",
+                 "ShaftIndexCount", "ShaftIndexAge"])
+        exp_b = (["Seq", "FlowCount_A", "FlowCount_B", "FlowEdgeAge_A", "FlowEdgeAge_B", "Temp_tank", "Temp_return"]
+                 + cat._coil_names("I", ("lift",)))
+        exp_c = ["Seq"] + cat._coil_names("I", ("tilt",))
+        exp_v = cat._coil_names("V")
+        for lay, exp in ((a, exp_a), (b, exp_b), (c, exp_c), (self.layouts["ValveCommand"], exp_v)):
+            if lay.names != exp:
+                raise ValueError(f"{lay.name}: signal order {lay.names} differs from what the codec packs")
+        for part in (0, 1):
+            lay = self.layouts[f"DhpmsWindows{part}"]
+            ports = cat._ports(range(3 * part, 3 * part + 3))
+            exp = ["Update"] + [f"{k}_{p}" for k in ("Mode", "On", "Off") for p in ports]
+            if lay.names != exp:
+                raise ValueError(f"{lay.name}: signal order differs from what the codec packs")
+
+    # ------------------------------------------------------------------ generic
+    def message(self, name: str, values) -> can.Message:
+        lay = self.layouts[name]
+        return can.Message(arbitration_id=lay.frame_id, is_extended_id=lay.is_extended, is_fd=lay.is_fd,
+                           bitrate_switch=lay.is_fd, data=lay.pack(values), check=False)
+
+    def decode(self, msg: can.Message) -> tuple[str, list[int]]:
+        """(frame name, raw values) of a received frame; FrameError if it is not a valid catalogue frame."""
+        if msg.is_error_frame or msg.is_remote_frame:
+            raise FrameError("not_data", f"{'error' if msg.is_error_frame else 'remote'} frame 0x{msg.arbitration_id:X}")
+        lay = self.by_id.get((msg.arbitration_id, bool(msg.is_extended_id)))
+        if lay is None:
+            raise FrameError("unknown_id", f"unknown frame id 0x{msg.arbitration_id:X}")
+        data = msg.data
+        if len(data) != lay.length:
+            raise FrameError("bad_length", f"{lay.name}: {len(data)} bytes, expected {lay.length}")
+        return lay.name, lay.unpack(bytes(data))
+
+    # ------------------------------------------------------------------ measurements
+    def encode_raw(self, raw) -> list[can.Message]:
+        """The three measurement frames of one ``RawFrame``."""
+        seq = int(raw.seq) & 0xFFFFFFFF
+        t = int(raw.t_us)
+        ages = _ages(t, (int(raw.encoder_edge_us[0]), int(raw.encoder_edge_us[1]), int(raw.shaft_edge_us),
+                         int(raw.shaft_index_us), int(raw.flow_edge_us[0]), int(raw.flow_edge_us[1])))
+        p = raw.pressure_code.tolist()
+        e = raw.encoder_count.tolist()
+        va = [seq, t, *p, int(raw.torque_code), *e, ages[0], ages[1], int(raw.shaft_count) & 0xFFFFFFFF, ages[2],
+              int(raw.shaft_index_count) & 0xFFFFFFFF, ages[3]]
+        coils = raw.coil_code.tolist()
+        vb = [seq, *raw.flow_count.tolist(), ages[4], ages[5], *raw.temperature_code.tolist(), *coils[:24]]
+        vc = [seq, *coils[24:]]
+        return [self.message("MeasPressCount", va), self.message("MeasFlowTempCoilLift", vb),
+                self.message("MeasCoilTilt", vc)]
+
+    # ------------------------------------------------------------------ commands
+    def encode_valves(self, on) -> can.Message:
+        on = np.asarray(on, dtype=bool).reshape(-1)
+        if on.size != N_VALVES:
+            raise ValueError(f"need {N_VALVES} valve commands, got {on.size}")
+        return self.message("ValveCommand", on.astype(np.int64))
+
+    def encode_prop(self, spool) -> can.Message:
+        s = np.clip(np.asarray(spool, dtype=float).reshape(-1), -1.0, 1.0)
+        if s.size != 2 or not np.all(np.isfinite(s)):
+            raise ValueError(f"need 2 finite spool commands, got {spool!r}")
+        return self.message("PropCommand", [int(round(x / self.spool_lsb)) for x in s])
+
+    def encode_speed(self, rad_s: float) -> can.Message:
+        if not (math.isfinite(rad_s) and rad_s >= 0.0):
+            raise ValueError(f"speed setpoint must be finite and >= 0, got {rad_s}")
+        return self.message("SpeedSetpoint", [int(round(rad_s / self.speed_lsb))])
+
+    def angle_code(self, angle) -> np.ndarray:
+        a = np.asarray(angle, dtype=float) % TWO_PI
+        return np.rint(a / self.angle_lsb).astype(np.int64) % 65536
+
+    def encode_dhpms(self, mode, on, off, update: int = 0) -> list[can.Message]:
+        mode = np.asarray(mode, dtype=float).reshape(-1)
+        on = np.asarray(on, dtype=float).reshape(-1)
+        off = np.asarray(off, dtype=float).reshape(-1)
+        if not (mode.size == on.size == off.size == N_PORT_VALVES):
+            raise ValueError(f"need {N_PORT_VALVES} modes and window angles")
+        if not np.all(np.isin(mode, (0.0, 1.0, 2.0))):
+            raise ValueError(f"modes must be 0, 1 or 2; got {mode}")
+        if not (np.all(np.isfinite(on)) and np.all(np.isfinite(off))):
+            raise ValueError("window angles must be finite")
+        m = mode.astype(np.int64)
+        a_on, a_off = self.angle_code(on), self.angle_code(off)
+        u = int(update) & 0xFF
+        out = []
+        for part in (0, 1):
+            s = slice(9 * part, 9 * part + 9)
+            out.append(self.message(f"DhpmsWindows{part}", [u, *m[s].tolist(), *a_on[s].tolist(), *a_off[s].tolist()]))
+        return out
+
+    def encode_commands(self, cmd, update: int = 0) -> list[can.Message]:
+        """Every command frame of an ``ActuatorCommands`` (the speed setpoint only if it is set)."""
+        msgs = [self.encode_valves(cmd.valves_on), self.encode_prop(cmd.spool),
+                *self.encode_dhpms(cmd.dhpms_mode, cmd.dhpms_on, cmd.dhpms_off, update)]
+        if cmd.speed_ref is not None:
+            msgs.append(self.encode_speed(cmd.speed_ref))
+        return msgs
+
+    def encode_sync(self, period: int) -> can.Message:
+        return self.message("Sync", [int(period) & 0xFFFFFFFF])
+
+    def encode_controller_heartbeat(self, counter: int, state: int = 1) -> can.Message:
+        return self.message("ControllerHeartbeat", [int(counter) & 0xFFFFFFFF, int(state)])
+
+    def encode_board_heartbeat(self, counter: int, state: int = 0, watchdog_trips: int = 0,
+                               rx_errors: int = 0) -> can.Message:
+        return self.message("BoardHeartbeat", [int(counter) & 0xFFFFFFFF, int(state), min(int(watchdog_trips), 255),
+                                               min(int(rx_errors), 0xFFFF)])
+
+
+def _ages(t_us: int, edges) -> list[int]:
+    """Edge times -> ages relative to the board time (NO_EDGE: none, or too old to carry)."""
+    out = []
+    for e in edges:
+        if e < 0:
+            out.append(cat.NO_EDGE)
+        else:
+            out.append(min(max(t_us - e, 0), cat.NO_EDGE))
+    return out
+
+
+def _edge(t_us: int, age: int) -> int:
+    return -1 if age == cat.NO_EDGE else t_us - age
+
+
+class SensorAssembler:
+    """Measurement frames -> ``RawFrame``s: complete when the three frames of one ``Seq`` have arrived."""
+
+    PARTS = ("MeasPressCount", "MeasFlowTempCoilLift", "MeasCoilTilt")
+
+    def __init__(self, codec: Codec, errors: Counter | None = None, max_pending: int = 8):
+        self.codec = codec
+        self.errors = Counter() if errors is None else errors
+        self.max_pending = max_pending
+        self._pending: dict[int, dict[str, list[int]]] = {}
+
+    def feed(self, name: str, values: list[int]):
+        """Take one decoded measurement frame; returns the RawFrame it completes, or None."""
+        c = self.codec
+        seq = values[c._a[8] if name == "MeasPressCount" else (c._b[0] if name == "MeasFlowTempCoilLift" else c._c[0])]
+        parts = self._pending.setdefault(seq, {})
+        parts[name] = values
+        if len(parts) < 3:
+            if len(self._pending) > self.max_pending:
+                oldest = next(iter(self._pending))
+                del self._pending[oldest]
+                self.errors["incomplete"] += 1
+            return None
+        for k in list(self._pending):             # everything that came before this period is stale
+            if k == seq:
+                break
+            del self._pending[k]
+            self.errors["incomplete"] += 1
+        del self._pending[seq]
+        return self.build(parts["MeasPressCount"], parts["MeasFlowTempCoilLift"], parts["MeasCoilTilt"])
+
+    def build(self, va, vb, vc):
+        from plant_rt.sensors import RawFrame
+
+        sp, itq, se, sea, isc, isa, iic, iia, iseq, it = self.codec._a
+        bseq, sf, sfa, stemp, sci = self.codec._b
+        cseq, scc = self.codec._c
+        t = va[it]
+        ea = va[sea]
+        fa = vb[sfa]
+        frame = RawFrame(
+            seq=va[iseq], t_us=t,
+            pressure_code=np.array(va[sp], dtype=np.int16),
+            encoder_count=np.array(va[se], dtype=np.uint32),
+            encoder_edge_us=np.array([_edge(t, ea[0]), _edge(t, ea[1])], dtype=np.int64),
+            flow_count=np.array(vb[sf], dtype=np.uint32),
+            flow_edge_us=np.array([_edge(t, fa[0]), _edge(t, fa[1])], dtype=np.int64),
+            torque_code=va[itq], shaft_count=va[isc], shaft_edge_us=_edge(t, va[isa]),
+            shaft_index_count=va[iic], shaft_index_us=_edge(t, va[iia]),
+            temperature_code=np.array(vb[stemp], dtype=np.uint16),
+            coil_code=np.array(vb[sci] + vc[scc], dtype=np.uint16))
+        for arr in (frame.pressure_code, frame.encoder_count, frame.encoder_edge_us, frame.flow_count,
+                    frame.flow_edge_us, frame.temperature_code, frame.coil_code):
+            arr.setflags(write=False)
+        return frame
+
+
+class CommandAssembler:
+    """Command frames -> the board's held commands (the fields an ``ActuatorCommands`` has).
+
+    ``feed`` returns the names of the fields a frame changed (empty if none or not yet complete); it raises
+    FrameError for values the board must not apply (an unknown DHPMS mode).
+    """
+
+    def __init__(self, codec: Codec, errors: Counter | None = None):
+        self.codec = codec
+        self.errors = Counter() if errors is None else errors
+        self.valves_on: np.ndarray | None = None
+        self.spool: np.ndarray | None = None
+        self.speed_ref: float | None = None
+        self.dhpms: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._half: dict[int, tuple[int, list[int]]] = {}      # part -> (update, values)
+
+    def feed(self, name: str, values: list[int]) -> tuple[str, ...]:
+        c = self.codec
+        if name == "ValveCommand":
+            self.valves_on = np.array(values, dtype=bool)
+            return ("valves_on",)
+        if name == "PropCommand":
+            self.spool = np.clip(np.array(values, dtype=float) * c.spool_lsb, -1.0, 1.0)
+            return ("spool",)
+        if name == "SpeedSetpoint":
+            self.speed_ref = values[0] * c.speed_lsb
+            return ("speed_ref",)
+        if name in ("DhpmsWindows0", "DhpmsWindows1"):
+            if max(values[1:10]) > 2:
+                raise FrameError("bad_value", f"{name}: DHPMS mode {max(values[1:10])} (0, 1 or 2 allowed)")
+            part = 0 if name == "DhpmsWindows0" else 1
+            update = values[0]
+            old = self._half.get(part)
+            if old is not None and old[0] != update:
+                self.errors["incomplete"] += 1                      # a half that never found its other half
+            self._half[part] = (update, values)
+            other = self._half.get(1 - part)
+            if other is None or other[0] != update:
+                return ()
+            v0, v1 = self._half.pop(0)[1], self._half.pop(1)[1]
+            mode = np.array(v0[1:10] + v1[1:10], dtype=float)
+            on = np.array(v0[10:19] + v1[10:19], dtype=float) * c.angle_lsb
+            off = np.array(v0[19:28] + v1[19:28], dtype=float) * c.angle_lsb
+            self.dhpms = (mode, on, off)
+            return ("dhpms",)
+        return ()
+
+    def apply_to(self, cmd, fields) -> None:
+        """Set the ``fields`` (from ``feed``) of an ActuatorCommands."""
+        for f in fields:
+            if f == "valves_on":
+                cmd.valves_on = self.valves_on.copy()
+            elif f == "spool":
+                cmd.spool = self.spool.copy()
+            elif f == "speed_ref":
+                cmd.speed_ref = self.speed_ref
+            elif f == "dhpms":
+                cmd.dhpms_mode, cmd.dhpms_on, cmd.dhpms_off = (a.copy() for a in self.dhpms)
+
+
+def decode_commands(codec: Codec, msgs, base=None):
+    """An ``ActuatorCommands`` from command frames (applied in order over ``base`` or the defaults)."""
+    from plant_rt.board import ActuatorCommands
+
+    cmd = ActuatorCommands() if base is None else base
+    asm = CommandAssembler(codec)
+    for m in msgs:
+        name, vals = codec.decode(m)
+        asm.apply_to(cmd, asm.feed(name, vals))
+    return cmd
+
+
+def decode_raw(codec: Codec, msgs):
+    """The RawFrame completed by ``msgs`` (the last one completed), or None."""
+    asm = SensorAssembler(codec)
+    out = None
+    for m in msgs:
+        name, vals = codec.decode(m)
+        if name in SensorAssembler.PARTS:
+            out = asm.feed(name, vals) or out
+    return out
+
+
+_default: Codec | None = None
+
+
+def default_codec() -> Codec:
+    """The codec of the installed catalogue (built once per process)."""
+    global _default
+    if _default is None:
+        _default = Codec()
+    return _default

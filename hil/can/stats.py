@@ -1,0 +1,174 @@
+"""Bus statistics: frames and bytes per second, and the load the frames would make on a real CAN FD bus.
+
+A frame's time on the bus is its bit count at the two bit rates of CAN FD (ISO 11898-1:2015): the arbitration
+phase (SOF .. BRS) and the end (ACK, EOF, inter-frame space) at the nominal rate, the data phase (ESI, DLC,
+data, stuff count, CRC, CRC delimiter) at the data rate when the frame switches bit rate (BRS), otherwise all
+at the nominal rate. Fixed stuff bits of the FD CRC field are always counted; dynamic stuff bits are not in
+``load`` (random data stuffs little) and at their worst case (one per four bits) in ``load_worst``.
+Defaults: 1 Mbit/s arbitration, 5 Mbit/s data, the rates of the lab's CAN FD buses.
+"""
+
+from __future__ import annotations
+
+import functools
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+NOMINAL_BITRATE = 1_000_000
+DATA_BITRATE = 5_000_000
+
+
+@functools.lru_cache(maxsize=512)
+def frame_bits(length: int, extended: bool = False, fd: bool = True, brs: bool = True) -> tuple[int, int, int, int]:
+    """(bits at the nominal rate, bits at the data rate, the same two with worst-case dynamic stuffing)."""
+    n = 8 * int(length)
+    if not fd:
+        # SOF, id (11 | 11+SRR+IDE+18), RTR, IDE/r1, r0, DLC, data, CRC 15 / CRC delimiter, ACK, ACK del, EOF, IFS
+        head = (1 + 11 + 1 + 1 + 1 + 4) if not extended else (1 + 11 + 1 + 1 + 18 + 1 + 1 + 1 + 4)
+        stuffable = head + n + 15
+        bits = stuffable + 1 + 1 + 1 + 7 + 3
+        return bits, 0, bits + (stuffable - 1) // 4, 0
+    arb = (1 + 11 + 1 + 1 + 1 + 1 + 1) if not extended else (1 + 11 + 1 + 1 + 18 + 1 + 1 + 1 + 1)
+    crc = 17 if length <= 16 else 21
+    fixed = -(-(4 + crc) // 4)                      # fixed stuff bits: before the stuff count, then every 4 bits
+    data = 1 + 4 + n + 4 + crc + fixed + 1          # ESI, DLC, data, stuff count, CRC, FSBs, CRC delimiter
+    tail = 1 + 1 + 7 + 3                            # ACK, ACK delimiter, EOF, IFS
+    arb_stuff = (arb - 1) // 4
+    data_stuff = (5 + n) // 4
+    if brs:
+        return arb + tail, data, arb + arb_stuff + tail, data + data_stuff
+    total = arb + tail + data
+    return total, 0, total + arb_stuff + data_stuff, 0
+
+
+def frame_time(length: int, extended: bool = False, fd: bool = True, brs: bool = True,
+               bitrate: float = NOMINAL_BITRATE, data_bitrate: float = DATA_BITRATE,
+               worst: bool = False) -> float:
+    """Seconds the frame occupies the bus."""
+    nb, db, nbw, dbw = frame_bits(length, extended, fd, brs)
+    return (nbw / bitrate + dbw / data_bitrate) if worst else (nb / bitrate + db / data_bitrate)
+
+
+@dataclass
+class BusStatistics:
+    """What a node has seen on the bus (its own frames and the others'), totals and over a window."""
+
+    window_s: float
+    tx_frames: int                  # totals since the bus was opened
+    rx_frames: int
+    tx_bytes: int
+    rx_bytes: int
+    malformed: int                  # transport payloads that were not frames (ignored)
+    overruns: int                   # received frames dropped because the receive queue was full
+    frames_per_s: float             # over the window, tx + rx
+    bytes_per_s: float
+    tx_frames_per_s: float
+    rx_frames_per_s: float
+    load: float                     # fraction of the nominal CAN FD bus (no dynamic stuffing)
+    load_worst: float               # with worst-case dynamic stuffing
+    latency_us_p50: float           # receive time minus the sender's timestamp, received frames in the window
+    latency_us_p99: float
+    latency_us_max: float
+    bitrate: float
+    data_bitrate: float
+
+    def as_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+class StatisticsCounter:
+    """Thread-safe counters in buckets of ``bucket_s`` (kept for ``history_s``)."""
+
+    def __init__(self, bitrate: float = NOMINAL_BITRATE, data_bitrate: float = DATA_BITRATE,
+                 bucket_s: float = 0.1, history_s: float = 10.0):
+        self.bitrate = float(bitrate)
+        self.data_bitrate = float(data_bitrate)
+        self.bucket_s = bucket_s
+        self.n_buckets = max(2, int(round(history_s / bucket_s)))
+        self._lock = threading.Lock()
+        self._t0 = time.monotonic()
+        self._buckets: dict[int, list] = {}
+        self.tx_frames = self.rx_frames = self.tx_bytes = self.rx_bytes = 0
+        self.malformed = 0
+        self.overruns = 0
+
+    def _time(self, length: int, extended: bool, fd: bool, brs: bool) -> tuple[float, float]:
+        nb, db, nbw, dbw = frame_bits(length, extended, fd, brs)
+        return nb / self.bitrate + db / self.data_bitrate, nbw / self.bitrate + dbw / self.data_bitrate
+
+    def _bucket(self, now: float) -> list:
+        k = int((now - self._t0) / self.bucket_s)
+        b = self._buckets.get(k)
+        if b is None:
+            # [tx frames, rx frames, tx bytes, rx bytes, bus time, bus time worst, latencies]
+            b = self._buckets[k] = [0, 0, 0, 0, 0.0, 0.0, []]
+            old = k - self.n_buckets
+            for key in [key for key in self._buckets if key <= old]:
+                del self._buckets[key]
+        return b
+
+    def count(self, tx: bool, length: int, extended: bool, fd: bool, brs: bool,
+              latency_s: float | None = None, now: float | None = None) -> None:
+        t, tw = self._time(length, extended, fd, brs)
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            b = self._bucket(now)
+            if tx:
+                b[0] += 1
+                b[2] += length
+                self.tx_frames += 1
+                self.tx_bytes += length
+            else:
+                b[1] += 1
+                b[3] += length
+                self.rx_frames += 1
+                self.rx_bytes += length
+                if latency_s is not None:
+                    b[6].append(latency_s)
+            b[4] += t
+            b[5] += tw
+
+    def count_malformed(self) -> None:
+        with self._lock:
+            self.malformed += 1
+
+    def count_overrun(self) -> None:
+        with self._lock:
+            self.overruns += 1
+
+    def snapshot(self, window_s: float = 1.0) -> BusStatistics:
+        """Totals, and rates over the last ``window_s`` of completed buckets (or since opening, if shorter)."""
+        now = time.monotonic()
+        with self._lock:
+            cur = int((now - self._t0) / self.bucket_s)
+            n = max(1, min(int(round(window_s / self.bucket_s)), self.n_buckets - 1))
+            first = max(0, cur - n)
+            keys = [k for k in self._buckets if first <= k < cur]
+            if cur == 0:                                  # younger than one bucket: use what there is
+                keys, span = [0] if 0 in self._buckets else [], max(now - self._t0, 1e-9)
+            else:
+                span = (cur - first) * self.bucket_s
+            acc = [0, 0, 0, 0, 0.0, 0.0]
+            lat: list[float] = []
+            for k in keys:
+                b = self._buckets[k]
+                for i in range(6):
+                    acc[i] += b[i]
+                lat.extend(b[6])
+            totals = (self.tx_frames, self.rx_frames, self.tx_bytes, self.rx_bytes, self.malformed, self.overruns)
+        if lat:
+            a = np.asarray(lat) * 1e6
+            p50, p99, pmax = float(np.percentile(a, 50)), float(np.percentile(a, 99)), float(a.max())
+        else:
+            p50 = p99 = pmax = float("nan")
+        return BusStatistics(
+            window_s=span, tx_frames=totals[0], rx_frames=totals[1], tx_bytes=totals[2], rx_bytes=totals[3],
+            malformed=totals[4], overruns=totals[5],
+            frames_per_s=(acc[0] + acc[1]) / span, bytes_per_s=(acc[2] + acc[3]) / span,
+            tx_frames_per_s=acc[0] / span, rx_frames_per_s=acc[1] / span,
+            load=acc[4] / span, load_worst=acc[5] / span,
+            latency_us_p50=p50, latency_us_p99=p99, latency_us_max=pmax,
+            bitrate=self.bitrate, data_bitrate=self.data_bitrate)

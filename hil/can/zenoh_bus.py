@@ -1,0 +1,342 @@
+"""A python-can interface carried over Eclipse Zenoh: ``can.Bus(interface="zenoh", channel="hil/can0")``.
+
+Registered by the entry point ``[project.entry-points."can.interface"] zenoh = "hil.can.zenoh_bus:ZenohBus"``,
+so python-can's tools work on the bench bus from any process::
+
+    python -m can.logger -i zenoh -c hil/can0 -f run.blf
+    python -m can.viewer -i zenoh -c hil/can0
+    python -m can.player -i zenoh -c hil/can0 run.blf
+    # elsewhere than the defaults:  --bus-kwargs connect=tcp/192.168.1.10:7447
+
+A channel is a Zenoh key expression; every node of a channel sees every frame the others send (a bus), not
+its own ones (``receive_own_messages=True`` to get them back, as with SocketCAN's loopback). Frames are CAN FD
+(up to 64 bytes, ``dlc`` is the byte length; payloads are zero-padded to the next valid CAN FD length) or
+classic CAN (up to 8 bytes). Every frame carries the sender's wall-clock time of sending (``time.time()``,
+python-can's timestamp convention); ``timestamps="receiver"`` stamps at reception instead. Where the
+endpoints are: ``hil.can.config`` (defaults: loopback, multicast scouting off).
+
+Transport: all frames of a bus go through one Zenoh publisher (reliable, congestion control BLOCK, one
+priority), so they arrive complete and in the order sent. A Zenoh sample holds one or more frames
+(``send_batch`` puts a whole I/O period's frames in one sample). Sample layout (little-endian)::
+
+    u8 version (1), then per frame: u8 flags, u8 length, u32 arbitration id, f64 timestamp [s], length bytes
+    flags: 1 extended id, 2 FD, 4 bit rate switch, 8 error state indicator, 16 remote, 32 error frame
+
+Samples that do not parse are counted (``statistics().malformed``) and dropped. ``statistics()`` gives frames
+and bytes per second and the load the frames would make on a real CAN FD bus (``hil.can.stats``).
+
+Close buses (``shutdown()``, a ``with`` block, python-can's tools do it): the session is closed there; any
+bus still open at interpreter exit is shut down by an ``atexit`` hook. Receiving never blocks inside Zenoh
+(frames are handed to a queue by a callback), so no thread is stuck in Zenoh at exit.
+"""
+
+from __future__ import annotations
+
+import atexit
+import logging
+import queue
+import struct
+import threading
+import time
+import weakref
+from typing import Iterable
+
+import can
+from can.bus import CanProtocol
+from can.util import dlc2len, len2dlc
+
+from hil.can import config as _config
+from hil.can.stats import DATA_BITRATE, NOMINAL_BITRATE, BusStatistics, StatisticsCounter
+
+log = logging.getLogger(__name__)
+
+VERSION = 1
+_REC = struct.Struct("<BBId")
+F_EXT, F_FD, F_BRS, F_ESI, F_RTR, F_ERR = 1, 2, 4, 8, 16, 32
+_FD_OK = frozenset((0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64))
+_PRIORITIES = ("real_time", "interactive_high", "interactive_low", "data_high", "data", "data_low", "background")
+_SHUTDOWN = object()
+_open_buses: "weakref.WeakSet[ZenohBus]" = weakref.WeakSet()
+
+
+def fd_length(n: int) -> int:
+    """The CAN FD frame length a payload of ``n`` bytes is padded to."""
+    if not 0 <= n <= 64:
+        raise ValueError(f"a CAN FD frame holds at most 64 bytes, got {n}")
+    return dlc2len(len2dlc(n))
+
+
+def pack_frame(msg: can.Message, timestamp: float) -> bytes:
+    """One frame record of the sample layout (without the version byte)."""
+    data = bytes(msg.data) if msg.data is not None else b""
+    flags = (F_EXT if msg.is_extended_id else 0) | (F_RTR if msg.is_remote_frame else 0) | \
+        (F_ERR if msg.is_error_frame else 0)
+    if msg.is_fd:
+        flags |= F_FD | (F_BRS if msg.bitrate_switch else 0) | (F_ESI if msg.error_state_indicator else 0)
+        n = len(data)
+        if n not in _FD_OK:
+            m = fd_length(n)
+            data += bytes(m - n)
+    elif len(data) > 8:
+        raise ValueError(f"a classic CAN frame holds at most 8 bytes, got {len(data)} (set is_fd=True)")
+    aid = int(msg.arbitration_id)
+    if not 0 <= aid < (1 << 29 if msg.is_extended_id else 1 << 11):
+        raise ValueError(f"arbitration id 0x{aid:X} out of range for a "
+                         f"{'29' if msg.is_extended_id else '11'}-bit identifier")
+    if msg.is_remote_frame:
+        return _REC.pack(flags, int(msg.dlc), aid, timestamp)
+    return _REC.pack(flags, len(data), aid, timestamp) + data
+
+
+def unpack_frames(payload: bytes) -> list[tuple[int, int, int, float, bytes]]:
+    """Records of a sample: (flags, length, id, timestamp, data). Raises ValueError if it does not parse."""
+    if not payload or payload[0] != VERSION:
+        raise ValueError("not a bench CAN sample (version byte)")
+    out = []
+    pos, end = 1, len(payload)
+    size = _REC.size
+    while pos < end:
+        if end - pos < size:
+            raise ValueError("truncated frame header")
+        flags, n, aid, ts = _REC.unpack_from(payload, pos)
+        pos += size
+        if flags & ~(F_EXT | F_FD | F_BRS | F_ESI | F_RTR | F_ERR):
+            raise ValueError("unknown flags")
+        if flags & F_FD:
+            if n not in _FD_OK:
+                raise ValueError(f"invalid CAN FD length {n}")
+        elif n > 8:
+            raise ValueError(f"classic frame of {n} bytes")
+        if aid >= (1 << 29 if flags & F_EXT else 1 << 11):
+            raise ValueError("identifier out of range")
+        if flags & F_RTR:
+            data = b""
+        else:
+            if end - pos < n:
+                raise ValueError("truncated frame data")
+            data = payload[pos:pos + n]
+            pos += n
+        out.append((flags, n, aid, ts, data))
+    return out
+
+
+class ZenohBus(can.BusABC):
+    """A CAN (FD) bus on a Zenoh key expression. See the module docstring; endpoint arguments: ``hil.can.config``.
+
+    :param channel: the key expression of the bus (default ``hil/can0``)
+    :param mode, listen, connect, gossip, zenoh_config, connect_timeout: where the session listens and
+        connects, and how long it waits for the listener (``hil.can.config``)
+    :param receive_own_messages: also receive the frames this bus sends
+    :param fd: the bus is CAN FD (default); with ``fd=False`` sending an FD frame is an error
+    :param bitrate, data_bitrate: the nominal CAN FD rates the load statistics are computed for
+    :param express: send every sample at once instead of letting Zenoh batch them (lower latency)
+    :param priority: Zenoh priority of all frames (``real_time`` ... ``background``)
+    :param timestamps: ``sender`` (the sender's clock at sending) or ``receiver`` (this clock at reception)
+    :param queue_size: received frames held until read; more are dropped and counted as overruns
+    :param linger_s: at shutdown, wait up to this long after the last send so that it leaves the machine
+    """
+
+    def __init__(self, channel: str | None = None, can_filters=None, *, mode: str | None = None, listen=None,
+                 connect=None, gossip=None, zenoh_config: str | None = None, connect_timeout: float | None = None,
+                 receive_own_messages: bool = False,
+                 fd: bool = True, bitrate: float | None = None, data_bitrate: float | None = None,
+                 express: bool = True, priority: str = "real_time", timestamps: str = "sender",
+                 queue_size: int = 100_000, linger_s: float = 0.05, **kwargs):
+        import zenoh
+
+        ignored = set(kwargs) - {"single_handle", "timing", "app_name", "serial", "poll_interval"}
+        if ignored:
+            log.warning("ZenohBus ignores the unknown argument(s) %s", ", ".join(sorted(ignored)))
+        key = str(channel) if channel not in (None, "") else _config.DEFAULT_CHANNEL
+        if any(c in key for c in "*$?#"):
+            raise can.CanInitializationError(f"channel {key!r}: a bus is one key expression, without wildcards")
+        try:
+            zenoh.KeyExpr(key)
+        except Exception as exc:
+            raise can.CanInitializationError(f"channel {key!r} is not a Zenoh key expression: {exc}") from exc
+        if timestamps not in ("sender", "receiver"):
+            raise ValueError(f"timestamps must be 'sender' or 'receiver', got {timestamps!r}")
+        prio = str(priority).lower()
+        if prio not in _PRIORITIES:
+            raise ValueError(f"priority must be one of {', '.join(_PRIORITIES)}; got {priority!r}")
+        try:
+            plan = _config.resolve(mode, listen, connect, gossip, zenoh_config, connect_timeout)
+            self._session, self.endpoints = _config.open_session(plan)
+        except (ValueError, zenoh.ZError) as exc:
+            raise can.CanInitializationError(f"zenoh bus {key!r}: {exc}") from exc
+
+        self.channel = key
+        self.channel_info = f"Zenoh bus '{key}' ({self.endpoints.describe()})"
+        self._can_protocol = CanProtocol.CAN_FD if fd else CanProtocol.CAN_20
+        self._fd = bool(fd)
+        self._receiver_time = timestamps == "receiver"
+        self._own = bool(receive_own_messages)
+        self._linger = float(linger_s)
+        self._last_tx = 0.0
+        self._queue: queue.Queue = queue.Queue(maxsize=int(queue_size))
+        self._stats = StatisticsCounter(float(bitrate or NOMINAL_BITRATE), float(data_bitrate or DATA_BITRATE))
+        self._send_lock = threading.Lock()
+        self._closed = False
+        where = zenoh.Locality.ANY if self._own else zenoh.Locality.REMOTE
+        try:
+            self._pub = self._session.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.BLOCK, priority=getattr(zenoh.Priority, prio.upper()),
+                express=bool(express), reliability=zenoh.Reliability.RELIABLE, allowed_destination=where)
+            # the callback runs on the Zenoh thread that received the sample (it only parses and queues): no
+            # Python thread of Zenoh's own, which would be a non-daemon thread keeping the interpreter from exiting
+            self._sub = self._session.declare_subscriber(
+                key, zenoh.handlers.Callback(self._on_sample, indirect=False), allowed_origin=where)
+        except Exception:
+            self._session.close()
+            raise
+        _open_buses.add(self)
+        super().__init__(channel=key, can_filters=can_filters, **kwargs)
+
+    # ------------------------------------------------------------------ receiving
+    def _on_sample(self, sample) -> None:
+        """Zenoh callback thread: sample -> frames -> queue (never raises: Zenoh would only print it)."""
+        try:
+            now = time.time()
+            try:
+                records = unpack_frames(sample.payload.to_bytes())
+            except ValueError:
+                self._stats.count_malformed()
+                return
+            q, stats, ch = self._queue, self._stats, self.channel
+            for flags, n, aid, ts, data in records:
+                msg = can.Message(timestamp=now if self._receiver_time else ts, arbitration_id=aid,
+                                  is_extended_id=bool(flags & F_EXT), is_remote_frame=bool(flags & F_RTR),
+                                  is_error_frame=bool(flags & F_ERR), is_fd=bool(flags & F_FD),
+                                  bitrate_switch=bool(flags & F_BRS), error_state_indicator=bool(flags & F_ESI),
+                                  dlc=n, data=data, channel=ch, is_rx=True, check=False)
+                stats.count(False, n, bool(flags & F_EXT), bool(flags & F_FD), bool(flags & F_BRS),
+                            latency_s=now - ts)
+                try:
+                    q.put_nowait(msg)
+                except queue.Full:
+                    stats.count_overrun()
+        except Exception:                                   # pragma: no cover - never let Zenoh swallow silently
+            log.exception("zenoh bus %s: receive callback failed", self.channel)
+
+    def _recv_internal(self, timeout: float | None):
+        q = self._queue
+        try:
+            if timeout is None:
+                while True:                                  # wake up now and then to notice a shutdown
+                    if self._closed:
+                        raise can.CanOperationError(f"{self.channel_info} is shut down")
+                    try:
+                        msg = q.get(timeout=0.2)
+                        break
+                    except queue.Empty:
+                        continue
+            elif timeout <= 0:
+                msg = q.get_nowait()
+            else:
+                msg = q.get(timeout=timeout)
+        except queue.Empty:
+            if self._closed:
+                raise can.CanOperationError(f"{self.channel_info} is shut down") from None
+            return None, False
+        if msg is _SHUTDOWN:
+            try:
+                q.put_nowait(_SHUTDOWN)                      # wake any other reader too
+            except queue.Full:                               # pragma: no cover
+                pass
+            raise can.CanOperationError(f"{self.channel_info} is shut down")
+        return msg, False
+
+    def pending(self) -> int:
+        """Frames received and not read yet."""
+        return self._queue.qsize()
+
+    # ------------------------------------------------------------------ sending
+    def _record(self, msg: can.Message, ts: float) -> bytes:
+        if msg.is_fd and not self._fd:
+            raise can.CanOperationError("CAN FD frame on a bus opened with fd=False")
+        try:
+            return pack_frame(msg, ts)
+        except ValueError as exc:
+            raise can.CanOperationError(str(exc)) from exc
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """Send one frame (``timeout`` is not used: the transport is reliable and blocks when congested)."""
+        self.send_batch((msg,))
+
+    def send_batch(self, msgs: Iterable[can.Message]) -> None:
+        """Send frames in one Zenoh sample: they arrive together and in this order (one I/O period's frames)."""
+        if self._closed:
+            raise can.CanOperationError(f"{self.channel_info} is shut down")
+        ts = time.time()
+        parts = [bytes((VERSION,))]
+        counted = []
+        for m in msgs:
+            rec = self._record(m, ts)
+            parts.append(rec)
+            counted.append((len(rec) - _REC.size if not m.is_remote_frame else int(m.dlc), m))
+        if not counted:
+            return
+        with self._send_lock:
+            self._pub.put(b"".join(parts))
+            self._last_tx = time.monotonic()
+        stats = self._stats
+        for n, m in counted:
+            stats.count(True, n, bool(m.is_extended_id), bool(m.is_fd), bool(m.bitrate_switch))
+
+    def flush_tx_buffer(self) -> None:
+        """Nothing is buffered here (Zenoh sends at once with ``express``)."""
+
+    # ------------------------------------------------------------------ status
+    def statistics(self, window_s: float = 1.0) -> BusStatistics:
+        """Frames, bytes and bus load over the last ``window_s`` (and totals): see ``hil.can.stats``."""
+        return self._stats.snapshot(window_s)
+
+    def peers_present(self) -> bool:
+        """Whether another node subscribes to this bus (Zenoh matching status of the publisher)."""
+        return bool(self._pub.matching_status.matching)
+
+    def wait_for_peers(self, timeout: float = 5.0) -> bool:
+        """Wait until another node subscribes to this bus; False on timeout. (A node being there is not the
+        node you want being there: use heartbeats for that.)"""
+        end = time.monotonic() + timeout
+        while True:
+            if self.peers_present():
+                return True
+            if time.monotonic() >= end:
+                return False
+            time.sleep(0.005)
+
+    @staticmethod
+    def _detect_available_configs():
+        return [{"interface": "zenoh", "channel": _config.DEFAULT_CHANNEL}]
+
+    def shutdown(self) -> None:
+        if self._is_shutdown:
+            return
+        super().shutdown()
+        self._closed = True
+        try:
+            wait = self._linger - (time.monotonic() - self._last_tx)
+            if self._last_tx and wait > 0:
+                time.sleep(wait)
+            for ent in (self._sub, self._pub):
+                try:
+                    ent.undeclare()
+                except Exception:                             # pragma: no cover
+                    pass
+            self._session.close()
+        finally:
+            _open_buses.discard(self)
+            try:
+                self._queue.put_nowait(_SHUTDOWN)
+            except queue.Full:                                # pragma: no cover
+                pass
+
+
+@atexit.register
+def _close_all() -> None:
+    for bus in list(_open_buses):
+        try:
+            bus.shutdown()
+        except Exception:                                     # pragma: no cover
+            pass

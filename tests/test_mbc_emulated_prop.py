@@ -1,0 +1,94 @@
+"""Emulated proportional DVS controller (6.1.5, eq. 9, Table 5)."""
+
+import math
+import pathlib
+import sys
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from controllers.emulated_prop import EmulatedPropController  # noqa: E402
+from hil import params  # noqa: E402
+
+P = params.load()
+E = P["mbc"]["emulated_prop"]
+TABLE5 = {"lift": (220, 180, 180, 86), "tilt": (220, 180, 180, 180)}
+NOTCH = {"PA": "PA", "AT": "ATs", "PB": "PB", "BT": "BTs"}
+
+
+def test_table5_gains_in_parameters():
+    for a, gains in TABLE5.items():
+        assert tuple(E[f"{a}_K_{d}"] for d in ("PA", "AT", "PB", "BT")) == gains
+
+
+def ordered(act, notch):
+    """All 64 states sorted by Kv1 dp^x1 at the compensator dp, by hand."""
+    v = P["valves"][act][NOTCH[notch]]
+    dp = E["compensator_dp_Pa"]
+    q = [sum(v["Kv1"][k] * dp ** v["x1"][k] for k in range(6) if (s >> k) & 1) for s in range(64)]
+    return sorted(range(64), key=lambda s: (q[s], s)), q
+
+
+@pytest.mark.parametrize("act", ["lift", "tilt"])
+@pytest.mark.parametrize("e", [0.0, 0.001, 0.004, 0.05, 0.1, 0.2873, 0.5, 2.0, -0.003, -0.05, -0.2, -1.0])
+def test_eq9_with_clipping(act, e):
+    c = EmulatedPropController(P)
+    x = 0.4
+    o = c.step((x + e, 0.3), (x, 0.3)) if act == "lift" else c.step((0.3, x + e), (0.3, x))
+    o = o[act]
+    KPA, KAT, KPB, KBT = TABLE5[act]
+
+    def clip(u):
+        return int(min(max(math.floor(u), 0), 63))
+
+    err = o.error
+    assert err == pytest.approx(e, abs=1e-12)
+    want = (clip(KPA * err), clip(-KAT * err), clip(-KPB * err), clip(KBT * err))
+    assert (o.cPA, o.cAT, o.cPB, o.cBT) == want
+    # extending opens PA and BT only, retracting AT and PB only
+    if e > 0:
+        assert o.cAT == o.cPB == 0
+    if e < 0:
+        assert o.cPA == o.cBT == 0
+    # the DFCU state is the row of the flow-ordered table
+    for notch, cval, u in zip(("PA", "AT", "PB", "BT"), (o.cPA, o.cAT, o.cPB, o.cBT), o.states):
+        order, _ = ordered(act, notch)
+        assert u == order[cval]
+
+
+@pytest.mark.parametrize("act", ["lift", "tilt"])
+@pytest.mark.parametrize("notch", ["PA", "AT", "PB", "BT"])
+def test_flow_ordered_table(act, notch):
+    c = EmulatedPropController(P)
+    states, flows = c.tables[act]
+    row = ("PA", "AT", "PB", "BT").index(notch)
+    order, q = ordered(act, notch)
+    assert sorted(states[row].tolist()) == list(range(64))
+    assert states[row][0] == 0 and states[row][63] == 63  # closed .. all open
+    assert np.all(np.diff(flows[row]) >= 0)
+    np.testing.assert_allclose(flows[row], [q[s] for s in order], rtol=1e-12)
+
+
+def test_full_error_saturates_all_open():
+    c = EmulatedPropController(P)
+    o = c.step((1.0, -1.0), (0.0, 0.0))
+    assert (o.lift.uPA, o.lift.uBT, o.lift.uAT, o.lift.uPB) == (63, 63, 0, 0)
+    assert (o.tilt.uAT, o.tilt.uPB, o.tilt.uPA, o.tilt.uBT) == (63, 63, 0, 0)
+
+
+def test_ls_supply_reference_and_flow_estimate():
+    c = EmulatedPropController(P, supply="common")
+    pr = P["mbc"]["pressure"]
+    c.process([(5e6, 0.0, 6e6, 2e6, 0.0), (5e6, 0.0, 3e6, 4e6, 0.0)], 0.0)
+    o = c.step((0.45, 0.25), (0.4, 0.3))  # lift extends (inflow A), tilt retracts (inflow B)
+    dp, margin = E["compensator_dp_Pa"], E["ls_margin_Pa"]
+    assert o.lift.pS_ref == pytest.approx(6e6 + dp + margin)
+    assert o.tilt.pS_ref == pytest.approx(4e6 + dp + margin)
+    assert o.pS_ref_line == (o.lift.pS_ref, o.lift.pS_ref)  # highest wins on one line
+    order, q = ordered("lift", "PA")
+    assert o.lift.Q_est == pytest.approx(q[order[o.lift.cPA]], rel=1e-12)
+    assert o.Q_est_line == (pytest.approx(o.lift.Q_est + o.tilt.Q_est), 0.0)
+    o = c.step((0.4, 0.3), (0.4, 0.3))  # no error: closed, standby
+    assert o.lift.states == (0, 0, 0, 0) and o.lift.pS_ref == pr["supply_standby_Pa"]
