@@ -153,6 +153,12 @@ def test_malformed_and_foreign_frames_are_counted_and_ignored(bench):
         cb.step()
         f = io.wait_frame(timeout=2.0)                      # the board's frames still come through
         assert f.seq == board.raw.seq
+        # frames of two senders have no order between them (the rogue's are routed through the board's
+        # session): wait for the rogue's to reach the driver side too
+        deadline = time.monotonic() + 3.0
+        while sum(io.errors.values()) < 5 and time.monotonic() < deadline:
+            time.sleep(0.01)
+            io.link.drain()
         assert io.errors == {"bad_length": 2, "unknown_id": 2, "not_data": 1}
         assert io.link.ignored == {"DhpmsWindows0": 1, "Sync": 1}      # the board's frames: not for us
         assert np.all(np.isfinite(io.pressures.read_array()))

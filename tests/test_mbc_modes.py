@@ -24,7 +24,8 @@ CYL = P["cylinders"]["common"]
 AA = math.pi / 4 * CYL["bore_m"] ** 2
 AB = AA - math.pi / 4 * CYL["rod_m"] ** 2
 AR = AA - AB
-DP = M["dp"]["target_Pa"]
+DP = M["dp"]["target_Pa"]                   # inlet notch (supply -> chamber)
+DPO = M["dp"]["outflow_target_Pa"]          # outlet notch (chamber -> supply or tank)
 DPT = M["dp"]["tank_inflow_target_Pa"]
 PMAX = M["pressure"]["p_max_Pa"]
 PMAX_E = PMAX - M["pressure"]["enter_margin_Pa"]
@@ -52,31 +53,31 @@ def settle(c, ml, mt, n=3000):
 
 
 # ------------------------------------------------------------------ closed forms of the four modes
-def ppr_hi(F, dp=DP, pmax=PMAX_E):
-    # A->P, P->B: pB = pS - dp, pA = (F + pB AB)/AA >= pS + dp  <=>  pS <= (F - dp AA - dp AB)/AR
-    return min(PSMAX, (F - dp * AA - dp * AB) / AR, pmax - dp)
+def ppr_hi(F, dp=DP, dpo=DPO, pmax=PMAX_E):
+    # A->P, P->B: pB = pS - dp, pA = (F + pB AB)/AA >= pS + dpo  <=>  pS <= (F - dpo AA - dp AB)/AR
+    return min(PSMAX, (F - dpo * AA - dp * AB) / AR, pmax - dpo)
 
 
-def ppe_lo(F, dp=DP):
-    # P->A, B->P: pA = pS - dp, pB = (pA AA - F)/AB >= pS + dp  <=>  pS >= (F + dp AA + dp AB)/AR
-    return max(PSMIN, PCH + dp, (F + dp * AA + dp * AB) / AR)
+def ppe_lo(F, dp=DP, dpo=DPO):
+    # P->A, B->P: pA = pS - dp, pB = (pA AA - F)/AB >= pS + dpo  <=>  pS >= (F + dp AA + dpo AB)/AR
+    return max(PSMIN, PCH + dp, (F + dp * AA + dpo * AB) / AR)
 
 
-def pte_lo(F, pT=0.0, dp=DP):
-    # P->A, B->T: pB = pT + dp (lowest), pA = (F + pB AB)/AA, not below PCH; pS = pA + dp
-    pA = max(PCH, (F + (pT + dp) * AB) / AA)
+def pte_lo(F, pT=0.0, dp=DP, dpo=DPO):
+    # P->A, B->T: pB = pT + dpo (lowest), pA = (F + pB AB)/AA, not below PCH; pS = pA + dp
+    pA = max(PCH, (F + (pT + dpo) * AB) / AA)
     return max(PSMIN, pA + dp)
 
 
-def tpr_lo(F, pT=0.0, dp=DP):
-    # A->T, P->B: pA = pT + dp (lowest), pB = (pA AA - F)/AB, not below PCH; pS = pB + dp
-    pB = max(PCH, ((pT + dp) * AA - F) / AB)
+def tpr_lo(F, pT=0.0, dp=DP, dpo=DPO):
+    # A->T, P->B: pA = pT + dpo (lowest), pB = (pA AA - F)/AB, not below PCH; pS = pB + dp
+    pB = max(PCH, ((pT + dpo) * AA - F) / AB)
     return max(PSMIN, pB + dp)
 
 
 # ------------------------------------------------------------------------------------- cases
 def test_large_compressive_load_retracting_chooses_PPr():
-    F, v = 20e3, -0.03
+    F, v = 14e3, -0.03
     ref = ppr_hi(F)
     assert ref > tpr_lo(F)  # feasible by hand: 9.4 MPa
     # cost by hand: PPr returns AR|v| at ref, TPr draws AB|v| at its minimum pressure
@@ -92,12 +93,12 @@ def test_large_compressive_load_retracting_chooses_PPr():
     pB = ref - DP
     assert o.pB_ref == pytest.approx(pB, rel=1e-6)
     assert o.pA_ref == pytest.approx((F + pB * AB) / AA, rel=1e-6)
-    assert o.pA_ref == pytest.approx(ref + DP, rel=1e-4)  # outlet A->P at the target dp too
+    assert o.pA_ref == pytest.approx(ref + DPO, rel=1e-4)  # outlet A->P at its (outflow) target dp
     assert o.Q_est < 0  # recuperation: flow returned to the supply line
 
 
 def test_same_load_with_too_low_supply_falls_back_to_TPr():
-    F, v = 20e3, -0.03
+    F, v = 14e3, -0.03
     ref = ppr_hi(F)
     pS = 4e6  # far below the PPr reference (the line has not come up yet)
     assert pS < ref - BAND and pS > tpr_lo(F)
@@ -117,9 +118,10 @@ def test_same_load_with_too_low_supply_falls_back_to_TPr():
 def test_too_high_supply_on_common_line_makes_PPr_infeasible():
     # 6.2: "Because the supply pressure is too high, by the demand of the other actuator the mode cannot
     # be chosen as the actual one"
-    F, v = 20e3, -0.03
+    F, v = 14e3, -0.03
     pS = 12e6
-    assert pS > ppr_hi(F, dp=M["dp"]["target_Pa"] - M["dp"]["reach_tolerance_Pa"])
+    reach = M["dp"]["reach_tolerance_Pa"]
+    assert pS > ppr_hi(F, dp=DP - reach, dpo=max(DPO - reach, M["dp"]["outflow_min_allowed_Pa"]))
     c = MBCController(P, "MBC_Orig", "common")
     settle(c, meas(F, pS), meas(0.0, pS))
     o = c.step((v, 0.0), 3.0).lift
@@ -141,7 +143,7 @@ def test_pressure_limit_chooses_PTe_over_PPe():
     # 7.2: "when the cylinder cannot generate enough force at the maximum pressure in the PPe mode,
     # the mode is set to PTe"
     F, v = 12e3, 0.03
-    assert ppe_lo(F) + DP > PMAX_E  # PPe would put B above the limit
+    assert ppe_lo(F) + DPO > PMAX_E  # PPe would put B above the limit
     c = MBCController(P, "MBC_Orig", "independent")
     settle(c, meas(F, pte_lo(F)), meas(0.0, 3e6))
     o = c.step((v, 0.0), 3.0).lift
@@ -151,7 +153,7 @@ def test_pressure_limit_chooses_PTe_over_PPe():
 
 def test_small_load_extending_prefers_differential_PPe():
     F, v = 2e3, 0.03
-    assert ppe_lo(F) + DP <= PMAX_E
+    assert ppe_lo(F) + DPO <= PMAX_E
     cost_ppe = (ppe_lo(F) + FLOWPEN) * AR * v
     cost_pte = (pte_lo(F) + FLOWPEN) * AA * v
     assert cost_ppe < cost_pte
@@ -194,10 +196,10 @@ def test_common_line_takes_the_highest_reference():
 
 def test_common_line_surplus_is_throttled_at_outlet():
     # 6.1.6: the inlet notch keeps the target dp, the unnecessary pressure is throttled at the outlet
-    F, v, pS = 3e3, 0.03, 9e6
+    F, v, pS = 10e3, 0.03, 9e6
     c = MBCController(P, "MBC_Orig", "common")
     settle(c, meas(F, pS), meas(0.0, pS))
-    assert ppe_lo(F) + DP > PMAX_E  # PPe not feasible: PTe is the mode
+    assert ppe_lo(F) + DPO > PMAX_E  # PPe not feasible: PTe is the mode
     o = c.step((v, 0.0), 3.0).lift
     assert (o.mode_target, o.mode_actual) == (1, 1)
     assert pS > pte_lo(F) + 2e6  # the line is well above what this actuator needs
@@ -210,10 +212,10 @@ def test_common_line_surplus_is_throttled_at_outlet():
 
 def test_two_act_mod_chooses_least_power_pair():
     # lift extends with a small load (PPe alone would be its choice at ~12 MPa); tilt retracts with a
-    # large compressive load (PPr needs the supply BELOW ~9.4 MPa). The four pairs by hand:
-    Fl, Ft, v = 2e3, 20e3, 0.03
+    # large compressive load (PPr needs the supply BELOW ~5.5 MPa). The four pairs by hand:
+    Fl, Ft, v = 2e3, 10e3, 0.03
     lo_pte, lo_ppe, lo_tpr, hi_ppr = pte_lo(Fl), ppe_lo(Fl), tpr_lo(Ft), ppr_hi(Ft)
-    hi_ppe = PMAX_E - DP
+    hi_ppe = PMAX_E - DPO
     pairs = {}
     # (PTe, TPr): both draw flow, pS = max of the minima
     q = (AA + AB) * v
@@ -247,7 +249,7 @@ def test_pres_tank_mod_overrunning_extension_uses_TPe():
     F, v = -8e3, 0.03
     # TPe: A fed from the tank at pT - dp_tank, B -> P: pB = (pA AA - F)/AB >= pS + dp
     pA = pT - DPT
-    hi_tpe = min(PSMAX, (pA * AA - F) / AB - DP)
+    hi_tpe = min(PSMAX, (pA * AA - F) / AB - DPO)
     cost_tpe = -hi_tpe * AB * v + pT * AA * v + FLOWPEN * AB * v
     cost_tte = pT * (AA - AB) * v
     cost_pte = (pte_lo(F, pT) * AA * v - pT * AB * v + FLOWPEN * AA * v)

@@ -117,7 +117,7 @@ def test_phase1_keeps_the_five_cheapest_per_side(a_on_S, b_on_S, pA_ref, pB_ref,
 
 def test_final_choice_is_cheapest_of_26_candidates():
     """Recompute the 25 + current candidates and their phase-2 cost independently."""
-    act, F, v = "lift", 6e3, 0.035
+    act, F, v = "lift", 10e3, 0.035          # PPe would need > 15 MPa in B: PTe
     c, o = at_reference(act, F, v)
     a = c[act]
     cfg = a.cfg

@@ -165,8 +165,10 @@ class MBCConfig:
             return Limits(dp_s, dp_t, dp_o, pmax, pr["chamber_min_Pa"], pr["chamber_min_tank_fed_Pa"],
                           pr["supply_min_Pa"], min(pr["supply_max_Pa"], pmax))
 
-        tgt, tgt_t = dp["target_Pa"], dp["tank_inflow_target_Pa"]
-        mn, mn_t = dp["min_allowed_Pa"], dp["tank_inflow_min_allowed_Pa"]
+        tgt, tgt_t, tgt_o = dp["target_Pa"], dp["tank_inflow_target_Pa"], dp["outflow_target_Pa"]
+        mn, mn_t, mn_o = dp["min_allowed_Pa"], dp["tank_inflow_min_allowed_Pa"], dp["outflow_min_allowed_Pa"]
+        if not mn_o <= tgt_o:
+            raise ConfigError("mbc.dp: need outflow_min_allowed <= outflow_target")
         reach = dp["reach_tolerance_Pa"]
         pmax, margin = pr["p_max_Pa"], pr["enter_margin_Pa"]
         return cls(
@@ -179,10 +181,10 @@ class MBCConfig:
             nl_rate=f["nl_rate"], nl_increase_rate=f["nl_increase_rate"],
             nl_high0=f["nl_initial_high_N"], nl_low0=f["nl_initial_low_N"],
             v_start=m["motion"]["v_start_m_s"], v_stop=m["motion"]["v_stop_m_s"],
-            lim_ref=lim(tgt, tgt_t, tgt, pmax),
-            lim_enter=lim(tgt, tgt_t, tgt, pmax - margin),
-            lim_stay=lim(mn, mn_t, mn, pmax),
-            lim_reach=lim(tgt - reach, max(tgt_t - reach, mn_t), tgt - reach, pmax - margin),
+            lim_ref=lim(tgt, tgt_t, tgt_o, pmax),
+            lim_enter=lim(tgt, tgt_t, tgt_o, pmax - margin),
+            lim_stay=lim(mn, mn_t, mn_o, pmax),
+            lim_reach=lim(tgt - reach, max(tgt_t - reach, mn_t), max(tgt_o - reach, mn_o), pmax - margin),
             pS_standby=pr["supply_standby_Pa"],
             flow_penalty=mc["flow_penalty_Pa"], hyst_W=mc["hysteresis_W"],
             hyst_rel=mc["hysteresis_rel"], recup_band=mc["recuperation_enter_band_Pa"],

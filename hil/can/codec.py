@@ -2,7 +2,7 @@
 
 The packers are compiled from ``hil/can/catalogue.dbc`` (read with cantools at import): byte-aligned integer
 signals become one precompiled ``struct`` format per frame, runs of other widths (the 12-bit coil currents, the
-1-bit valve commands) are packed with numpy. tests/test_can_codec.py checks them against cantools on random
+1-bit valve commands) are packed with integer shifts. tests/test_can_codec.py checks them against cantools on random
 data. Everything here works on raw integers as the DBC defines them; scaling is applied only to the command
 signals (spool, angles, speed) with the DBC's own factors.
 
