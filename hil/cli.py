@@ -1,30 +1,83 @@
-"""The ``hil`` command: the bench's front door."""
+"""The ``hil`` command: the bench's front door.
+
+    hil loop        closed loop in one process: a circle with the thesis's controllers, energy and tracking
+    hil demo        plant demonstration: DHPMS pumping, a fixed DVS valve schedule, energy accounts
+    hil experiment  the thesis's Table 7 matrix on the bench, with Tables 7-10 next to the thesis
+    hil params      the parameter files
+"""
 
 from __future__ import annotations
 
 import argparse
 import sys
+import time
 
 from hil.params import ParameterError
+
+COMMANDS = {"loop": "closed-loop circle with the thesis's controllers (in one process)",
+            "demo": "plant demonstration: DHPMS pumping, fixed DVS valve schedule, energies",
+            "experiment": "the thesis's Table 7 matrix; Tables 7-10 next to the thesis's numbers",
+            "params": "list the parameter files"}
+
+
+def loop_main(argv) -> int:
+    from controllers.trajectory import DIRECTIONS, SPEEDS
+    from hil.lockstep import CONTROLLERS, ClosedLoop, RunSpec
+
+    ap = argparse.ArgumentParser(prog="hil loop", description="Closed-loop circle (thesis 7.3) in one process: "
+                                 "plant + board + in-memory drivers + controllers, lockstep.")
+    ap.add_argument("--controller", choices=tuple(CONTROLLERS), default="mbc_orig")
+    ap.add_argument("--supply", choices=("independent", "common"), default="independent")
+    ap.add_argument("--load", type=float, default=100.0, help="tip load [kg], 0-300 (default 100)")
+    ap.add_argument("--speed", choices=SPEEDS, default="medium")
+    ap.add_argument("--direction", choices=DIRECTIONS, default="cw")
+    ap.add_argument("--seed", type=int, default=0)
+    a = ap.parse_args(argv)
+    spec = RunSpec(controller=a.controller, supply=a.supply, load_kg=a.load, speed=a.speed,
+                   direction=a.direction, seed=a.seed)
+    t0 = time.perf_counter()
+    loop = ClosedLoop(spec)
+    print(f"closed loop: {a.controller}, {a.supply} supply, {a.load:.0f} kg, {a.speed} {a.direction.upper()} "
+          f"circle ({loop.duration:.1f} s)", flush=True)
+
+    def progress(t, total):
+        bar = int(30 * t / total)
+        print(f"\r  [{'#' * bar}{'.' * (30 - bar)}] {t:5.1f}/{total:.1f} s", end="", flush=True)
+
+    r = loop.run(progress=progress)
+    print(f"\r  done: {r.t[-1] + 1e-3:.1f} s simulated in {r.wall_s:.1f} s wall "
+          f"({(r.t[-1] + 1e-3) / r.wall_s:.1f}x real time; set-up {time.perf_counter() - t0 - r.wall_s:.1f} s)")
+    e, m, tr = r.energy, r.energy_measured, r.tracking()
+    print(f"energy [kJ]     plant truth: E_PM {e['E_PM'] / 1e3:6.2f}  E_IN {e['E_IN'] / 1e3:6.2f}  "
+          f"E_OUT {e['E_OUT'] / 1e3:5.2f}")
+    print(f"             from sensors: E_PM {m['E_PM'] / 1e3:6.2f}  E_IN {m['E_IN'] / 1e3:6.2f}  "
+          f"E_OUT {m['E_OUT'] / 1e3:5.2f}")
+    top = sorted(r.losses.items(), key=lambda kv: -kv[1])[:5]
+    print("largest losses [kJ]: " + ", ".join(f"{k} {v / 1e3:.2f}" for k, v in top))
+    print(f"tracking [mm]: lift RMS {tr['lift_rms_mm']:.2f} max {tr['lift_max_mm']:.2f}, "
+          f"tilt RMS {tr['tilt_rms_mm']:.2f} max {tr['tilt_max_mm']:.2f}")
+    return 0
 
 
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    ap = argparse.ArgumentParser(prog="hil", description="Hardware-in-the-loop bench for digital hydraulics "
-                                 "(DHPMS + DVS two-cylinder boom, Karvonen 2016).")
-    sub = ap.add_subparsers(dest="command", metavar="COMMAND")
-    sub.add_parser("demo", help="plant demonstration: DHPMS pumping, fixed DVS valve schedule, energies",
-                   add_help=False)
-    sub.add_parser("params", help="list the parameter files and where their values come from")
-    if not argv:
-        ap.print_help()
-        return 2
-    ns, rest = ap.parse_known_args(argv[:1])
+    if not argv or argv[0] in ("-h", "--help") or argv[0] not in COMMANDS:
+        print(__doc__.strip())
+        if argv and argv[0] not in ("-h", "--help"):
+            print(f"\nhil: unknown command {argv[0]!r}; commands: {', '.join(COMMANDS)}", file=sys.stderr)
+            return 2
+        return 0 if argv else 2
+    cmd, rest = argv[0], argv[1:]
     try:
-        if ns.command == "demo":
+        if cmd == "loop":
+            return loop_main(rest)
+        if cmd == "demo":
             from hil import demo
-            return demo.main(argv[1:])
-        if ns.command == "params":
+            return demo.main(rest)
+        if cmd == "experiment":
+            from hil import experiment
+            return experiment.main(rest)
+        if cmd == "params":
             from hil import params
             for name in params.files():
                 print(name)
@@ -32,7 +85,6 @@ def main(argv=None) -> int:
     except ParameterError as exc:
         print(f"hil: {exc}", file=sys.stderr)
         return 2
-    ap.print_help()
     return 2
 
 

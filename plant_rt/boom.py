@@ -25,7 +25,6 @@ import math
 
 import numba
 import numpy as np
-import scipy.linalg
 
 # Layout of the geometry vector g.
 L1, L2, OX, OY, ELBOW = 0, 1, 2, 3, 4
@@ -217,6 +216,8 @@ def natural_frequencies(P: dict, q1: float, q2: float, m_load: float) -> np.ndar
     x1, r1, x2, r2 = cylinder_positions(g, q1, q2)
     k1, k2 = hydraulic_stiffness(P, x1, x2)
     m11, m12, m22 = mass_matrix(g, q2, m_load)
+    import scipy.linalg  # here, not at import: it costs the plant's start-up 0.3 s
+
     w2 = scipy.linalg.eigh(np.diag([k1 * r1 * r1, k2 * r2 * r2]), np.array([[m11, m12], [m12, m22]]),
                            eigvals_only=True)
     return np.sqrt(np.sort(w2))
