@@ -16,11 +16,10 @@ import numpy as np
 from hil.lockstep import ClosedLoop, RunSpec
 
 
-def main() -> None:
+def timed_loop(times: list) -> ClosedLoop:
+    """A medium circle closed loop whose MBC step records its compute time into ``times``."""
     loop = ClosedLoop(RunSpec(controller="mbc_orig", supply="independent", load_kg=100.0, speed="medium"))
-    ctl = loop.valve_ctl
-    times = []
-    step = ctl.step
+    step = loop.valve_ctl.step
 
     def timed(*a, **k):
         t0 = time.perf_counter()
@@ -28,12 +27,15 @@ def main() -> None:
         times.append(time.perf_counter() - t0)
         return out
 
-    ctl.step = timed
-    loop.run()                                         # warm-up: JIT, caches
-    times.clear()
-    loop = ClosedLoop(RunSpec(controller="mbc_orig", supply="independent", load_kg=100.0, speed="medium"))
     loop.valve_ctl.step = timed
-    step = loop.valve_ctl.__class__.step.__get__(loop.valve_ctl)
+    return loop
+
+
+def main() -> None:
+    warm: list = []
+    timed_loop(warm).run()                             # warm-up: JIT, caches
+    times: list = []
+    loop = timed_loop(times)
     r = loop.run()
     t = np.array(times) * 1e3
     print(f"MBC step, both actuators: median {np.median(t):.3f} ms, p99 {np.percentile(t, 99):.3f} ms, "
