@@ -1,0 +1,247 @@
+"""The bench's standard recording channels: topic names, kinds and field lists.
+
+Plain data, no coupling to the plant or controller code: the processes that own the values fill them in
+this order. Sizes follow the machine (2 actuators x 4 DFCUs x 6 valves = 48 DVS valves, 6 DHPMS pistons x 3
+port valves = 18, so 66 on/off valves; 6 DHPMS chambers, 2 supply lines, 4 cylinder chambers, 2 joints).
+
+Array order, everywhere:
+
+* DVS valve ``a*24 + d*6 + k``: actuator a (0 lift, 1 tilt), DFCU d (0 PA, 1 AT, 2 PB, 3 BT), bit k
+  (0 = smallest orifice); DHPMS port valve ``48 + i*3 + j`` in ``valve_opening``, or ``i*3 + j`` in
+  DHPMS-only arrays: piston i (0..5 = pistons 1..6), port j (0 line A, 1 line B, 2 tank). ``VALVE_NAMES``
+  spells them as the fault targets do (``lift.PA.0`` .. ``tilt.BT.5``, ``dhpms.1.A`` .. ``dhpms.6.T``).
+* cylinder chambers ``2*a + c`` (c = 0 A side, 1 B side); lines 0 = A, 1 = B.
+* DFCU state codes: the 6-bit valve pattern of a DFCU (bit k = valve k open), ``a*4 + d``.
+
+Units: SI (Pa, m, m/s, rad, rad/s, N m, m^3/s, A, J); times in the message times (ns), ``t`` in s.
+Use ``declare(rec)`` to declare them all on a ``Recorder`` and get the handles.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+from . import schemas as S
+from .writer import _struct_name_for
+
+N_ACT, N_DFCU, N_BITS = 2, 4, 6
+N_DVS = N_ACT * N_DFCU * N_BITS          # 48
+N_PIST, N_PORT = 6, 3
+N_DHV = N_PIST * N_PORT                  # 18
+N_VALVES = N_DVS + N_DHV                 # 66
+N_CHAMBERS = 6
+N_LINES = 2
+N_CYL_CH = 4
+ACTUATORS = ("lift", "tilt")
+DFCUS = ("PA", "AT", "PB", "BT")
+PORTS = ("A", "B", "T")
+LOSS_PLACES = (
+    "dhpms_valves_A", "dhpms_valves_B", "dhpms_valves_T", "dhpms_relief", "dhpms_leakage", "dhpms_friction",
+    "lift_PA", "lift_AT", "lift_PB", "lift_BT", "tilt_PA", "tilt_AT", "tilt_PB", "tilt_BT",
+    "lift_compensator", "tilt_compensator", "valve_leakage", "anti_cavitation", "cylinder_relief",
+    "line_relief", "line_leak", "lift_friction", "tilt_friction", "lift_end_stop", "tilt_end_stop",
+)
+N_LOSS = len(LOSS_PLACES)
+
+VALVE_NAMES = tuple([f"{a}.{d}.{k}" for a in ACTUATORS for d in DFCUS for k in range(N_BITS)]
+                    + [f"dhpms.{i + 1}.{p}" for i in range(N_PIST) for p in PORTS])
+
+# ---- topics ------------------------------------------------------------------------------------------
+PLANT_TRUTH = "/plant/truth"
+SENSORS = "/sensors"
+CAN_RAW = "/can/raw"
+CAN_DECODED = "/can/decoded"
+CONTROLLER_MBC = "/controller/mbc"
+CONTROLLER_DHPMS = "/controller/dhpms"
+TIMING = "/timing"
+EVENTS = "/events"
+SUMMARY = "/summary"
+
+# '/can/raw' flags (bit field)
+CAN_FLAG_EXTENDED = 1 << 0
+CAN_FLAG_FD = 1 << 1
+CAN_FLAG_BRS = 1 << 2
+CAN_FLAG_ESI = 1 << 3
+CAN_FLAG_ERROR = 1 << 4
+CAN_FLAG_REMOTE = 1 << 5
+CAN_FLAG_RX = 1 << 6        # received by the recording node (0: sent by it)
+CAN_MAX_DATA = 64
+
+# event kinds the bench uses on '/events' (free text is allowed; these are the stable names)
+EVENT_KINDS = ("run_start", "run_end", "fault_start", "fault_end", "watchdog_trip", "safe_state", "mode_switch",
+               "relief_open", "relief_close", "cavitation", "overrun", "frame_timeout", "process_exit", "note")
+
+
+@dataclass(frozen=True)
+class ChannelSpec:
+    topic: str
+    kind: str                                        # "packed" | "json"
+    fields: Mapping[str, str] | None = None          # packed
+    json_schema: Mapping[str, Any] | None = None     # json
+    schema_name: str | None = None
+    rate_hz: float | None = None                     # nominal rate (None: on events)
+    description: str = ""
+    units: Mapping[str, str] = field(default_factory=dict)
+
+    def declare(self, rec) -> Any:
+        if self.kind == "packed":
+            return rec.channel(self.topic, dict(self.fields), kind="packed", schema_name=self.schema_name,
+                               units=dict(self.units) or None, description=self.description)
+        return rec.channel(self.topic, json_schema=dict(self.json_schema), kind="json",
+                           schema_name=self.schema_name, description=self.description)
+
+    @property
+    def layout(self) -> S.PackedLayout | None:
+        if self.kind != "packed":
+            return None
+        name = self.schema_name or _struct_name_for(self.topic)
+        module = S.DEFAULT_MODULE
+        if "::" in name:
+            module, name = name.rsplit("::", 1)
+        return S.PackedLayout(name, dict(self.fields), module=module)
+
+    @property
+    def bytes_per_message(self) -> int:
+        lay = self.layout
+        return lay.message_size if lay is not None else 0
+
+
+def _arr(code: str, n: int) -> str:
+    return f"{code}[{n}]"
+
+
+PLANT_TRUTH_FIELDS: dict[str, str] = {
+    "t": "f8",                                   # plant time of the sample [s]
+    "theta": "f8", "omega": "f8", "torque": "f8",  # DHPMS shaft angle [rad], speed [rad/s], torque [N m]
+    "p_chamber": _arr("f8", N_CHAMBERS),         # DHPMS chamber pressures [Pa]
+    "p_line": _arr("f8", N_LINES),               # supply line pressures [Pa]
+    "p_cyl": _arr("f8", N_CYL_CH),               # cylinder chamber pressures [Pa]
+    "q": _arr("f8", 2), "qd": _arr("f8", 2),     # boom joint angles [rad] and rates [rad/s]
+    "x_cyl": _arr("f8", N_ACT), "v_cyl": _arr("f8", N_ACT),  # piston positions [m], velocities [m/s]
+    "tip": _arr("f8", 2),                        # tip position x, y [m]
+    "q_line": _arr("f8", N_LINES),               # DHPMS flow into each line [m^3/s]
+    "q_cyl": _arr("f8", N_CYL_CH),               # flow into each cylinder chamber [m^3/s]
+    "valve_opening": _arr("f8", N_VALVES),       # 0..1, 48 DVS then 18 DHPMS port valves
+    "coil_current": _arr("f8", N_DVS),           # DVS coil currents [A]
+    "E_PM": "f8", "E_IN": _arr("f8", N_LINES), "E_OUT": _arr("f8", N_ACT),  # energies since start [J]
+    "losses": _arr("f8", N_LOSS),                # dissipated energy by place (LOSS_PLACES) [J]
+    "stored": "f8",                              # stored energy (oil + boom) [J]
+    "cavitating": _arr("bool", N_CYL_CH + N_CHAMBERS),
+    "relief_open": _arr("bool", 4),              # DHPMS, lines, cylinder reliefs
+}
+
+SENSORS_FIELDS: dict[str, str] = {
+    "t": "f8", "seq": "u4",
+    "p_line": _arr("f8", N_LINES), "p_cyl": _arr("f8", N_CYL_CH), "p_chamber": _arr("f8", N_CHAMBERS),
+    "x_cyl": _arr("f8", N_ACT), "v_cyl": _arr("f8", N_ACT),
+    "shaft_speed": "f8", "shaft_angle": "f8", "torque": "f8",
+    "q_flow": _arr("f8", N_LINES), "oil_temp": _arr("f8", 2),
+    "coil_current": _arr("f8", N_DVS),
+}
+
+CAN_RAW_FIELDS: dict[str, str] = {
+    "can_id": "u4",                    # arbitration id (11 or 29 bits; CAN_FLAG_EXTENDED says which)
+    "dlc": "u1",                       # payload length in bytes (0..64), not the DLC code
+    "flags": "u1",                     # CAN_FLAG_* bits
+    "bus": "u1",                       # bus index (0: hil/can0)
+    "data": _arr("u1", CAN_MAX_DATA),  # payload, zero padded to 64 bytes
+}
+
+CONTROLLER_MBC_FIELDS: dict[str, str] = {
+    "t": "f8",
+    "mode_target": _arr("i4", N_ACT), "mode_actual": _arr("i4", N_ACT),
+    "x_ref": _arr("f8", N_ACT), "v_ref": _arr("f8", N_ACT),
+    "x_est": _arr("f8", N_ACT), "v_est": _arr("f8", N_ACT),
+    "p_est": _arr("f8", N_CYL_CH), "p_supply_ref": _arr("f8", N_LINES),
+    "q_ref": _arr("f8", N_ACT), "q_est": _arr("f8", N_ACT),
+    "dfcu_state": _arr("i4", N_ACT * N_DFCU),     # 6-bit open pattern per DFCU, a*4 + d
+    "cost": _arr("f8", N_ACT),
+    "search_evals": _arr("i4", N_ACT),
+}
+
+CONTROLLER_DHPMS_FIELDS: dict[str, str] = {
+    "t": "f8",
+    "piston_mode": _arr("i4", N_PIST),            # per piston: 0 idle, 1 pump A, 2 pump B, -1 motor A, -2 motor B
+    "port_cmd": _arr("bool", N_DHV),              # i*3 + j
+    "p_ref": _arr("f8", N_LINES), "p_meas": _arr("f8", N_LINES),
+    "q_demand": _arr("f8", N_LINES), "q_est": _arr("f8", N_LINES),
+    "shaft_speed_ref": "f8", "shaft_angle": "f8",
+}
+
+TIMING_FIELDS: dict[str, str] = {
+    "cycle": "u4",
+    "period_us": "f8",                  # measured period of this cycle
+    "jitter_us": "f8",                  # period minus nominal
+    "latency_us": "f8",                 # controller command -> plant application
+    "compute_us": "f8",                 # time spent computing the cycle
+    "overrun": "bool",                  # the cycle missed its deadline
+    "heartbeat_age_ms": "f8",           # age of the controllers' last heartbeat at the plant
+    "lockstep": "bool",
+}
+
+CAN_DECODED_SCHEMA = S.json_object_schema(
+    "hil.CanDecoded",
+    {"can_id": "integer", "name": "string", "signals": {"type": "object"}},
+    required=("can_id", "name", "signals"),
+    description="A CAN frame decoded with the bench catalogue (low-rate frames; 1 kHz measurements go to "
+                "'/sensors' packed).")
+
+SUMMARY_SCHEMA = S.json_object_schema(
+    "hil.Summary",
+    {"energy_kJ": "object", "energy_measured_kJ": "object", "losses_kJ": "object", "tracking": "object",
+     "modes": "object", "pressure_MPa": "object", "cavitation_s": "object", "timing": "object",
+     "processes": "object", "faults": "array", "safety": "object", "scenario": "object"},
+    description="The run's summary.json, recorded once at the end.")
+
+STANDARD: dict[str, ChannelSpec] = {s.topic: s for s in (
+    ChannelSpec(PLANT_TRUTH, "packed", PLANT_TRUTH_FIELDS, schema_name="PlantTruth", rate_hz=1000.0,
+                description="plant truth at every I/O period"),
+    ChannelSpec(SENSORS, "packed", SENSORS_FIELDS, schema_name="Sensors", rate_hz=1000.0,
+                description="measurements as decoded by the controller side (engineering units)"),
+    ChannelSpec(CAN_RAW, "packed", CAN_RAW_FIELDS, schema_name="CanFrame", rate_hz=None,
+                description="every CAN frame, raw; publish_time = frame timestamp"),
+    ChannelSpec(CAN_DECODED, "json", json_schema=CAN_DECODED_SCHEMA, rate_hz=None,
+                description="decoded CAN frames (low rate)"),
+    ChannelSpec(CONTROLLER_MBC, "packed", CONTROLLER_MBC_FIELDS, schema_name="ControllerMbc", rate_hz=1000.0,
+                description="motion controller internals"),
+    ChannelSpec(CONTROLLER_DHPMS, "packed", CONTROLLER_DHPMS_FIELDS, schema_name="ControllerDhpms",
+                rate_hz=1000.0, description="DHPMS controller internals"),
+    ChannelSpec(TIMING, "packed", TIMING_FIELDS, schema_name="Timing", rate_hz=1000.0,
+                description="timing health per cycle"),
+    ChannelSpec(EVENTS, "json", json_schema=None, rate_hz=None,
+                description="faults, watchdog, mode switches: Recorder.event()"),
+    ChannelSpec(SUMMARY, "json", json_schema=SUMMARY_SCHEMA, rate_hz=None, description="end-of-run summary"),
+)}
+
+
+def declare(rec, topics=None) -> dict[str, Any]:
+    """Declare the standard channels (all, or the given topics) on ``rec``; returns {topic: handle}.
+    '/events' is the recorder's own events channel."""
+    out = {}
+    for topic in (topics or STANDARD):
+        spec = STANDARD[topic]
+        out[topic] = rec.events_channel if topic == EVENTS else spec.declare(rec)
+    return out
+
+
+def field_slices(spec_fields: Mapping[str, str]) -> dict[str, slice]:
+    """{field: slice into the flat value vector} for a packed field list (arrays expanded in place)."""
+    out, pos = {}, 0
+    for name, t in spec_fields.items():
+        _, n, _ = S.parse_field_spec(t)
+        out[name] = slice(pos, pos + n)
+        pos += n
+    return out
+
+
+def budget(can_frames_per_s: float = 5000.0) -> dict[str, float]:
+    """Nominal recorder load of the standard channels: messages/s and bytes/s (before compression)."""
+    msgs = 0.0
+    nbytes = 0.0
+    for s in STANDARD.values():
+        if s.kind == "packed":
+            rate = s.rate_hz if s.rate_hz is not None else (can_frames_per_s if s.topic == CAN_RAW else 0.0)
+            msgs += rate
+            nbytes += rate * (s.bytes_per_message + 31)
+    return {"messages_per_s": msgs, "bytes_per_s": nbytes}
