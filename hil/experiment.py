@@ -58,10 +58,13 @@ def _run_all(cases, jobs, progress):
 
 
 def table7(speeds=report.SPEEDS, directions=report.DIRS, loads=(0, 100, 200), systems=tuple(SYSTEMS), jobs=2,
-           tank_gauge_Pa=None, progress=lambda i, n: None) -> tuple[dict, list]:
+           tank_gauge_Pa=None, dvs_common="mbc_orig", progress=lambda i, n: None) -> tuple[dict, list]:
+    """``dvs_common``: the MBC variant of the DVS 1 pS cases (the thesis measured with MBC_Orig, 6.1.6)."""
     cases = []
     for sp, d, ld, sys_ in itertools.product(speeds, directions, loads, systems):
         ctl, sup = SYSTEMS[sys_]
+        if sys_ == "dvs_1pS":
+            ctl = dvs_common
         cases.append(dict(controller=ctl, supply=sup, load_kg=float(ld), speed=sp, direction=d,
                           tank_gauge_Pa=tank_gauge_Pa))
     results = _run_all(cases, jobs, progress)
@@ -81,6 +84,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="table7.md")
     ap.add_argument("--speeds", default=",".join(report.SPEEDS))
     ap.add_argument("--loads", default="0,100,200")
+    ap.add_argument("--dvs-common", choices=("mbc_orig", "mbc_two_act"), default="mbc_orig",
+                    help="MBC variant of the DVS 1 pS cases (the thesis measured MBC_Orig)")
     a = ap.parse_args(argv)
     t0 = time.perf_counter()
 
@@ -88,7 +93,7 @@ def main(argv=None) -> int:
         print(f"\r{i}/{n} runs, {time.perf_counter() - t0:.0f} s", end="", file=sys.stderr, flush=True)
 
     table, results = table7(speeds=a.speeds.split(","), loads=[int(x) for x in a.loads.split(",")], jobs=a.jobs,
-                            progress=progress)
+                            dvs_common=a.dvs_common, progress=progress)
     print(file=sys.stderr)
     thesis = params.load()["thesis_results"]
     text = report.markdown(table, thesis)
