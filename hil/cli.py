@@ -32,6 +32,7 @@ def loop_main(argv) -> int:
     ap.add_argument("--speed", choices=SPEEDS, default="medium")
     ap.add_argument("--direction", choices=DIRECTIONS, default="cw")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", help="directory for run.mcap (all loop signals) and summary.json")
     a = ap.parse_args(argv)
     spec = RunSpec(controller=a.controller, supply=a.supply, load_kg=a.load, speed=a.speed,
                    direction=a.direction, seed=a.seed)
@@ -56,6 +57,16 @@ def loop_main(argv) -> int:
     print("largest losses [kJ]: " + ", ".join(f"{k} {v / 1e3:.2f}" for k, v in top))
     print(f"tracking [mm]: lift RMS {tr['lift_rms_mm']:.2f} max {tr['lift_max_mm']:.2f}, "
           f"tilt RMS {tr['tilt_rms_mm']:.2f} max {tr['tilt_max_mm']:.2f}")
+    if a.out:
+        import json
+        import pathlib
+
+        from hil.lockstep import summary, write_recording
+        out = pathlib.Path(a.out)
+        out.mkdir(parents=True, exist_ok=True)
+        write_recording(r, out / "run.mcap")
+        (out / "summary.json").write_text(json.dumps(summary(r), indent=1))
+        print(f"wrote {out / 'run.mcap'} and {out / 'summary.json'}")
     return 0
 
 

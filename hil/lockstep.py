@@ -228,3 +228,52 @@ def lowest_natural_frequency(P: dict, m_load: float = 200.0) -> float:
                                                P["boom"]["test_points"]["low_frequency_m"]]
     return min(float(boom.natural_frequencies(P, *boom.tip_inverse(g, float(x), float(y)), m_load)[0])
                for x, y in pts)
+
+
+LOOP_FIELDS = {name: "f8[2]" for name in ("x_ref", "x", "v", "v_cst", "pA", "pB", "p_line", "p_ref", "q_line",
+                                          "mode_t", "mode_a")}
+
+
+def summary(result: Result) -> dict:
+    """The run's figures (energies, losses, tracking, modes, pressures, cavitation, timing, scenario)."""
+    r = result
+    dt = float(r.t[1] - r.t[0]) if len(r.t) > 1 else 0.0
+    modes = {}
+    for a, name in enumerate(L.ACTUATORS):
+        m = r.log["mode_a"][:, a]
+        modes[name] = {str(int(k)): float((m == k).sum() * dt) for k in np.unique(m)}
+    p_ch = np.concatenate([r.log["pA"], r.log["pB"]], axis=1)
+    cav = r.extra["cavitation_s"]
+    sim_s = float(len(r.t) * dt)
+    return {
+        "energy_kJ": {k: r.energy[k] / 1e3 for k in ("E_PM", "E_IN", "E_OUT")},
+        "energy_measured_kJ": {k: r.energy_measured[k] / 1e3 for k in ("E_PM", "E_IN", "E_OUT")},
+        "losses_kJ": {k: v / 1e3 for k, v in r.losses.items()},
+        "tracking": r.tracking(),
+        "modes": modes,
+        "pressure_MPa": {"max": float(max(p_ch.max(), r.log["p_line"].max()) / 1e6), "min_chamber": float(p_ch.min() / 1e6)},
+        "cavitation_s": {"lift": cav[0] + cav[1], "tilt": cav[2] + cav[3]},
+        "timing": {"mode": "lockstep-in-process", "sim_s": sim_s, "wall_s": r.wall_s, "rtf": sim_s / r.wall_s},
+        "scenario": {k: v for k, v in vars(r.spec).items() if k != "trajectory"},
+    }
+
+
+def write_recording(result: Result, path) -> None:
+    """Write a finished run to MCAP: the 1 kHz loop signals as one packed channel '/loop' (sample time =
+    log time: lockstep runs are recorded in simulated time), the summary on '/summary' and the scenario as
+    metadata."""
+    from recordings.writer import Recorder
+
+    s = summary(result)
+    with Recorder(path, epoch="sim") as rec:
+        rec.metadata("scenario", {k: str(v) for k, v in s["scenario"].items()})
+        h = rec.channel("/loop", fields=LOOP_FIELDS, kind="packed",
+                        description="closed-loop signals per I/O period: references, measurements, modes")
+        names = list(LOOP_FIELDS)
+        for k, t in enumerate(result.t):
+            t_ns = int(round(t * 1e9))
+            rec.write(h, t_ns, np.concatenate([result.log[n][k] for n in names]), log_time_ns=t_ns)
+        end = int(round(s["timing"]["sim_s"] * 1e9))
+        hs = rec.channel("/summary", json_schema={"type": "object"}, kind="json")
+        rec.write(hs, end, s, log_time_ns=end)
+        rec.event("run_end", end, log_time_ns=end, message="lockstep run finished")

@@ -51,3 +51,21 @@ def test_mbc_step_response_settles_inside_the_hysteresis_band(actuator, offset):
     assert abs(e[-1]) < 0.95e-3
     assert np.abs(e[-500:]).max() < 0.95e-3                 # settled: no sustained oscillation
     assert np.abs(e[600:]).max() <= abs(offset) * 1.1       # no large overshoot
+
+
+def test_a_run_is_recorded_to_mcap_and_summarised(circle_run, tmp_path):
+    from hil.lockstep import summary, write_recording
+    from recordings.reader import Reader
+
+    write_recording(circle_run, tmp_path / "run.mcap")
+    rd = Reader(tmp_path / "run.mcap")
+    assert rd.complete
+    arr = rd.to_arrays("/loop")
+    assert np.array_equal(arr["x"], circle_run.log["x"]) and np.array_equal(arr["p_ref"], circle_run.log["p_ref"])
+    assert np.array_equal(arr["_publish_time_ns"], np.round(circle_run.t * 1e9).astype(np.int64))
+    s = summary(circle_run)
+    for key in ("energy_kJ", "energy_measured_kJ", "losses_kJ", "tracking", "modes", "pressure_MPa", "cavitation_s",
+                "timing", "scenario"):
+        assert key in s
+    assert s["energy_kJ"]["E_PM"] == pytest.approx(circle_run.energy["E_PM"] / 1e3)
+    assert sum(s["modes"]["lift"].values()) == pytest.approx(s["timing"]["sim_s"], rel=1e-6)
