@@ -5,7 +5,8 @@
 noise), in parallel processes, and returns a Table-7-shaped dict for ``hil.report``. ``simulation_study()``
 runs 6.1.9's matrix: emulated proportional, MBC_Orig, MBC_TwoActMod, MBC_PresTankMod with 1 and 2 pS.
 
-    python -m hil.experiment table7 [--jobs 2] [--out report.md]
+    hil experiment table7 [--jobs 2] [--out table7.md] [--dvs-common mbc_two_act]
+    hil experiment simulation [--loads 0,75,150,225,300] [--periods 10,15,20,25,30] [--out sim.md]
 """
 
 from __future__ import annotations
@@ -76,14 +77,46 @@ def table7(speeds=report.SPEEDS, directions=report.DIRS, loads=(0, 100, 200), sy
     return table, results
 
 
+def simulation_study(loads=(0, 75, 150, 225, 300), periods=(10, 15, 20, 25, 30), systems=tuple(SIM_SYSTEMS), jobs=2,
+                     pres_tank_gauge_Pa=1e6, progress=lambda i, n: None) -> tuple[dict, list]:
+    """6.1.9: 5 loads x 5 trajectory times x {emulated proportional, MBC_Orig, MBC_TwoActMod, MBC_PresTankMod}
+    x {1, 2 pS} (TwoActMod only 1 pS), with the thesis's throttling-only DHPMS (6.2: no friction or leakage) and
+    its 1 MPa tank line (App. C) for PresTankMod. Returns {system: {(load, period): figures}}."""
+    cases, keys = [], []
+    for sys_, ld, per in itertools.product(systems, loads, periods):
+        ctl, sup = SIM_SYSTEMS[sys_]
+        cases.append(dict(controller=ctl, supply=sup, load_kg=float(ld), period_s=float(per), speed="medium",
+                          direction="cw", dhpms_losses=False,
+                          tank_gauge_Pa=pres_tank_gauge_Pa if ctl == "mbc_pres_tank" else None))
+        keys.append((sys_, ld, per))
+    results = _run_all(cases, jobs, progress)
+    table: dict = {}
+    for (sys_, ld, per), res in zip(keys, results):
+        table.setdefault(sys_, {})[(ld, per)] = res
+    return table, results
+
+
+def simulation_markdown(table: dict) -> str:
+    """Totals over the cases per system (the bars of Fig. 49): E_PM, E_IN (E_DHPMS), E_OUT [kJ]."""
+    lines = ["## 6.1.9 simulation study on the bench: totals over all cases [kJ]", "",
+             "| system | cases | E_PM | E_IN | E_OUT | saving of E_PM vs emulated proportional 1 pS |", "|---|---|---|---|---|---|"]
+    tot = {s: [sum(r["energy"][k] for r in rows.values()) / 1e3 for k in ("E_PM", "E_IN", "E_OUT")]
+           for s, rows in table.items()}
+    ref = tot.get("emulated_prop_1pS", [float("nan")])[0]
+    for s, (pm, ein, eout) in tot.items():
+        lines.append(f"| {s} | {len(table[s])} | {pm:.1f} | {ein:.1f} | {eout:.1f} | {100 * (ref - pm) / ref:.1f} % |")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m hil.experiment", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("which", choices=("table7",))
+    ap.add_argument("which", choices=("table7", "simulation"))
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--out", default="table7.md")
     ap.add_argument("--speeds", default=",".join(report.SPEEDS))
     ap.add_argument("--loads", default="0,100,200")
+    ap.add_argument("--periods", default="10,15,20,25,30", help="simulation: trajectory times [s]")
     ap.add_argument("--dvs-common", choices=("mbc_orig", "mbc_two_act"), default="mbc_orig",
                     help="MBC variant of the DVS 1 pS cases (the thesis measured MBC_Orig)")
     a = ap.parse_args(argv)
@@ -92,11 +125,17 @@ def main(argv=None) -> int:
     def progress(i, n):
         print(f"\r{i}/{n} runs, {time.perf_counter() - t0:.0f} s", end="", file=sys.stderr, flush=True)
 
-    table, results = table7(speeds=a.speeds.split(","), loads=[int(x) for x in a.loads.split(",")], jobs=a.jobs,
-                            dvs_common=a.dvs_common, progress=progress)
-    print(file=sys.stderr)
-    thesis = params.load()["thesis_results"]
-    text = report.markdown(table, thesis)
+    if a.which == "simulation":
+        loads = [int(x) for x in (a.loads if a.loads != "0,100,200" else "0,75,150,225,300").split(",")]
+        table, results = simulation_study(loads=loads, periods=[float(x) for x in a.periods.split(",")], jobs=a.jobs,
+                                          progress=progress)
+        print(file=sys.stderr)
+        text = simulation_markdown(table)
+    else:
+        table, results = table7(speeds=a.speeds.split(","), loads=[int(x) for x in a.loads.split(",")], jobs=a.jobs,
+                                dvs_common=a.dvs_common, progress=progress)
+        print(file=sys.stderr)
+        text = report.markdown(table, params.load()["thesis_results"])
     with open(a.out, "w") as fh:
         fh.write(text)
     with open(a.out.rsplit(".", 1)[0] + ".json", "w") as fh:

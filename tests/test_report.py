@@ -29,3 +29,15 @@ def test_markdown_puts_bench_next_to_thesis():
     text = report.markdown(bench, T)
     assert "| fast CW | 0 kg | 10.00 / 21.21 |" in text
     assert "Table 10" in text
+
+
+def test_simulation_study_runs_its_systems_and_reports_totals():
+    from hil.experiment import simulation_markdown, simulation_study
+
+    table, results = simulation_study(loads=(0,), periods=(10,), systems=("emulated_prop_1pS", "mbc_orig_2pS"), jobs=1)
+    assert set(table) == {"emulated_prop_1pS", "mbc_orig_2pS"} and len(results) == 2
+    for r in results:
+        assert r["case"]["dhpms_losses"] is False                     # 6.2: throttling-only DHPMS model
+        assert r["energy"]["E_PM"] > r["energy"]["E_IN"] > 0.0
+    text = simulation_markdown(table)
+    assert "| emulated_prop_1pS | 1 |" in text and "0.0 %" in text
