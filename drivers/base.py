@@ -51,6 +51,26 @@ class _Polled(ABC):
         """Board time of the latest sample used [s] (nan before the first)."""
         return math.nan if self.t_us is None else self.t_us * 1e-6
 
+    # counter channels (encoders, flow meters): unwrapped counts and M/T rates from the edge times
+    def _init_counters(self, n: int, window) -> None:
+        self._unwrap = [CounterUnwrap(self.cal.counter_bits) for _ in range(n)]
+        self._rate = [EdgeRate(window.window_s, window.timeout_s) for _ in range(n)]
+        self._count = np.zeros(n, dtype=np.int64)
+
+    def _poll_counters(self) -> np.ndarray | None:
+        """Take a newer sample of ``_read_counters``; returns the rates [counts/s], or None if nothing new."""
+        t_us, raw, edge = self._read_counters()
+        if t_us == self.t_us:
+            return None
+        self.t_us = t_us
+        rates = np.empty(len(self._rate))
+        for i in range(len(self._rate)):
+            c = self._unwrap[i].update(int(raw[i]))
+            self._count[i] = c
+            e = int(edge[i])
+            rates[i] = self._rate[i].update(c, e * 1e-6 if e >= 0 else None, t_us * 1e-6)
+        return rates
+
 
 # ---- sensors -----------------------------------------------------------------------------------------------
 class PressureTransducers(_Polled):
@@ -98,10 +118,7 @@ class Encoders(_Polled):
     def __init__(self, datasheet):
         super().__init__(datasheet)
         n = len(self.channels)
-        self._unwrap = [CounterUnwrap(self.cal.counter_bits) for _ in range(n)]
-        w = self.cal.encoder_window
-        self._rate = [EdgeRate(w.window_s, w.timeout_s) for _ in range(n)]
-        self._count = np.zeros(n, dtype=np.int64)
+        self._init_counters(n, self.cal.encoder_window)
         self._v = np.zeros(n)
         self._ref_count = np.zeros(n, dtype=np.int64)
         self._ref_x = np.zeros(n)
@@ -113,16 +130,9 @@ class Encoders(_Polled):
         """(board time [us], counter registers, last edge times [us] (-1: none yet)) in ``channels`` order."""
 
     def poll(self) -> None:
-        t_us, raw, edge = self._read_counters()
-        if t_us == self.t_us:
-            return
-        self.t_us = t_us
-        for i in range(len(self.channels)):
-            c = self._unwrap[i].update(int(raw[i]))
-            self._count[i] = c
-            e = int(edge[i])
-            r = self._rate[i].update(c, e * 1e-6 if e >= 0 else None, t_us * 1e-6)
-            self._v[i] = self._dir[i] * r * self.cal.encoder_m_per_count
+        rates = self._poll_counters()
+        if rates is not None:
+            self._v = self._dir * rates * self.cal.encoder_m_per_count
 
     def _i(self, name) -> int:
         return ch.lookup(name, self.channels, "encoder.")
@@ -230,10 +240,7 @@ class FlowMeters(_Polled):
     def __init__(self, datasheet):
         super().__init__(datasheet)
         n = len(self.channels)
-        w = self.cal.flow_window
-        self._unwrap = [CounterUnwrap(self.cal.counter_bits) for _ in range(n)]
-        self._rate = [EdgeRate(w.window_s, w.timeout_s) for _ in range(n)]
-        self._count = np.zeros(n, dtype=np.int64)
+        self._init_counters(n, self.cal.flow_window)
         self._origin = np.zeros(n, dtype=np.int64)
         self._q = np.zeros(n)
 
@@ -242,15 +249,9 @@ class FlowMeters(_Polled):
         """(board time [us], counter registers, last edge times [us] (-1: none yet)) in ``channels`` order."""
 
     def poll(self) -> None:
-        t_us, raw, edge = self._read_counters()
-        if t_us == self.t_us:
-            return
-        self.t_us = t_us
-        for i in range(len(self.channels)):
-            c = self._unwrap[i].update(int(raw[i]))
-            self._count[i] = c
-            e = int(edge[i])
-            self._q[i] = self._rate[i].update(c, e * 1e-6 if e >= 0 else None, t_us * 1e-6) * self.cal.flow_m3_per_count
+        rates = self._poll_counters()
+        if rates is not None:
+            self._q = rates * self.cal.flow_m3_per_count
 
     def _i(self, name) -> int:
         return ch.lookup(name, self.channels, "flow.line.")
