@@ -59,8 +59,9 @@ def test_no_boost_never_opens():
 def test_hold_lost_drops_out_after_the_boost():
     y, cur = run_valve(on_ms=60, total_ms=60, hold_lost=True)
     coil = P["dvs"]["coil"]
-    assert y.max() == 0.0 or y[-1] == 0.0      # pulled in by the boost, dropped out without hold
-    assert cur[-1] < coil["i_drop_A"]
+    assert cur.max() >= coil["i_pull_A"]         # the boost pulled the armature in ...
+    assert cur[-1] < coil["i_drop_A"]            # ... without hold the current fell below drop-out ...
+    assert y[-1] == 0.0                          # ... and the valve is closed
 
 
 def test_stuck_and_slow_valve_inputs():
