@@ -7,7 +7,11 @@ cylinder attachment points and the circle are chosen here to meet the thesis's o
   2. with 200 kg the lowest natural frequency (eq. 10) is ~2.6 Hz at [2.0, 0.8] m, the lowest of the
      circle and the test points, and highest near [0.9, -1.1] m (5.1, Fig. 24, 7.1);
   3. 300 kg held statically at <= 13 MPa in the loaded chamber (15 MPa limit of 7.2, margin for dynamics);
-  4. the lift cylinder pushes; the tilt load torque changes sign over the circle (pendulum-like, 7.2);
+  4. the loading of 7.2 (numbered list after Fig. 52): the lift cylinder's load "constantly overruns towards
+     the extending direction", so it pulls (rod side B carries the weight; retracting raises the boom) on
+     the circle and at both test points for 0-300 kg; the tilt load "changes in both magnitude and
+     direction": with 100 kg the tilt force over the circle reaches both compression and tension
+     (>= 1.5 kN each way), the tip swinging like a pendulum under the tilt joint;
   5. the fast circle needs peak cylinder inflow just below the DHPMS's maximum flow (6.1.9).
 
 Besides, the whole strokes must be usable (no toggle, no elbow or wrap change from end stop to end stop),
@@ -37,31 +41,38 @@ LPM = 6e4  # (l/min) per (m^3/s)
 
 # Margins the search keeps beyond the constraints (project choices, so that rounding the result to
 # millimetres and the tests' looser limits both hold).
-STROKE_MARGIN_FACTOR = 1.5    # x the [design] stroke margin
+STROKE_MARGIN_FACTOR = 1.1    # x the [design] stroke margin
 PRESSURE_FACTOR = 0.99        # x the [design] static pressure limit
 FREQUENCY_ORDER_HZ = 0.02     # test points lowest / highest by at least this
-FLOW_TARGET, FLOW_MAX = 0.95, 0.98   # peak inflow of the fast circle / DHPMS maximum flow
+FLOW_TARGET, FLOW_MIN, FLOW_MAX = 0.95, 0.82, 0.98   # peak inflow of the fast circle / DHPMS maximum flow
 REACH_DEG = 15.0              # elbow angle kept this far from straight and from folded at all points
+REACH_SLACK_M = 0.06          # every point this far inside the annulus |L1 - L2| .. L1 + L2 around O
 TOGGLE_COS = 0.995            # |cos| of a cylinder's included angle at its stroke ends (no toggle, 5.7 deg)
 ARM_MIN_M = 0.08              # smallest moment arm at a design point
-LIFT_PUSH_MIN_N = 2000.0      # lift cylinder push with no load, everywhere
-TILT_OFFSET_M = 0.15          # the tip passes this far to both sides of the tilt joint on the circle
+LIFT_PULL_MIN_N = 500.0       # lift cylinder pull (tension) for 0 and max_load_kg, everywhere
+TILT_FORCE_MIN_N = 1600.0     # tilt force with tilt_sign_load_kg over the circle: this much each way
+TILT_FORCE_GOAL_N = 3000.0    # soft target of the same (more is better)
+TILT_DROP_M = 0.3             # where the tip passes the tilt joint's vertical it is this far below it
 LIFT_Q_MAX_DEG = 150.0        # |q1| over the whole lift stroke (no wrap of the inverse)
 TILT_Q_DEG = (10.0, 170.0)    # |q2| over the whole tilt stroke: never straight, never folded onto the lift link
+
+# Relative weights of the hard constraints' violations (1 unless given): if not all can be met, the
+# search gives way on the static pressure first, keeping the loading signs and the frequency (7.2, 5.1).
+WEIGHTS = {"pressure": 0.1, "frequency_band": 10.0, "arm_size": 0.1, "full_stroke": 0.3}
 
 # Search variables: name, (low, high). Points as in boom.toml: lift base point in the fixed frame from O,
 # lift link point in the lift-link frame from O, tilt points in their link frames from the tilt joint.
 VARIABLES = [
-    ("lift_length_m", (1.2, 2.4)),
+    ("lift_length_m", (1.2, 2.8)),
     ("tilt_length_m", (0.6, 1.8)),
-    ("base_x", (-0.6, 0.6)),
-    ("base_y", (-0.9, 0.8)),
-    ("lift_base_x", (-0.6, 0.6)),
-    ("lift_base_y", (-0.9, 0.0)),
-    ("lift_link_s", (0.2, 1.8)),
-    ("lift_link_n", (-0.4, 0.3)),
-    ("tilt_lift_s", (-1.3, 0.0)),
-    ("tilt_lift_n", (-0.1, 0.5)),
+    ("base_x", (-1.2, 1.0)),
+    ("base_y", (-1.19, 0.8)),
+    ("lift_base_x", (-0.8, 0.8)),
+    ("lift_base_y", (-0.9, 1.6)),
+    ("lift_link_s", (-0.6, 1.8)),
+    ("lift_link_n", (-0.5, 0.5)),
+    ("tilt_lift_s", (-1.3, 0.3)),
+    ("tilt_lift_n", (-0.5, 0.5)),
     ("tilt_tilt_s", (-0.5, 0.5)),
     ("tilt_tilt_n", (-0.5, 0.5)),
     ("centre_x", (1.0, 2.2)),
@@ -99,12 +110,13 @@ def design_vector(P: dict) -> np.ndarray:
 
 
 @numba.njit(cache=True)
-def _pose_figures(g, pts, hyd, m_freq, m_max, omega_circle, n_circle, cx, cy):
+def _pose_figures(g, pts, hyd, m_freq, m_max, m_tilt, omega_circle, n_circle, cx, cy):
     """Per tip point: cos q2, x1, r1, x2, r2, f_low [Hz] (m_freq), p1, p2 [Pa] (m_max), F1 (no load) [N],
     horizontal offset of the tip from the tilt joint [m], for circle points the peak inflow [m^3/s] of
-    the two directions at the circle's angular speed omega_circle, F2 (m_max) [N]."""
+    the two directions at the circle's angular speed omega_circle, F2 (m_max) [N], F1 (m_max) [N],
+    F2 (m_tilt) [N], vertical offset of the tip from the tilt joint [m]."""
     stroke1, stroke2, area_a, area_b, v_dead, v_hose, b_oil, b_hose = hyd
-    out = np.empty((pts.shape[0], 12))
+    out = np.empty((pts.shape[0], 15))
     for k in range(pts.shape[0]):
         x, y = pts[k, 0], pts[k, 1]
         dx, dy = x - g[boom.OX], y - g[boom.OY]
@@ -124,9 +136,13 @@ def _pose_figures(g, pts, hyd, m_freq, m_max, omega_circle, n_circle, cx, cy):
         out[k, 6] = f1 / area_a if f1 >= 0.0 else -f1 / area_b
         out[k, 7] = f2 / area_a if f2 >= 0.0 else -f2 / area_b
         out[k, 11] = f2
+        out[k, 12] = f1
+        h1, h2 = boom.bias_torques(g, q1, q2, 0.0, 0.0, m_tilt)
+        out[k, 13] = h2 / r2
         h1, h2 = boom.bias_torques(g, q1, q2, 0.0, 0.0, 0.0)
         out[k, 8] = h1 / r1
         out[k, 9] = g[boom.L2] * math.cos(q1 + q2)
+        out[k, 14] = g[boom.L2] * math.sin(q1 + q2)
         out[k, 10] = 0.0
         if k < n_circle:
             vx, vy = -omega_circle * (y - cy), omega_circle * (x - cx)
@@ -143,6 +159,20 @@ def _pose_figures(g, pts, hyd, m_freq, m_max, omega_circle, n_circle, cx, cy):
                 peak = max(peak, q)
             out[k, 10] = peak
     return out
+
+
+def _drop_at_crossing(offset, drop) -> float:
+    """Highest vertical offset of the tip from the tilt joint where the circle's tip crosses the joint's
+    vertical (interpolated between the neighbouring points; 1 m if it never crosses)."""
+    worst = None
+    n = len(offset)
+    for k in range(n):
+        a, b = offset[k], offset[(k + 1) % n]
+        if (a < 0.0) != (b < 0.0):
+            u = a / (a - b)
+            y = float(drop[k] + u * (drop[(k + 1) % n] - drop[k]))
+            worst = y if worst is None else max(worst, y)
+    return 1.0 if worst is None else worst
 
 
 def _hyd(P: dict) -> np.ndarray:
@@ -169,7 +199,8 @@ def figures(P: dict, n_circle: int = 180) -> dict:
     d = b["design"]
     omega = 2.0 * math.pi / b["circle"]["fast_period_s"]
     cx, cy = b["circle"]["centre_m"]
-    t = _pose_figures(g, pts, _hyd(P), d["frequency_load_kg"], d["max_load_kg"], omega, n_circle, cx, cy)
+    t = _pose_figures(g, pts, _hyd(P), d["frequency_load_kg"], d["max_load_kg"], d["tilt_sign_load_kg"], omega,
+                      n_circle, cx, cy)
     c = P["cylinders"]
     s1, s2 = c["lift"]["stroke_m"], c["tilt"]["stroke_m"]
     lengths = []
@@ -183,6 +214,8 @@ def figures(P: dict, n_circle: int = 180) -> dict:
         "q1_full_stroke_deg": tuple(float(math.degrees(q[0])) for q in ends),
         "q2_full_stroke_deg": tuple(float(math.degrees(q[1])) for q in ends),
         "cos_q2_max": float(np.max(np.abs(t[:, 0]))),
+        "reach_slack_m": float(min(np.min(g[boom.L1] + g[boom.L2] - np.hypot(*(pts - [g[boom.OX], g[boom.OY]]).T)),
+                                   np.min(np.hypot(*(pts - [g[boom.OX], g[boom.OY]]).T) - abs(g[boom.L1] - g[boom.L2])))),
         "lift_margin_m": float(min(t[:, 1].min(), s1 - t[:, 1].max())),
         "tilt_margin_m": float(min(t[:, 3].min(), s2 - t[:, 3].max())),
         "lift_x_range_m": (float(t[:, 1].min()), float(t[:, 1].max())),
@@ -197,9 +230,12 @@ def figures(P: dict, n_circle: int = 180) -> dict:
         "f_max_point": pts[int(np.argmax(f))].tolist(),
         "p_lift_max_Pa": float(t[:, 6].max()),
         "p_tilt_max_Pa": float(t[:, 7].max()),
-        "F_lift_unloaded_min_N": float(t[:, 8].min()),
+        "F_lift_max_N": float(max(t[:, 8].max(), t[:, 12].max())),
+        "F_lift_range_N": (float(min(t[:, 8].min(), t[:, 12].min())), float(max(t[:, 8].max(), t[:, 12].max()))),
         "tilt_offset_range_m": (float(t[:n_circle, 9].min()), float(t[:n_circle, 9].max())),
+        "tilt_drop_at_crossing_m": _drop_at_crossing(t[:n_circle, 9], t[:n_circle, 14]),
         "F_tilt_range_N": (float(t[:n_circle, 11].min()), float(t[:n_circle, 11].max())),
+        "F_tilt_sign_load_range_N": (float(t[:n_circle, 13].min()), float(t[:n_circle, 13].max())),
         "peak_inflow_lpm": float(t[:n_circle, 10].max() * LPM),
         "circle_bottom_m": b["circle"]["centre_m"][1] - b["circle"]["radius_m"],
         "lower_test_point_y_m": b["test_points"]["high_frequency_m"][1],
@@ -218,6 +254,7 @@ def shortfalls(fig: dict, P: dict) -> dict:
         "lowest_at_low_point": (fig["f_low_hz"] + FREQUENCY_ORDER_HZ - fig["f_circle_range_hz"][0]) / 0.01,
         "highest_at_high_point": (fig["f_circle_range_hz"][1] + FREQUENCY_ORDER_HZ - fig["f_high_hz"]) / 0.01,
         "reach": (fig["cos_q2_max"] - math.cos(math.radians(REACH_DEG))) / 0.01,
+        "reach_distance": (REACH_SLACK_M - fig["reach_slack_m"]) / 0.005,
         "lift_stroke": (margin - fig["lift_margin_m"]) / 0.005,
         "tilt_stroke": (margin - fig["tilt_margin_m"]) / 0.005,
         "full_stroke": (max(abs(c) for pair in fig["full_stroke_cos"] for c in pair) - TOGGLE_COS) / 0.002,
@@ -226,9 +263,10 @@ def shortfalls(fig: dict, P: dict) -> dict:
         "tilt_arm_sign": -fig["tilt_arm_range_m"][0] * fig["tilt_arm_range_m"][1] / 1e-4,
         "pressure": (max(fig["p_lift_max_Pa"], fig["p_tilt_max_Pa"]) - PRESSURE_FACTOR * d["static_pressure_max_Pa"])
         / 0.1e6,
-        "lift_pushes": (LIFT_PUSH_MIN_N - fig["F_lift_unloaded_min_N"]) / 200.0,
-        "tilt_under": (fig["tilt_offset_range_m"][0] + TILT_OFFSET_M) / 0.02,
-        "tilt_over": (TILT_OFFSET_M - fig["tilt_offset_range_m"][1]) / 0.02,
+        "lift_pulls": (fig["F_lift_max_N"] + LIFT_PULL_MIN_N) / 200.0,
+        "tilt_tension": (fig["F_tilt_sign_load_range_N"][0] + TILT_FORCE_MIN_N) / 100.0,
+        "tilt_compression": (TILT_FORCE_MIN_N - fig["F_tilt_sign_load_range_N"][1]) / 100.0,
+        "tilt_pendulum": (fig["tilt_drop_at_crossing_m"] + TILT_DROP_M) / 0.02,
         "circle_above_lower_point": (fig["lower_test_point_y_m"] - fig["circle_bottom_m"]) / 0.01,
         "lift_pivot_above_floor": (d["floor_y_m"] - fig["lift_base_pivot_y_m"]) / 0.01,
         "lift_range": max(abs(q) for q in fig["q1_full_stroke_deg"]) - LIFT_Q_MAX_DEG,
@@ -236,16 +274,19 @@ def shortfalls(fig: dict, P: dict) -> dict:
         - 0.5 * (TILT_Q_DEG[1] - TILT_Q_DEG[0]),
         "tilt_branch": -min(q * P["boom"]["links"]["elbow"] for q in fig["q2_full_stroke_deg"]),
         "flow": (fig["peak_inflow_lpm"] / fig["dhpms_max_lpm"] - FLOW_MAX) / 0.005,
+        "flow_min": (FLOW_MIN - fig["peak_inflow_lpm"] / fig["dhpms_max_lpm"]) / 0.005,
     }
     return out
 
 
 def penalty(fig: dict, P: dict) -> float:
     """Heavily weighted squared constraint violations plus soft targets (2.6 Hz, 95 % of the DHPMS flow)."""
-    hard = sum(max(0.0, v) ** 2 for v in shortfalls(fig, P).values())
+    hard = sum(WEIGHTS.get(k, 1.0) * max(0.0, v) ** 2 for k, v in shortfalls(fig, P).items())
     soft = ((fig["f_low_hz"] - P["boom"]["design"]["target_frequency_hz"]) / 0.05) ** 2
     soft += sum(max(0.0, 0.1 - fig[k]) / 0.05 for k in ("lift_margin_m", "tilt_margin_m")) ** 2
     soft += ((fig["peak_inflow_lpm"] / fig["dhpms_max_lpm"] - FLOW_TARGET) / 0.02) ** 2
+    tilt = min(-fig["F_tilt_sign_load_range_N"][0], fig["F_tilt_sign_load_range_N"][1])
+    soft += (max(0.0, TILT_FORCE_GOAL_N - tilt) / 1000.0) ** 2
     return 100.0 * hard + soft
 
 
@@ -304,10 +345,12 @@ def report(P: dict) -> str:
         "3. static pressure of the loaded chamber, {:.0f} kg: lift {:.2f} MPa, tilt {:.2f} MPa (max over "
         "circle and test points)".format(b["design"]["max_load_kg"], fig["p_lift_max_Pa"] / 1e6,
                                         fig["p_tilt_max_Pa"] / 1e6),
-        "4. lift push with no load at least {:.0f} N; tilt force over the circle {:.0f}..{:.0f} N with "
-        "{:.0f} kg; tip {:.3f}..{:.3f} m horizontally from the tilt joint".format(
-            fig["F_lift_unloaded_min_N"], *fig["F_tilt_range_N"], b["design"]["max_load_kg"],
-            *fig["tilt_offset_range_m"]),
+        "4. lift force (0..{:.0f} kg, circle and test points) {:.0f}..{:.0f} N (pull); tilt force over the "
+        "circle {:.0f}..{:.0f} N with {:.0f} kg, {:.0f}..{:.0f} N with {:.0f} kg; tip {:.3f}..{:.3f} m "
+        "horizontally from the tilt joint, {:.3f} m below it where it passes under it".format(
+            b["design"]["max_load_kg"], *fig["F_lift_range_N"], *fig["F_tilt_sign_load_range_N"],
+            b["design"]["tilt_sign_load_kg"], *fig["F_tilt_range_N"], b["design"]["max_load_kg"],
+            *fig["tilt_offset_range_m"], -fig["tilt_drop_at_crossing_m"]),
         "5. peak cylinder inflow: fast {:.2f}, medium {:.2f}, slow {:.2f} l/min; DHPMS maximum {:.2f} l/min".format(
             *flows, fig["dhpms_max_lpm"]),
     ]

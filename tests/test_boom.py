@@ -204,9 +204,9 @@ def test_whole_strokes_keep_one_branch():
     s = np.linspace(0.0, 1.0, 201)
     q = np.array([boom.joints_from_cylinders(G, u * STROKE[0], u * STROKE[1]) for u in s])
     arms = np.array([boom.cylinder_positions(G, *qq) for qq in q])[:, [1, 3]]
-    assert np.all(arms[:, 0] > 0.0), "the lift cylinder extends as the lift link rises"
+    assert np.all(arms[:, 0] < 0.0), "the lift cylinder retracts as the lift link rises (it pulls, 7.2 a)"
     assert np.all(np.sign(arms[:, 1]) == np.sign(arms[0, 1]))
-    assert np.all(np.diff(q[:, 0]) > 0.0)
+    assert np.all(np.diff(q[:, 0]) < 0.0)
     assert np.all(np.sign(np.diff(q[:, 1])) == np.sign(arms[0, 1]))
     assert np.all(np.sign(q[:, 1]) == B["links"]["elbow"]) and np.all(np.abs(q[:, 1]) < math.radians(175.0)), \
         f"q2 over the tilt stroke {np.degrees(q[[0, -1], 1])} deg"
@@ -301,20 +301,28 @@ def test_static_forces_balance_gravity():
         assert p2 == pytest.approx(f2 / AREA_A if f2 > 0 else -f2 / AREA_B)
 
 
-def test_4_backhoe_loading():
-    forces = {m: np.array([boom.static_cylinder_forces(P, *boom.tip_inverse(G, *p), m) for p in circle(180)])
-              for m in (0.0, D["max_load_kg"])}
-    for m, f in forces.items():
-        assert f[:, 0].min() > 0.0, f"lift cylinder pulls ({f[:, 0].min():.0f} N) with {m} kg"
-        assert f[:, 1].min() < 0.0 < f[:, 1].max(), \
-            f"tilt force {f[:, 1].min():.0f}..{f[:, 1].max():.0f} N with {m} kg does not change sign"
-    for p in (HIGH, LOW):
-        assert boom.static_cylinder_forces(P, *boom.tip_inverse(G, *p), 0.0)[0] > 0.0
+def test_4_thesis_loading():
+    """7.2 a: the lift cylinder's load always overruns its extension, i.e. it pulls (rod side loaded) on the
+    circle and at both test points for every load; 7.2 b: the tilt load changes direction over the circle,
+    compression and tension, as the tip swings like a pendulum under the tilt joint."""
+    for m in (0.0, D["max_load_kg"]):
+        for p in list(circle(180)) + [HIGH, LOW]:
+            f1 = boom.static_cylinder_forces(P, *boom.tip_inverse(G, *p), m)[0]
+            assert f1 < 0.0, f"lift cylinder pushes ({f1:.0f} N) at {np.round(p, 3)} with {m} kg"
+    f2 = np.array([boom.static_cylinder_forces(P, *boom.tip_inverse(G, *p), D["tilt_sign_load_kg"])[1]
+                   for p in circle(180)])
+    f_min = D["tilt_force_min_N"]
+    assert f2.min() <= -f_min and f2.max() >= f_min, \
+        f"tilt force {f2.min():.0f}..{f2.max():.0f} N with {D['tilt_sign_load_kg']} kg, not beyond +-{f_min:.0f} N"
     offsets = []
     for p in circle(180):
         joint, tip, _, _ = bodies(*boom.tip_inverse(G, *p))
-        offsets.append(tip[0] - joint[0])
-    assert min(offsets) < 0.0 < max(offsets), "the tip must pass under the tilt joint"
+        offsets.append(tip - joint)
+    offsets = np.array(offsets)
+    crossings = [k for k in range(len(offsets)) if (offsets[k, 0] < 0.0) != (offsets[k - 1, 0] < 0.0)]
+    assert crossings, "the tip must pass under the tilt joint"
+    for k in crossings:
+        assert max(offsets[k, 1], offsets[k - 1, 1]) < 0.0, "the tip passes the tilt joint's vertical above it"
 
 
 def test_5_fast_circle_needs_the_dhpms_flow():

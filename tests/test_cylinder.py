@@ -50,40 +50,55 @@ def drive(p, on_valves, periods, ps=10e6):
         hold_line(p, 1, ps)
 
 
-@pytest.mark.parametrize("pa_bit,bt_bit", [(3, 4), (2, 5), (4, 2)])   # choked, choked, unchoked PA
-def test_steady_extension_velocity_equals_orifice_equations_solved_by_hand(pa_bit, bt_bit):
+@pytest.mark.parametrize("in_bit,out_bit", [(3, 4), (2, 5), (1, 5), (4, 5)])
+def test_steady_velocity_equals_orifice_equations_solved_by_hand(in_bit, out_bit):
+    """Lift cylinder, restrictive direction (the load resists the motion): inflow through one P-side valve,
+    outflow through one T-side valve; v, pA, pB from eq. 3 and eq. 6 solved here."""
     p = Plant(PlantConfig(load_kg=100.0))
     p.set_pose(*boom.joints_from_cylinders(p.geometry, 0.40, 0.35))   # mid-stroke: the load changes slowly
     ps, pt = 10e6, p.u[L.U_TANK]
-    valves = (0 * 24 + 0 * 6 + pa_bit, 0 * 24 + 3 * 6 + bt_bit)      # lift PA bit, lift BT bit: PTe
-    drive(p, valves, 1000, ps)                                      # past the start-up oscillation
-    c = p.cylinders()
-    v_plant = c["v"][0]
-    assert v_plant > 5e-3
-    # load force on the lift cylinder at this pose (gravity through the boom), friction eq. 6 at v
     f_load = boom.static_cylinder_forces(P, p.s[L.S_Q], p.s[L.S_Q + 1], 100.0)[0]
-    pa_set, bt_set = P["valves"]["lift"]["PA"], P["valves"]["lift"]["BTs"]   # atmospheric-ish tank line
+    extend = f_load > 0                                 # push load: extending is restrictive; pull: retracting
+    a_in, a_out = (AA, AB) if extend else (AB, AA)
+    d_in, d_out = (0, 3) if extend else (2, 1)          # PA + BT, or PB + AT
+    tank = {0: "BTs", 3: "BTs", 2: "ATs", 1: "ATs"}
+    in_set = P["valves"]["lift"]["PA" if extend else "PB"]
+    out_set = P["valves"]["lift"][tank[d_out]]          # the atmospheric-ish tank line's set
+    drive(p, (d_in * 6 + in_bit, d_out * 6 + out_bit), 1000, ps)   # past the start-up oscillation
+    c = p.cylinders()
+    sign = 1.0 if extend else -1.0
+    v_plant = sign * c["v"][0]
+    p_in_plant = c["pA"][0] if extend else c["pB"][0]
+    p_out_plant = c["pB"][0] if extend else c["pA"][0]
+    assert v_plant > 5e-3
+    f_load = boom.static_cylinder_forces(P, p.s[L.S_Q], p.s[L.S_Q + 1], 100.0)[0]
 
-    def pb_for(v):
-        return brentq(lambda x: q_eq3(bt_set, bt_bit, x, pt) - AB * v, pt + 1e-3, 40e6)
+    def p_out_for(v):
+        return brentq(lambda x: q_eq3(out_set, out_bit, x, pt) - a_out * v, pt + 1e-3, 40e6)
 
-    def pa_for(v):
-        return brentq(lambda x: q_eq3(pa_set, pa_bit, ps, x) - AA * v, pt, ps)
+    def p_in_for(v):
+        return brentq(lambda x: q_eq3(in_set, in_bit, ps, x) - a_in * v, pt, ps)
 
-    # choked PA notch (p_A <= b1 p_S, absolute): the inflow, hence v, is fixed; p_A follows from the forces
-    v_hand = q_eq3(pa_set, pa_bit, ps, pt) / AA
-    pb_h = pb_for(v_hand)
-    pa_h = (f_load + friction(v_hand) + pb_h * AB) / AA
-    if pa_h + PATM > pa_set["b1"][pa_bit] * (ps + PATM):      # not choked: solve the three equations
+    def p_in_from_forces(v, p_out):
+        # pA AA - pB AB = F_load + friction(signed v)
+        f = f_load + friction(sign * v)
+        return (f + p_out * AB) / AA if extend else (p_out * AA - f) / AB
+
+    # choked inlet (p_in <= b1 pS, absolute): the inflow, hence v, is fixed; p_in follows from the forces
+    v_hand = q_eq3(in_set, in_bit, ps, pt) / a_in
+    po_h = p_out_for(v_hand)
+    pi_h = p_in_from_forces(v_hand, po_h)
+    if pi_h + PATM > in_set["b1"][in_bit] * (ps + PATM):     # not choked: solve the three equations
         def force_error(v):
-            return pa_for(v) * AA - pb_for(v) * AB - f_load - friction(v)
+            return p_in_for(v) - p_in_from_forces(v, p_out_for(v))
         v_hand = brentq(force_error, 1e-4, v_hand * (1 - 1e-9))
-        pa_h, pb_h = pa_for(v_hand), pb_for(v_hand)
-    print(f"PA bit {pa_bit}, BT bit {bt_bit}: hand v {v_hand * 1e3:.2f} mm/s pA {pa_h / 1e6:.3f} pB {pb_h / 1e6:.3f} MPa; "
-          f"plant v {v_plant * 1e3:.2f} mm/s pA {c['pA'][0] / 1e6:.3f} pB {c['pB'][0] / 1e6:.3f} MPa")
-    assert v_plant == pytest.approx(v_hand, rel=0.02), f"plant {v_plant * 1e3:.2f} mm/s, hand {v_hand * 1e3:.2f} mm/s"
-    assert c["pA"][0] == pytest.approx(pa_h, rel=0.02, abs=0.05e6)
-    assert c["pB"][0] == pytest.approx(pb_h, rel=0.02, abs=0.05e6)
+        pi_h, po_h = p_in_for(v_hand), p_out_for(v_hand)
+    print(f"{'extend' if extend else 'retract'} in bit {in_bit}, out bit {out_bit}: hand v {v_hand * 1e3:.2f} mm/s "
+          f"p_in {pi_h / 1e6:.3f} p_out {po_h / 1e6:.3f} MPa; plant v {v_plant * 1e3:.2f} mm/s "
+          f"p_in {p_in_plant / 1e6:.3f} p_out {p_out_plant / 1e6:.3f} MPa")
+    assert v_plant == pytest.approx(v_hand, rel=0.02)
+    assert p_in_plant == pytest.approx(pi_h, rel=0.02, abs=0.05e6)
+    assert p_out_plant == pytest.approx(po_h, rel=0.02, abs=0.05e6)
 
 
 def test_chamber_never_below_vapour_pressure_and_loses_stiffness():

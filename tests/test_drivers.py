@@ -347,7 +347,8 @@ def test_injected_bias_gain_and_stuck_change_the_readings_as_specified():
     board.sensors.clear()
     io.valves.close_all()
     run(plant, board, io, 300)
-    assert io.pressures.read("lift.A") == pytest.approx(plant.cylinders()["pA"][0], abs=q)
+    # a 0-250 bar gauge transducer reads 0 bar at the vapour floor (a cavitating chamber)
+    assert io.pressures.read("lift.A") == pytest.approx(max(plant.cylinders()["pA"][0], 0.0), abs=q)
     board.sensors.inject("encoder.lift", bias=1e-3)             # a 1 mm jump in the wire reading
     x_before = io.encoders.position("lift")
     board.step()

@@ -39,24 +39,37 @@ def notch_dp(dp_total, kv_in):
     return brentq(err, 1.0, dp_total)
 
 
+def restrictive_direction(load_kg):
+    """+1 if the lift's load resists extension at the mid-stroke pose (it pushes), -1 if it pulls."""
+    p = Plant(PlantConfig(valves="proportional", load_kg=load_kg))
+    p.set_pose(*boom.joints_from_cylinders(p.geometry, 0.40, 0.35))
+    return 1.0 if boom.static_cylinder_forces(P, p.s[L.S_Q], p.s[L.S_Q + 1], load_kg)[0] > 0 else -1.0
+
+
 @pytest.mark.parametrize("ps,load", [(8e6, 100.0), (12e6, 100.0), (12e6, 250.0)])
 def test_compensator_makes_the_flow_load_and_supply_independent(ps, load):
+    sign = restrictive_direction(load)
     spool = 0.6
-    p = run(spool, ps, load_kg=load)
+    p = run(sign * spool, ps, load_kg=load)
     c = p.cylinders()
-    # meter-in P->A: Q = Cd A(s) sqrt(2 dp_n / rho), A(s) from the spool law, dp_n from the compensator
+    p_in = c["pA"][0] if sign > 0 else c["pB"][0]
+    area_in = AA if sign > 0 else AA - math.pi / 4 * 0.036 ** 2
+    # meter-in P->A (or P->B): Q = Cd A(s) sqrt(2 dp_n / rho), A(s) from the spool law, dp_n from the compensator
     u = (spool - SP["overlap"]) / (1 - SP["overlap"])
-    kv_in = SP["discharge_coefficient"] * SP["area_PA_m2"] * u ** SP["shape"] * math.sqrt(2 / RHO)
-    dpn = notch_dp(ps - c["pA"][0], kv_in)
+    area = SP["area_PA_m2" if sign > 0 else "area_PB_m2"]
+    kv_in = SP["discharge_coefficient"] * area * u ** SP["shape"] * math.sqrt(2 / RHO)
+    dpn = notch_dp(ps - p_in, kv_in)
     assert CP["dp_set_Pa"] <= dpn <= CP["dp_set_Pa"] + CP["dp_band_Pa"]
-    leak = SP["leak_m3_s_Pa"] * (ps - c["pA"][0])
-    v_expected = (kv_in * math.sqrt(dpn) + leak) / AA
-    assert c["v"][0] == pytest.approx(v_expected, rel=0.02), f"v {c['v'][0] * 1e3:.2f} vs {v_expected * 1e3:.2f} mm/s"
+    leak = SP["leak_m3_s_Pa"] * (ps - p_in)
+    v_expected = (kv_in * math.sqrt(dpn) + leak) / area_in
+    v = sign * c["v"][0]
+    assert v == pytest.approx(v_expected, rel=0.02), f"v {v * 1e3:.2f} vs {v_expected * 1e3:.2f} mm/s"
     assert 0.0 < p.s[L.S_COMP] < 1.0                                   # compensator throttling
     assert p.energy()["losses"]["lift_compensator"] > 0.0
     # load independence: within the compensator band of the flow at dp_set
-    v_set = kv_in * math.sqrt(CP["dp_set_Pa"]) / AA
-    assert v_set <= c["v"][0] * (1 + 1e-3) <= v_set * math.sqrt(1 + CP["dp_band_Pa"] / CP["dp_set_Pa"]) * 1.01
+    v_set = kv_in * math.sqrt(CP["dp_set_Pa"]) / area_in
+    v_notch = v - leak / area_in                                         # the land leakage comes on top
+    assert v_set <= v_notch * (1 + 1e-3) <= v_set * math.sqrt(1 + CP["dp_band_Pa"] / CP["dp_set_Pa"]) * 1.01
 
 
 def test_closed_spool_leaks_a_little():
