@@ -12,6 +12,7 @@ import math
 
 import numpy as np
 
+from plant_rt import boom
 from plant_rt import layout as L
 from plant_rt.coil_drive import CoilDriveStage
 from plant_rt.plant import Plant
@@ -55,7 +56,7 @@ def dvs_pattern(t: float) -> np.ndarray:
             pa, bt, cross = 2, 1, 0      # PB + AT, a little PA cross-flow
         for b in bits:
             on[a * 24 + pa * 6 + b] = True
-            on[a * 24 + bt * 6 + b] = True
+            on[a * 24 + bt * 6 + (b + 3) % 6] = True       # outlet bit shifted: every valve switches, speeds stay moderate
         on[a * 24 + cross * 6 + (int(t / 0.5) % 2)] = True
     return on
 
@@ -65,6 +66,10 @@ class Exercise:
 
     def __init__(self, plant: Plant):
         self.plant = plant
+        # from mid-stroke, so that the exercise stays clear of the end stops whatever the geometry
+        mid = [0.5 * plant.prm[L.P_CSTROKE + a] for a in range(L.N_ACT)]
+        plant.set_pose(*boom.joints_from_cylinders(plant.geometry, mid[0], mid[1]))
+        plant.initial_stored = plant.stored_energy()
         self.coils = CoilDriveStage(plant.P, plant.io_period)
         dhpms_windows(plant)
         self._last = None

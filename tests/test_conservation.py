@@ -11,6 +11,7 @@ from plant_rt.plant import Plant, PlantConfig
 def exercised(valves="dvs", supply="independent", periods=1500, **kw):
     p = Plant(PlantConfig(valves=valves, supply=supply, line_gauge_Pa=8e6, **kw))
     ex = Exercise(p)
+    p.oil_at_start = p.oil_volume()
     if valves == "proportional":
         for k in range(periods):
             p.inputs.spool_command = [np.sin(2 * np.pi * p.t / 1.5), -np.sin(2 * np.pi * p.t / 1.1)]
@@ -32,9 +33,8 @@ def balance(p):
 @pytest.mark.parametrize("valves,supply", [("dvs", "independent"), ("dvs", "common"),
                                            ("proportional", "independent"), ("proportional", "common")])
 def test_energy_balance_closes_and_oil_is_conserved(valves, supply):
-    p = Plant(PlantConfig(valves=valves, supply=supply, line_gauge_Pa=8e6))
-    oil0 = p.oil_volume()
     p = exercised(valves, supply)
+    oil0 = p.oil_at_start
     residual, e, losses = balance(p)
     # every part was active: DHPMS pumping and motoring, valves throttling, cylinders moving
     assert e["E_PM"] > 1e3 and losses > 1e3
