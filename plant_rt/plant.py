@@ -228,6 +228,13 @@ class Plant:
     def set_pose(self, q1: float, q2: float, preload_Pa: float = 1.0e6) -> None:
         """Put the boom at rest at joint angles (q1, q2) with chamber pressures that hold the load."""
         s, prm = self.s, self.prm
+        x = boom.cylinder_positions(self.geometry, q1, q2)
+        for a, xa in ((0, x[0]), (1, x[2])):
+            stroke = prm[L.P_CSTROKE + a]
+            if not (0.0 <= xa <= stroke) or not math.isfinite(xa):
+                raise hil_params.ParameterError(
+                    f"the pose puts the {L.ACTUATORS[a]} cylinder at x = {xa * 1e3:.1f} mm, outside its stroke "
+                    f"0..{stroke * 1e3:.0f} mm")
         s[L.S_Q], s[L.S_Q + 1] = q1, q2
         s[L.S_QD:L.S_QD + 2] = 0.0
         forces = boom.static_cylinder_forces(self.P, q1, q2, s[L.S_MASS])

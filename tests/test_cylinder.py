@@ -120,3 +120,10 @@ def test_end_stops_are_not_penetrated():
     assert 0.0 <= x <= stroke + 1e-12
     assert x == pytest.approx(stroke, abs=1e-6)
     assert p.energy()["losses"]["tilt_end_stop"] > 0.0
+
+
+def test_a_pose_outside_the_strokes_is_refused_with_the_reason():
+    p = Plant(PlantConfig())
+    q = boom.joints_from_cylinders(p.geometry, 0.4, P["cylinders"]["tilt"]["stroke_m"] + 0.01)
+    with pytest.raises(params.ParameterError, match=r"tilt cylinder at x = 70\d\.\d mm, outside its stroke 0..700 mm"):
+        p.set_pose(*q)
