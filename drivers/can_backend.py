@@ -45,10 +45,11 @@ class CanLink:
     """The bus, the latest decoded sensor frame, and the command sender shared by one CanIO's interfaces."""
 
     def __init__(self, bus, codec=None, *, first_frame_timeout: float = 5.0, batch: bool = False):
-        from hil.can.codec import SensorAssembler, default_codec
+        from hil.can.codec import SensorAssembler, default_codec, send_frames
 
         self.bus = bus
         self.codec = codec if codec is not None else default_codec()
+        self._send_frames = send_frames
         self.errors: Counter = Counter()
         self.ignored: Counter = Counter()
         self.sensors = SensorAssembler(self.codec, self.errors)
@@ -60,7 +61,6 @@ class CanLink:
         self.board_heartbeat = None
         self.board_heartbeat_time: float | None = None
         self._pending = getattr(bus, "pending", None)
-        self._send_batch = getattr(bus, "send_batch", None)
         self._out: list = []
         self._held = 0
         self.dh_update = 0
@@ -137,11 +137,7 @@ class CanLink:
             self._send(msgs)
 
     def _send(self, msgs) -> None:
-        if self._send_batch is not None:
-            self._send_batch(msgs)
-        else:
-            for m in msgs:
-                self.bus.send(m)
+        self._send_frames(self.bus, msgs)
 
     def flush(self) -> None:
         if self._out:

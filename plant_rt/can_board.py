@@ -24,7 +24,7 @@ from collections import Counter
 
 import numpy as np
 
-from hil.can.codec import CommandAssembler, FrameError, default_codec
+from hil.can.codec import CommandAssembler, FrameError, default_codec, send_frames
 from plant_rt.board import ActuatorCommands, MockIOBoard
 
 RUNNING, SAFE_STATE = 0, 1
@@ -52,7 +52,6 @@ class CanBoard:
         self._hb = 0
         self._fields: set[str] = set()
         self._pending = getattr(bus, "pending", None)
-        self._send_batch = getattr(bus, "send_batch", None)
 
     # ------------------------------------------------------------------ receiving
     def _take(self, msg) -> int | None:
@@ -152,11 +151,7 @@ class CanBoard:
                                                  sum(self.errors.values()))
 
     def _send(self, msgs) -> None:
-        if self._send_batch is not None:
-            self._send_batch(msgs)
-        else:
-            for m in msgs:
-                self.bus.send(m)
+        send_frames(self.bus, msgs)
 
     # ------------------------------------------------------------------ watchdog
     def heartbeat_age(self, now: float | None = None) -> float:

@@ -498,3 +498,14 @@ def default_codec() -> Codec:
     if _default is None:
         _default = Codec()
     return _default
+
+
+def send_frames(bus, msgs) -> None:
+    """Send one I/O period's frames: in one Zenoh sample where the bus can (``ZenohBus.send_batch``), else one
+    by one (any other python-can bus)."""
+    batch = getattr(bus, "send_batch", None)
+    if batch is not None:
+        batch(msgs)
+    else:
+        for m in msgs:
+            bus.send(m)
