@@ -55,15 +55,12 @@ def test_reference_steps_settle_within_half_a_stroke_without_overshoot(refs):
         assert after[:, line].max() <= hi + 0.5 * STROKE_DP + 0.05e6, "overshoot"
 
 
-def test_transforming_from_one_line_to_the_other():
-    # line A is fed by a consumer-less leak from B? No: B is loaded by a consumer and A receives a return flow
-    # (a leak from the tank side cannot feed A, so feed A through a negative consumer: none). Instead: both
-    # held while a consumer draws from B at 6 MPa: the DHPMS must pump B; a motoring source is not needed.
+def test_holds_a_line_against_a_consumer():
+    # a consumer draws 7.2 l/min from line B at 6 MPa: the controller keeps pumping into B, within a stroke
     tr, p, ctl = run((6e6, 6e6), p0=(6e6, 6e6), periods=800, leak=(0.0, 1.2e-4 / 6e6), change_at=0)
     final = tr[-300:]
     assert np.abs(final[:, 1] - 6e6).max() < STROKE_DP
-    q = p.energy()["E_IN"]
-    assert q[1] > 0.0                                   # energy into line B
+    assert p.energy()["E_IN"][1] > 0.0                  # energy delivered into line B
     assert ctl.decisions > 50
 
 
