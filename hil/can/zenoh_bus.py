@@ -134,6 +134,8 @@ class ZenohBus(can.BusABC):
     :param timestamps: ``sender`` (the sender's clock at sending) or ``receiver`` (this clock at reception)
     :param queue_size: received frames held until read; more are dropped and counted as overruns
     :param linger_s: at shutdown, wait up to this long after the last send so that it leaves the machine
+    :param clock: the sender's clock stamped on every frame (default ``time.time``; a lockstep node passes
+        its simulated time so that a rerun sends bit-identical frames)
     """
 
     def __init__(self, channel: str | None = None, can_filters=None, *, mode: str | None = None, listen=None,
@@ -141,7 +143,7 @@ class ZenohBus(can.BusABC):
                  receive_own_messages: bool = False,
                  fd: bool = True, bitrate: float | None = None, data_bitrate: float | None = None,
                  express: bool = True, priority: str = "real_time", timestamps: str = "sender",
-                 queue_size: int = 100_000, linger_s: float = 0.05, **kwargs):
+                 queue_size: int = 100_000, linger_s: float = 0.05, clock=None, **kwargs):
         import zenoh
 
         ignored = set(kwargs) - {"single_handle", "timing", "app_name", "serial", "poll_interval"}
@@ -172,6 +174,7 @@ class ZenohBus(can.BusABC):
         self._receiver_time = timestamps == "receiver"
         self._own = bool(receive_own_messages)
         self._linger = float(linger_s)
+        self.clock = clock if clock is not None else time.time
         self._last_tx = 0.0
         self._queue: queue.Queue = queue.Queue(maxsize=int(queue_size))
         self._stats = StatisticsCounter(float(bitrate or NOMINAL_BITRATE), float(data_bitrate or DATA_BITRATE))
@@ -246,6 +249,11 @@ class ZenohBus(can.BusABC):
             raise can.CanOperationError(f"{self.channel_info} is shut down")
         return msg, False
 
+    @property
+    def session(self):
+        """The bus's Zenoh session (for a node's other topics: same transport, same ordering)."""
+        return self._session
+
     def pending(self) -> int:
         """Frames received and not read yet."""
         return self._queue.qsize()
@@ -267,7 +275,7 @@ class ZenohBus(can.BusABC):
         """Send frames in one Zenoh sample: they arrive together and in this order (one I/O period's frames)."""
         if self._closed:
             raise can.CanOperationError(f"{self.channel_info} is shut down")
-        ts = time.time()
+        ts = self.clock()
         parts = [bytes((VERSION,))]
         counted = []
         for m in msgs:
