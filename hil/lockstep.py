@@ -122,10 +122,6 @@ class ClosedLoop:
                       {"cavitation_s": plant.s[L.S_CAV:L.S_CAV + 4].tolist(), "mode_name": stack.mode_name})
 
 
-LOOP_FIELDS = {name: "f8[2]" for name in ("x_ref", "x", "v", "v_cst", "pA", "pB", "p_line", "p_ref", "q_line",
-                                          "mode_t", "mode_a")}
-
-
 def summary(result: Result) -> dict:
     """The run's figures (energies, losses, tracking, modes, pressures, cavitation, timing, scenario)."""
     r = result
@@ -151,17 +147,19 @@ def write_recording(result: Result, path) -> None:
     """Write a finished run to MCAP: the 1 kHz loop signals as one packed channel '/loop' (sample time =
     log time: lockstep runs are recorded in simulated time), the summary on '/summary' and the scenario as
     metadata."""
+    from recordings import channels as C
     from recordings.writer import Recorder
 
     s = summary(result)
+    log = result.log
+    rows = np.concatenate([log[n] if n != "moving" else log[n][:, None].astype(float)
+                           for n, _ in _stack.LOOP_SIGNALS], axis=1)
     with Recorder(path, epoch="sim") as rec:
         rec.metadata("scenario", {k: str(v) for k, v in s["scenario"].items()})
-        h = rec.channel("/loop", fields=LOOP_FIELDS, kind="packed",
-                        description="closed-loop signals per I/O period: references, measurements, modes")
-        names = list(LOOP_FIELDS)
+        h = C.STANDARD[C.LOOP].declare(rec)
         for k, t in enumerate(result.t):
             t_ns = int(round(t * 1e9))
-            rec.write(h, t_ns, np.concatenate([result.log[n][k] for n in names]), log_time_ns=t_ns)
+            rec.write(h, t_ns, rows[k], log_time_ns=t_ns)
         end = int(round(s["timing"]["sim_s"] * 1e9))
         hs = rec.channel("/summary", json_schema={"type": "object"}, kind="json")
         rec.write(hs, end, s, log_time_ns=end)

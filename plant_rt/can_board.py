@@ -10,6 +10,9 @@ No process management and no timing here (the plant process's supervisor owns th
 * ``publish()`` / ``step()``: send the board's latest raw frame (three measurement frames, plus the board
   heartbeat every ``heartbeat_every`` periods, in one transport message); ``step`` advances the board first.
 
+Realtime latency: set ``command_stamps`` to a list and the sender timestamps of the command frames taken
+are appended to it.
+
 Watchdog primitives: ``heartbeat_age()`` (since the last ``ControllerHeartbeat``, on ``clock``: pass the
 plant's simulated time in lockstep, ``time.monotonic`` in realtime), ``watchdog(limit_s)`` trips the board
 into its safe state once the heartbeat has been missing for longer than ``limit_s`` (armed by the first
@@ -52,6 +55,7 @@ class CanBoard:
         self._hb = 0
         self._fields: set[str] = set()
         self._pending = getattr(bus, "pending", None)
+        self.command_stamps: list | None = None           # a list: the sender stamps of command frames taken
 
     # ------------------------------------------------------------------ receiving
     def _take(self, msg) -> int | None:
@@ -71,6 +75,8 @@ class CanBoard:
                     self.ignored["safe_state"] += 1
                     return None
                 self._fields.update(self.commands.feed(name, vals))
+                if self.command_stamps is not None:
+                    self.command_stamps.append(msg.timestamp)
                 return None
             self.ignored[name] += 1                       # the board's own kinds of frame, from someone else
         except FrameError as exc:

@@ -57,6 +57,8 @@ CONTROLLER_DHPMS = "/controller/dhpms"
 TIMING = "/timing"
 EVENTS = "/events"
 SUMMARY = "/summary"
+LOOP = "/loop"
+CONTROLLER_TIMING = "/controller/timing"
 
 # '/can/raw' flags (bit field)
 CAN_FLAG_EXTENDED = 1 << 0
@@ -180,6 +182,13 @@ TIMING_FIELDS: dict[str, str] = {
     "lockstep": "bool",
 }
 
+# the controller stack's record of every I/O period (hil.stack.LOOP_SIGNALS): references, measurements, modes
+LOOP_FIELDS: dict[str, str] = {
+    "x_ref": _arr("f8", 2), "x": _arr("f8", 2), "v": _arr("f8", 2), "v_cst": _arr("f8", 2),
+    "pA": _arr("f8", 2), "pB": _arr("f8", 2), "p_line": _arr("f8", 2), "p_ref": _arr("f8", 2),
+    "q_line": _arr("f8", 2), "mode_t": _arr("f8", 2), "mode_a": _arr("f8", 2), "moving": "f8",
+}
+
 CAN_DECODED_SCHEMA = S.json_object_schema(
     "hil.CanDecoded",
     {"can_id": "integer", "name": "string", "signals": {"type": "object"}},
@@ -209,6 +218,11 @@ STANDARD: dict[str, ChannelSpec] = {s.topic: s for s in (
                 rate_hz=1000.0, description="DHPMS controller internals"),
     ChannelSpec(TIMING, "packed", TIMING_FIELDS, schema_name="Timing", rate_hz=1000.0,
                 description="timing health per cycle"),
+    ChannelSpec(LOOP, "packed", LOOP_FIELDS, schema_name="Loop", rate_hz=1000.0,
+                description="controller stack per I/O period: references, measured positions, velocities, "
+                            "pressures, supply references, flows, target and actual modes"),
+    ChannelSpec(CONTROLLER_TIMING, "packed", TIMING_FIELDS, schema_name="ControllerTiming", rate_hz=1000.0,
+                description="controller cycle timing (realtime)"),
     ChannelSpec(EVENTS, "json", json_schema=None, rate_hz=None,
                 description="faults, watchdog, mode switches: Recorder.event()"),
     ChannelSpec(SUMMARY, "json", json_schema=SUMMARY_SCHEMA, rate_hz=None, description="end-of-run summary"),

@@ -1,0 +1,1 @@
+"""The bench as separate processes: ``hil run`` (supervisor, plant, controller, recorder over Zenoh)."""

@@ -1,0 +1,55 @@
+"""What the supervisor hands every process of a run (``DIR/run.json``), and what each hands back
+(``DIR/<role>.json``). Plain JSON so a process started by hand on another machine can take the same file."""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+from dataclasses import asdict, dataclass, field
+
+TIME_MODES = ("lockstep", "realtime")
+
+
+@dataclass
+class RunConfig:
+    out_dir: str
+    scenario_path: str                    # the fully resolved scenario (DIR/scenario.toml)
+    endpoint: str                         # the hub's Zenoh endpoint every process connects to
+    channel: str = "hil/can0"
+    time: str = "lockstep"
+    record: bool = True
+    modbus_port: int | None = None        # the plant's Modbus TCP server (None: none)
+    modbus_host: str = "127.0.0.1"
+    watchdog_s: float = 0.05
+    heartbeat_s: float = 0.01
+    frame_timeout_s: float = 2.0
+    startup_timeout_s: float = 180.0      # a cold numba cache compiles the plant for ~40-60 s
+    safe_run_s: float = 0.2               # after a watchdog trip the plant keeps running this long in safe state
+    extra: dict = field(default_factory=dict)
+
+    def dump(self, path) -> None:
+        pathlib.Path(path).write_text(json.dumps(asdict(self), indent=1))
+
+    @classmethod
+    def load(cls, path) -> "RunConfig":
+        return cls(**json.loads(pathlib.Path(path).read_text()))
+
+    def result_path(self, role: str) -> pathlib.Path:
+        return pathlib.Path(self.out_dir) / f"{role}.json"
+
+
+def write_result(cfg: RunConfig, role: str, result: dict) -> None:
+    """A process's result file, written atomically (a reader never sees half of it)."""
+    path = cfg.result_path(role)
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps({"pid": os.getpid(), **result}, indent=1, default=float))
+    os.replace(tmp, path)
+
+
+def read_result(cfg: RunConfig, role: str) -> dict | None:
+    path = cfg.result_path(role)
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None

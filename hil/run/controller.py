@@ -1,0 +1,268 @@
+"""The controller process of ``hil run``: the controller stack behind the CAN backend of the drivers.
+
+``python -m hil.run.controller DIR/run.json``. The same ``hil.stack.ControllerStack`` as the in-process loop,
+on ``drivers.can_backend.CanIO`` (nothing of the controllers changes; only the drivers' backend):
+
+* lockstep: per I/O period, run the stack on the board's frame of the period, send the commands, the
+  heartbeat (every ``heartbeat_s`` of simulated time) and ``Sync(k)`` in one transport message, wait for
+  the board's next frame; frames are stamped with simulated time, so a rerun sends identical frames;
+* realtime: the stack runs on its own 1 ms timer on the latest frame received, commands are sent at once,
+  the heartbeat every ``heartbeat_s``; period jitter, compute time and overruns are measured.
+
+The controller stops with a clear error (exit 1) when the board's frames stop for ``frame_timeout_s``.
+Records '/loop' (references, measurements, modes per period), '/controller/mbc' (per motion step),
+'/controller/dhpms' (per DHPMS decision), '/controller/timing'; prints ``progress T TOTAL`` lines.
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import sys
+import time
+import traceback
+
+import numpy as np
+
+from hil.run import topics
+from hil.run.config import RunConfig, write_result
+from hil.run.plant import Stop, _on_signal, wait_until
+
+RUNNING, STOPPING = 1, 2
+
+
+def _mbc_vector(stack, x, v) -> list:
+    """'/controller/mbc' fields (recordings.channels.CONTROLLER_MBC_FIELDS) from the valve controller's
+    last output; what a controller does not have is NaN (0 for integers)."""
+    out = stack.out
+    acts = (out["lift"], out["tilt"]) if out is not None and not hasattr(out, "spool") else (None, None)
+
+    def g(o, name, default=math.nan):
+        return float(getattr(o, name, default)) if o is not None else default
+
+    vec = [stack.io_time]
+    vec += [int(g(o, "mode_target", 0)) for o in acts] + [int(g(o, "mode_actual", 0)) for o in acts]
+    vec += list(stack.x_ref) + [g(o, "v_ref", c) for o, c in zip(acts, stack.v_cst)]
+    vec += list(x) + list(v)
+    for o in acts:
+        vec += [g(o, "pA_est"), g(o, "pB_est")]
+    vec += list(stack.p_ref)
+    vec += [math.nan, math.nan]                                     # no flow reference as such (5.3)
+    vec += [g(o, "Q_est") for o in acts]
+    for o in acts:
+        vec += list(o.states) if o is not None else [0, 0, 0, 0]
+    vec += [g(o, "cost") for o in acts] + [0, 0]
+    return vec
+
+
+def _dhpms_vector(stack, p_line, speed, angle) -> list:
+    """'/controller/dhpms' fields: per piston its current stroke's line (+1/+2 pumping into line A/B,
+    -1/-2 motoring from it, 0 tank), the port valve windows' modes, references and measurements."""
+    from controllers.dhpms import A, B
+
+    d = stack.dhpms
+    modes = []
+    for i in range(d.n):
+        port = d.stroke_port[i]
+        sign = 1 if d.stroke_kind[i] == "pump" else -1
+        modes.append(sign * (1 if port == A else 2) if port in (A, B) else 0)
+    return [stack.io_time, *modes, *(np.asarray(d.cmd.mode) > 0), *stack.p_ref, *p_line, *stack.q_est,
+            *stack.q_est, math.nan, angle]
+
+
+class ControllerNode:
+    def __init__(self, cfg: RunConfig):
+        import can
+
+        from drivers.can_backend import CanIO
+        from hil import params
+        from hil import scenario as scn_mod
+        from hil import stack as S
+        from hil.stack import ControllerStack, trajectory_of
+        from recordings import channels as C
+
+        self.cfg = cfg
+        self.lockstep = cfg.time == "lockstep"
+        self.scn = scn_mod.load(cfg.scenario_path)
+        self.P = P = params.load(self.scn.params_overrides())
+        self.spec = spec = self.scn.run_spec(P)
+        self.dt = float(P["simulation"]["integration"]["io_period_s"])
+        self.k = 0
+        clock = (lambda: self.k * self.dt) if self.lockstep else time.time
+        self.bus = can.Bus(interface="zenoh", channel=cfg.channel, connect=cfg.endpoint, mode="client",
+                           clock=clock, connect_timeout=30.0)
+        self.io = CanIO(self.bus, batch=self.lockstep, first_frame_timeout=cfg.frame_timeout_s)
+        self.session = self.bus.session
+        self.rec = topics.RecordingLink(self.session, "controller", cfg.record)
+        self.token = topics.declare_alive(self.session, "controller")
+        want = {"plant"} | ({"recorder"} if cfg.record else set())
+        topics.wait_for(self.session, want, cfg.startup_timeout_s, "controller")
+        self.io.wait_frame(None, cfg.startup_timeout_s)          # the board's frame at power-up
+        self.stack = ControllerStack(spec, P, self.io, home=trajectory_of(spec, P)(0.0), io_period=self.dt)
+        self.stack.io_time = 0.0
+        self.n = self.stack.n_periods
+        self.hb_every = max(1, int(round(cfg.heartbeat_s / self.dt)))
+        self.loop_layout = C.STANDARD[C.LOOP].layout
+        self.mbc_layout = C.STANDARD[C.CONTROLLER_MBC].layout
+        self.dhpms_layout = C.STANDARD[C.CONTROLLER_DHPMS].layout
+        self.timing_layout = C.STANDARD[C.TIMING].layout
+        self.rows = np.zeros((self.n, S.LOOP_WIDTH))
+        self.timing = {"jitter_us": [], "compute_us": [], "overruns": 0}
+        self.status = "ok"
+        self.slow_io = None
+
+    def _publish(self, k: int, row) -> None:
+        stack = self.stack
+        t = int(round(k * self.dt * 1e9))
+        stack.io_time = k * self.dt
+        if not self.cfg.record:
+            return
+        self.rec.publish("/loop", t, self.loop_layout.encode(row))
+        if k % stack.every == 0 and stack.out is not None:
+            x, v = row[2:4], row[4:6]
+            self.rec.publish("/controller/mbc", t, self.mbc_layout.encode(_mbc_vector(stack, x, v)))
+        if stack.dhpms.decisions != self._decisions:
+            self._decisions = stack.dhpms.decisions
+            self.rec.publish("/controller/dhpms", t, self.dhpms_layout.encode(
+                _dhpms_vector(stack, row[12:14], self.io.torque_speed.speed(), self.io.torque_speed.angle())))
+
+    def run(self) -> None:
+        self._decisions = 0
+        try:
+            self._slow_io_start()
+            print("ready", flush=True)
+            if self.lockstep:
+                self._lockstep()
+            else:
+                self._realtime()
+        except BaseException as exc:
+            self.status = f"{type(exc).__name__}: {exc}"
+            raise
+        finally:
+            self.finish()
+
+    def _slow_io_start(self) -> None:
+        """Board identification and the prime mover drive on the Modbus slow I/O, when the board has it."""
+        if self.cfg.modbus_port is None:
+            return
+        from drivers.modbus_backend import ModbusSlowIO
+
+        self.slow_io = ModbusSlowIO(self.cfg.modbus_host, self.cfg.modbus_port)
+        self.identity = self.slow_io.identity()
+        self.slow_io.enable_drive(True)
+
+    def _progress(self, k: int) -> None:
+        if k % 500 == 0:
+            print(f"progress {k * self.dt:.3f} {self.n * self.dt:.3f}", flush=True)
+
+    def _lockstep(self) -> None:
+        io, stack, cfg = self.io, self.stack, self.cfg
+        for k in range(self.n):
+            self.k = k
+            with io.snapshot() as raw:
+                seq = raw.seq
+                self.rows[k] = row = stack.period(k)
+            if k % self.hb_every == 0:
+                io.heartbeat(RUNNING)
+            io.sync(k)
+            self._publish(k, row)
+            self._progress(k)
+            io.wait_frame(seq, cfg.frame_timeout_s)
+        self.k = self.n
+        io.heartbeat(STOPPING)
+        io.sync(self.n)
+
+    def _realtime(self) -> None:
+        io, stack, cfg, dt = self.io, self.stack, self.cfg, self.dt
+        tm = self.timing
+        t0 = time.monotonic() + 0.002
+        for k in range(self.n):
+            self.k = k
+            deadline = t0 + k * dt
+            wait_until(deadline)
+            start = time.monotonic()
+            if io.frame_age() > cfg.frame_timeout_s:
+                from drivers.can_backend import BoardTimeout
+
+                raise BoardTimeout(f"no sensor frame from the I/O board for {io.frame_age():.2f} s "
+                                   f"(limit {cfg.frame_timeout_s:g} s) on {self.bus.channel_info}")
+            with io.snapshot():
+                self.rows[k] = row = stack.period(k)
+            if k % self.hb_every == 0:
+                io.heartbeat(RUNNING)
+            end = time.monotonic()
+            tm["jitter_us"].append((start - deadline) * 1e6)
+            tm["compute_us"].append((end - start) * 1e6)
+            if end > deadline + dt:
+                tm["overruns"] += 1
+            self._publish(k, row)
+            self._progress(k)
+        self.k = self.n
+        io.heartbeat(STOPPING)
+
+    def result(self) -> dict:
+        from hil import stack as S
+
+        done = self.rows[:max(self.k, 1)]
+        log = S.log_of(done)
+        tm = self.timing
+
+        def p99(x):
+            return float(np.percentile(np.abs(x), 99)) if len(x) else None
+
+        return {
+            "status": self.status, "periods": int(self.k), "sim_s": self.k * self.dt,
+            "tracking": S.tracking(log), "modes": S.mode_times(log, self.dt, self.stack.mode_name),
+            "energy_measured_kJ": {k: v / 1e3 for k, v in self.stack.energy_measured().items()},
+            "motion_steps": self.stack.motion_steps, "skipped_steps": self.stack.skipped_steps,
+            "bus": {"errors": dict(self.io.errors), "frames_received": self.io.link.frames_received},
+            "timing": {"period_jitter_us_p99": p99(tm["jitter_us"]), "compute_us_p99": p99(tm["compute_us"]),
+                       "overruns": tm["overruns"]},
+            "board": getattr(self, "identity", None),
+        }
+
+    def finish(self) -> None:
+        try:
+            write_result(self.cfg, "controller", self.result())
+            if not self.rec.finish(10.0):
+                print("controller: the recorder did not acknowledge the end of the recording", file=sys.stderr)
+        finally:
+            if self.slow_io is not None:
+                try:
+                    self.slow_io.enable_drive(False)
+                    self.slow_io.close()
+                except Exception:
+                    pass
+            self.close()
+
+    def close(self) -> None:
+        self.token.undeclare()
+        self.io.close()
+        self.bus.shutdown()
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if len(argv) != 1:
+        print("usage: python -m hil.run.controller DIR/run.json", file=sys.stderr)
+        return 2
+    signal.signal(signal.SIGTERM, _on_signal)
+    signal.signal(signal.SIGINT, _on_signal)
+    cfg = RunConfig.load(argv[0])
+    node = None
+    try:
+        node = ControllerNode(cfg)
+        node.run()
+    except Stop as exc:
+        print(f"controller: stopped by {exc}", file=sys.stderr)
+        return 130
+    except Exception as exc:
+        if not isinstance(exc, TimeoutError):
+            traceback.print_exc()
+        print(f"controller: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

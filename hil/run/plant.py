@@ -1,0 +1,302 @@
+"""The plant process of ``hil run``: the emulated machine and its mock I/O board on the bench bus.
+
+``python -m hil.run.plant DIR/run.json`` (the supervisor starts it; by hand it runs a plant for a controller
+process started elsewhere). Builds the plant, the sensor board and ``CanBoard`` on a ZenohBus client of the
+run's hub, optionally the Modbus TCP slow I/O, waits for the controller (and the recorder), then:
+
+* lockstep: per I/O period, wait for the controllers' ``Sync`` (commands before it apply), advance one
+  period, publish the sensor frames; simulated time is the clock of the frames and the watchdog;
+* realtime: paced by the monotonic clock at the I/O period (sleep, then spin for the last 0.3 ms); commands
+  are applied as they are at the period's start; period jitter, command latency (frame sent -> applied) and
+  overruns are measured every cycle.
+
+Watchdog: no controller heartbeat for ``watchdog_s`` (on the frames' clock) -> safe state (all valves
+closed, DHPMS to tank), recorded; lockstep also trips when no ``Sync`` comes for ``frame_timeout_s`` of wall
+time (the controller process is gone) and then runs ``safe_run_s`` on in safe state so the recording shows
+the machine coming to rest. Everything goes to the recorder: '/plant/truth', '/timing', '/events'.
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+import time
+import traceback
+
+import numpy as np
+
+from hil.run import topics
+from hil.run.config import RunConfig, write_result
+
+STOPPING = 2
+
+
+class Stop(Exception):
+    """SIGINT / SIGTERM from the supervisor."""
+
+
+def _on_signal(signum, frame):
+    raise Stop(signal.Signals(signum).name)
+
+
+def wait_until(deadline: float, spin_s: float = 3e-4) -> None:
+    """Sleep until ``spin_s`` before the monotonic ``deadline``, then spin (sleep alone overshoots ~0.1 ms)."""
+    while True:
+        left = deadline - time.monotonic()
+        if left <= 0.0:
+            return
+        if left > spin_s:
+            time.sleep(left - spin_s)
+
+
+class PlantNode:
+    def __init__(self, cfg: RunConfig):
+        import can
+
+        from hil import params
+        from hil import scenario as scn_mod
+        from hil.lockstep import build_plant
+        from hil.stack import trajectory_of
+        from plant_rt.board import MockIOBoard
+        from plant_rt.can_board import CanBoard
+        from plant_rt.sensors import SensorBoard
+        from plant_rt.truth import TruthSampler
+        from recordings import channels as C
+
+        self.cfg = cfg
+        self.lockstep = cfg.time == "lockstep"
+        self.scn = scn_mod.load(cfg.scenario_path)
+        self.P = P = params.load(self.scn.params_overrides())
+        self.spec = spec = self.scn.run_spec(P)
+        traj = trajectory_of(spec, P)
+        self.plant = plant = build_plant(spec, P, traj(0.0))
+        self.dt = plant.io_period
+        self.duration = spec.duration_s or traj.duration
+        self.n = int(round(self.duration / self.dt))
+        self.board = MockIOBoard(plant, SensorBoard(P, spec.seed))
+        clock = (lambda: plant.t) if self.lockstep else time.time
+        self.bus = can.Bus(interface="zenoh", channel=cfg.channel, connect=cfg.endpoint, mode="client",
+                           clock=clock, connect_timeout=30.0)
+        self.cb = CanBoard(self.board, self.bus, heartbeat_every=10,
+                           clock=(lambda: plant.t) if self.lockstep else time.monotonic)
+        self.session = self.bus.session
+        self.rec = topics.RecordingLink(self.session, "plant", cfg.record)
+        self.truth = TruthSampler(plant)
+        self.truth_layout = C.STANDARD[C.PLANT_TRUTH].layout
+        self.timing_layout = C.STANDARD[C.TIMING].layout
+        self.modbus = None
+        if cfg.modbus_port is not None:
+            from plant_rt.modbus_board import ModbusBoardServer
+
+            self.modbus = ModbusBoardServer(self.board, host=cfg.modbus_host, port=cfg.modbus_port)
+        self.events: list[dict] = []
+        self.timing = {"period_us": [], "jitter_us": [], "latency_us": [], "overruns": 0}
+        self.p_max = -np.inf
+        self.p_min_chamber = np.inf
+        self.status = "ok"
+        self.periods_run = 0
+
+    # ------------------------------------------------------------------ helpers
+    def t_ns(self) -> int:
+        return int(round(self.plant.t * 1e9))
+
+    def event(self, kind: str, **fields) -> None:
+        ev = {"kind": kind, "t_s": self.plant.t, "source": "plant", **fields}
+        self.events.append(ev)
+        self.rec.publish_json("/events", self.t_ns(), ev)
+
+    def _record(self, period_us: float, jitter_us: float, latency_us: float, compute_us: float, overrun: bool):
+        vec = self.truth.sample(self.plant)
+        s = self.plant.s
+        from plant_rt import layout as L
+        p_cyl = s[L.S_P_CYL:L.S_P_CYL + 4]
+        self.p_max = max(self.p_max, float(p_cyl.max()), float(s[L.S_P_LINE:L.S_P_LINE + 2].max()))
+        self.p_min_chamber = min(self.p_min_chamber, float(p_cyl.min()))
+        if not self.cfg.record:
+            return
+        t = self.t_ns()
+        self.rec.publish("/plant/truth", t, self.truth_layout.encode(vec))
+        age = self.cb.heartbeat_age()
+        self.rec.publish("/timing", t, self.timing_layout.encode(
+            [self.periods_run, period_us, jitter_us, latency_us, compute_us, overrun,
+             age * 1e3 if np.isfinite(age) else -1.0, self.lockstep]))
+
+    def _watchdog(self) -> None:
+        if self.cb.watchdog(self.cfg.watchdog_s):
+            self.event("watchdog_trip", message=f"no controller heartbeat for more than "
+                       f"{self.cfg.watchdog_s * 1e3:.0f} ms: safe state (valves closed, DHPMS to tank)")
+
+    # ------------------------------------------------------------------ loops
+    def run(self) -> None:
+        cfg = self.cfg
+        token = topics.declare_alive(self.session, "plant")
+        try:
+            if self.modbus is not None:
+                self.modbus.start()
+            want = {"controller"} | ({"recorder"} if cfg.record else set())
+            topics.wait_for(self.session, want, cfg.startup_timeout_s, "plant")
+            print("ready", flush=True)
+            self.event("run_start", message=f"plant {cfg.time}, {self.n} periods of {self.dt * 1e3:g} ms")
+            self._record(0.0, 0.0, float("nan"), 0.0, False)
+            self.cb.publish()
+            if self.lockstep:
+                self._lockstep()
+            else:
+                self._realtime()
+        finally:
+            self.finish(token)
+
+    def _lockstep(self) -> None:
+        cfg, cb = self.cfg, self.cb
+        wall = time.perf_counter()
+        for k in range(self.n):
+            try:
+                period = cb.wait_sync(cfg.frame_timeout_s)
+            except TimeoutError as exc:
+                self.status = "controller lost"
+                if cb.state == 0:
+                    cb.safe_state()
+                self.event("watchdog_trip", message=f"{exc}: safe state (valves closed, DHPMS to tank)")
+                self._run_free(cfg.safe_run_s)
+                return
+            if period != k:
+                self.event("sync_mismatch", message=f"sync for period {period} while at period {k}")
+            self._watchdog()
+            if self.modbus is not None and k % 10 == 0:
+                self.modbus.update(self.plant.t)
+            t0 = time.perf_counter()
+            cb.step()
+            self.periods_run += 1
+            now = time.perf_counter()
+            self._record((now - wall) * 1e6, 0.0, float("nan"), (now - t0) * 1e6, False)
+            wall = now
+        try:
+            cb.wait_sync(cfg.frame_timeout_s)              # the controller's last sync: it has every frame
+        except TimeoutError:
+            self.status = "no final sync from the controller"
+
+    def _run_free(self, seconds: float) -> None:
+        """Keep advancing without a controller (safe state) for ``seconds`` of plant time."""
+        for _ in range(int(round(seconds / self.dt))):
+            self.cb.step()
+            self.periods_run += 1
+            self._record(0.0, 0.0, float("nan"), 0.0, False)
+
+    def _realtime(self) -> None:
+        cfg, cb, dt = self.cfg, self.cb, self.dt
+        tm = self.timing
+        limit = self.n + int(round(2.0 / dt))               # the controller says when it stops; 2 s of grace
+        t0 = time.monotonic() + 0.01
+        k = 0
+        last_start = None
+        while k < limit:
+            deadline = t0 + k * dt
+            wait_until(deadline)
+            start = time.monotonic()
+            stamps = []
+            cb.command_stamps = stamps
+            cb.poll()
+            now_wall = time.time()
+            lat = (now_wall - max(stamps)) * 1e6 if stamps else float("nan")
+            self._watchdog()
+            if self.modbus is not None and k % 10 == 0:
+                self.modbus.update(self.plant.t)
+            cb.step()
+            self.periods_run += 1
+            end = time.monotonic()
+            jitter = (start - deadline) * 1e6
+            period = (start - last_start) * 1e6 if last_start is not None else dt * 1e6
+            last_start = start
+            overrun = end > deadline + dt
+            tm["jitter_us"].append(jitter)
+            tm["period_us"].append(period)
+            if stamps:
+                tm["latency_us"].append(lat)
+            if overrun:
+                tm["overruns"] += 1
+            self._record(period, jitter, lat, (end - start) * 1e6, overrun)
+            hb = cb.controller_heartbeat
+            if hb is not None and hb[1] == STOPPING:
+                break
+            if cb.state == 1 and cb.controller_heartbeat_time is not None and \
+                    time.monotonic() - cb.controller_heartbeat_time > cfg.frame_timeout_s:
+                self.status = "controller lost"
+                self._run_free_realtime(k, t0)
+                return
+            k += 1
+            behind = int((time.monotonic() - t0) / dt) - k
+            if behind > 0:                                  # late: catch up (plant time stays on the clock)
+                tm["overruns"] += behind
+
+    def _run_free_realtime(self, k: int, t0: float) -> None:
+        for j in range(int(round(self.cfg.safe_run_s / self.dt))):
+            wait_until(t0 + (k + 1 + j) * self.dt)
+            self.cb.step()
+            self.periods_run += 1
+            self._record(0.0, 0.0, float("nan"), 0.0, False)
+
+    # ------------------------------------------------------------------ end
+    def result(self) -> dict:
+        from plant_rt import layout as L
+
+        e = self.plant.energy()
+        s = self.plant.s
+        tm = self.timing
+
+        def p99(x):
+            return float(np.percentile(np.abs(x), 99)) if len(x) else None
+
+        return {
+            "status": self.status, "sim_s": self.plant.t, "periods": self.periods_run,
+            "energy_kJ": {"E_PM": e["E_PM"] / 1e3, "E_IN": float(e["E_IN"].sum()) / 1e3,
+                          "E_OUT": float(e["E_OUT"].sum()) / 1e3, "E_IN_lines": (e["E_IN"] / 1e3).tolist(),
+                          "E_OUT_cylinders": (e["E_OUT"] / 1e3).tolist()},
+            "losses_kJ": {k: v / 1e3 for k, v in e["losses"].items()},
+            "pressure_MPa": {"max": self.p_max / 1e6, "min_chamber": self.p_min_chamber / 1e6},
+            "cavitation_s": {"lift": float(s[L.S_CAV] + s[L.S_CAV + 1]), "tilt": float(s[L.S_CAV + 2] + s[L.S_CAV + 3])},
+            "safety": {"watchdog_trips": self.cb.watchdog_trips, "relief_events": self.truth.relief_events,
+                       "relief_volume_l": (s[L.S_RELIEF:L.S_RELIEF + 3] * 1e3).tolist()},
+            "bus": {"errors": dict(self.cb.errors), "ignored": dict(self.cb.ignored),
+                    "frames_received": self.cb.frames_received},
+            "timing": {"period_jitter_us_p99": p99(tm["jitter_us"]), "latency_us_p99": p99(tm["latency_us"]),
+                       "latency_us_p50": float(np.median(tm["latency_us"])) if tm["latency_us"] else None,
+                       "overruns": tm["overruns"]},
+            "events": self.events,
+        }
+
+    def finish(self, token) -> None:
+        try:
+            self.event("run_end", message=f"plant: {self.status}, {self.periods_run} periods")
+            write_result(self.cfg, "plant", self.result())
+            if not self.rec.finish(10.0):
+                print("plant: the recorder did not acknowledge the end of the recording", file=sys.stderr)
+        finally:
+            if self.modbus is not None:
+                self.modbus.stop()
+            token.undeclare()
+            self.bus.shutdown()
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if len(argv) != 1:
+        print("usage: python -m hil.run.plant DIR/run.json", file=sys.stderr)
+        return 2
+    signal.signal(signal.SIGTERM, _on_signal)
+    signal.signal(signal.SIGINT, _on_signal)
+    cfg = RunConfig.load(argv[0])
+    try:
+        node = PlantNode(cfg)
+        node.run()
+    except Stop as exc:
+        print(f"plant: stopped by {exc}", file=sys.stderr)
+        return 130
+    except Exception as exc:
+        traceback.print_exc()
+        print(f"plant: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,216 @@
+"""The recorder process of ``hil run``: every CAN frame and every node's signals into one MCAP file.
+
+``python -m hil.run.recorder DIR/run.json``. A Zenoh client of the run's hub subscribing to the CAN bus
+(every frame to '/can/raw'; the low-rate frames, i.e. all but ``Sync`` and the 1 kHz measurements, also
+decoded with the DBC to '/can/decoded') and to ``hil/rec/**`` (the nodes' channels, already encoded:
+'/plant/truth', '/timing', '/loop', '/controller/...', '/events'). Zenoh callbacks only queue; one thread
+writes (``recordings.writer.Recorder``: chunked, indexed, flushed every 0.5 s, so a killed run keeps all but
+its last half second). Times: lockstep runs are recorded in simulated time (log time = sample time: a
+rerun gives the same recording); realtime runs on the Unix epoch, log time = time received.
+
+A producer's end marker is acknowledged once all its samples are in; SIGTERM/SIGINT (from the supervisor)
+ends the recording after the queue is written, with DIR/summary.json as '/summary' if it is there.
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import queue
+import signal
+import sys
+import threading
+import time
+import traceback
+from collections import Counter
+
+from hil.run import topics
+from hil.run.config import RunConfig, write_result
+
+# ZenohBus flag bits -> recordings.channels CAN_FLAG_* bits
+_FLAG_MAP = ((1, 1 << 0), (2, 1 << 1), (4, 1 << 2), (8, 1 << 3), (32, 1 << 4), (16, 1 << 5))
+_SKIP_DECODE = ("Sync", "MeasPressCount", "MeasFlowTempCoilLift", "MeasCoilTilt")
+
+
+class RecorderNode:
+    def __init__(self, cfg: RunConfig):
+        from hil.can import config as zcfg
+        from hil.can.catalogue import CATALOGUE_PATH, load
+        from recordings import channels as C
+        from recordings.writer import Recorder
+
+        self.cfg = cfg
+        self.lockstep = cfg.time == "lockstep"
+        out = pathlib.Path(cfg.out_dir)
+        self.path = out / "run.mcap"
+        plan = zcfg.resolve(mode="client", connect=cfg.endpoint, connect_timeout=30.0)
+        self.session, _ = zcfg.open_session(plan)
+        scenario_text = pathlib.Path(cfg.scenario_path).read_text()
+        self.rec = Recorder(self.path, epoch="sim" if self.lockstep else "unix",
+                            metadata={"run": {"time": cfg.time, "channel": cfg.channel, "endpoint": cfg.endpoint}})
+        self.rec.attach("scenario.toml", scenario_text.encode(), "application/toml")
+        self.rec.attach("catalogue.dbc", CATALOGUE_PATH.read_bytes(), "text/plain")
+        self.handles = C.declare(self.rec)
+        self.raw_layout = C.STANDARD[C.CAN_RAW].layout
+        self.db = load()
+        self._msg_by_id = {m.frame_id: m for m in self.db.messages}
+        self.q: queue.Queue = queue.Queue()
+        self.received: Counter = Counter()
+        self.expected: dict[str, dict] = {}
+        self.acked: set[str] = set()
+        self.stop = threading.Event()
+        self.frames = 0
+        self.unknown_topics: Counter = Counter()
+        self.decode_errors = 0
+        self._lock = threading.Lock()
+        self._subs = [
+            self.session.declare_subscriber(cfg.channel, topics.callback(self._on_can)),
+            self.session.declare_subscriber(f"{topics.REC}/**", topics.callback(self._on_rec)),
+        ]
+        self._ack_pubs = {}
+
+    # ------------------------------------------------------------------ Zenoh threads: count and queue
+    def _on_can(self, sample) -> None:
+        self.q.put(("can", sample.payload.to_bytes(), time.time_ns()))
+
+    def _on_rec(self, sample) -> None:
+        key = str(sample.key_expr)
+        data = sample.payload.to_bytes()
+        if key.startswith(f"{topics.REC}/end/"):
+            role = key.rsplit("/", 1)[-1]
+            with self._lock:
+                self.expected[role] = json.loads(data)["counts"]
+            self._check_ends()
+            return
+        if key.startswith(f"{topics.REC}/ack/"):
+            return
+        topic = topics.topic_of(key)
+        with self._lock:
+            self.received[topic] += 1
+        self.q.put((topic, data, time.time_ns()))
+        if self.expected:
+            self._check_ends()
+
+    def _check_ends(self) -> None:
+        with self._lock:
+            done = [r for r, counts in self.expected.items() if r not in self.acked
+                    and all(self.received[t] >= n for t, n in counts.items())]
+            self.acked.update(done)
+        for role in done:
+            self.session.put(f"{topics.REC}/ack/{role}", b"1")
+
+    # ------------------------------------------------------------------ the writer thread (main)
+    def _write_can(self, payload: bytes, recv_ns: int) -> None:
+        from hil.can.zenoh_bus import unpack_frames
+
+        try:
+            frames = unpack_frames(payload)
+        except ValueError:
+            self.decode_errors += 1
+            return
+        h_raw = self.handles["/can/raw"]
+        h_dec = self.handles["/can/decoded"]
+        for flags, n, aid, ts, data in frames:
+            t = int(round(ts * 1e9))
+            log_t = t if self.lockstep else recv_ns
+            f = 0
+            for src, dst in _FLAG_MAP:
+                if flags & src:
+                    f |= dst
+            self.rec.write(h_raw, t, [aid, n, f, 0, *bytes(data).ljust(64, b"\0")], log_time_ns=log_t)
+            self.frames += 1
+            m = self._msg_by_id.get(aid)
+            if m is None or m.name in _SKIP_DECODE:
+                continue
+            try:
+                sig = m.decode(bytes(data), decode_choices=False)
+            except Exception:
+                self.decode_errors += 1
+                continue
+            self.rec.write(h_dec, t, {"can_id": aid, "name": m.name, "signals": sig}, log_time_ns=log_t)
+
+    def _write_topic(self, topic: str, data: bytes, recv_ns: int) -> None:
+        h = self.handles.get(topic)
+        if h is None:
+            self.unknown_topics[topic] += 1
+            return
+        t, payload = topics.unpack(data)
+        log_t = t if self.lockstep else recv_ns
+        if topic == "/events":
+            ev = json.loads(payload)
+            kind = ev.pop("kind", "event")
+            ev.pop("t_ns", None)
+            ev.pop("timestamp", None)
+            self.rec.event(kind, t, log_time_ns=log_t, **ev)
+        else:
+            self.rec.write_raw(h, t, payload, log_time_ns=log_t)
+
+    def run(self) -> None:
+        token = topics.declare_alive(self.session, "recorder")
+        print("ready", flush=True)
+        try:
+            while not (self.stop.is_set() and self.q.empty()):
+                try:
+                    kind, data, recv_ns = self.q.get(timeout=0.1)
+                except queue.Empty:
+                    continue
+                if kind == "can":
+                    self._write_can(data, recv_ns)
+                else:
+                    self._write_topic(kind, data, recv_ns)
+        finally:
+            token.undeclare()
+            self.close()
+
+    def close(self) -> None:
+        summary = pathlib.Path(self.cfg.out_dir) / "summary.json"
+        end_ns = 0
+        try:
+            if summary.exists():
+                s = json.loads(summary.read_text())
+                end_ns = int(round(float(s.get("timing", {}).get("sim_s", 0.0)) * 1e9)) if self.lockstep \
+                    else time.time_ns()
+                self.rec.write(self.handles["/summary"], end_ns, s, log_time_ns=end_ns)
+            complete = {r: r in self.acked for r in ("plant", "controller")}
+            self.rec.metadata("recording_status", {"complete": all(complete.values()), **complete,
+                                                   "can_frames": self.frames, "decode_errors": self.decode_errors,
+                                                   "unknown_topics": dict(self.unknown_topics)})
+        finally:
+            self.rec.close()
+            for s in self._subs:
+                s.undeclare()
+            self.session.close()
+        write_result(self.cfg, "recorder", {"path": str(self.path), "messages": self.rec.messages_written,
+                                            "can_frames": self.frames, "acked": sorted(self.acked),
+                                            "decode_errors": self.decode_errors})
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if len(argv) != 1:
+        print("usage: python -m hil.run.recorder DIR/run.json", file=sys.stderr)
+        return 2
+    cfg = RunConfig.load(argv[0])
+    try:
+        node = RecorderNode(cfg)
+    except Exception as exc:
+        traceback.print_exc()
+        print(f"recorder: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
+
+    def stop(signum, frame):
+        node.stop.set()
+
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
+    try:
+        node.run()
+    except Exception as exc:
+        traceback.print_exc()
+        print(f"recorder: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,340 @@
+"""``hil run SCENARIO``: the plant, the controllers and the recorder as separate OS processes, supervised.
+
+The supervisor resolves the scenario (a bad one is exit 2 before anything starts), writes DIR/scenario.toml
+(the fully resolved scenario) and DIR/run.json (``hil.run.config.RunConfig``), opens the run's Zenoh hub (a
+peer listening on a free loopback port: every process connects to it as a client, so any one of them may
+die without cutting the others off), and starts the recorder, the plant and the controller process, each in
+its own session with its stderr in DIR/<role>.log. It shows the controller's progress, and when a process
+dies it lets the others react (the plant's watchdog puts the machine in its safe state, the controller
+stops on missing frames), then stops what is left: SIGTERM, SIGKILL after a grace period. Ctrl-C does
+the same. At the end it merges the processes' results into DIR/summary.json (also recorded as '/summary').
+
+Exit status: 0 success, 1 a run failure (which process and why), 2 a bad scenario or option.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+from hil.run.config import RunConfig, read_result
+
+ROLES = ("recorder", "plant", "controller")
+FAULT_EVENTS = ("fault_start", "fault_end")
+
+
+class RunFailure(RuntimeError):
+    """A process of the run failed; the message says which and why."""
+
+
+def _last_line(path: pathlib.Path) -> str:
+    try:
+        lines = [ln.strip() for ln in path.read_text(errors="replace").splitlines() if ln.strip()]
+    except OSError:
+        return ""
+    return lines[-1] if lines else ""
+
+
+def _describe_exit(rc: int) -> str:
+    if rc < 0:
+        try:
+            return f"killed by {signal.Signals(-rc).name}"
+        except ValueError:
+            return f"killed by signal {-rc}"
+    return f"exit status {rc}"
+
+
+class Supervisor:
+    def __init__(self, scn, out_dir: pathlib.Path, *, realtime: bool = False, record: bool = True,
+                 modbus: bool = True, progress=None, stream=sys.stdout):
+        from hil.can import config as zcfg
+
+        self.scn = scn
+        self.out = out_dir
+        self.stream = stream
+        self.progress = progress
+        self.out.mkdir(parents=True, exist_ok=True)
+        bench = scn.data["bench"]
+        time_mode = "realtime" if realtime else scn.data["run"]["time"]
+        scn.data["run"]["time"] = time_mode
+        (self.out / "scenario.toml").write_text(scn.dumps())
+        for stale in ("summary.json", *(f"{r}.json" for r in ROLES)):
+            (self.out / stale).unlink(missing_ok=True)
+        port = zcfg.free_port()
+        self.cfg = RunConfig(out_dir=str(self.out), scenario_path=str(self.out / "scenario.toml"),
+                             endpoint=zcfg.endpoint(port), time=time_mode, record=record,
+                             modbus_port=zcfg.free_port() if modbus else None,
+                             watchdog_s=bench["watchdog_ms"] / 1e3, heartbeat_s=bench["heartbeat_ms"] / 1e3,
+                             frame_timeout_s=bench["frame_timeout_s"])
+        self.cfg.dump(self.out / "run.json")
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.logs: dict[str, object] = {}
+        self.sim = (0.0, 0.0)
+        self.hub = None
+
+    # ------------------------------------------------------------------ processes
+    def _start(self, role: str) -> subprocess.Popen:
+        log = open(self.out / f"{role}.log", "w")
+        self.logs[role] = log
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        p = subprocess.Popen([sys.executable, "-m", f"hil.run.{role}", str(self.out / "run.json")],
+                             stdout=subprocess.PIPE, stderr=log, text=True, env=env, start_new_session=True)
+        self.procs[role] = p
+        threading.Thread(target=self._read_stdout, args=(role, p), daemon=True).start()
+        return p
+
+    def _read_stdout(self, role: str, p: subprocess.Popen) -> None:
+        for line in p.stdout:
+            parts = line.split()
+            if role == "controller" and len(parts) == 3 and parts[0] == "progress":
+                self.sim = (float(parts[1]), float(parts[2]))
+                if self.progress is not None:
+                    self.progress(*self.sim)
+
+    def _open_hub(self):
+        from hil.can import config as zcfg
+
+        plan = zcfg.resolve(mode="peer", listen=self.cfg.endpoint)
+        self.hub, _ = zcfg.open_session(plan)
+
+    def _stop(self, role: str, grace: float = 5.0) -> None:
+        p = self.procs.get(role)
+        if p is None or p.poll() is not None:
+            return
+        p.send_signal(signal.SIGTERM)
+        try:
+            p.wait(grace)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(5.0)
+
+    def run(self) -> dict:
+        """Run to the end; returns the summary. Raises RunFailure (after writing what there is)."""
+        cfg = self.cfg
+        self._open_hub()
+        wall0 = time.perf_counter()
+        failure = None
+        interrupted = False
+        try:
+            if cfg.record:
+                self._start("recorder")
+            self._start("plant")
+            self._start("controller")
+            failure = self._supervise()
+        except KeyboardInterrupt:
+            interrupted = True
+            failure = "interrupted (Ctrl-C)"
+            for role in ("controller", "plant"):
+                self._stop(role)
+        finally:
+            for role in ("controller", "plant"):
+                self._stop(role)
+            wall = time.perf_counter() - wall0
+            summary = self.summary(wall, failure)
+            (self.out / "summary.json").write_text(json.dumps(summary, indent=1, default=float))
+            if cfg.record:
+                self._stop("recorder", grace=60.0)
+            for log in self.logs.values():
+                log.close()
+            if self.hub is not None:
+                self.hub.close()
+        if interrupted:
+            raise KeyboardInterrupt
+        if failure:
+            raise RunFailure(failure)
+        return summary
+
+    def _supervise(self) -> str | None:
+        """Wait for the plant and the controller; the first failure's description, or None."""
+        cfg = self.cfg
+        grace = cfg.frame_timeout_s + cfg.safe_run_s + 10.0
+        failure, failed_at = None, None
+        while True:
+            running = [r for r in ("plant", "controller") if self.procs[r].poll() is None]
+            rec = self.procs.get("recorder")
+            if rec is not None and rec.poll() is not None and failure is None:
+                failure = f"recorder process failed ({_describe_exit(rec.returncode)}): " \
+                          f"{_last_line(self.out / 'recorder.log')}"
+                failed_at = time.monotonic()
+            for r in ("plant", "controller"):
+                p = self.procs[r]
+                if p.poll() is not None and p.returncode != 0 and failure is None:
+                    failure = f"{r} process failed ({_describe_exit(p.returncode)}): " \
+                              f"{_last_line(self.out / f'{r}.log') or 'no message'}"
+                    failed_at = time.monotonic()
+            if not running:
+                return failure
+            if failed_at is not None and time.monotonic() - failed_at > grace:
+                for r in running:
+                    self._stop(r)
+                return failure
+            time.sleep(0.05)
+
+    # ------------------------------------------------------------------ the summary
+    def summary(self, wall_s: float, failure: str | None) -> dict:
+        cfg = self.cfg
+        plant = read_result(cfg, "plant") or {}
+        ctl = read_result(cfg, "controller") or {}
+        sim_s = float(plant.get("sim_s", ctl.get("sim_s", 0.0)) or 0.0)
+        pt, ct = plant.get("timing", {}), ctl.get("timing", {})
+        events = plant.get("events", [])
+        faults = [e for e in events if e.get("kind") in FAULT_EVENTS]
+        return {
+            "status": "ok" if failure is None else "failed",
+            "failure": failure,
+            "energy_kJ": {k: plant.get("energy_kJ", {}).get(k) for k in ("E_PM", "E_IN", "E_OUT")},
+            "energy_kJ_detail": plant.get("energy_kJ", {}),
+            "energy_measured_kJ": ctl.get("energy_measured_kJ", {}),
+            "losses_kJ": plant.get("losses_kJ", {}),
+            "tracking": ctl.get("tracking", {}),
+            "modes": ctl.get("modes", {}),
+            "pressure_MPa": plant.get("pressure_MPa", {}),
+            "cavitation_s": plant.get("cavitation_s", {}),
+            "timing": {"mode": cfg.time, "sim_s": sim_s, "wall_s": wall_s,
+                       "rtf": sim_s / wall_s if wall_s > 0 else None,
+                       "period_jitter_us_p99": pt.get("period_jitter_us_p99"),
+                       "latency_us_p99": pt.get("latency_us_p99"), "latency_us_p50": pt.get("latency_us_p50"),
+                       "overruns": pt.get("overruns", 0),
+                       "controller_jitter_us_p99": ct.get("period_jitter_us_p99"),
+                       "controller_compute_us_p99": ct.get("compute_us_p99"),
+                       "controller_overruns": ct.get("overruns", 0)},
+            "processes": {f"{r}_pid": (self.procs[r].pid if r in self.procs else None) for r in ROLES}
+            | {f"{r}_exit": (self.procs[r].returncode if r in self.procs else None) for r in ROLES},
+            "process_status": {"plant": plant.get("status"), "controller": ctl.get("status")},
+            "faults": faults,
+            "events": events,
+            "safety": plant.get("safety", {"watchdog_trips": None, "relief_events": None}),
+            "bus": {"plant": plant.get("bus", {}), "controller": ctl.get("bus", {})},
+            "scenario": self.scn.to_dict(),
+        }
+
+
+# ---------------------------------------------------------------------- the command
+def default_out_dir(name: str) -> pathlib.Path:
+    stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+    return pathlib.Path("runs") / f"{pathlib.Path(name).stem}-{stamp}"
+
+
+def print_summary(s: dict, stream=sys.stdout) -> None:
+    e, m, tr, tm = s["energy_kJ"], s["energy_measured_kJ"], s["tracking"], s["timing"]
+
+    def f(v, fmt="6.2f"):
+        return format(v, fmt) if isinstance(v, (int, float)) else "  n/a"
+
+    print(f"energy [kJ]   plant truth: E_PM {f(e.get('E_PM'))}  E_IN {f(e.get('E_IN'))}  E_OUT {f(e.get('E_OUT'))}",
+          file=stream)
+    print(f"             from sensors: E_PM {f(m.get('E_PM'))}  E_IN {f(m.get('E_IN'))}  E_OUT {f(m.get('E_OUT'))}",
+          file=stream)
+    if tr:
+        print(f"tracking [mm]: lift RMS {tr['lift_rms_mm']:.2f} max {tr['lift_max_mm']:.2f}, "
+              f"tilt RMS {tr['tilt_rms_mm']:.2f} max {tr['tilt_max_mm']:.2f}", file=stream)
+    modes = s.get("modes") or {}
+    if modes:
+        print("modes [s]: " + "; ".join(f"{a} " + ", ".join(f"{k} {v:.1f}" for k, v in sorted(d.items()))
+                                        for a, d in modes.items()), file=stream)
+    line = f"timing: {tm['mode']}, {f(tm['sim_s'], '.1f')} s simulated in {f(tm['wall_s'], '.1f')} s wall"
+    if tm.get("rtf"):
+        line += f" ({tm['rtf']:.2f}x real time)"
+    if tm["mode"] == "realtime":
+        line += (f"; period jitter p99 {f(tm.get('period_jitter_us_p99'), '.0f')} us, command latency p99 "
+                 f"{f(tm.get('latency_us_p99'), '.0f')} us, overruns {tm.get('overruns')}")
+    print(line, file=stream)
+    sf = s.get("safety") or {}
+    print(f"safety: watchdog trips {sf.get('watchdog_trips')}, relief events {sf.get('relief_events')}; "
+          f"faults {len(s.get('faults') or [])}", file=stream)
+
+
+def main(argv=None) -> int:
+    import argparse
+
+    from hil import scenario as scn_mod
+    from hil.params import ParameterError
+
+    ap = argparse.ArgumentParser(prog="hil run", description="Run a scenario on the bench: plant, controllers "
+                                 "and recorder as separate processes over the virtual CAN bus (Zenoh).")
+    ap.add_argument("scenario", nargs="?", default="circle", help="a built-in name (hil scenarios) or a TOML file")
+    ap.add_argument("--out", help="run directory (default runs/<scenario>-<time>)")
+    ap.add_argument("--realtime", action="store_true", help="pace the plant by the clock (default: lockstep)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a scenario field")
+    ap.add_argument("--fault", action="append", default=[], metavar="SPEC", help="add a fault (hil faults)")
+    ap.add_argument("--no-record", action="store_true", help="no recorder process (no run.mcap)")
+    ap.add_argument("--no-modbus", action="store_true", help="no Modbus TCP slow I/O")
+    ap.add_argument("-q", "--quiet", action="store_true")
+    try:
+        a = ap.parse_args(argv)
+    except SystemExit as exc:
+        return 2 if exc.code else 0
+    try:
+        scn = scn_mod.load(a.scenario, a.set, validate_fault=_fault_hook())
+        if a.fault:
+            scn = _with_cli_faults(scn, a.fault)
+        from hil import params
+
+        P = params.load(scn.params_overrides())
+        scn.run_spec(P)
+    except ParameterError as exc:
+        print(f"hil run: {exc}", file=sys.stderr)
+        return 2
+    out = pathlib.Path(a.out) if a.out else default_out_dir(scn.name)
+    tty = sys.stdout.isatty()
+    last = [-1]
+
+    def progress(t, total):
+        if a.quiet:
+            return
+        frac = t / total if total else 0.0
+        if tty:
+            bar = int(30 * frac)
+            print(f"\r  [{'#' * bar}{'.' * (30 - bar)}] {t:5.1f}/{total:.1f} s", end="", flush=True)
+        elif int(frac * 10) > last[0]:
+            last[0] = int(frac * 10)
+            print(f"  {t:5.1f}/{total:.1f} s", flush=True)
+
+    sup = Supervisor(scn, out, realtime=a.realtime, record=not a.no_record, modbus=not a.no_modbus,
+                     progress=progress)
+    d = scn.data
+    if not a.quiet:
+        print(f"hil run {scn.name}: {d['system']['controller']}, {d['system']['supply']} supply, "
+              f"{d['load']['mass_kg']:g} kg, {d['trajectory']['kind']}; {sup.cfg.time}; out {out}", flush=True)
+    try:
+        s = sup.run()
+    except RunFailure as exc:
+        print(f"\nhil run: {exc}", file=sys.stderr)
+        print(f"hil run: logs in {out}/*.log; what was recorded is in {out}/run.mcap", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("\nhil run: interrupted; processes stopped", file=sys.stderr)
+        return 130
+    if not a.quiet:
+        print()
+        print_summary(s)
+        print(f"wrote {out / 'run.mcap'} and {out / 'summary.json'}")
+    return 0
+
+
+def _fault_hook():
+    try:
+        from hil import faults
+    except ImportError:
+        return None
+    return getattr(faults, "validate", None)
+
+
+def _with_cli_faults(scn, specs):
+    from hil import faults
+
+    extra = [faults.parse_cli(s) for s in specs]
+    tables = [f if isinstance(f, dict) else f.to_table() for f in extra]
+    scn.data["faults"] = list(scn.data.get("faults") or []) + tables
+    return scn
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,130 @@
+"""What the bench's processes say to each other besides the CAN bus: recording topics, presence, the end.
+
+Every node of a run opens one Zenoh session (the bus's, ``ZenohBus.session``) and, next to the CAN frames:
+
+* ``hil/rec/<topic>``: samples for the recorder, ``<q publish_time_ns`` + the payload already encoded for its
+  MCAP channel (packed CDR, or JSON); e.g. ``hil/rec/plant/truth`` is the '/plant/truth' channel;
+* ``hil/alive/<role>``: a liveliness token per process (plant, controller, recorder): who is there;
+* ``hil/rec/end/<role>`` (JSON ``{"counts": {topic: n}}``): a producer's last sample, the number it sent per
+  topic; the recorder answers on ``hil/rec/ack/<role>`` once it has them all, and only then does the producer
+  close its session (a session closed right after a burst can lose its tail).
+
+All publishers are reliable with congestion control BLOCK: nothing is dropped, a slow recorder slows the run.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+import threading
+import time
+from collections import Counter
+
+REC = "hil/rec"
+ALIVE = "hil/alive"
+_T = struct.Struct("<q")
+ROLES = ("plant", "controller", "recorder")
+
+
+def rec_key(topic: str) -> str:
+    """Zenoh key of a recording topic: '/plant/truth' -> 'hil/rec/plant/truth'."""
+    return REC + "/" + topic.lstrip("/")
+
+
+def topic_of(key: str) -> str:
+    return "/" + str(key)[len(REC) + 1:]
+
+
+def pack(t_ns: int, payload: bytes) -> bytes:
+    return _T.pack(int(t_ns)) + payload
+
+
+def unpack(data: bytes) -> tuple[int, bytes]:
+    if len(data) < _T.size:
+        raise ValueError("recording sample shorter than its time stamp")
+    return _T.unpack_from(data)[0], data[_T.size:]
+
+
+class RecordingLink:
+    """A producer's side: publishers per topic, counts, and the end handshake with the recorder.
+    ``enabled=False`` (no recorder in the run) makes every call a no-op."""
+
+    def __init__(self, session, role: str, enabled: bool = True):
+        import zenoh
+
+        self.session, self.role, self.enabled = session, role, enabled
+        self.counts: Counter = Counter()
+        self._pubs = {}
+        self._zenoh = zenoh
+        self._ack = threading.Event()
+        self._ack_sub = None
+        if enabled:
+            self._ack_sub = session.declare_subscriber(f"{REC}/ack/{role}", callback(lambda s: self._ack.set()))
+
+    def publish(self, topic: str, t_ns: int, payload: bytes) -> None:
+        if not self.enabled:
+            return
+        pub = self._pubs.get(topic)
+        if pub is None:
+            z = self._zenoh
+            pub = self._pubs[topic] = self.session.declare_publisher(
+                rec_key(topic), congestion_control=z.CongestionControl.BLOCK, reliability=z.Reliability.RELIABLE,
+                priority=z.Priority.REAL_TIME, express=False)
+        pub.put(pack(t_ns, payload))
+        self.counts[topic] += 1
+
+    def publish_json(self, topic: str, t_ns: int, obj) -> None:
+        from recordings.schemas import json_encode
+
+        self.publish(topic, t_ns, json_encode(obj))
+
+    def finish(self, timeout: float = 10.0) -> bool:
+        """Send the end marker and wait for the recorder's acknowledgement (True when it came)."""
+        if not self.enabled:
+            return True
+        z = self._zenoh
+        pub = self.session.declare_publisher(f"{REC}/end/{self.role}", congestion_control=z.CongestionControl.BLOCK,
+                                             reliability=z.Reliability.RELIABLE, priority=z.Priority.REAL_TIME)
+        end = time.monotonic() + timeout
+        body = json.dumps({"counts": dict(self.counts)}).encode()
+        while time.monotonic() < end:
+            pub.put(body)
+            if self._ack.wait(0.2):
+                return True
+        return False
+
+
+def callback(fn):
+    """A Zenoh subscriber handler that runs ``fn`` on the Zenoh thread itself (no Python thread of
+    zenoh-python's own: that one is not a daemon and would keep a failed process from exiting)."""
+    import zenoh
+
+    return zenoh.handlers.Callback(fn, indirect=False)
+
+
+def declare_alive(session, role: str):
+    """This process's liveliness token (undeclared when the session closes or the process dies)."""
+    return session.liveliness().declare_token(f"{ALIVE}/{role}")
+
+
+def present(session, timeout: float = 0.5) -> set[str]:
+    """The roles whose liveliness tokens are seen now."""
+    out = set()
+    for rep in session.liveliness().get(f"{ALIVE}/*", timeout=timeout):
+        if rep.ok is not None:
+            out.add(str(rep.ok.key_expr).rsplit("/", 1)[-1])
+    return out
+
+
+def wait_for(session, roles, timeout: float, what: str = "") -> None:
+    """Wait until every role in ``roles`` is present; TimeoutError naming the missing ones."""
+    want = set(roles)
+    end = time.monotonic() + timeout
+    while True:
+        have = present(session, 0.3)
+        if want <= have:
+            return
+        if time.monotonic() >= end:
+            raise TimeoutError(f"{what or 'waiting'}: no {', '.join(sorted(want - have))} process on the bench "
+                               f"after {timeout:g} s")
+        time.sleep(0.05)
