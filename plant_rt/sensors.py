@@ -12,10 +12,12 @@ Thesis section 4.4 (Table 1) names the chain; hil/data/sensors.toml holds its nu
   last count edge (interpolated inside the period: the motion over one period is taken as linear).
 
 Faults are injected per named sensor (``SENSOR_NAMES``) with ``inject(name, bias=..., gain=..., stuck=...,
-noise=...)``; ``SENSOR_UNITS`` says what each acts on. Drift, spikes and dropouts have their fields in
-``SensorFault`` already and are refused until implemented. Noise comes from numpy Generators spawned from the
-seed (analogue channels, counters, counter phases), and every channel draws its sample whether or not it is
-used: a run is reproducible, and an injected fault does not change the noise of the other sensors.
+noise=..., drift=..., spike=..., dropout=..., missed_counts=...)`` (``SensorFault``); ``SENSOR_UNITS`` says
+what each acts on. Noise comes from numpy Generators spawned from the seed (analogue channels, counters,
+counter phases), and every channel draws its sample whether or not it is used: a run is reproducible, and an
+injected fault does not change the noise of the other sensors. Random faults (spikes with a probability,
+missed counts) draw from a generator of their own sensor (``set_fault_rng``; by default spawned from the seed
+for that sensor), so that they too leave every other sensor's samples unchanged.
 
 The board never decodes: calibration (codes -> physical units) is the drivers' job (drivers/).
 """
@@ -64,7 +66,14 @@ class SensorFault:
     stuck: the output freezes at its value when the fault is injected (an analogue code holds; a counter stops
     counting and the counts it misses are lost for good, as with a real incremental input).
     noise: extra Gaussian noise, standard deviation in the measurand's unit (counters: on position / rate).
-    drift, spike, spike_rate_hz, dropout_rate_hz: reserved for the fault-injection issue; refused for now.
+    drift: an offset growing at this rate [unit/s] from the sample the drift was set (a new rate restarts it
+    from zero), added where the bias is.
+    spike: amplitude added to the output for one sample (with the noise), every ``spike_every_s`` from the
+    sample it was set or with ``spike_probability`` per sample.
+    dropout: no signal. Voltage/current channels read 0 at the converter input (the 0...10 V transducers:
+    the code of 0 V, i.e. 0 bar; coil read-back 0 A; torque 0 N m), an open PT100 reads the converter's full
+    scale, a counter input freezes (no edges) and the counts it misses are lost, as when stuck.
+    missed_counts: counters only; each count edge is lost with this probability (lost for good).
     """
 
     bias: float = 0.0
@@ -73,11 +82,10 @@ class SensorFault:
     noise: float = 0.0
     drift: float = 0.0
     spike: float = 0.0
-    spike_rate_hz: float = 0.0
-    dropout_rate_hz: float = 0.0
-
-
-_NOT_YET = ("drift", "spike", "spike_rate_hz", "dropout_rate_hz")
+    spike_every_s: float = 0.0
+    spike_probability: float = 0.0
+    dropout: bool = False
+    missed_counts: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -156,6 +164,10 @@ class SensorBoard:
         spec += [(1.0, 0.0, -big, big, i_lo, n_coil / (i_hi - i_lo), n_coil - 1, 0)] * _NC
         (self._scale, self._offset, self._v_lo, self._v_hi, self._adc_lo, self._inv_lsb, self._n_max,
          self._code_off) = (np.array(col, dtype=float) for col in zip(*spec))
+        # no signal: 0 at every linear converter's input; an open PT100 reads full scale
+        self._drop_code = (np.minimum(np.maximum(np.rint(-self._adc_lo * self._inv_lsb), 0.0), self._n_max)
+                           - self._code_off)
+        self._drop_temp_code = float(2 ** tp["code_bits"] - 1)
         self._oil = np.asarray(tp["oil_C"], dtype=float)
         en, fl, sp = ds["encoder"], ds["flow"], ds["speed"]
         self.encoder_resolution_m = en["drum_circumference_m"] / (en["pulses_per_rev"] * en["edges_per_pulse"])
@@ -174,6 +186,11 @@ class SensorBoard:
         nc = len(COUNTER_NAMES)
         self._c_gain, self._c_bias = np.ones(nc), np.zeros(nc)
         self._c_extra, self._c_stuck = np.zeros(nc), np.zeros(nc, dtype=bool)
+        self._a_drift, self._a_doff, self._a_drop = np.zeros(na), np.zeros(na), np.zeros(na, dtype=bool)
+        self._c_drift, self._c_doff, self._c_drop = np.zeros(nc), np.zeros(nc), np.zeros(nc, dtype=bool)
+        self._c_miss = np.zeros(nc)
+        self._spikes: dict[str, list] = {}      # name -> [analogue?, index, amplitude, every_s, probability, next_t]
+        self._fault_rngs: dict[str, np.random.Generator] = {}
         self._refresh()
         # state
         self._y = self._u = None            # analogue sensor outputs and inputs
@@ -185,7 +202,7 @@ class SensorBoard:
         self._m = np.zeros(nc)              # counter measurands since power-up (counting direction)
         self._z = None                      # m * inv_res + phase at the last sample
         self._count = np.zeros(nc)          # counts (integers held as floats: exact below 2^53)
-        self._lost = np.zeros(nc)           # counts missed while stuck
+        self._lost = np.zeros(nc)           # counts missed (stuck, dropout, missed counts)
         self._edge_us = np.full(nc, -1, dtype=np.int64)
         self._theta_prev = None
         self._index_count = 0
@@ -206,14 +223,32 @@ class SensorBoard:
         if unknown:
             raise TypeError(f"unknown fault field(s) {sorted(unknown)}; fields: {', '.join(sorted(allowed))}")
         f = replace(self._faults[name], **changes)
-        for k in _NOT_YET:
-            if getattr(f, k) != getattr(SensorFault(), k):
-                raise NotImplementedError(f"fault '{k}' is reserved for the fault-injection issue")
-        if not (math.isfinite(f.gain) and math.isfinite(f.bias) and f.noise >= 0.0):
-            raise ValueError(f"fault of {name}: gain and bias must be finite and noise >= 0; got {f}")
+        finite = all(math.isfinite(x) for x in (f.gain, f.bias, f.noise, f.drift, f.spike, f.spike_every_s))
+        if not (finite and f.noise >= 0.0 and f.spike_every_s >= 0.0 and 0.0 <= f.spike_probability <= 1.0
+                and 0.0 <= f.missed_counts <= 1.0):
+            raise ValueError(f"fault of {name}: values must be finite, noise and spike_every_s >= 0, "
+                             f"probabilities within 0..1; got {f}")
+        if f.spike_every_s > 0.0 and f.spike_probability > 0.0:
+            raise ValueError(f"fault of {name}: spikes either every spike_every_s or with a probability, not both")
+        if f.missed_counts > 0.0 and name not in COUNTER_NAMES:
+            raise ValueError(f"fault of {name}: missed counts exist on counter inputs only "
+                             f"({', '.join(COUNTER_NAMES)})")
         self._faults[name] = f
         self._set(name, f)
         return f
+
+    def set_fault_rng(self, name: str, rng: np.random.Generator) -> None:
+        """The generator sensor ``name``'s random faults (spikes by probability, missed counts) draw from."""
+        if name not in self._faults:
+            raise KeyError(f"unknown sensor {name!r}")
+        self._fault_rngs[name] = rng
+
+    def _fault_rng(self, name: str) -> np.random.Generator:
+        rng = self._fault_rngs.get(name)
+        if rng is None:
+            key = (3, SENSOR_NAMES.index(name))          # spawn keys (0,)..(2,) are the noise and phase streams
+            rng = self._fault_rngs[name] = np.random.default_rng(np.random.SeedSequence(self.seed, spawn_key=key))
+        return rng
 
     def clear(self, name: str | None = None) -> None:
         """Heal one sensor, or all of them."""
@@ -224,19 +259,53 @@ class SensorBoard:
             self._set(n, self._faults[n])
 
     def _set(self, name: str, f: SensorFault) -> None:
-        if name in ANALOG_NAMES:
+        analog = name in ANALOG_NAMES
+        if analog:
             i = ANALOG_NAMES.index(name)
             self._a_gain[i], self._a_bias[i], self._a_extra[i], self._a_stuck[i] = f.gain, f.bias, f.noise, f.stuck
+            drift, doff, self._a_drop[i] = self._a_drift, self._a_doff, f.dropout
         else:
             i = COUNTER_NAMES.index(name)
             self._c_gain[i], self._c_bias[i], self._c_extra[i], self._c_stuck[i] = f.gain, f.bias, f.noise, f.stuck
+            drift, doff, self._c_drop[i], self._c_miss[i] = self._c_drift, self._c_doff, f.dropout, f.missed_counts
+        if drift[i] != f.drift:
+            drift[i], doff[i] = f.drift, 0.0
+        old = self._spikes.get(name)
+        spec = [analog, i, f.spike, f.spike_every_s, f.spike_probability]
+        if f.spike == 0.0 or (f.spike_every_s == 0.0 and f.spike_probability == 0.0):
+            self._spikes.pop(name, None)
+        elif old is None or old[:5] != spec:
+            self._spikes[name] = spec + [None]
         self._refresh()
 
     def _refresh(self) -> None:
         self._a_sig = np.sqrt(self._sigma ** 2 + self._a_extra ** 2)
         self._c_sig = np.sqrt(self._csigma ** 2 + self._c_extra ** 2)
         self._a_any_stuck = bool(self._a_stuck.any())
-        self._c_any_stuck = bool(self._c_stuck.any())
+        self._c_frozen = self._c_stuck | self._c_drop
+        self._c_any_frozen = bool(self._c_frozen.any())
+        self._a_any_drift = bool(self._a_drift.any())
+        self._c_any_drift = bool(self._c_drift.any())
+        self._a_any_drop = bool(self._a_drop.any())
+        self._c_any_miss = bool(self._c_miss.any())
+
+    def _spike_values(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """This sample's spikes on the analogue and counter vectors."""
+        a, c = np.zeros(len(ANALOG_NAMES)), np.zeros(len(COUNTER_NAMES))
+        for name, sp in self._spikes.items():
+            analog, i, amp, every, prob, nxt = sp
+            if every > 0.0:
+                if nxt is None:
+                    nxt = t
+                fire = t >= nxt - 1e-9
+                while nxt <= t + 1e-9:
+                    nxt += every
+                sp[5] = nxt
+            else:
+                fire = self._fault_rng(name).random() < prob
+            if fire:
+                (a if analog else c)[i] += amp
+        return a, c
 
     # ------------------------------------------------------------------ sampling
     def sample(self, plant) -> RawFrame:
@@ -263,6 +332,12 @@ class SensorBoard:
         truth[_CO] = s[L.S_COIL_I:L.S_COIL_I + L.N_DVS]
         truth[_TE] = self._oil
         x_in = self._a_gain * truth + self._a_bias
+        if self._a_any_drift:
+            self._a_doff += self._a_drift * dt
+            x_in = x_in + self._a_doff
+        spike_a = spike_c = None
+        if self._spikes:
+            spike_a, spike_c = self._spike_values(t)
         if first:
             self._y = x_in.copy()                       # sensors powered up long ago: settled
         elif dt > 0.0:
@@ -276,6 +351,8 @@ class SensorBoard:
             self._y = self._fa * self._y + self._fb * x_in + self._fc * (x_in - self._u)
         self._u = x_in
         y = self._y + self._a_sig * self._rng_a.standard_normal(len(ANALOG_NAMES))
+        if spike_a is not None:
+            y = y + spike_a
 
         # ---- linear channels -> output voltage (limits) -> converter codes -------------------------------
         volts = np.minimum(np.maximum(self._offset + self._scale * y[:_NLIN], self._v_lo), self._v_hi)
@@ -283,6 +360,8 @@ class SensorBoard:
         if self._a_any_stuck and self._codes is not None:
             codes = np.where(self._a_stuck[:_NLIN], self._codes, codes)
         self._codes = codes
+        if self._a_any_drop:
+            codes = np.where(self._a_drop[:_NLIN], self._drop_code, codes)
 
         # ---- PT100s: a converter result every update period ----------------------------------------------
         if self._temp_next is None or t >= self._temp_next - 1e-9:
@@ -292,12 +371,19 @@ class SensorBoard:
             code = np.clip(np.rint(r / tp["reference_ohm"] * n), 0, n - 1)
             if self._a_any_stuck and self._temp_code is not None:
                 code = np.where(self._a_stuck[_TE], self._temp_code, code)
+            if self._a_any_drop:
+                code = np.where(self._a_drop[_TE], self._drop_temp_code, code)
             self._temp_code = code
             self._temp_next = t + self._temp_period if self._temp_next is None else self._temp_next + self._temp_period
 
         # ---- counters: encoders (position), flow meters and speed pick-up (integrated rates) -------------
         noise = self._c_sig * self._rng_c.standard_normal(len(COUNTER_NAMES))
         g, b = self._c_gain, self._c_bias
+        if self._c_any_drift:
+            self._c_doff += self._c_drift * dt
+            b = b + self._c_doff
+        if spike_c is not None:
+            noise = noise + spike_c
         x = plant.cylinders()["x"]
         if self._x0 is None:
             self._x0 = np.array(x, dtype=float)
@@ -333,20 +419,29 @@ class SensorBoard:
 
     def _advance(self, z: np.ndarray, t0: float, dt: float) -> None:
         """Counts floor(z) of the new counter positions; the time of each counter's last edge, with the
-        motion over the period taken as linear. A stuck counter does not count: what it misses is lost."""
+        motion over the period taken as linear. A stuck or dropped-out counter does not count, and a counter
+        with missed counts loses each edge with its probability: what is missed is lost."""
         level = np.floor(z)
         if self._z is None:
             self._z = z
             self._count = level + self._lost
             return
-        if self._c_any_stuck:
-            stuck = self._c_stuck
-            self._lost = np.where(stuck, self._count - level, self._lost)
+        if self._c_any_frozen:
+            frozen = self._c_frozen
+            self._lost = np.where(frozen, self._count - level, self._lost)
             new = level + self._lost
-            changed = (new != self._count) & ~stuck
+            changed = (new != self._count) & ~frozen
         else:
             new = level + self._lost
             changed = new != self._count
+        if self._c_any_miss and changed.any():
+            for i in np.nonzero(changed & (self._c_miss > 0.0))[0]:
+                d = new[i] - self._count[i]
+                k = float(self._fault_rng(COUNTER_NAMES[i]).binomial(int(abs(d)), self._c_miss[i]))
+                k = math.copysign(k, d)
+                self._lost[i] -= k
+                new[i] -= k
+                changed[i] = new[i] != self._count[i]
         if changed.any():
             dz = z - self._z
             boundary = np.where(dz > 0.0, level, level + 1.0)     # the last integer the counter crossed
@@ -359,7 +454,7 @@ class SensorBoard:
 
     def _reference_pulse(self, th0: float, th1: float, z0: float, z1: float, t0: float, dt: float) -> None:
         """Latch the count when the true shaft angle passes the reference mark (index_angle + 2 pi k)."""
-        if self._c_stuck[_SHAFT]:
+        if self._c_frozen[_SHAFT]:
             return
         two_pi = 2.0 * math.pi
         k0 = math.floor((th0 - self._index_angle) / two_pi)
