@@ -14,7 +14,8 @@ in memory. Frames that are not in the catalogue or malformed are counted in ``er
 for the board (commands of another controller, a log replayed into the bus) are counted in ``ignored``.
 
 Lockstep: ``sync(period)`` after the commands of a period, then ``wait_frame(after_seq)`` for the board's
-frame of that period. Liveness: ``heartbeat()`` every 10 ms; ``frame_age()`` and ``board_heartbeat`` say
+frame of that period (or its ``SyncAck`` when the frame was lost: the last frame then stays). Bus faults:
+``link.tx_filter`` (``hil.can.netem.CanFaultFilter``) acts on every frame sent but ``Sync``. Liveness: ``heartbeat()`` every 10 ms; ``frame_age()`` and ``board_heartbeat`` say
 whether the board is there; ``wait_frame`` raises ``BoardTimeout`` (a ``TimeoutError``) with a clear message.
 """
 
@@ -64,6 +65,9 @@ class CanLink:
         self._out: list = []
         self._held = 0
         self.dh_update = 0
+        self.acked_seq: int | None = None           # lockstep: the board's last SyncAck
+        self.tx_filter = None                       # hil.can.netem.CanFaultFilter on what the controllers send
+        self.filter_clock = time.time
 
     # ------------------------------------------------------------------ receiving
     def _dispatch(self, msg) -> None:
@@ -80,6 +84,8 @@ class CanLink:
             if raw is not None:
                 self.raw = raw
                 self.raw_time = time.monotonic()
+        elif name == "SyncAck":
+            self.acked_seq = vals[0]
         elif name == "BoardHeartbeat":
             self.board_heartbeat = Heartbeat(*vals)
             self.board_heartbeat_time = time.monotonic()
@@ -113,6 +119,8 @@ class CanLink:
         end = time.monotonic() + timeout
 
         def done():
+            if after_seq is not None and self.acked_seq is not None and _newer(self.acked_seq, after_seq):
+                return True                          # the board completed the period (its frame may be lost)
             return self.raw is not None and (after_seq is None or _newer(self.raw.seq, after_seq))
 
         self.drain()
@@ -137,7 +145,19 @@ class CanLink:
             self._send(msgs)
 
     def _send(self, msgs) -> None:
-        self._send_frames(self.bus, msgs)
+        if self.tx_filter is not None:
+            sync = [m for m in msgs if m.arbitration_id == self.codec.SYNC_ID]
+            msgs = self.tx_filter.process([m for m in msgs if m.arbitration_id != self.codec.SYNC_ID],
+                                          self.filter_clock()) + sync
+        if msgs:
+            self._send_frames(self.bus, msgs)
+
+    def pump(self) -> None:
+        """Send the frames a bus fault has held back whose time has come (call once per period)."""
+        if self.tx_filter is not None:
+            due = self.tx_filter.release(self.filter_clock())
+            if due:
+                self._send_frames(self.bus, due)
 
     def flush(self) -> None:
         if self._out:

@@ -1,5 +1,8 @@
 """The ``hil`` command: the bench's front door.
 
+    hil run         run a scenario on the bench: plant, controllers, recorder as processes over Zenoh CAN
+    hil scenarios   the built-in scenarios
+    hil faults      the fault kinds a scenario can inject, with their parameters
     hil loop        closed loop in one process: a circle with the thesis's controllers, energy and tracking
     hil demo        plant demonstration: DHPMS pumping, a fixed DVS valve schedule, energy accounts
     hil experiment  the thesis's Table 7 matrix on the bench, with Tables 7-10 next to the thesis
@@ -14,7 +17,10 @@ import time
 
 from hil.params import ParameterError
 
-COMMANDS = {"loop": "closed-loop circle with the thesis's controllers (in one process)",
+COMMANDS = {"run": "run a scenario on the bench (separate processes over the virtual CAN bus)",
+            "scenarios": "list the built-in scenarios",
+            "faults": "list the fault kinds and their parameters",
+            "loop": "closed-loop circle with the thesis's controllers (in one process)",
             "demo": "plant demonstration: DHPMS pumping, fixed DVS valve schedule, energies",
             "experiment": "the thesis's Table 7 matrix; Tables 7-10 next to the thesis's numbers",
             "params": "list the parameter files"}
@@ -80,6 +86,20 @@ def main(argv=None) -> int:
         return 0 if argv else 2
     cmd, rest = argv[0], argv[1:]
     try:
+        if cmd == "run":
+            from hil.run import supervisor
+            return supervisor.main(rest)
+        if cmd == "scenarios":
+            from hil import scenario
+            rows = scenario.list_builtin()
+            w = max(len(n) for n, _ in rows)
+            for name, text in rows:
+                print(f"{name:<{w}}  {text}")
+            return 0
+        if cmd == "faults":
+            from hil import faults
+            print(faults.describe_kinds())
+            return 0
         if cmd == "loop":
             return loop_main(rest)
         if cmd == "demo":

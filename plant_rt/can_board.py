@@ -10,6 +10,10 @@ No process management and no timing here (the plant process's supervisor owns th
 * ``publish()`` / ``step()``: send the board's latest raw frame (three measurement frames, plus the board
   heartbeat every ``heartbeat_every`` periods, in one transport message); ``step`` advances the board first.
 
+Bus faults: ``tx_filter`` (a ``hil.can.netem.CanFaultFilter``) acts on every frame the board sends, on
+``clock``. Lockstep: ``lockstep_ack`` sends ``SyncAck`` after each period's frames, never filtered (it is
+the bench's own protocol, as ``Sync``), so a controller waiting for a lost frame goes on.
+
 Realtime latency: set ``command_stamps`` to a list and the sender timestamps of the command frames taken
 are appended to it.
 
@@ -56,6 +60,8 @@ class CanBoard:
         self._fields: set[str] = set()
         self._pending = getattr(bus, "pending", None)
         self.command_stamps: list | None = None           # a list: the sender stamps of command frames taken
+        self.lockstep_ack = False                         # send SyncAck after each period's frames (lockstep)
+        self.tx_filter = None                             # hil.can.netem.CanFaultFilter on what the board sends
 
     # ------------------------------------------------------------------ receiving
     def _take(self, msg) -> int | None:
@@ -140,6 +146,10 @@ class CanBoard:
         msgs = self.codec.encode_raw(raw)
         if self.heartbeat_every > 0 and raw.seq % self.heartbeat_every == 0:
             msgs.append(self._heartbeat_frame())
+        if self.tx_filter is not None:
+            msgs = self.tx_filter.process(msgs, self.clock())
+        if self.lockstep_ack:
+            msgs.append(self.codec.encode_sync_ack(raw.seq))
         self._send(msgs)
 
     def step(self):

@@ -237,4 +237,5 @@ def test_frame_bit_counts_by_hand():
     rows = cat.load_table()
     meas = sum(r["load"] for r in rows if r["name"].startswith("Meas"))
     assert 0.3 < meas < 0.45                               # the 1 ms measurements: ~39 % of a 1/5 Mbit/s bus
-    assert sum(r["load_worst"] for r in rows) < 0.7        # everything at its budgeted rate
+    lockstep_only = ("Sync", "SyncAck")                    # the bench's protocol: not on the bus in realtime
+    assert sum(r["load_worst"] for r in rows if r["name"] not in lockstep_only) < 0.7   # at budgeted rates

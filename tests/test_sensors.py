@@ -330,8 +330,8 @@ def test_fault_requests_are_checked():
         board.inject("pressure.boom.A", bias=1.0)
     with pytest.raises(TypeError):
         board.inject("pressure.tank", offset=1.0)
-    with pytest.raises(NotImplementedError):
-        board.inject("pressure.tank", drift=1.0)
+    with pytest.raises(ValueError):
+        board.inject("pressure.tank", missed_counts=0.1)      # missed counts exist on counters only
     with pytest.raises(ValueError):
         board.inject("pressure.tank", noise=-1.0)
     with pytest.raises(TypeError):

@@ -117,6 +117,12 @@ FRAMES: tuple[Frame, ...] = (
           "in realtime", (Sig("Period", 32, comment="I/O period the plant is to advance through; sent after "
                                                     "the commands of that period"),),
           "Lockstep sync: advance the plant one I/O period", per_s=1000.0),
+    Frame(0x011, "SyncAck", 4, "Board", ("Controller",), 1.0, "1 ms in lockstep, after the measurement frames of "
+          "the period; not sent in realtime",
+          (Sig("Period", 32, comment="the sequence number of the board's measurement frames of the period just "
+                                     "completed"),),
+          "Lockstep: the board has completed the period (sent even when its measurement frames are lost, so a "
+          "controller waiting in lockstep goes on with the last frame it has, as on its timer)", per_s=1000.0),
     Frame(0x020, "ControllerHeartbeat", 5, "Controller", ("Board",), 10.0, "10 ms",
           (Sig("Counter", 32, comment="increments by one per heartbeat"),
            Sig("State", 8, choices=_CTRL_STATE)),

@@ -200,7 +200,7 @@ class Codec:
         self.layouts = {m.name: Layout(m) for m in db.messages}
         self.by_id = {(lay.frame_id, lay.is_extended): lay for lay in self.layouts.values()}
         L = self.layouts
-        for name in ("Sync", "ControllerHeartbeat", "BoardHeartbeat", "ValveCommand", "PropCommand",
+        for name in ("Sync", "SyncAck", "ControllerHeartbeat", "BoardHeartbeat", "ValveCommand", "PropCommand",
                      "SpeedSetpoint", "DhpmsWindows0", "DhpmsWindows1", "MeasPressCount", "MeasFlowTempCoilLift",
                      "MeasCoilTilt"):
             if name not in L:
@@ -217,6 +217,8 @@ class Codec:
         self.angle_lsb = w.scale["On_P0_A"]
         self.spool_lsb = L["PropCommand"].scale["Spool_lift"]
         self.speed_lsb = L["SpeedSetpoint"].scale["Speed"]
+        self.SYNC_ID = L["Sync"].frame_id
+        self.SYNC_ACK_ID = L["SyncAck"].frame_id
 
     def _check_layouts(self) -> None:
         """The field order the encoders below rely on (the DBC may move signals, not reorder these)."""
@@ -324,6 +326,9 @@ class Codec:
 
     def encode_sync(self, period: int) -> can.Message:
         return self.message("Sync", [int(period) & 0xFFFFFFFF])
+
+    def encode_sync_ack(self, seq: int) -> can.Message:
+        return self.message("SyncAck", [int(seq) & 0xFFFFFFFF])
 
     def encode_controller_heartbeat(self, counter: int, state: int = 1) -> can.Message:
         return self.message("ControllerHeartbeat", [int(counter) & 0xFFFFFFFF, int(state)])

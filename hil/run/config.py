@@ -26,7 +26,17 @@ class RunConfig:
     frame_timeout_s: float = 2.0
     startup_timeout_s: float = 180.0      # a cold numba cache compiles the plant for ~40-60 s
     safe_run_s: float = 0.2               # after a watchdog trip the plant keeps running this long in safe state
+    links: str = "direct"                 # direct: peers that find each other through the hub (gossip) and
+    #                                       link plant <-> controller directly; hub: clients routed by the hub
     extra: dict = field(default_factory=dict)
+
+    def zenoh_kwargs(self) -> dict:
+        """How a process's session joins the run (``hil.can.config.resolve`` arguments besides connect)."""
+        if self.links == "direct":
+            return {"mode": "peer", "gossip": True}
+        if self.links == "hub":
+            return {"mode": "client"}
+        raise ValueError(f"links must be 'direct' or 'hub', got {self.links!r}")
 
     def dump(self, path) -> None:
         pathlib.Path(path).write_text(json.dumps(asdict(self), indent=1))

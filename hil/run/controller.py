@@ -89,7 +89,7 @@ class ControllerNode:
         self.dt = float(P["simulation"]["integration"]["io_period_s"])
         self.k = 0
         clock = (lambda: self.k * self.dt) if self.lockstep else time.time
-        self.bus = can.Bus(interface="zenoh", channel=cfg.channel, connect=cfg.endpoint, mode="client",
+        self.bus = can.Bus(interface="zenoh", channel=cfg.channel, connect=cfg.endpoint, **cfg.zenoh_kwargs(),
                            clock=clock, connect_timeout=30.0)
         self.io = CanIO(self.bus, batch=self.lockstep, first_frame_timeout=cfg.frame_timeout_s)
         self.session = self.bus.session
@@ -98,7 +98,20 @@ class ControllerNode:
         want = {"plant"} | ({"recorder"} if cfg.record else set())
         topics.wait_for(self.session, want, cfg.startup_timeout_s, "controller")
         self.io.wait_frame(None, cfg.startup_timeout_s)          # the board's frame at power-up
-        self.stack = ControllerStack(spec, P, self.io, home=trajectory_of(spec, P)(0.0), io_period=self.dt)
+        from hil.can.netem import CanFaultFilter
+        from hil.faults import TimingFaults
+        from hil.run import faulting
+
+        self.faults = faulting.scenario_faults(self.scn)
+        ctl_faults = faulting.bus_faults(self.faults, "Controller")
+        if ctl_faults:
+            self.io.link.tx_filter = CanFaultFilter(ctl_faults, spec.seed)
+            self.io.link.filter_clock = clock
+        self.timing_faults = TimingFaults(self.faults, spec.seed, loop="motion")
+        self.io_faults = TimingFaults(self.faults, spec.seed, loop="io")
+        self.events: list[dict] = []
+        self.stack = ControllerStack(spec, P, self.io, home=trajectory_of(spec, P)(0.0), io_period=self.dt,
+                                     step_hook=self._motion_hook)
         self.stack.io_time = 0.0
         self.n = self.stack.n_periods
         self.hb_every = max(1, int(round(cfg.heartbeat_s / self.dt)))
@@ -107,13 +120,40 @@ class ControllerNode:
         self.dhpms_layout = C.STANDARD[C.CONTROLLER_DHPMS].layout
         self.timing_layout = C.STANDARD[C.TIMING].layout
         self.rows = np.zeros((self.n, S.LOOP_WIDTH))
-        self.timing = {"jitter_us": [], "compute_us": [], "overruns": 0}
+        self.timing = {"jitter_us": [], "compute_us": [], "wait_us": [], "overruns": 0}
         self.status = "ok"
         self.slow_io = None
 
+    def _motion_hook(self, t: float) -> bool:
+        """Controller-host timing faults of the motion-control step: skipped (both modes), late (realtime)."""
+        tf = self.timing_faults
+        if not tf.faults:
+            return True
+        if not self.lockstep:
+            delay = tf.delay_s(t)
+            if delay > 0.0:
+                time.sleep(delay)
+        return not tf.skip_step(t)
+
+    def _fault_events(self) -> None:
+        from hil.run import faulting
+
+        evs = self.timing_faults.take_events() + self.io_faults.take_events()
+        flt = self.io.link.tx_filter
+        if flt is not None:
+            evs += flt.take_events()
+        for ev in evs:
+            rec = faulting.event_record(ev, "controller")
+            self.events.append(rec)
+            self.rec.publish_json("/events", self._stamp(self.k), rec)
+
+    def _stamp(self, k: int) -> int:
+        return int(round(k * self.dt * 1e9)) if self.lockstep else time.time_ns()
+
     def _publish(self, k: int, row) -> None:
         stack = self.stack
-        t = int(round(k * self.dt * 1e9))
+        self._fault_events()
+        t = self._stamp(k)
         stack.io_time = k * self.dt
         if not self.cfg.record:
             return
@@ -157,17 +197,26 @@ class ControllerNode:
 
     def _lockstep(self) -> None:
         io, stack, cfg = self.io, self.stack, self.cfg
+        tm = self.timing
+        clock = time.perf_counter
         for k in range(self.n):
             self.k = k
-            with io.snapshot() as raw:
-                seq = raw.seq
-                self.rows[k] = row = stack.period(k)
+            t0 = clock()
+            if self.io_faults.faults and self.io_faults.skip_step(k * self.dt):
+                row = self.rows[k] = self.rows[k - 1] if k else stack.row   # the I/O step does not run
+            else:
+                with io.snapshot():
+                    self.rows[k] = row = stack.period(k)
             if k % self.hb_every == 0:
                 io.heartbeat(RUNNING)
+            io.link.pump()
             io.sync(k)
             self._publish(k, row)
             self._progress(k)
-            io.wait_frame(seq, cfg.frame_timeout_s)
+            t1 = clock()
+            io.wait_frame(k, cfg.frame_timeout_s)           # the board's frame after period k (or its SyncAck)
+            tm["compute_us"].append((t1 - t0) * 1e6)
+            tm["wait_us"].append((clock() - t1) * 1e6)
         self.k = self.n
         io.heartbeat(STOPPING)
         io.sync(self.n)
@@ -186,10 +235,18 @@ class ControllerNode:
 
                 raise BoardTimeout(f"no sensor frame from the I/O board for {io.frame_age():.2f} s "
                                    f"(limit {cfg.frame_timeout_s:g} s) on {self.bus.channel_info}")
-            with io.snapshot():
-                self.rows[k] = row = stack.period(k)
+            if self.io_faults.faults:
+                delay = self.io_faults.delay_s(k * dt)
+                if delay > 0.0:
+                    time.sleep(delay)
+            if self.io_faults.faults and self.io_faults.skip_step(k * dt):
+                row = self.rows[k] = self.rows[k - 1] if k else stack.row
+            else:
+                with io.snapshot():
+                    self.rows[k] = row = stack.period(k)
             if k % self.hb_every == 0:
                 io.heartbeat(RUNNING)
+            io.link.pump()
             end = time.monotonic()
             tm["jitter_us"].append((start - deadline) * 1e6)
             tm["compute_us"].append((end - start) * 1e6)
@@ -202,6 +259,7 @@ class ControllerNode:
 
     def result(self) -> dict:
         from hil import stack as S
+        from hil.run import faulting
 
         done = self.rows[:max(self.k, 1)]
         log = S.log_of(done)
@@ -217,8 +275,14 @@ class ControllerNode:
             "motion_steps": self.stack.motion_steps, "skipped_steps": self.stack.skipped_steps,
             "bus": {"errors": dict(self.io.errors), "frames_received": self.io.link.frames_received},
             "timing": {"period_jitter_us_p99": p99(tm["jitter_us"]), "compute_us_p99": p99(tm["compute_us"]),
-                       "overruns": tm["overruns"]},
+                       "compute_us_mean": float(np.mean(tm["compute_us"])) if tm["compute_us"] else None,
+                       "wait_us_mean": float(np.mean(tm["wait_us"])) if tm["wait_us"] else None,
+                       "wait_us_p99": p99(tm["wait_us"]), "overruns": tm["overruns"]},
             "board": getattr(self, "identity", None),
+            "events": self.events,
+            "fault_effects": faulting.tracking_effects(self.faults, log, self.dt),
+            "netem": self.io.link.tx_filter.stats() if self.io.link.tx_filter is not None else [],
+            "timing_fault_steps": {**self.timing_faults.counts, **self.io_faults.counts},
         }
 
     def finish(self) -> None:

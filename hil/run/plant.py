@@ -75,12 +75,23 @@ class PlantNode:
         self.n = int(round(self.duration / self.dt))
         self.board = MockIOBoard(plant, SensorBoard(P, spec.seed))
         clock = (lambda: plant.t) if self.lockstep else time.time
-        self.bus = can.Bus(interface="zenoh", channel=cfg.channel, connect=cfg.endpoint, mode="client",
+        self.bus = can.Bus(interface="zenoh", channel=cfg.channel, connect=cfg.endpoint, **cfg.zenoh_kwargs(),
                            clock=clock, connect_timeout=30.0)
         self.cb = CanBoard(self.board, self.bus, heartbeat_every=10,
                            clock=(lambda: plant.t) if self.lockstep else time.monotonic)
         self.session = self.bus.session
         self.rec = topics.RecordingLink(self.session, "plant", cfg.record)
+        from hil.can.netem import CanFaultFilter
+        from hil.run import faulting
+        from plant_rt.faults import FaultInjector
+
+        self.faults = faulting.scenario_faults(self.scn)
+        self.injector = FaultInjector(self.faults, plant, self.board, seed=spec.seed)
+        board_faults = faulting.bus_faults(self.faults, "Board")
+        if board_faults:
+            self.cb.tx_filter = CanFaultFilter(board_faults, spec.seed)
+        self.cb.lockstep_ack = self.lockstep
+        self.windows = faulting.WindowStats()
         self.truth = TruthSampler(plant)
         self.truth_layout = C.STANDARD[C.PLANT_TRUTH].layout
         self.timing_layout = C.STANDARD[C.TIMING].layout
@@ -98,20 +109,43 @@ class PlantNode:
 
     # ------------------------------------------------------------------ helpers
     def t_ns(self) -> int:
-        return int(round(self.plant.t * 1e9))
+        """The recording's time of now: simulated in lockstep, the Unix clock in realtime."""
+        return int(round(self.plant.t * 1e9)) if self.lockstep else time.time_ns()
 
     def event(self, kind: str, **fields) -> None:
         ev = {"kind": kind, "t_s": self.plant.t, "source": "plant", **fields}
         self.events.append(ev)
         self.rec.publish_json("/events", self.t_ns(), ev)
 
+    def _fault_event(self, ev) -> None:
+        from hil.run import faulting
+
+        self.windows.on_event(ev, self.truth.relief_events, self.cb.watchdog_trips)
+        rec = faulting.event_record(ev, "plant")
+        self.events.append(rec)
+        self.rec.publish_json("/events", self.t_ns(), rec)
+
+    def _step(self) -> None:
+        """Faults whose time has come, then one I/O period of the board (frames published)."""
+        for ev in self.injector.before_period():
+            self._fault_event(ev)
+        self.cb.step()
+        self.periods_run += 1
+        flt = self.cb.tx_filter
+        if flt is not None:
+            for ev in flt.take_events():
+                self._fault_event(ev)
+
     def _record(self, period_us: float, jitter_us: float, latency_us: float, compute_us: float, overrun: bool):
         vec = self.truth.sample(self.plant)
         s = self.plant.s
         from plant_rt import layout as L
         p_cyl = s[L.S_P_CYL:L.S_P_CYL + 4]
-        self.p_max = max(self.p_max, float(p_cyl.max()), float(s[L.S_P_LINE:L.S_P_LINE + 2].max()))
+        p_now = max(float(p_cyl.max()), float(s[L.S_P_LINE:L.S_P_LINE + 2].max()))
+        self.p_max = max(self.p_max, p_now)
         self.p_min_chamber = min(self.p_min_chamber, float(p_cyl.min()))
+        if self.windows.active:
+            self.windows.sample(p_now / 1e6)
         if not self.cfg.record:
             return
         t = self.t_ns()
@@ -129,10 +163,10 @@ class PlantNode:
     # ------------------------------------------------------------------ loops
     def run(self) -> None:
         cfg = self.cfg
+        if self.modbus is not None:
+            self.modbus.start()                           # before the token: the controller connects on seeing it
         token = topics.declare_alive(self.session, "plant")
         try:
-            if self.modbus is not None:
-                self.modbus.start()
             want = {"controller"} | ({"recorder"} if cfg.record else set())
             topics.wait_for(self.session, want, cfg.startup_timeout_s, "plant")
             print("ready", flush=True)
@@ -162,11 +196,10 @@ class PlantNode:
             if period != k:
                 self.event("sync_mismatch", message=f"sync for period {period} while at period {k}")
             self._watchdog()
-            if self.modbus is not None and k % 10 == 0:
+            if self.modbus is not None and k % 20 == 0:
                 self.modbus.update(self.plant.t)
             t0 = time.perf_counter()
-            cb.step()
-            self.periods_run += 1
+            self._step()
             now = time.perf_counter()
             self._record((now - wall) * 1e6, 0.0, float("nan"), (now - t0) * 1e6, False)
             wall = now
@@ -178,8 +211,7 @@ class PlantNode:
     def _run_free(self, seconds: float) -> None:
         """Keep advancing without a controller (safe state) for ``seconds`` of plant time."""
         for _ in range(int(round(seconds / self.dt))):
-            self.cb.step()
-            self.periods_run += 1
+            self._step()
             self._record(0.0, 0.0, float("nan"), 0.0, False)
 
     def _realtime(self) -> None:
@@ -199,10 +231,9 @@ class PlantNode:
             now_wall = time.time()
             lat = (now_wall - max(stamps)) * 1e6 if stamps else float("nan")
             self._watchdog()
-            if self.modbus is not None and k % 10 == 0:
+            if self.modbus is not None and k % 20 == 0:
                 self.modbus.update(self.plant.t)
-            cb.step()
-            self.periods_run += 1
+            self._step()
             end = time.monotonic()
             jitter = (start - deadline) * 1e6
             period = (start - last_start) * 1e6 if last_start is not None else dt * 1e6
@@ -231,8 +262,7 @@ class PlantNode:
     def _run_free_realtime(self, k: int, t0: float) -> None:
         for j in range(int(round(self.cfg.safe_run_s / self.dt))):
             wait_until(t0 + (k + 1 + j) * self.dt)
-            self.cb.step()
-            self.periods_run += 1
+            self._step()
             self._record(0.0, 0.0, float("nan"), 0.0, False)
 
     # ------------------------------------------------------------------ end
@@ -262,6 +292,8 @@ class PlantNode:
                        "latency_us_p50": float(np.median(tm["latency_us"])) if tm["latency_us"] else None,
                        "overruns": tm["overruns"]},
             "events": self.events,
+            "fault_windows": self.windows.finish(self.truth.relief_events, self.cb.watchdog_trips),
+            "netem": self.cb.tx_filter.stats() if self.cb.tx_filter is not None else [],
         }
 
     def finish(self, token) -> None:

@@ -43,7 +43,7 @@ class RecorderNode:
         self.lockstep = cfg.time == "lockstep"
         out = pathlib.Path(cfg.out_dir)
         self.path = out / "run.mcap"
-        plan = zcfg.resolve(mode="client", connect=cfg.endpoint, connect_timeout=30.0)
+        plan = zcfg.resolve(connect=cfg.endpoint, connect_timeout=30.0, **cfg.zenoh_kwargs())
         self.session, _ = zcfg.open_session(plan)
         scenario_text = pathlib.Path(cfg.scenario_path).read_text()
         self.rec = Recorder(self.path, epoch="sim" if self.lockstep else "unix",

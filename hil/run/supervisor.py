@@ -27,7 +27,6 @@ import time
 from hil.run.config import RunConfig, read_result
 
 ROLES = ("recorder", "plant", "controller")
-FAULT_EVENTS = ("fault_start", "fault_end")
 
 
 class RunFailure(RuntimeError):
@@ -101,7 +100,7 @@ class Supervisor:
     def _open_hub(self):
         from hil.can import config as zcfg
 
-        plan = zcfg.resolve(mode="peer", listen=self.cfg.endpoint)
+        plan = zcfg.resolve(mode="peer", listen=self.cfg.endpoint, gossip=self.cfg.links == "direct")
         self.hub, _ = zcfg.open_session(plan)
 
     def _stop(self, role: str, grace: float = 5.0) -> None:
@@ -184,8 +183,11 @@ class Supervisor:
         ctl = read_result(cfg, "controller") or {}
         sim_s = float(plant.get("sim_s", ctl.get("sim_s", 0.0)) or 0.0)
         pt, ct = plant.get("timing", {}), ctl.get("timing", {})
-        events = plant.get("events", [])
-        faults = [e for e in events if e.get("kind") in FAULT_EVENTS]
+        events = sorted(plant.get("events", []) + ctl.get("events", []), key=lambda e: e.get("t_s", 0.0))
+        from hil.run import faulting
+
+        faults = faulting.merge(faulting.scenario_faults(self.scn), plant.get("fault_windows"),
+                                ctl.get("fault_effects"), (plant.get("netem") or []) + (ctl.get("netem") or []))
         return {
             "status": "ok" if failure is None else "failed",
             "failure": failure,
