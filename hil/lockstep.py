@@ -2,7 +2,8 @@
 
 Per 1 ms I/O period the controller stack (``hil.stack``: the thesis's controllers behind the drivers)
 runs on the board's latest sensor frame, then the board advances the plant one period. The controllers see
-only the drivers. Deterministic: the same spec and seed give bit-identical results. The same stack runs
+only the drivers. Deterministic: the same spec and seed give bit-identical results. Plant, board, sensor and controller-timing
+faults (``faults=``, ``hil.faults.Fault``s) act as in ``hil run``; bus faults need the bench bus. The same stack runs
 in the controller process of ``hil run`` with the CAN backend instead (``hil.run``).
 """
 
@@ -80,7 +81,7 @@ def build_plant(spec: RunSpec, P: dict, x0) -> Plant:
 class ClosedLoop:
     """Build and run one closed loop (see module doc)."""
 
-    def __init__(self, spec: RunSpec, P: dict | None = None, prop_maps=None):
+    def __init__(self, spec: RunSpec, P: dict | None = None, prop_maps=None, faults=()):
         if spec.controller not in CONTROLLERS:
             raise params.ParameterError(f"system.controller must be one of {', '.join(CONTROLLERS)}; "
                                         f"got {spec.controller!r}")
@@ -90,8 +91,21 @@ class ClosedLoop:
         self.plant = build_plant(spec, P, x0)
         self.board = MockIOBoard(self.plant, SensorBoard(P, spec.seed))
         self.io = InMemoryIO(self.board)
+        self.faults = list(faults)
+        self.injector = self.timing = None
+        self.fault_events: list = []
+        if self.faults:
+            from hil.faults import FaultError, TimingFaults
+            from plant_rt.faults import FaultInjector
+
+            bus = [str(f) for f in self.faults if f.where == "bus"]
+            if bus:
+                raise FaultError(f"bus faults need the bench bus (hil run): {', '.join(bus)}")
+            self.injector = FaultInjector(self.faults, self.plant, self.board, seed=spec.seed)
+            self.timing = TimingFaults(self.faults, spec.seed, loop="motion")
+        hook = (lambda t: not self.timing.skip_step(t)) if self.timing is not None and self.timing.faults else None
         self.stack = ControllerStack(spec, P, self.io, home=x0, prop_maps=prop_maps,
-                                     io_period=self.plant.io_period)
+                                     io_period=self.plant.io_period, step_hook=hook)
         self.traj, self.duration, self.motion_dt = self.stack.traj, self.stack.duration, self.stack.motion_dt
 
     @property
@@ -108,8 +122,12 @@ class ClosedLoop:
         n = stack.n_periods
         rows = np.zeros((n, _stack.LOOP_WIDTH))
         wall = time.perf_counter()
+        inj, timing, events = self.injector, self.timing, self.fault_events
         for k in range(n):
             rows[k] = stack.period(k)
+            if inj is not None:
+                events += inj.before_period()
+                events += timing.take_events()
             board.step()
             if progress is not None and k % 500 == 0:
                 progress(k * plant.io_period, self.duration)
@@ -119,7 +137,8 @@ class ClosedLoop:
                   "E_IN_lines": e["E_IN"].tolist(), "E_OUT_cylinders": e["E_OUT"].tolist()}
         return Result(self.spec, np.arange(n) * plant.io_period, _stack.log_of(rows), energy,
                       stack.energy_measured(), e["losses"], wall,
-                      {"cavitation_s": plant.s[L.S_CAV:L.S_CAV + 4].tolist(), "mode_name": stack.mode_name})
+                      {"cavitation_s": plant.s[L.S_CAV:L.S_CAV + 4].tolist(), "mode_name": stack.mode_name,
+                       "fault_events": list(events)})
 
 
 def summary(result: Result) -> dict:
