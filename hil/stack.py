@@ -112,6 +112,7 @@ class ControllerStack:
         self.motion_steps = self.skipped_steps = 0
         self.out = None                                    # the valve controller's last output
         self.row = np.zeros(LOOP_WIDTH)
+        self.shaft = (0.0, math.nan)                       # measured shaft speed and angle of the last period
 
     def mode_name(self, number: int) -> str:
         """The name of an actual-mode number (Table 3; the proportional controllers have no modes)."""
@@ -133,6 +134,7 @@ class ControllerStack:
         flows = io.flow.flows()
         volumes = io.flow.volumes()
         torque = io.torque_speed.torque()
+        self.shaft = (speed, angle)
         p_line = p[0:2]
         pt = p[6]
         if self.kind != "proportional":

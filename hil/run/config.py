@@ -25,7 +25,7 @@ class RunConfig:
     heartbeat_s: float = 0.01
     frame_timeout_s: float = 2.0
     startup_timeout_s: float = 180.0      # a cold numba cache compiles the plant for ~40-60 s
-    safe_run_s: float = 0.2               # after a watchdog trip the plant keeps running this long in safe state
+    safe_run_s: float = 0.5               # after a watchdog trip the plant keeps running this long in safe state
     links: str = "direct"                 # direct: peers that find each other through the hub (gossip) and
     #                                       link plant <-> controller directly; hub: clients routed by the hub
     extra: dict = field(default_factory=dict)

@@ -164,7 +164,7 @@ class ControllerNode:
         if stack.dhpms.decisions != self._decisions:
             self._decisions = stack.dhpms.decisions
             self.rec.publish("/controller/dhpms", t, self.dhpms_layout.encode(
-                _dhpms_vector(stack, row[12:14], self.io.torque_speed.speed(), self.io.torque_speed.angle())))
+                _dhpms_vector(stack, row[12:14], *stack.shaft)))
 
     def run(self) -> None:
         self._decisions = 0

@@ -8,15 +8,22 @@ writes (``recordings.writer.Recorder``: chunked, indexed, flushed every 0.5 s, s
 its last half second). Times: lockstep runs are recorded in simulated time (log time = sample time: a
 rerun gives the same recording); realtime runs on the Unix epoch, log time = time received.
 
+Lockstep recordings are written in a deterministic order: the plant's and the controller's streams (each
+in order: one session, one priority) are merged by log time, the plant first on a tie (the causal order of a
+lockstep period), whatever order the two links delivered them in. The source of a CAN sample is the sender
+of its frames in the catalogue; frames of anyone else (a tool on the bus) are written as they come.
+
 A producer's end marker is acknowledged once all its samples are in; SIGTERM/SIGINT (from the supervisor)
 ends the recording after the queue is written, with DIR/summary.json as '/summary' if it is there.
 """
 
 from __future__ import annotations
 
+import collections
 import json
 import pathlib
 import queue
+import struct
 import signal
 import sys
 import threading
@@ -30,6 +37,11 @@ from hil.run.config import RunConfig, write_result
 # ZenohBus flag bits -> recordings.channels CAN_FLAG_* bits
 _FLAG_MAP = ((1, 1 << 0), (2, 1 << 1), (4, 1 << 2), (8, 1 << 3), (32, 1 << 4), (16, 1 << 5))
 _SKIP_DECODE = ("Sync", "MeasPressCount", "MeasFlowTempCoilLift", "MeasCoilTilt")
+_FIRST = struct.Struct("<BBId")             # a ZenohBus sample's first frame header, after the version byte
+SOURCES = ("plant", "controller")
+_TOPIC_SOURCE = {"/plant/truth": "plant", "/timing": "plant", "/loop": "controller",
+                 "/controller/mbc": "controller", "/controller/dhpms": "controller",
+                 "/controller/timing": "controller", "/sensors": "controller"}
 
 
 class RecorderNode:
@@ -54,6 +66,11 @@ class RecorderNode:
         self.raw_layout = C.STANDARD[C.CAN_RAW].layout
         self.db = load()
         self._msg_by_id = {m.frame_id: m for m in self.db.messages}
+        from hil.can.catalogue import FRAMES
+
+        self._id_source = {f.frame_id: ("plant" if f.sender == "Board" else "controller") for f in FRAMES}
+        self.streams = {src: collections.deque() for src in SOURCES}
+        self.ended: set[str] = set()
         self.q: queue.Queue = queue.Queue()
         self.received: Counter = Counter()
         self.expected: dict[str, dict] = {}
@@ -73,6 +90,23 @@ class RecorderNode:
     def _on_can(self, sample) -> None:
         self.q.put(("can", sample.payload.to_bytes(), time.time_ns()))
 
+    def _source_of(self, kind: str, data: bytes) -> tuple[str | None, int]:
+        """(source, log time) of a queued sample; source None: not part of the deterministic merge."""
+        try:
+            if kind == "can":
+                _, _, aid, ts = _FIRST.unpack_from(data, 1)
+                return self._id_source.get(aid), int(round(ts * 1e9))
+            t, payload = topics.unpack(data)
+        except (struct.error, ValueError):
+            return None, 0
+        src = _TOPIC_SOURCE.get(kind)
+        if src is None and kind == "/events":
+            try:
+                src = json.loads(payload).get("source")
+            except ValueError:
+                src = None
+        return (src if src in SOURCES else None), t
+
     def _on_rec(self, sample) -> None:
         key = str(sample.key_expr)
         data = sample.payload.to_bytes()
@@ -81,6 +115,7 @@ class RecorderNode:
             with self._lock:
                 self.expected[role] = json.loads(data)["counts"]
             self._check_ends()
+            self.q.put(("end", role.encode(), 0))
             return
         if key.startswith(f"{topics.REC}/ack/"):
             return
@@ -145,6 +180,40 @@ class RecorderNode:
         else:
             self.rec.write_raw(h, t, payload, log_time_ns=log_t)
 
+    def _write(self, kind: str, data: bytes, recv_ns: int) -> None:
+        if kind == "can":
+            self._write_can(data, recv_ns)
+        else:
+            self._write_topic(kind, data, recv_ns)
+
+    def _take(self, kind: str, data: bytes, recv_ns: int) -> None:
+        if kind == "end":
+            self.ended.add(data.decode())
+        elif not self.lockstep:
+            self._write(kind, data, recv_ns)
+        else:
+            src, t = self._source_of(kind, data)
+            if src is None:
+                self._write(kind, data, recv_ns)
+            else:
+                self.streams[src].append((t, kind, data, recv_ns))
+        self._merge(final=False)
+
+    def _merge(self, final: bool) -> None:
+        """Write the merged streams as far as both are known (all of them when ``final``)."""
+        a, b = self.streams["plant"], self.streams["controller"]
+        while a or b:
+            if a and b:
+                q = a if a[0][0] <= b[0][0] else b
+            elif a and (final or "controller" in self.ended):
+                q = a
+            elif b and (final or "plant" in self.ended):
+                q = b
+            else:
+                return
+            _, kind, data, recv_ns = q.popleft()
+            self._write(kind, data, recv_ns)
+
     def run(self) -> None:
         token = topics.declare_alive(self.session, "recorder")
         print("ready", flush=True)
@@ -154,10 +223,8 @@ class RecorderNode:
                     kind, data, recv_ns = self.q.get(timeout=0.1)
                 except queue.Empty:
                     continue
-                if kind == "can":
-                    self._write_can(data, recv_ns)
-                else:
-                    self._write_topic(kind, data, recv_ns)
+                self._take(kind, data, recv_ns)
+            self._merge(final=True)
         finally:
             token.undeclare()
             self.close()
