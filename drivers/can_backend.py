@@ -64,6 +64,8 @@ class CanLink:
         self._pending = getattr(bus, "pending", None)
         self._out: list = []
         self._held = 0
+        self._pinned = None                         # the frame a snapshot holds (None: the latest)
+        self.recent: dict[int, object] = {}         # the last complete frames by seq (lockstep picks by period)
         self.dh_update = 0
         self.acked_seq: int | None = None           # lockstep: the board's last SyncAck
         self.tx_filter = None                       # hil.can.netem.CanFaultFilter on what the controllers send
@@ -84,6 +86,10 @@ class CanLink:
             if raw is not None:
                 self.raw = raw
                 self.raw_time = time.monotonic()
+                recent = self.recent
+                recent[raw.seq] = raw
+                if len(recent) > 16:
+                    del recent[next(iter(recent))]
         elif name == "SyncAck":
             self.acked_seq = vals[0]
         elif name == "BoardHeartbeat":
@@ -104,6 +110,8 @@ class CanLink:
             self._dispatch(m)
 
     def frame(self):
+        if self._pinned is not None:
+            return self._pinned
         if not self._held:
             self.drain()
         if self.raw is None:
@@ -273,16 +281,27 @@ class CanIO(base.BoardIO):
             super().poll()
 
     @contextlib.contextmanager
-    def snapshot(self):
-        """Take the frames waiting now and read only that sensor frame inside the block."""
+    def snapshot(self, seq: int | None = None):
+        """Take the frames waiting now and read only that sensor frame inside the block. ``seq``: read the
+        frame of that I/O period instead of the latest (lockstep, where the board may already have sent the
+        next one), or the newest before it when it was lost."""
         link = self.link
         if not link._held:
             link.drain()
+        pinned = None
+        if seq is not None and not link._held:
+            pinned = link.recent.get(seq)
+            if pinned is None:
+                older = [s for s in link.recent if _newer(seq, s)]
+                pinned = link.recent[max(older, key=lambda s: (s - seq) & 0xFFFFFFFF)] if older else link.raw
+            link._pinned = pinned
         link._held += 1
         try:
-            yield link.raw
+            yield pinned if pinned is not None else link.raw
         finally:
             link._held -= 1
+            if pinned is not None:
+                link._pinned = None
 
     @property
     def raw(self):

@@ -3,6 +3,9 @@
     hil run         run a scenario on the bench: plant, controllers, recorder as processes over Zenoh CAN
     hil scenarios   the built-in scenarios
     hil faults      the fault kinds a scenario can inject, with their parameters
+    hil rerun       the controllers open loop on a lockstep recording's sensor frames: where their outputs differ
+    hil plot        figures of a recording (thesis Fig. 52-53: tracking, modes, DFCUs, pressures, flows, powers)
+    hil inspect     what a recording holds: channels, counts, events, faults, summary
     hil loop        closed loop in one process: a circle with the thesis's controllers, energy and tracking
     hil demo        plant demonstration: DHPMS pumping, a fixed DVS valve schedule, energy accounts
     hil experiment  the thesis's Table 7 matrix on the bench, with Tables 7-10 next to the thesis
@@ -20,6 +23,9 @@ from hil.params import ParameterError
 COMMANDS = {"run": "run a scenario on the bench (separate processes over the virtual CAN bus)",
             "scenarios": "list the built-in scenarios",
             "faults": "list the fault kinds and their parameters",
+            "rerun": "rerun the controllers on a lockstep recording (open loop); report where outputs differ",
+            "plot": "PNG figures of a recording",
+            "inspect": "channels, counts, events and summary of a recording",
             "loop": "closed-loop circle with the thesis's controllers (in one process)",
             "demo": "plant demonstration: DHPMS pumping, fixed DVS valve schedule, energies",
             "experiment": "the thesis's Table 7 matrix; Tables 7-10 next to the thesis's numbers",
@@ -100,6 +106,15 @@ def main(argv=None) -> int:
             from hil import faults
             print(faults.describe_kinds())
             return 0
+        if cmd == "rerun":
+            from hil import rerun
+            return rerun.main(rest)
+        if cmd == "plot":
+            from recordings import plot
+            return plot.main(rest)
+        if cmd == "inspect":
+            from recordings import inspect
+            return inspect.main(rest)
         if cmd == "loop":
             return loop_main(rest)
         if cmd == "demo":

@@ -45,6 +45,7 @@ class RunSpec:
     dhpms_losses: bool | None = None
     trajectory: object | None = None          # any callable t -> (x1_ref, x2_ref) with .duration
     duration_s: float | None = None
+    command_delay_periods: int = 0            # 1: commands act one I/O period after their sample (latched)
 
     @property
     def valves(self) -> str:
@@ -90,6 +91,7 @@ class ClosedLoop:
         x0 = trajectory_of(spec, P)(0.0)
         self.plant = build_plant(spec, P, x0)
         self.board = MockIOBoard(self.plant, SensorBoard(P, spec.seed))
+        self.board.latch_outputs = spec.command_delay_periods == 1
         self.io = InMemoryIO(self.board)
         self.faults = list(faults)
         self.injector = self.timing = None
@@ -129,6 +131,7 @@ class ClosedLoop:
                 events += inj.before_period()
                 events += timing.take_events()
             board.step()
+            board.commit()
             if progress is not None and k % 500 == 0:
                 progress(k * plant.io_period, self.duration)
         wall = time.perf_counter() - wall

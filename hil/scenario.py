@@ -42,6 +42,7 @@ except ModuleNotFoundError:  # pragma: no cover
 DEFAULT = "circle"
 MOTION_DTS = (0.02, 0.04)       # thesis 5.3: motion control every 20 ms (simulation) or 40 ms (measurements)
 TIME_MODES = ("lockstep", "realtime")
+COMMAND_DELAYS = (0, 1)         # I/O periods between a sensor sample and the commands computed from it acting
 KINDS = ("circle", "steps", "trapezoid")
 TOP_FIELDS = ("description", "extends")
 FAULT_FIELDS = ("kind", "target", "at_s", "until_s")
@@ -65,7 +66,7 @@ def _did_you_mean(word: Any, options: Sequence[str]) -> str:
 
 
 def _choice(options: Sequence[Any]) -> Callable[[Any], Any]:
-    numeric = all(isinstance(o, float) for o in options)
+    numeric = all(isinstance(o, (int, float)) and not isinstance(o, bool) for o in options)
 
     def check(v):
         if numeric and isinstance(v, (int, float)) and not isinstance(v, bool):
@@ -137,7 +138,8 @@ def _schema() -> dict[str, dict[str, _Field]]:
                        "velocity_mm_s": _Field(positive), "ramp_s": _Field(positive)},
         "load": {"mass_kg": _Field(_number(0.0, 300.0))},
         "run": {"seed": _Field(_integer(0)), "time": _Field(_choice(TIME_MODES)),
-                "duration_s": _Field(positive, optional=True), "motion_dt_s": _Field(_choice(MOTION_DTS))},
+                "duration_s": _Field(positive, optional=True), "motion_dt_s": _Field(_choice(MOTION_DTS)),
+                "command_delay_periods": _Field(_choice(COMMAND_DELAYS))},
         "plant": {"tank_gauge_Pa": _Field(_number(0.0), optional=True)},
         "bench": {"watchdog_ms": _Field(positive), "heartbeat_ms": _Field(positive),
                   "frame_timeout_s": _Field(positive)},
@@ -518,7 +520,8 @@ class Scenario:
                        load_kg=d["load"]["mass_kg"], speed=tr["speed"], direction=tr["direction"],
                        period_s=tr["period_s"], hold_s=tr["hold_s"], seed=run["seed"],
                        motion_dt=run["motion_dt_s"], tank_gauge_Pa=d["plant"]["tank_gauge_Pa"],
-                       trajectory=self.trajectory(P), duration_s=run["duration_s"])
+                       trajectory=self.trajectory(P), duration_s=run["duration_s"],
+                       command_delay_periods=run["command_delay_periods"])
 
     def dumps(self) -> str:
         """The resolved scenario as TOML; ``load`` of it gives the same ``data``."""

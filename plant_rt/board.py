@@ -38,13 +38,29 @@ class MockIOBoard:
         self.coils = CoilDriveStage(plant.P, plant.io_period)
         self.sensors = sensors
         self.commands = ActuatorCommands()
+        self.latch_outputs = False
+        self._latched = None
         plant.dhpms_idle()
         self.commands.dhpms_mode[:] = plant.u[L.U_DH_MODE:L.U_DH_MODE + L.N_DHV]
         self.raw = sensors.sample(plant) if sensors is not None else None
 
     def apply(self, cmd: ActuatorCommands) -> None:
-        """Take new commands; they act from the next I/O period on."""
+        """Take new commands; they act from the next I/O period on (with ``latch_outputs``: from the period
+        after the next ``commit()``, as a controller board whose outputs are latched at the period boundary
+        acts one period after the sample it computed them from)."""
         self.commands = cmd
+        if self.latch_outputs:
+            self._latched = cmd
+            return
+        self._output(cmd)
+
+    def commit(self) -> None:
+        """Latched outputs: the commands taken since the last commit act from now on."""
+        cmd, self._latched = self._latched, None
+        if cmd is not None:
+            self._output(cmd)
+
+    def _output(self, cmd: ActuatorCommands) -> None:
         self.coils.command(cmd.valves_on)
         u = self.plant.inputs
         u.spool_command = np.clip(cmd.spool, -1.0, 1.0)
@@ -59,7 +75,8 @@ class MockIOBoard:
         cmd = ActuatorCommands()
         self.plant.dhpms_idle()
         cmd.dhpms_mode[:] = self.plant.u[L.U_DH_MODE:L.U_DH_MODE + L.N_DHV]
-        self.apply(cmd)
+        self.commands, self._latched = cmd, None
+        self._output(cmd)
 
     def step(self):
         """Advance one I/O period; returns the raw sensor frame sampled at its end."""

@@ -227,6 +227,9 @@ def test_realtime_run_measures_its_timing(tmp_path):
     assert isinstance(tm["overruns"], int)
     r = Reader(out / "run.mcap")
     assert r.epoch == "unix"
-    timing = r.to_arrays("/timing")
-    assert len(timing["period_us"]) >= 1900
-    assert np.median(timing["period_us"][1:]) == pytest.approx(1000.0, abs=100.0)   # paced at the 1 ms period
+    truth = [(m.publish_time_ns, m.data["t"]) for m in r.messages("/plant/truth")]
+    assert len(truth) >= 1900
+    # paced against one anchor: simulated time keeps up with the clock (a late cycle is caught up, not lost)
+    wall = (truth[-1][0] - truth[1][0]) / 1e9
+    sim = truth[-1][1] - truth[1][1]
+    assert sim == pytest.approx(wall, abs=0.05)

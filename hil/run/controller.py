@@ -171,10 +171,14 @@ class ControllerNode:
         try:
             self._slow_io_start()
             print("ready", flush=True)
-            if self.lockstep:
-                self._lockstep()
-            else:
-                self._realtime()
+            wall = time.perf_counter()
+            try:
+                if self.lockstep:
+                    self._lockstep()
+                else:
+                    self._realtime()
+            finally:
+                self.loop_wall_s = time.perf_counter() - wall
         except BaseException as exc:
             self.status = f"{type(exc).__name__}: {exc}"
             raise
@@ -182,14 +186,18 @@ class ControllerNode:
             self.finish()
 
     def _slow_io_start(self) -> None:
-        """Board identification and the prime mover drive on the Modbus slow I/O, when the board has it."""
+        """Board identification and the prime mover drive's status on the Modbus slow I/O, when the board has
+        it. Nothing is written: the drive runs from power-up (a write would act at a plant period set by the
+        network's timing, and a lockstep rerun would not be identical)."""
         if self.cfg.modbus_port is None:
             return
         from drivers.modbus_backend import ModbusSlowIO
 
         self.slow_io = ModbusSlowIO(self.cfg.modbus_host, self.cfg.modbus_port)
         self.identity = self.slow_io.identity()
-        self.slow_io.enable_drive(True)
+        st = self.slow_io.drive_status()
+        self.drive = {"enabled": st.enabled, "running": st.running, "speed_rad_s": st.speed_rad_s}
+        self.temperatures = self.slow_io.temperatures()
 
     def _progress(self, k: int) -> None:
         if k % 500 == 0:
@@ -205,7 +213,7 @@ class ControllerNode:
             if self.io_faults.faults and self.io_faults.skip_step(k * self.dt):
                 row = self.rows[k] = self.rows[k - 1] if k else stack.row   # the I/O step does not run
             else:
-                with io.snapshot():
+                with io.snapshot(seq=k):                    # frame k, even if frame k+1 is already here
                     self.rows[k] = row = stack.period(k)
             if k % self.hb_every == 0:
                 io.heartbeat(RUNNING)
@@ -270,6 +278,7 @@ class ControllerNode:
 
         return {
             "status": self.status, "periods": int(self.k), "sim_s": self.k * self.dt,
+            "loop_wall_s": getattr(self, "loop_wall_s", None),
             "tracking": S.tracking(log), "modes": S.mode_times(log, self.dt, self.stack.mode_name),
             "energy_measured_kJ": {k: v / 1e3 for k, v in self.stack.energy_measured().items()},
             "motion_steps": self.stack.motion_steps, "skipped_steps": self.stack.skipped_steps,
@@ -279,6 +288,7 @@ class ControllerNode:
                        "wait_us_mean": float(np.mean(tm["wait_us"])) if tm["wait_us"] else None,
                        "wait_us_p99": p99(tm["wait_us"]), "overruns": tm["overruns"]},
             "board": getattr(self, "identity", None),
+            "slow_io": {"drive": getattr(self, "drive", None), "temperatures_C": getattr(self, "temperatures", None)},
             "events": self.events,
             "fault_effects": faulting.tracking_effects(self.faults, log, self.dt),
             "netem": self.io.link.tx_filter.stats() if self.io.link.tx_filter is not None else [],
@@ -292,11 +302,7 @@ class ControllerNode:
                 print("controller: the recorder did not acknowledge the end of the recording", file=sys.stderr)
         finally:
             if self.slow_io is not None:
-                try:
-                    self.slow_io.enable_drive(False)
-                    self.slow_io.close()
-                except Exception:
-                    pass
+                self.slow_io.close()
             self.close()
 
     def close(self) -> None:

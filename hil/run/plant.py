@@ -5,7 +5,9 @@ process started elsewhere). Builds the plant, the sensor board and ``CanBoard`` 
 run's hub, optionally the Modbus TCP slow I/O, waits for the controller (and the recorder), then:
 
 * lockstep: per I/O period, wait for the controllers' ``Sync`` (commands before it apply), advance one
-  period, publish the sensor frames; simulated time is the clock of the frames and the watchdog;
+  period, publish the sensor frames; simulated time is the clock of the frames and the watchdog. With
+  ``run.command_delay_periods = 1`` (the default) step k runs on the commands of period k-1 while the
+  controllers compute period k: the two processes work side by side;
 * realtime: paced by the monotonic clock at the I/O period (sleep, then spin for the last 0.3 ms); commands
   are applied as they are at the period's start; period jitter, command latency (frame sent -> applied) and
   overruns are measured every cycle.
@@ -183,18 +185,22 @@ class PlantNode:
     def _lockstep(self) -> None:
         cfg, cb = self.cfg, self.cb
         wall = time.perf_counter()
+        # command delay 1: step k runs with the commands of period k-1 (the controllers compute period k
+        # meanwhile, on frame k); 0: step k waits for the commands of period k
+        lag = self.spec.command_delay_periods
         for k in range(self.n):
-            try:
-                period = cb.wait_sync(cfg.frame_timeout_s)
-            except TimeoutError as exc:
-                self.status = "controller lost"
-                if cb.state == 0:
-                    cb.safe_state()
-                self.event("watchdog_trip", message=f"{exc}: safe state (valves closed, DHPMS to tank)")
-                self._run_free(cfg.safe_run_s)
-                return
-            if period != k:
-                self.event("sync_mismatch", message=f"sync for period {period} while at period {k}")
+            if k >= lag:
+                try:                                       # the first sync may take the controllers' set-up
+                    period = cb.wait_sync(cfg.frame_timeout_s if k > lag else cfg.startup_timeout_s)
+                except TimeoutError as exc:
+                    self.status = "controller lost"
+                    if cb.state == 0:
+                        cb.safe_state()
+                    self.event("watchdog_trip", message=f"{exc}: safe state (valves closed, DHPMS to tank)")
+                    self._run_free(cfg.safe_run_s)
+                    return
+                if period != k - lag:
+                    self.event("sync_mismatch", message=f"sync for period {period} while at period {k - lag}")
             self._watchdog()
             if self.modbus is not None and k % 20 == 0:
                 self.modbus.update(self.plant.t)
@@ -204,7 +210,8 @@ class PlantNode:
             self._record((now - wall) * 1e6, 0.0, float("nan"), (now - t0) * 1e6, False)
             wall = now
         try:
-            cb.wait_sync(cfg.frame_timeout_s)              # the controller's last sync: it has every frame
+            for _ in range(lag + 1):                       # the controller's last syncs: it has every frame
+                cb.wait_sync(cfg.frame_timeout_s)
         except TimeoutError:
             self.status = "no final sync from the controller"
 
@@ -254,10 +261,7 @@ class PlantNode:
                 self.status = "controller lost"
                 self._run_free_realtime(k, t0)
                 return
-            k += 1
-            behind = int((time.monotonic() - t0) / dt) - k
-            if behind > 0:                                  # late: catch up (plant time stays on the clock)
-                tm["overruns"] += behind
+            k += 1                                          # late: the next deadline has passed, run at once
 
     def _run_free_realtime(self, k: int, t0: float) -> None:
         for j in range(int(round(self.cfg.safe_run_s / self.dt))):

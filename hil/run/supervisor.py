@@ -199,7 +199,7 @@ class Supervisor:
             "modes": ctl.get("modes", {}),
             "pressure_MPa": plant.get("pressure_MPa", {}),
             "cavitation_s": plant.get("cavitation_s", {}),
-            "timing": {"mode": cfg.time, "sim_s": sim_s, "wall_s": wall_s,
+            "timing": {"mode": cfg.time, "sim_s": sim_s, "wall_s": wall_s, "loop_wall_s": ctl.get("loop_wall_s"),
                        "rtf": sim_s / wall_s if wall_s > 0 else None,
                        "period_jitter_us_p99": pt.get("period_jitter_us_p99"),
                        "latency_us_p99": pt.get("latency_us_p99"), "latency_us_p50": pt.get("latency_us_p50"),

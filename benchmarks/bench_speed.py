@@ -1,0 +1,85 @@
+"""The bench's cost: the full process stack against the in-process loop, and realtime timing health.
+
+    python benchmarks/bench_speed.py [--seconds S] [--realtime-seconds S] [--no-record]
+
+1. lockstep, the 15 s medium circle (17 s with the holds) of the default scenario, measured side by side:
+   in one process (``hil.lockstep.ClosedLoop``: plant + in-memory drivers + controllers) and through the full
+   stack (``hil run``: plant, controller and recorder processes over the Zenoh CAN bus, every signal to MCAP),
+   with and without the recorder; the ratio is loop wall time to loop wall time (start-up printed apart).
+   Goal (issue 4): the full stack within 2x of in-process.
+2. realtime, a 60 s run: the plant's period jitter (start of each 1 ms cycle against its deadline), the
+   command latency (a controller frame's send time to its application at a plant period start), overruns.
+   Goals: p99 jitter <= 100 us, 0 overruns, p99 latency <= 1 ms.
+No assertions: the figures vary with the machine's load (2 shared cores); the load average is printed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import pathlib
+import sys
+import tempfile
+import time
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+
+
+def in_process(duration: float | None) -> float:
+    from hil import scenario
+    from hil.lockstep import ClosedLoop
+
+    sets = [f"run.duration_s={duration}"] if duration else []
+    loop = ClosedLoop(scenario.load("circle", sets).run_spec())
+    return loop.run().wall_s
+
+
+def full_stack(duration: float | None, realtime: bool = False, record: bool = True) -> dict:
+    from hil import scenario
+    from hil.run.supervisor import Supervisor
+
+    sets = [f"run.duration_s={duration}"] if duration else []
+    with tempfile.TemporaryDirectory() as d:
+        s = Supervisor(scenario.load("circle", sets), pathlib.Path(d) / "run", realtime=realtime,
+                       record=record).run()
+        size = (pathlib.Path(d) / "run" / "run.mcap").stat().st_size if record else 0
+    s["mcap_MB"] = size / 1e6
+    return s
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=None, help="lockstep run length (default: the whole circle)")
+    ap.add_argument("--realtime-seconds", type=float, default=60.0, help="0: skip the realtime part")
+    ap.add_argument("--no-record", action="store_true", help="skip the run with the recorder")
+    a = ap.parse_args(argv)
+    print(f"load average before: {os.getloadavg()[0]:.2f} (2 cores)")
+    t_mem = in_process(a.seconds)
+    runs = [("full stack, recorder off", full_stack(a.seconds, record=False))]
+    if not a.no_record:
+        runs.append(("full stack, every signal to MCAP", full_stack(a.seconds)))
+    t_mem2 = in_process(a.seconds)                 # again after, to see the machine's drift
+    mem = min(t_mem, t_mem2)
+    sim = runs[0][1]["timing"]["sim_s"]
+    print(f"lockstep {sim:.1f} s circle (default scenario):")
+    print(f"  in one process:                    {mem:6.2f} s loop wall  ({sim / mem:5.2f}x real time; "
+          f"before/after {t_mem:.2f}/{t_mem2:.2f} s)")
+    for name, s in runs:
+        tm = s["timing"]
+        lw = tm["loop_wall_s"]
+        print(f"  {name:<34} {lw:6.2f} s loop wall  ({sim / lw:5.2f}x real time) = x{lw / mem:.2f} of in-process; "
+              f"{tm['wall_s']:.1f} s with start-up" + (f"; {s['mcap_MB']:.1f} MB MCAP" if s["mcap_MB"] else ""))
+    if a.realtime_seconds > 0:
+        s = full_stack(a.realtime_seconds, realtime=True)
+        tm = s["timing"]
+        print(f"realtime {tm['sim_s']:.1f} s run: plant period jitter p99 {tm['period_jitter_us_p99']:.0f} us, "
+              f"command latency p50 {tm['latency_us_p50']:.0f} us / p99 {tm['latency_us_p99']:.0f} us, "
+              f"plant overruns {tm['overruns']}; controller jitter p99 {tm['controller_jitter_us_p99']:.0f} us, "
+              f"compute p99 {tm['controller_compute_us_p99']:.0f} us, overruns {tm['controller_overruns']}")
+        print(f"  tracking: lift RMS {s['tracking']['lift_rms_mm']:.2f} mm, tilt RMS {s['tracking']['tilt_rms_mm']:.2f} mm")
+    print(f"load average after: {os.getloadavg()[0]:.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
