@@ -1,0 +1,162 @@
+"""``hil campaign``: a tiny campaign end to end (results.csv, report.md, a recording and a summary per run),
+resuming, --retry-failed, bad campaign files (exit 2, one line), the Dask executor on a local cluster giving
+the local executor's results, one run on the full process stack, and the built-in campaigns' matrices."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from hil import campaign as C
+from hil import faults as F
+from hil import scenario as S
+from recordings.reader import Reader
+
+TINY = """
+description = "tiny: a healthy run and two faults, 1.5 s each"
+scenario = "circle-fast"
+runner = "{runner}"
+
+[set]
+"run.duration_s" = 1.5
+"trajectory.hold_s" = 0.3
+
+[[faults]]
+kind = "valve_stuck_open"
+target = "lift.BT.5"
+at_s = 0.8
+
+[[faults]]
+kind = "load_change"
+at_s = 0.8
+mass_kg = 250.0
+"""
+
+
+def write(tmp_path, text, name="tiny.toml"):
+    path = tmp_path / name
+    path.write_text(text)
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    d = tmp_path_factory.mktemp("campaign")
+    src = write(d, TINY.format(runner="inprocess"))
+    out = d / "out"
+    assert C.main([src, "--out", str(out), "-q"]) == 0
+    return src, out
+
+
+def summaries(out):
+    return {p.parent.name: json.loads(p.read_text()) for p in (out / "runs").glob("*/summary.json")}
+
+
+def test_a_campaign_writes_a_row_a_recording_and_a_summary_per_run_and_the_report(tiny):
+    _, out = tiny
+    rows = C.read_csv(out / "results.csv")
+    assert [r["name"] for r in rows] == ["healthy", "valve_stuck_open-lift.BT.5", "load_change-load"]
+    assert all(r["status"] == "ok" and float(r["sim_s"]) == pytest.approx(1.5) for r in rows)
+    assert rows[1]["faults"] == "valve_stuck_open:lift.BT.5@0.8" and rows[1]["fault_kind"] == "valve_stuck_open"
+    for r in rows:
+        run = out / "runs" / r["id"]
+        rec = Reader(run / "run.mcap")
+        assert rec.complete and rec.channels["/loop"].message_count == 1500
+        assert json.loads((run / "summary.json").read_text())["campaign"]["id"] == r["id"]
+    # the rod side B carries the pulling lift's load (7.2): with B open to tank the load runs away
+    assert float(rows[1]["lift_rms_during_mm"]) > 5 * float(rows[1]["lift_rms_before_mm"])
+    report = (out / "report.md").read_text()
+    assert "# Campaign tiny" in report and "### plant faults" in report
+    assert "| valve_stuck_open-lift.BT.5 | `valve_stuck_open:lift.BT.5@0.8` | ok |" in report
+    assert "Healthy reference `healthy`: ok" in report
+
+
+def test_a_finished_run_is_not_run_again_and_a_missing_one_is(tiny):
+    src, out = tiny
+    before = {k: (out / "runs" / k / "summary.json").stat().st_mtime_ns for k in summaries(out)}
+    assert C.main([src, "--out", str(out), "-q"]) == 0
+    assert {k: (out / "runs" / k / "summary.json").stat().st_mtime_ns for k in before} == before
+    lost = sorted(before)[0]
+    (out / "runs" / lost / "summary.json").unlink()
+    assert C.main([src, "--out", str(out), "-q"]) == 0
+    after = {k: (out / "runs" / k / "summary.json").stat().st_mtime_ns for k in before}
+    assert [k for k in before if after[k] != before[k]] == [lost]
+    assert len(C.read_csv(out / "results.csv")) == 3
+
+
+def test_a_failed_run_is_kept_unless_retried(tiny):
+    src, out = tiny
+    rid = C.read_csv(out / "results.csv")[2]["id"]
+    path = out / "runs" / rid / "summary.json"
+    s = json.loads(path.read_text())
+    path.write_text(json.dumps({**s, "status": "failed", "failure": "made up"}))
+    assert C.main([src, "--out", str(out), "-q"]) == 1
+    assert C.read_csv(out / "results.csv")[2]["failure"] == "made up"
+    assert "## Failed runs" in (out / "report.md").read_text()
+    assert C.main([src, "--out", str(out), "-q", "--retry-failed"]) == 0
+    assert C.read_csv(out / "results.csv")[2]["status"] == "ok"
+
+
+@pytest.mark.parametrize("text, where", [
+    ('scenario = "circle"\nrepeat = 2\n', "repeat: unknown field"),
+    ('[matrix]\n"load.mas_kg" = [0, 100]\n', "load.mas_kg"),
+    ('[matrix]\n"load.mass_kg" = [0, 400]\n', "load.mass_kg"),
+    ('runner = "cluster"\n', "runner: must be one of"),
+    ('[[faults]]\nkind = "can_drop"\ntarget = "ValveCommand"\nat_s = 1\n', "inprocess runner has no bus"),
+    ('[[faults]]\nkind = "valve_stuck_closed"\ntargets = ["lift.PA.9"]\nat_s = 1\n', "faults[0].targets[0].target"),
+])
+def test_a_bad_campaign_is_exit_2_with_one_line(tmp_path, capsys, text, where):
+    assert C.main([write(tmp_path, text), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and err.startswith("hil campaign: campaign ") and where in err
+    assert not (tmp_path / "out").exists()
+
+
+def test_the_dask_executor_gives_the_local_results(tiny, tmp_path):
+    distributed = pytest.importorskip("distributed")
+    src, out = tiny
+    with distributed.LocalCluster(n_workers=2, processes=True, threads_per_worker=1,
+                                  dashboard_address=None) as cluster:
+        address = cluster.scheduler_address.replace("tcp://", "dask://")
+        assert C.main([src, "--out", str(tmp_path / "dask"), "--executor", address, "-q"]) == 0
+    local, remote = C.read_csv(out / "results.csv"), C.read_csv(tmp_path / "dask" / "results.csv")
+    figures = [k for k in C.COLUMNS if k not in ("wall_s", "rtf")]
+    assert [{k: r[k] for k in figures} for r in remote] == [{k: r[k] for k in figures} for r in local]
+    assert C.main([src, "--out", str(tmp_path / "x"), "--executor", "dask://nowhere"]) == 2
+
+
+def test_a_bench_run_goes_through_the_process_stack(tmp_path):
+    src = write(tmp_path, TINY.format(runner="bench").split("[[faults]]")[0] + '[[runs]]\nname = "one"\n')
+    assert C.main([src, "--out", str(tmp_path / "out"), "-q"]) == 0
+    (row,) = C.read_csv(tmp_path / "out" / "results.csv")
+    s = json.loads((tmp_path / "out" / "runs" / row["id"] / "summary.json").read_text())
+    assert s["status"] == "ok" and s["timing"]["mode"] == "lockstep" and s["processes"]["plant_pid"]
+    assert Reader(tmp_path / "out" / "runs" / row["id"] / "run.mcap").channels["/can/raw"].message_count > 0
+
+
+def test_the_built_in_campaigns(capsys):
+    assert C.main(["--list"]) == 0
+    listed = capsys.readouterr().out
+    assert all(n in listed for n in ("thesis-table7", "thesis-simulation", "fault-sweep"))
+    t7 = C.load("thesis-table7")
+    assert len(t7.runs) == 72 and t7.runner == "inprocess" and t7.report == "table7"
+    assert len(C.load("thesis-simulation").runs) == 7 * 25
+    sweep = C.load("fault-sweep")
+    assert sweep.runner == "bench" and sum(not r.faults for r in sweep.runs) == 1
+    done = {(f["kind"], f["target"]) for r in sweep.runs for f in r.faults}
+    assert {k for k, _ in done} == set(F.KINDS)
+    actuated = [k for k, spec in F.KINDS.items() if spec.target in ("valve", "dvs_valve", "sensor", "counter")]
+    for kind in actuated:                      # every kind that acts on an actuator's part, on both actuators
+        parts = {p for k, t in done if k == kind for p in t.split(".")}
+        assert {"lift", "tilt"} <= parts, kind
+    buses = {t for k, t in done if F.KINDS[k].where == "bus"}
+    assert buses == {"ValveCommand", "MeasPressCount"}      # controller -> board and board -> controller
+
+
+def test_every_fault_kind_has_a_built_in_scenario():
+    for kind in F.KINDS:
+        scn = S.load(f"fault-{kind.replace('_', '-')}", validate_fault=F.validate)
+        (fault,) = F.parse_all(scn.data["faults"])
+        assert fault.kind == kind
+        scn.run_spec()
