@@ -194,7 +194,14 @@ def test_malformed_frames_are_counted_and_ignored(tmp_path):
         for i in range(50):
             bus.send(can.Message(arbitration_id=0x100, data=b"\x01", is_extended_id=False, is_fd=True))   # short
             bus.send(can.Message(arbitration_id=0x7AB, data=bytes(8), is_extended_id=False))               # unknown
-        time.sleep(0.5)
+        # a python-can node of its own on the bench bus (as can.logger is) sees the run's frames
+        seen = set()
+        end = time.monotonic() + 1.0
+        while time.monotonic() < end:
+            m = bus.recv(0.1)
+            if m is not None:
+                seen.add(m.arbitration_id)
+    assert {0x010, 0x011, 0x200, 0x201, 0x202} <= seen      # Sync, SyncAck and the measurement frames
     _, err = sup.communicate(timeout=180)
     assert sup.returncode == 0, err
     s = json.loads((out / "summary.json").read_text())
@@ -233,3 +240,29 @@ def test_realtime_run_measures_its_timing(tmp_path):
     wall = (truth[-1][0] - truth[1][0]) / 1e9
     sim = truth[-1][1] - truth[1][1]
     assert sim == pytest.approx(wall, abs=0.05)
+
+
+def test_a_process_started_elsewhere_joins_the_run(tmp_path):
+    """The distributed case on one machine: the supervisor starts the controller and the recorder and waits
+    for a plant started by hand with a copy of run.json in another directory (another machine's disk):
+    the plant finds the run through the hub's endpoint and reports its result over Zenoh."""
+    out, elsewhere = tmp_path / "run", tmp_path / "other_machine"
+    sup = subprocess.Popen([*HIL, "run", "circle", "--out", str(out), "--external", "plant", "-q",
+                            "--set", "run.duration_s=1.5"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    for _ in range(200):
+        if (out / "run.json").exists():
+            break
+        time.sleep(0.05)
+    cfg = json.loads((out / "run.json").read_text())
+    cfg["out_dir"], cfg["scenario_path"] = str(elsewhere), str(elsewhere / "missing.toml")
+    elsewhere.mkdir()
+    (elsewhere / "run.json").write_text(json.dumps(cfg))
+    plant = subprocess.run([sys.executable, "-m", "hil.run.plant", str(elsewhere / "run.json")], cwd=elsewhere,
+                           capture_output=True, text=True, timeout=240)
+    _, err = sup.communicate(timeout=120)
+    assert plant.returncode == 0, plant.stderr
+    assert sup.returncode == 0, err
+    s = json.loads((out / "summary.json").read_text())
+    assert not (out / "plant.json").exists() and (elsewhere / "plant.json").exists()
+    assert s["energy_kJ"]["E_PM"] > 0 and s["timing"]["sim_s"] == pytest.approx(1.5)
+    assert s["processes"]["plant_pid"] not in (None, s["processes"]["controller_pid"])

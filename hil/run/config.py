@@ -26,6 +26,7 @@ class RunConfig:
     frame_timeout_s: float = 2.0
     startup_timeout_s: float = 180.0      # a cold numba cache compiles the plant for ~40-60 s
     safe_run_s: float = 0.5               # after a watchdog trip the plant keeps running this long in safe state
+    scenario_text: str = ""               # the same scenario, carried along for a process on another machine
     links: str = "direct"                 # direct: peers that find each other through the hub (gossip) and
     #                                       link plant <-> controller directly; hub: clients routed by the hub
     extra: dict = field(default_factory=dict)
@@ -45,16 +46,35 @@ class RunConfig:
     def load(cls, path) -> "RunConfig":
         return cls(**json.loads(pathlib.Path(path).read_text()))
 
+    def scenario_file(self) -> str:
+        """The resolved scenario's path; on another machine (no such file) it is written from the text."""
+        path = pathlib.Path(self.scenario_path)
+        if not path.exists() and self.scenario_text:
+            path = pathlib.Path(self.out_dir) / "scenario.toml"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(self.scenario_text)
+        return str(path)
+
     def result_path(self, role: str) -> pathlib.Path:
         return pathlib.Path(self.out_dir) / f"{role}.json"
 
 
-def write_result(cfg: RunConfig, role: str, result: dict) -> None:
-    """A process's result file, written atomically (a reader never sees half of it)."""
+def write_result(cfg: RunConfig, role: str, result: dict, session=None) -> None:
+    """A process's result: to the run directory (written atomically: a reader never sees half of it) and,
+    with ``session``, to the supervisor over Zenoh (``hil/result/<role>``, acknowledged), which is how a
+    process started on another machine reports."""
+    import socket
+
+    body = json.dumps({"pid": os.getpid(), "host": socket.gethostname(), **result}, indent=1, default=float)
     path = cfg.result_path(role)
+    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps({"pid": os.getpid(), **result}, indent=1, default=float))
+    tmp.write_text(body)
     os.replace(tmp, path)
+    if session is not None:
+        from hil.run import topics
+
+        topics.deliver(session, f"{topics.RESULT}/{role}", body.encode(), f"{topics.RESULT}/ack/{role}", 2.0)
 
 
 def read_result(cfg: RunConfig, role: str) -> dict | None:

@@ -83,7 +83,7 @@ class ControllerNode:
 
         self.cfg = cfg
         self.lockstep = cfg.time == "lockstep"
-        self.scn = scn_mod.load(cfg.scenario_path)
+        self.scn = scn_mod.load(cfg.scenario_file())
         self.P = P = params.load(self.scn.params_overrides())
         self.spec = spec = self.scn.run_spec(P)
         self.dt = float(P["simulation"]["integration"]["io_period_s"])
@@ -297,7 +297,7 @@ class ControllerNode:
 
     def finish(self) -> None:
         try:
-            write_result(self.cfg, "controller", self.result())
+            write_result(self.cfg, "controller", self.result(), self.session)
             if not self.rec.finish(10.0):
                 print("controller: the recorder did not acknowledge the end of the recording", file=sys.stderr)
         finally:

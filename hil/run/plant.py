@@ -67,7 +67,7 @@ class PlantNode:
 
         self.cfg = cfg
         self.lockstep = cfg.time == "lockstep"
-        self.scn = scn_mod.load(cfg.scenario_path)
+        self.scn = scn_mod.load(cfg.scenario_file())
         self.P = P = params.load(self.scn.params_overrides())
         self.spec = spec = self.scn.run_spec(P)
         traj = trajectory_of(spec, P)
@@ -303,7 +303,7 @@ class PlantNode:
     def finish(self, token) -> None:
         try:
             self.event("run_end", message=f"plant: {self.status}, {self.periods_run} periods")
-            write_result(self.cfg, "plant", self.result())
+            write_result(self.cfg, "plant", self.result(), self.session)
             if not self.rec.finish(10.0):
                 print("plant: the recorder did not acknowledge the end of the recording", file=sys.stderr)
         finally:

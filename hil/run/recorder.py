@@ -57,7 +57,7 @@ class RecorderNode:
         self.path = out / "run.mcap"
         plan = zcfg.resolve(connect=cfg.endpoint, connect_timeout=30.0, **cfg.zenoh_kwargs())
         self.session, _ = zcfg.open_session(plan)
-        scenario_text = pathlib.Path(cfg.scenario_path).read_text()
+        scenario_text = pathlib.Path(cfg.scenario_file()).read_text()
         self.rec = Recorder(self.path, epoch="sim" if self.lockstep else "unix",
                             metadata={"run": {"time": cfg.time, "channel": cfg.channel, "endpoint": cfg.endpoint}})
         self.rec.attach("scenario.toml", scenario_text.encode(), "application/toml")

@@ -52,7 +52,8 @@ def _describe_exit(rc: int) -> str:
 
 class Supervisor:
     def __init__(self, scn, out_dir: pathlib.Path, *, realtime: bool = False, record: bool = True,
-                 modbus: bool = True, progress=None, stream=sys.stdout):
+                 modbus: bool = True, progress=None, stream=sys.stdout, hub: str | None = None,
+                 connect: str | None = None, external=()):
         from hil.can import config as zcfg
 
         self.scn = scn
@@ -66,9 +67,17 @@ class Supervisor:
         (self.out / "scenario.toml").write_text(scn.dumps())
         for stale in ("summary.json", *(f"{r}.json" for r in ROLES)):
             (self.out / stale).unlink(missing_ok=True)
-        port = zcfg.free_port()
+        self.external = tuple(external)
+        unknown = set(self.external) - set(ROLES)
+        if unknown:
+            raise ValueError(f"--external: unknown process {sorted(unknown)[0]!r}; processes: {', '.join(ROLES)}")
+        self.hub_listen = hub or zcfg.endpoint(zcfg.free_port())
+        endpoint = connect or self.hub_listen.replace("0.0.0.0", "127.0.0.1")
+        if {"plant", "controller"} & set(self.external):
+            modbus = False                 # the slow I/O server binds the plant machine's loopback
         self.cfg = RunConfig(out_dir=str(self.out), scenario_path=str(self.out / "scenario.toml"),
-                             endpoint=zcfg.endpoint(port), time=time_mode, record=record,
+                             scenario_text=(self.out / "scenario.toml").read_text(),
+                             endpoint=endpoint, time=time_mode, record=record,
                              modbus_port=zcfg.free_port() if modbus else None,
                              watchdog_s=bench["watchdog_ms"] / 1e3, heartbeat_s=bench["heartbeat_ms"] / 1e3,
                              frame_timeout_s=bench["frame_timeout_s"])
@@ -77,6 +86,7 @@ class Supervisor:
         self.logs: dict[str, object] = {}
         self.sim = (0.0, 0.0)
         self.hub = None
+        self.results: dict[str, dict] = {}
 
     # ------------------------------------------------------------------ processes
     def _start(self, role: str) -> subprocess.Popen:
@@ -100,8 +110,24 @@ class Supervisor:
     def _open_hub(self):
         from hil.can import config as zcfg
 
-        plan = zcfg.resolve(mode="peer", listen=self.cfg.endpoint, gossip=self.cfg.links == "direct")
+        from hil.run import topics
+
+        plan = zcfg.resolve(mode="peer", listen=self.hub_listen, gossip=self.cfg.links == "direct")
         self.hub, _ = zcfg.open_session(plan)
+        self._result_sub = self.hub.declare_subscriber(f"{topics.RESULT}/*", topics.callback(self._on_result))
+
+    def _on_result(self, sample) -> None:
+        from hil.run import topics
+
+        role = str(sample.key_expr).rsplit("/", 1)[-1]
+        try:
+            self.results[role] = json.loads(sample.payload.to_bytes())
+        except ValueError:
+            return
+        self.hub.put(f"{topics.RESULT}/ack/{role}", b"1")
+
+    def _result(self, role: str) -> dict:
+        return self.results.get(role) or read_result(self.cfg, role) or {}
 
     def _stop(self, role: str, grace: float = 5.0) -> None:
         p = self.procs.get(role)
@@ -122,10 +148,15 @@ class Supervisor:
         failure = None
         interrupted = False
         try:
-            if cfg.record:
-                self._start("recorder")
-            self._start("plant")
-            self._start("controller")
+            for role in ROLES:
+                if role == "recorder" and not cfg.record:
+                    continue
+                if role in self.external:
+                    print(f"hil run: waiting for the {role} process started elsewhere: python -m hil.run.{role} "
+                          f"run.json (a copy of {self.out / 'run.json'}; it connects to {cfg.endpoint})",
+                          file=self.stream, flush=True)
+                else:
+                    self._start(role)
             failure = self._supervise()
         except KeyboardInterrupt:
             interrupted = True
@@ -156,14 +187,21 @@ class Supervisor:
         grace = cfg.frame_timeout_s + cfg.safe_run_s + 10.0
         failure, failed_at = None, None
         while True:
-            running = [r for r in ("plant", "controller") if self.procs[r].poll() is None]
+            running = [r for r in ("plant", "controller") if
+                       (r in self.procs and self.procs[r].poll() is None) or (r not in self.procs and r not in self.results)]
             rec = self.procs.get("recorder")
             if rec is not None and rec.poll() is not None and failure is None:
                 failure = f"recorder process failed ({_describe_exit(rec.returncode)}): " \
                           f"{_last_line(self.out / 'recorder.log')}"
                 failed_at = time.monotonic()
             for r in ("plant", "controller"):
-                p = self.procs[r]
+                p = self.procs.get(r)
+                if p is None:
+                    res = self.results.get(r)
+                    if res is not None and res.get("status") != "ok" and failure is None:
+                        failure = f"{r} process (elsewhere) failed: {res.get('status')}"
+                        failed_at = time.monotonic()
+                    continue
                 if p.poll() is not None and p.returncode != 0 and failure is None:
                     failure = f"{r} process failed ({_describe_exit(p.returncode)}): " \
                               f"{_last_line(self.out / f'{r}.log') or 'no message'}"
@@ -179,8 +217,8 @@ class Supervisor:
     # ------------------------------------------------------------------ the summary
     def summary(self, wall_s: float, failure: str | None) -> dict:
         cfg = self.cfg
-        plant = read_result(cfg, "plant") or {}
-        ctl = read_result(cfg, "controller") or {}
+        plant = self._result("plant")
+        ctl = self._result("controller")
         sim_s = float(plant.get("sim_s", ctl.get("sim_s", 0.0)) or 0.0)
         pt, ct = plant.get("timing", {}), ctl.get("timing", {})
         events = sorted(plant.get("events", []) + ctl.get("events", []), key=lambda e: e.get("t_s", 0.0))
@@ -207,7 +245,9 @@ class Supervisor:
                        "controller_jitter_us_p99": ct.get("period_jitter_us_p99"),
                        "controller_compute_us_p99": ct.get("compute_us_p99"),
                        "controller_overruns": ct.get("overruns", 0)},
-            "processes": {f"{r}_pid": (self.procs[r].pid if r in self.procs else None) for r in ROLES}
+            "processes": {f"{r}_pid": (self.procs[r].pid if r in self.procs else self._result(r).get("pid"))
+                          for r in ROLES}
+            | {f"{r}_host": self._result(r).get("host") for r in ("plant", "controller")}
             | {f"{r}_exit": (self.procs[r].returncode if r in self.procs else None) for r in ROLES},
             "process_status": {"plant": plant.get("status"), "controller": ctl.get("status")},
             "faults": faults,
@@ -237,7 +277,7 @@ def print_summary(s: dict, stream=sys.stdout) -> None:
     if tr:
         print(f"tracking [mm]: lift RMS {tr['lift_rms_mm']:.2f} max {tr['lift_max_mm']:.2f}, "
               f"tilt RMS {tr['tilt_rms_mm']:.2f} max {tr['tilt_max_mm']:.2f}", file=stream)
-    modes = s.get("modes") or {}
+    modes = {a: d for a, d in (s.get("modes") or {}).items() if set(d) != {"none"}}
     if modes:
         print("modes [s]: " + "; ".join(f"{a} " + ", ".join(f"{k} {v:.1f}" for k, v in sorted(d.items()))
                                         for a, d in modes.items()), file=stream)
@@ -268,6 +308,12 @@ def main(argv=None) -> int:
     ap.add_argument("--fault", action="append", default=[], metavar="SPEC", help="add a fault (hil faults)")
     ap.add_argument("--no-record", action="store_true", help="no recorder process (no run.mcap)")
     ap.add_argument("--no-modbus", action="store_true", help="no Modbus TCP slow I/O")
+    ap.add_argument("--hub", metavar="ENDPOINT", help="where the run's Zenoh hub listens (default: a free port on "
+                    "127.0.0.1; e.g. tcp/0.0.0.0:7447 for processes on other machines)")
+    ap.add_argument("--connect", metavar="ENDPOINT", help="the endpoint the processes connect to (default: the "
+                    "hub's; give the hub machine's address when a process runs elsewhere)")
+    ap.add_argument("--external", action="append", default=[], choices=ROLES,
+                    help="do not start this process: it is started elsewhere with the run's run.json")
     ap.add_argument("-q", "--quiet", action="store_true")
     try:
         a = ap.parse_args(argv)
@@ -300,7 +346,7 @@ def main(argv=None) -> int:
             print(f"  {t:5.1f}/{total:.1f} s", flush=True)
 
     sup = Supervisor(scn, out, realtime=a.realtime, record=not a.no_record, modbus=not a.no_modbus,
-                     progress=progress)
+                     progress=progress, hub=a.hub, connect=a.connect, external=a.external)
     d = scn.data
     if not a.quiet:
         print(f"hil run {scn.name}: {d['system']['controller']}, {d['system']['supply']} supply, "

@@ -5,6 +5,8 @@ Every node of a run opens one Zenoh session (the bus's, ``ZenohBus.session``) an
 * ``hil/rec/<topic>``: samples for the recorder, ``<q publish_time_ns`` + the payload already encoded for its
   MCAP channel (packed CDR, or JSON); e.g. ``hil/rec/plant/truth`` is the '/plant/truth' channel;
 * ``hil/alive/<role>``: a liveliness token per process (plant, controller, recorder): who is there;
+* ``hil/result/<role>``: a process's result (JSON) for the supervisor, acknowledged on
+  ``hil/result/ack/<role>``;
 * ``hil/rec/end/<role>`` (JSON ``{"counts": {topic: n}}``): a producer's last sample, the number it sent per
   topic; the recorder answers on ``hil/rec/ack/<role>`` once it has them all, and only then does the producer
   close its session (a session closed right after a burst can lose its tail).
@@ -22,6 +24,7 @@ from collections import Counter
 
 REC = "hil/rec"
 ALIVE = "hil/alive"
+RESULT = "hil/result"
 _T = struct.Struct("<q")
 ROLES = ("plant", "controller", "recorder")
 
@@ -92,6 +95,26 @@ class RecordingLink:
             if self._ack.wait(0.2):
                 return True
         return False
+
+
+def deliver(session, key: str, payload: bytes, ack_key: str, timeout: float) -> bool:
+    """Put ``payload`` on ``key`` until an acknowledgement comes on ``ack_key`` (True) or ``timeout``."""
+    import zenoh
+
+    got = threading.Event()
+    sub = session.declare_subscriber(ack_key, callback(lambda s: got.set()))
+    pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
+                                    reliability=zenoh.Reliability.RELIABLE)
+    try:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            pub.put(payload)
+            if got.wait(0.1):
+                return True
+        return False
+    finally:
+        pub.undeclare()
+        sub.undeclare()
 
 
 def callback(fn):
