@@ -1,0 +1,692 @@
+"""``hil replay RUN.mcap``: republish a recorded session on Zenoh and the virtual CAN bus, paced by the clock.
+
+Three parts, each usable alone:
+
+* ``Player``: the scheduling. Messages come from a *source* (``source(start_ns, end_ns)`` -> iterator of
+  ``recordings.Message`` in log-time order, ties in recorded order: ``FileSource`` for a file,
+  ``list_source`` for a list) and go to ``publish(batch)``; a batch is the messages of one log time (or the
+  single message of a ``step``). The target wall time of a message is ``anchor_wall + (log_time -
+  anchor_log) / rate``, computed from the anchor for every message (sleeps never accumulate, so a late message
+  does not delay the ones after it). The anchor is set at the start (``anchor_log`` = the first message, or
+  ``start_ns``) and moved only by resume, seek and a rate change (re-anchoring: the playback position maps to
+  now). ``pause() resume() toggle() step() seek(t_s) seek_by(dt_s) set_rate(r) quit()`` may be called from
+  any thread (the playing thread carries them out; ``settle()`` waits for that); ``status()`` reads the
+  state. Clock and sleep are injectable (the tests run on a fake clock).
+* ``ZenohPublisher``: '/can/raw' frames go out on a ``ZenohBus`` as CAN frames (the recorded id, flags and
+  payload; consecutive frames of one log time and publish time in one ``send_batch``, stamped with the
+  recorded publish time); every other topic on ``hil/rec/<topic>`` as ``<q publish_time_ns`` + the recorded
+  payload (``hil.run.topics``), which is what ``hil.run.recorder`` records. ``rebase=True`` stamps both with
+  the time of sending instead.
+* ``main``: the command (``hil replay -h``); terminal controls in ``recordings.replay_tty``.
+
+'/can/decoded' is what a recorder derives from the frames: it is not republished when '/can/raw' is (a
+recorder on the replay would otherwise record it twice). Every frame goes to the one bus channel, whatever
+its recorded ``bus`` index.
+"""
+
+from __future__ import annotations
+
+import argparse
+import bisect
+import collections
+import math
+import os
+import queue
+import re
+import signal
+import struct
+import sys
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass
+from typing import Callable, Iterable, Iterator
+
+from .reader import Message, Reader, RecordingError
+
+CAN_RAW = "/can/raw"
+CAN_DECODED = "/can/decoded"
+_U32 = struct.Struct("<I")
+
+
+@dataclass(frozen=True)
+class Status:
+    """Where the playback is: ``position_s`` after the origin (the recording's first message)."""
+    position_s: float
+    rate: float
+    paused: bool
+    published: int
+    loops: int
+    finished: bool
+
+
+def list_source(messages: Iterable[Message]) -> Callable[[int | None, int | None], Iterator[Message]]:
+    """A source over messages in memory: log-time order, ties in the given order; start inclusive, end exclusive."""
+    ordered = sorted(messages, key=lambda m: m.log_time_ns)
+    times = [m.log_time_ns for m in ordered]
+
+    def source(start_ns: int | None, end_ns: int | None) -> Iterator[Message]:
+        i = 0 if start_ns is None else bisect.bisect_left(times, start_ns)
+        j = len(times) if end_ns is None else bisect.bisect_left(times, end_ns)
+        return iter(ordered[i:j])
+
+    return source
+
+
+class _Prefetch:
+    """An iterator read ahead by a thread, so that decompressing a chunk never holds up a due message."""
+
+    _END = object()
+
+    def __init__(self, it: Iterator[Message], depth: int, block: int):
+        self._q: queue.Queue = queue.Queue(depth)
+        self._stop = threading.Event()
+        self._buf: collections.deque = collections.deque()
+        self._done = False
+        self._thread = threading.Thread(target=self._fill, args=(it, block), name="replay-read", daemon=True)
+        self._thread.start()
+
+    def _put(self, item) -> bool:
+        while not self._stop.is_set():
+            try:
+                self._q.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def _fill(self, it: Iterator[Message], block: int) -> None:
+        buf: list = []
+        try:
+            for m in it:
+                buf.append(m)
+                if len(buf) >= block:
+                    if not self._put(buf):
+                        return
+                    buf = []
+            if buf and not self._put(buf):
+                return
+            self._put(self._END)
+        except BaseException as exc:
+            self._put(exc)
+        finally:
+            close = getattr(it, "close", None)
+            if close is not None:
+                close()
+
+    def __iter__(self):
+        return self
+
+    def __next__(self) -> Message:
+        while not self._buf:
+            if self._done:
+                raise StopIteration
+            item = self._q.get()
+            if item is self._END:
+                self._done = True
+            elif isinstance(item, BaseException):
+                self._done = True
+                raise item
+            else:
+                self._buf.extend(item)
+        return self._buf.popleft()
+
+    def close(self) -> None:
+        self._stop.set()
+        while self._thread.is_alive():
+            try:
+                self._q.get(timeout=0.05)
+            except queue.Empty:
+                pass
+        self._thread.join()
+        self._done = True
+        self._buf.clear()
+
+
+class FileSource:
+    """A source over a recording's selected topics (raw payloads), read ahead by a thread.
+
+    One iterator at a time (a new call closes the previous one: they share the file). While the reading thread
+    runs, the interpreter's switch interval is lowered to 0.2 ms so that the publishing thread gets the GIL
+    back within that time; ``close()`` restores it."""
+
+    def __init__(self, reader: Reader, topics: Iterable[str], depth: int = 64, block: int = 256):
+        self.reader = reader
+        self.topics = list(topics)
+        self.depth, self.block = depth, block
+        self._current: _Prefetch | None = None
+        self._switch: float | None = None
+
+    def __call__(self, start_ns: int | None, end_ns: int | None) -> Iterator[Message]:
+        self._close_current()
+        if self._switch is None:
+            self._switch = sys.getswitchinterval()
+            sys.setswitchinterval(min(self._switch, 2e-4))
+        self._current = _Prefetch(self.reader.messages(self.topics, start_ns, end_ns, raw=True), self.depth,
+                                  self.block)
+        return self._current
+
+    def _close_current(self) -> None:
+        if self._current is not None:
+            self._current.close()
+            self._current = None
+
+    def close(self) -> None:
+        self._close_current()
+        if self._switch is not None:
+            sys.setswitchinterval(self._switch)
+            self._switch = None
+
+
+class Player:
+    """Plays a source into ``publish`` paced against a fixed anchor (see the module docstring).
+
+    :param origin_ns: the log time ``seek`` and ``status`` count from (default: where playback starts)
+    :param start_ns, end_ns: the window (log time, start inclusive, end exclusive); playback is paced from
+        ``start_ns`` if given, else from the first message
+    :param clock: seconds, monotonic (default ``time.monotonic``)
+    :param sleep: ``sleep(seconds)``; default: a wait that commands cut short
+    """
+
+    MAX_WAIT_S = 0.1
+
+    def __init__(self, source, publish: Callable[[list], None], *, origin_ns: int | None = None,
+                 start_ns: int | None = None, end_ns: int | None = None, rate: float = 1.0, loop: bool = False,
+                 paused: bool = False, clock: Callable[[], float] = time.monotonic,
+                 sleep: Callable[[float], object] | None = None):
+        _check_rate(rate)
+        if start_ns is not None and end_ns is not None and start_ns > end_ns:
+            raise ValueError(f"start {start_ns} ns is after end {end_ns} ns")
+        self._source, self._publish = source, publish
+        self.origin_ns, self.start_ns, self.end_ns, self.loop = origin_ns, start_ns, end_ns, bool(loop)
+        self._clock = clock
+        self._wake = threading.Event()
+        self._sleep = sleep if sleep is not None else self._wake.wait
+        self._cmds: collections.deque = collections.deque()
+        self._cv = threading.Condition()
+        self._issued = self._handled = 0
+        self._rate = float(rate)
+        self._paused = bool(paused)
+        self._it: Iterator[Message] | None = None
+        self._ahead: Message | None = None
+        self._tick: collections.deque = collections.deque()
+        self._next_ns: int | None = None
+        self._anchor = (0.0, 0)
+        self._pos = 0
+        self._t0: int | None = None
+        self._pass_published = 0
+        self._quit = False
+        self._finished = False
+        self.published = 0
+        self.loops = 0
+
+    # ------------------------------------------------------------------ commands (any thread)
+    def _command(self, *cmd) -> None:
+        with self._cv:
+            self._issued += 1
+            self._cmds.append(cmd)
+        self._wake.set()
+
+    def settle(self, timeout: float = 1.0) -> bool:
+        """Wait until the commands given so far are carried out (or playback ended); False on timeout."""
+        with self._cv:
+            target = self._issued
+            return self._cv.wait_for(lambda: self._handled >= target or self._finished, timeout)
+
+    def pause(self) -> None:
+        self._command("pause")
+
+    def resume(self) -> None:
+        self._command("resume")
+
+    def toggle(self) -> None:
+        self._command("toggle")
+
+    def step(self) -> None:
+        """Publish the next message (while paused; ignored while playing). Paused at the end, the player
+        waits (for a seek, a resume that ends it, or quit)."""
+        self._command("step")
+
+    def seek(self, t_s: float) -> None:
+        """Jump to ``t_s`` after the origin (clamped to the window)."""
+        self._command("seek", float(t_s))
+
+    def seek_by(self, dt_s: float) -> None:
+        self._command("seek_by", float(dt_s))
+
+    def set_rate(self, rate: float) -> None:
+        _check_rate(rate)
+        self._command("rate", float(rate))
+
+    def quit(self) -> None:
+        self._command("quit")
+
+    def status(self) -> Status:
+        origin = self.origin_ns if self.origin_ns is not None else (self._t0 or 0)
+        return Status((self._position(self._clock()) - origin) / 1e9, self._rate, self._paused, self.published,
+                      self.loops, self._finished)
+
+    # ------------------------------------------------------------------ the playing thread
+    def _position(self, now: float) -> int:
+        if self._paused or self._finished or self._t0 is None:
+            return self._pos
+        wall, log = self._anchor
+        p = log + int(round((now - wall) * self._rate * 1e9))
+        nxt = self._next_ns
+        if nxt is not None:
+            return min(p, nxt)
+        return min(p, self.end_ns) if self.end_ns is not None else p
+
+    def _reanchor(self, log_ns: int) -> None:
+        self._anchor = (self._clock(), log_ns)
+
+    def _open(self, start_ns: int | None) -> None:
+        self._close_it()
+        self._it = iter(self._source(start_ns, self.end_ns))
+        self._tick.clear()
+        self._ahead = next(self._it, None)
+        self._fill_tick()
+
+    def _close_it(self) -> None:
+        close = getattr(self._it, "close", None)
+        if close is not None:
+            close()
+        self._it = None
+
+    def _fill_tick(self) -> None:
+        if not self._tick and self._ahead is not None:
+            lt = self._ahead.log_time_ns
+            while self._ahead is not None and self._ahead.log_time_ns == lt:
+                self._tick.append(self._ahead)
+                self._ahead = next(self._it, None)
+        self._next_ns = self._tick[0].log_time_ns if self._tick else None
+
+    def _exhausted(self) -> bool:
+        return not self._tick and self._ahead is None
+
+    def _emit(self, batch: list) -> None:
+        self._publish(batch)
+        self.published += len(batch)
+        self._pass_published += len(batch)
+
+    def _restart(self) -> None:
+        self.loops += 1
+        self._pass_published = 0
+        self._open(self._t0)
+        self._pos = self._t0
+        self._reanchor(self._t0)
+
+    def _clamp(self, t_ns: int) -> int:
+        t_ns = max(t_ns, self._t0)
+        return min(t_ns, self.end_ns) if self.end_ns is not None else t_ns
+
+    def _handle(self, cmd: tuple) -> None:
+        name = cmd[0]
+        if name == "toggle":
+            name = "resume" if self._paused else "pause"
+        if name == "quit":
+            self._quit = True
+        elif name == "pause" and not self._paused:
+            self._pos = self._position(self._clock())
+            self._paused = True
+        elif name == "resume" and self._paused:
+            self._paused = False
+            self._reanchor(self._pos)
+        elif name == "step" and self._paused:
+            if self._exhausted() and self.loop and self._pass_published:
+                self._restart()
+            self._fill_tick()
+            if self._tick:
+                m = self._tick.popleft()
+                self._emit([m])
+                self._pos = m.log_time_ns
+                self._fill_tick()
+        elif name in ("seek", "seek_by"):
+            origin = self.origin_ns if self.origin_ns is not None else self._t0
+            base = origin if name == "seek" else self._position(self._clock())
+            target = self._clamp(base + int(round(cmd[1] * 1e9)))
+            self._open(target)
+            self._pos = target
+            self._reanchor(target)
+        elif name == "rate":
+            pos = self._position(self._clock())
+            self._rate = cmd[1]
+            if self._paused:
+                self._pos = pos
+            else:
+                self._reanchor(pos)
+
+    def run(self) -> Status:
+        """Play until the end of the window (with ``loop``: until ``quit``); returns the final status."""
+        try:
+            self._open(self.start_ns)
+            if self._exhausted():
+                return self._finish()
+            self._t0 = self.start_ns if self.start_ns is not None else self._next_ns
+            if self.origin_ns is None:
+                self.origin_ns = self._t0
+            self._pos = self._t0
+            self._reanchor(self._t0)
+            while True:
+                self._wake.clear()
+                while self._cmds:
+                    self._handle(self._cmds.popleft())
+                    with self._cv:
+                        self._handled += 1
+                        self._cv.notify_all()
+                if self._quit:
+                    break
+                if self._paused:
+                    self._sleep(self.MAX_WAIT_S)
+                    continue
+                if self._exhausted():
+                    if self.loop and self._pass_published:
+                        self._restart()
+                        continue
+                    break
+                wall, log = self._anchor
+                target = wall + (self._next_ns - log) / (1e9 * self._rate)
+                now = self._clock()
+                if now < target:
+                    self._sleep(min(target - now, self.MAX_WAIT_S))
+                    continue
+                batch = list(self._tick)
+                self._tick.clear()
+                self._emit(batch)
+                self._fill_tick()
+        finally:
+            self._close_it()
+            if not self._finished:
+                self._finish()
+        return self.status()
+
+    def _finish(self) -> Status:
+        if self._t0 is not None:
+            self._pos = self._position(self._clock())
+        with self._cv:
+            self._finished = True
+            self._cv.notify_all()
+        return self.status()
+
+
+def _check_rate(rate: float) -> None:
+    if not (isinstance(rate, (int, float)) and math.isfinite(rate) and rate > 0):
+        raise ValueError(f"rate must be a positive number, got {rate!r}")
+
+
+# ---------------------------------------------------------------------- publishing
+class CanFrames:
+    """'/can/raw' payloads (the bench's CanFrame layout, ``recordings.channels``) -> ``can.Message``."""
+
+    def __init__(self, layout=None):
+        from recordings import channels as C
+
+        layout = layout if layout is not None else C.STANDARD[CAN_RAW].layout
+        want = {"can_id": ("u4", 1), "dlc": ("u1", 1), "flags": ("u1", 1), "data": ("u1", C.CAN_MAX_DATA)}
+        fields = {f.name: f for f in layout.fields}
+        for name, (code, count) in want.items():
+            f = fields.get(name)
+            if f is None or f.code != code or f.count != count:
+                raise ValueError(f"'/can/raw' is not the bench's CanFrame layout (field {name!r})")
+        self._id, self._dlc = 4 + fields["can_id"].offset, 4 + fields["dlc"].offset
+        self._flags, self._data = 4 + fields["flags"].offset, 4 + fields["data"].offset
+        self._size = layout.message_size
+        self._C = C
+
+    def message(self, data: bytes):
+        import can
+
+        if len(data) < self._size:
+            raise ValueError(f"a '/can/raw' message of {len(data)} bytes (the layout has {self._size})")
+        C = self._C
+        aid = _U32.unpack_from(data, self._id)[0]
+        n, fl = data[self._dlc], data[self._flags]
+        remote = bool(fl & C.CAN_FLAG_REMOTE)
+        return can.Message(arbitration_id=aid, is_extended_id=bool(fl & C.CAN_FLAG_EXTENDED),
+                           is_remote_frame=remote, is_error_frame=bool(fl & C.CAN_FLAG_ERROR),
+                           is_fd=bool(fl & C.CAN_FLAG_FD), bitrate_switch=bool(fl & C.CAN_FLAG_BRS),
+                           error_state_indicator=bool(fl & C.CAN_FLAG_ESI), dlc=n,
+                           data=b"" if remote else bytes(data[self._data:self._data + n]), check=False)
+
+
+class ZenohPublisher:
+    """``publish(batch)`` for a ``Player``: frames on ``bus`` (a ``ZenohBus``), the rest on ``hil/rec/<topic>``
+    of the bus's session (reliable, congestion control BLOCK, as ``hil.run.topics.RecordingLink``)."""
+
+    def __init__(self, bus, *, rebase: bool = False, can_layout=None, express: bool = True):
+        import zenoh
+
+        self.bus, self.session, self.rebase = bus, bus.session, bool(rebase)
+        self._express = bool(express)
+        self._z = zenoh
+        self._stamp = 0.0
+        bus.clock = time.time if self.rebase else (lambda: self._stamp)
+        self._frames = CanFrames(can_layout)
+        self._pubs: dict = {}
+        self.counts: Counter = Counter()
+        self.frames = 0
+        self._last = 0.0
+
+    def _pub(self, topic: str):
+        pub = self._pubs.get(topic)
+        if pub is None:
+            from hil.run.topics import rec_key
+
+            z = self._z
+            pub = self._pubs[topic] = self.session.declare_publisher(
+                rec_key(topic), congestion_control=z.CongestionControl.BLOCK, reliability=z.Reliability.RELIABLE,
+                priority=z.Priority.REAL_TIME, express=self._express)
+        return pub
+
+    def wait_for_subscribers(self, topics: Iterable[str], timeout: float) -> list[str]:
+        """Declare the topics' publishers and wait up to ``timeout`` s until each has a subscriber; returns
+        the topics that still have none."""
+        topics = list(topics)
+        end = time.monotonic() + timeout
+        while True:
+            missing = [t for t in topics if not (self.bus.peers_present() if t == CAN_RAW
+                                                 else self._pub(t).matching_status.matching)]
+            if not missing or time.monotonic() >= end:
+                return missing
+            time.sleep(0.01)
+
+    def __call__(self, batch: list) -> None:
+        from hil.run.topics import pack
+
+        i, n = 0, len(batch)
+        while i < n:
+            m = batch[i]
+            if m.topic == CAN_RAW:
+                j = i + 1
+                while j < n and batch[j].topic == CAN_RAW and batch[j].publish_time_ns == m.publish_time_ns:
+                    j += 1
+                self._stamp = m.publish_time_ns / 1e9
+                self.bus.send_batch([self._frames.message(x.data) for x in batch[i:j]])
+                self.frames += j - i
+                self.counts[CAN_RAW] += j - i
+                i = j
+            else:
+                self._pub(m.topic).put(pack(time.time_ns() if self.rebase else m.publish_time_ns, m.data))
+                self.counts[m.topic] += 1
+                i += 1
+        self._last = time.monotonic()
+
+    def close(self, linger_s: float = 0.5) -> None:
+        """Wait ``linger_s`` after the last message (a session closed right after a burst can lose its tail),
+        then undeclare the publishers (the bus stays open)."""
+        wait = linger_s - (time.monotonic() - self._last)
+        if self._last and wait > 0:
+            time.sleep(wait)
+        for pub in self._pubs.values():
+            try:
+                pub.undeclare()
+            except Exception:
+                pass
+        self._pubs.clear()
+
+
+def select_topics(reader: Reader, topics: str | None = None, exclude: str | None = None) -> list[str]:
+    """The recording's topics (with messages) to replay: ``topics`` and ``exclude`` are regexes matched against
+    whole topic names; '/can/decoded' is dropped when '/can/raw' is in (re.error for a bad regex)."""
+    inc = re.compile(topics) if topics is not None else None
+    exc = re.compile(exclude) if exclude is not None else None
+    sel = [t for t, c in reader.channels.items() if c.message_count
+           and (inc is None or inc.fullmatch(t)) and not (exc is not None and exc.fullmatch(t))]
+    if CAN_RAW in sel and CAN_DECODED in sel:
+        sel.remove(CAN_DECODED)
+    return sel
+
+
+# ---------------------------------------------------------------------- the command
+class _Usage(Exception):
+    pass
+
+
+class _ArgParser(argparse.ArgumentParser):
+    """argparse whose errors are one line (``main`` prints it and returns 2)."""
+
+    def error(self, message):
+        raise _Usage(message)
+
+
+def _parser():
+    ap = _ArgParser(
+        prog="hil replay",
+        description="Republish a recorded session on Zenoh (hil/rec/<topic>) and the virtual CAN bus, paced "
+                    "by the clock. Keys on a terminal: space pause/resume, s step, left/right or -/+ seek 5 s, "
+                    "q quit; otherwise commands by lines on stdin: pause, resume, step, seek T, seek +D, "
+                    "rate R, status, quit.")
+    ap.add_argument("path", metavar="RUN.mcap")
+    ap.add_argument("--rate", type=float, default=1.0, help="playback speed (default 1)")
+    ap.add_argument("--start", type=float, metavar="S", help="start S s after the recording's first message")
+    ap.add_argument("--end", type=float, metavar="E", help="stop at E s after the recording's first message")
+    ap.add_argument("--topics", metavar="REGEX", help="replay only topics matching (whole name, e.g. '/can/.*')")
+    ap.add_argument("--exclude", metavar="REGEX", help="leave out topics matching")
+    ap.add_argument("--loop", action="store_true", help="start again at the end")
+    ap.add_argument("--paused", action="store_true", help="start paused")
+    ap.add_argument("--rebase", action="store_true", help="stamp publish times (and frame timestamps) with now")
+    ap.add_argument("--wait", type=float, default=0.0, metavar="S",
+                    help="wait up to S s for a subscriber on every replayed topic before starting (default 0)")
+    ap.add_argument("--channel", default=None, help="CAN bus key expression (default hil/can0)")
+    ap.add_argument("--mode", choices=("auto", "peer", "client"), help="Zenoh mode (hil.can.config)")
+    ap.add_argument("--listen", metavar="ENDPOINTS", help="Zenoh endpoints to listen on")
+    ap.add_argument("--connect", metavar="ENDPOINTS", help="Zenoh endpoints to connect to")
+    ap.add_argument("-q", "--quiet", action="store_true", help="no status line")
+    return ap
+
+
+def _err(msg: str) -> int:
+    print(f"hil replay: {msg}", file=sys.stderr)
+    return 2
+
+
+def main(argv=None) -> int:
+    """``hil replay RUN.mcap [options]``; 0 done, 1 a failure while replaying, 2 a bad argument or file."""
+    ap = _parser()
+    try:
+        a = ap.parse_args(argv)
+    except _Usage as exc:
+        return _err(f"{exc} (hil replay -h)")
+    for name in ("start", "end", "wait"):
+        v = getattr(a, name)
+        if v is not None and not (math.isfinite(v) and v >= 0):
+            return _err(f"--{name} must be >= 0 s, got {v:g}")
+    if not (math.isfinite(a.rate) and a.rate > 0):
+        return _err(f"--rate must be > 0, got {a.rate:g}")
+    if a.start is not None and a.end is not None and a.start > a.end:
+        return _err(f"--start {a.start:g} s is after --end {a.end:g} s")
+    for name in ("topics", "exclude"):
+        pat = getattr(a, name)
+        if pat is not None:
+            try:
+                re.compile(pat)
+            except re.error as exc:
+                return _err(f"bad --{name} regex {pat!r}: {exc}")
+    if not os.path.exists(a.path):
+        return _err(f"no such file: {a.path}")
+    try:
+        reader = Reader(a.path, warn=False)
+    except (OSError, RecordingError) as exc:
+        return _err(f"cannot read {a.path}: {exc}")
+    try:
+        return _replay(a, reader)
+    finally:
+        reader.close()
+
+
+def _replay(a, reader: Reader) -> int:
+    from recordings import replay_tty
+
+    sel = select_topics(reader, a.topics, a.exclude)
+    counts = {t: reader.channels[t].message_count for t in sel}
+    if not sel or not sum(counts.values()):
+        given = "".join(f" --{k} {v!r}" for k, v in (("topics", a.topics), ("exclude", a.exclude)) if v)
+        return _err(f"no messages to replay{' with' + given if given else ''}; the recording's topics: "
+                    f"{', '.join(sorted(reader.channels)) or '(none)'}")
+    origin, last = reader.start_ns, reader.end_ns
+    duration = (last - origin) / 1e9
+    if a.start is not None and a.start > duration:
+        return _err(f"--start {a.start:g} s is past the end of the recording ({duration:.3f} s)")
+    can_layout = None
+    if CAN_RAW in sel:
+        can_layout = reader.channels[CAN_RAW].layout
+        if can_layout is None:
+            return _err(f"{a.path}: '/can/raw' has no packed schema")
+        try:
+            CanFrames(can_layout)
+        except ValueError as exc:
+            return _err(f"{a.path}: {exc}")
+    start_ns = origin + int(round(a.start * 1e9)) if a.start is not None else None
+    end_ns = min(origin + int(round(a.end * 1e9)), last + 1) if a.end is not None else last + 1
+    total_s = min(duration, a.end) if a.end is not None else duration
+
+    import can
+
+    try:
+        bus = can.Bus(interface="zenoh", channel=a.channel, mode=a.mode, listen=a.listen, connect=a.connect)
+    except (can.CanError, ValueError) as exc:
+        print(f"hil replay: cannot open the bus: {exc}", file=sys.stderr)
+        return 1
+    source = FileSource(reader, sel)
+    pub = ZenohPublisher(bus, rebase=a.rebase, can_layout=can_layout)
+    player = Player(source, pub, origin_ns=origin, start_ns=start_ns, end_ns=end_ns, rate=a.rate, loop=a.loop,
+                    paused=a.paused)
+    out = sys.stdout
+    old_term = signal.signal(signal.SIGTERM, lambda *_: player.quit())
+    try:
+        if reader.truncated:
+            print(f"hil replay: {reader.note}", file=sys.stderr)
+        if not a.quiet:
+            print(f"hil replay {a.path}: {len(sel)} topics, {sum(counts.values())} messages, {duration:.3f} s "
+                  f"({reader.epoch or '?'} epoch); {bus.channel_info}; rate {a.rate:g}x"
+                  + (", paused" if a.paused else "") + (", loop" if a.loop else ""), file=out, flush=True)
+        if a.wait > 0:
+            missing = pub.wait_for_subscribers(sel, a.wait)
+            if missing and not a.quiet:
+                print(f"hil replay: no subscriber after {a.wait:g} s for {', '.join(missing)}; starting anyway",
+                      file=sys.stderr)
+        t_wall = time.monotonic()
+        with replay_tty.controls(player, total_s=total_s, quiet=a.quiet):
+            st = player.run()
+        wall = time.monotonic() - t_wall
+    except KeyboardInterrupt:
+        print("\nhil replay: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:
+        print(f"hil replay: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        signal.signal(signal.SIGTERM, old_term)
+        source.close()
+        try:
+            pub.close()
+        finally:
+            bus.shutdown()
+    if not a.quiet:
+        print(f"replayed {st.published} messages ({pub.frames} CAN frames) in {wall:.2f} s"
+              + (f", {st.loops} loops" if st.loops else ""), file=out)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
