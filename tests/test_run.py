@@ -266,3 +266,21 @@ def test_a_process_started_elsewhere_joins_the_run(tmp_path):
     assert not (out / "plant.json").exists() and (elsewhere / "plant.json").exists()
     assert s["energy_kJ"]["E_PM"] > 0 and s["timing"]["sim_s"] == pytest.approx(1.5)
     assert s["processes"]["plant_pid"] not in (None, s["processes"]["controller_pid"])
+
+
+def test_a_killed_recorder_leaves_a_readable_recording(tmp_path):
+    """The MCAP file is written in chunks flushed every 0.5 s: killing the recorder loses at most the last
+    ones; the run is a failure (exit 1, naming the recorder), and what is on disk reads."""
+    out = tmp_path / "r"
+    sup = _start_long_run(out)
+    _wait_for_progress(sup.stdout, 3.0)
+    time.sleep(1.0)
+    os.kill(_pid_of("recorder", out), signal.SIGKILL)
+    _, err = sup.communicate(timeout=120)
+    assert sup.returncode == 1 and "recorder process failed (killed by SIGKILL)" in err
+    r = Reader(out / "run.mcap")
+    assert not r.complete                                  # no summary section: cut short
+    loop = r.to_arrays("/loop")
+    assert len(loop["x"]) >= 2000                          # the first seconds are all there
+    t = np.array([m.log_time_ns for m in r.messages("/loop")])
+    assert (np.diff(t) == 1_000_000).all()                 # and nothing in them is missing

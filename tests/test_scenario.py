@@ -34,10 +34,13 @@ EXPECTED = {"circle", "circle-ccw", "circle-fast", "circle-slow", "circle-common
 
 
 def test_the_built_ins_are_there_each_with_its_own_description():
-    assert set(S.builtin_names()) == EXPECTED
+    from hil.faults import KINDS
+
+    per_fault = {"fault-" + kind.replace("_", "-") for kind in KINDS}   # one built-in per fault kind
+    assert set(S.builtin_names()) == EXPECTED | per_fault
     listed = dict(S.list_builtin())
-    assert set(listed) == EXPECTED
-    assert len(set(listed.values())) == len(EXPECTED)      # none inherits its parent's description
+    assert set(listed) == EXPECTED | per_fault
+    assert len(set(listed.values())) == len(listed)        # none inherits its parent's description
 
 
 @pytest.mark.parametrize("name", sorted(EXPECTED))

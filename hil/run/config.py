@@ -26,6 +26,7 @@ class RunConfig:
     frame_timeout_s: float = 2.0
     startup_timeout_s: float = 180.0      # a cold numba cache compiles the plant for ~40-60 s
     safe_run_s: float = 0.5               # after a watchdog trip the plant keeps running this long in safe state
+    rt_priority: int = 50                 # realtime: SCHED_FIFO priority of the plant (controller: 10 less), 0: off
     scenario_text: str = ""               # the same scenario, carried along for a process on another machine
     links: str = "direct"                 # direct: peers that find each other through the hub (gossip) and
     #                                       link plant <-> controller directly; hub: clients routed by the hub
@@ -57,6 +58,19 @@ class RunConfig:
 
     def result_path(self, role: str) -> pathlib.Path:
         return pathlib.Path(self.out_dir) / f"{role}.json"
+
+
+def realtime_priority(priority: int) -> str:
+    """Run this process under SCHED_FIFO at ``priority`` (Linux; needs CAP_SYS_NICE): what a HIL bench's
+    real-time tasks get, so that the recorder and the rest of the machine cannot delay a 1 ms period.
+    Returns what was done, for the result."""
+    if priority <= 0:
+        return "normal scheduling (rt_priority 0)"
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (AttributeError, PermissionError, OSError) as exc:
+        return f"normal scheduling: SCHED_FIFO refused ({exc})"
+    return f"SCHED_FIFO priority {priority}"
 
 
 def write_result(cfg: RunConfig, role: str, result: dict, session=None) -> None:

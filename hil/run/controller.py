@@ -25,7 +25,7 @@ import traceback
 import numpy as np
 
 from hil.run import topics
-from hil.run.config import RunConfig, write_result
+from hil.run.config import RunConfig, realtime_priority, write_result
 from hil.run.plant import Stop, _on_signal, wait_until
 
 RUNNING, STOPPING = 1, 2
@@ -110,6 +110,7 @@ class ControllerNode:
         self.timing_faults = TimingFaults(self.faults, spec.seed, loop="motion")
         self.io_faults = TimingFaults(self.faults, spec.seed, loop="io")
         self.events: list[dict] = []
+        self.mode_switches = 0
         self.stack = ControllerStack(spec, P, self.io, home=trajectory_of(spec, P)(0.0), io_period=self.dt,
                                      step_hook=self._motion_hook)
         self.stack.io_time = 0.0
@@ -150,9 +151,24 @@ class ControllerNode:
     def _stamp(self, k: int) -> int:
         return int(round(k * self.dt * 1e9)) if self.lockstep else time.time_ns()
 
+    def _mode_events(self, k: int, row) -> None:
+        """A 'mode_switch' event when an actuator's actual mode changes (Table 3 names)."""
+        modes = (int(row[20]), int(row[21]))
+        prev = getattr(self, "_modes", None)
+        self._modes = modes
+        if prev is None or prev == modes:
+            return
+        for a, name in enumerate(("lift", "tilt")):
+            if modes[a] != prev[a]:
+                ev = {"kind": "mode_switch", "t_s": k * self.dt, "source": "controller", "actuator": name,
+                      "from": self.stack.mode_name(prev[a]), "to": self.stack.mode_name(modes[a])}
+                self.mode_switches += 1
+                self.rec.publish_json("/events", self._stamp(k), ev)
+
     def _publish(self, k: int, row) -> None:
         stack = self.stack
         self._fault_events()
+        self._mode_events(k, row)
         t = self._stamp(k)
         stack.io_time = k * self.dt
         if not self.cfg.record:
@@ -176,6 +192,7 @@ class ControllerNode:
                 if self.lockstep:
                     self._lockstep()
                 else:
+                    self.scheduling = realtime_priority(max(0, self.cfg.rt_priority - 10))
                     self._realtime()
             finally:
                 self.loop_wall_s = time.perf_counter() - wall
@@ -279,9 +296,10 @@ class ControllerNode:
         return {
             "status": self.status, "periods": int(self.k), "sim_s": self.k * self.dt,
             "loop_wall_s": getattr(self, "loop_wall_s", None),
+            "scheduling": getattr(self, "scheduling", "normal scheduling (lockstep)"),
             "tracking": S.tracking(log), "modes": S.mode_times(log, self.dt, self.stack.mode_name),
             "energy_measured_kJ": {k: v / 1e3 for k, v in self.stack.energy_measured().items()},
-            "motion_steps": self.stack.motion_steps, "skipped_steps": self.stack.skipped_steps,
+            "motion_steps": self.stack.motion_steps, "mode_switches": self.mode_switches, "skipped_steps": self.stack.skipped_steps,
             "bus": {"errors": dict(self.io.errors), "frames_received": self.io.link.frames_received},
             "timing": {"period_jitter_us_p99": p99(tm["jitter_us"]), "compute_us_p99": p99(tm["compute_us"]),
                        "compute_us_mean": float(np.mean(tm["compute_us"])) if tm["compute_us"] else None,

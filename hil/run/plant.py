@@ -28,7 +28,7 @@ import traceback
 import numpy as np
 
 from hil.run import topics
-from hil.run.config import RunConfig, write_result
+from hil.run.config import RunConfig, realtime_priority, write_result
 
 STOPPING = 2
 
@@ -178,6 +178,7 @@ class PlantNode:
             if self.lockstep:
                 self._lockstep()
             else:
+                self.scheduling = realtime_priority(cfg.rt_priority)
                 self._realtime()
         finally:
             self.finish(token)
@@ -282,6 +283,7 @@ class PlantNode:
 
         return {
             "status": self.status, "sim_s": self.plant.t, "periods": self.periods_run,
+            "scheduling": getattr(self, "scheduling", "normal scheduling (lockstep)"),
             "energy_kJ": {"E_PM": e["E_PM"] / 1e3, "E_IN": float(e["E_IN"].sum()) / 1e3,
                           "E_OUT": float(e["E_OUT"].sum()) / 1e3, "E_IN_lines": (e["E_IN"] / 1e3).tolist(),
                           "E_OUT_cylinders": (e["E_OUT"] / 1e3).tolist()},
