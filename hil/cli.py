@@ -4,6 +4,8 @@
     hil scenarios   the built-in scenarios
     hil faults      the fault kinds a scenario can inject, with their parameters
     hil rerun       the controllers open loop on a lockstep recording's sensor frames: where their outputs differ
+    hil replay      a recording back on Zenoh and the CAN bus, paced, with pause/step/seek
+    hil campaign    a matrix of runs in parallel (local or Dask): results.csv and report.md
     hil plot        figures of a recording (thesis Fig. 52-53: tracking, modes, DFCUs, pressures, flows, powers)
     hil inspect     what a recording holds: channels, counts, events, faults, summary
     hil loop        closed loop in one process: a circle with the thesis's controllers, energy and tracking
@@ -24,6 +26,8 @@ COMMANDS = {"run": "run a scenario on the bench (separate processes over the vir
             "scenarios": "list the built-in scenarios",
             "faults": "list the fault kinds and their parameters",
             "rerun": "rerun the controllers on a lockstep recording (open loop); report where outputs differ",
+            "replay": "republish a recording on Zenoh and the CAN bus",
+            "campaign": "run a matrix of scenarios; results.csv and report.md",
             "plot": "PNG figures of a recording",
             "inspect": "channels, counts, events and summary of a recording",
             "loop": "closed-loop circle with the thesis's controllers (in one process)",
@@ -109,6 +113,12 @@ def main(argv=None) -> int:
         if cmd == "rerun":
             from hil import rerun
             return rerun.main(rest)
+        if cmd == "replay":
+            from recordings import replay
+            return replay.main(rest)
+        if cmd == "campaign":
+            from hil import campaign
+            return campaign.main(rest)
         if cmd == "plot":
             from recordings import plot
             return plot.main(rest)
