@@ -1,0 +1,36 @@
+"""Step responses of 7.1 with the MBC at both test points (200 kg): stable, settling inside the velocity
+hysteresis band, no large overshoot, the other actuator held.
+
+Why the band: the MBC stops an actuator when its velocity reference falls below 2 mm/s and restarts it above
+4 mm/s (5.3.2, velocity hysteresis); with the position gain Kp of eq. 1 (~4.2 1/s) a residual error of
+2 mm/s / Kp ~ 0.5 mm to 4 mm/s / Kp ~ 0.95 mm is where the motion stops.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from controllers.trajectory import Kinematics, Steps
+from hil import params
+from hil.lockstep import ClosedLoop, RunSpec
+
+P = params.load()
+CASES = [("low_frequency_m", 0, 0.004), ("low_frequency_m", 0, -0.004), ("low_frequency_m", 0, 0.016),
+         ("low_frequency_m", 1, -0.008), ("low_frequency_m", 1, 0.004),
+         ("high_frequency_m", 0, -0.004), ("high_frequency_m", 1, -0.004), ("high_frequency_m", 1, 0.004)]
+
+
+@pytest.mark.parametrize("point,actuator,offset", CASES)
+def test_step_settles_inside_the_hysteresis_band(point, actuator, offset):
+    kin = Kinematics(P)
+    pt = tuple(P["boom"]["test_points"][point])
+    tr = Steps(kin, pt, actuator, offset, t_step=0.5, duration=3.0)
+    r = ClosedLoop(RunSpec(controller="mbc_orig", load_kg=200.0, trajectory=tr, duration_s=3.0), P).run()
+    err = r.log["x_ref"] - r.log["x"]
+    e, other = err[:, actuator], err[:, 1 - actuator]
+    after = e[500:]                                        # from the step on (the reference jumps by -offset)
+    assert np.abs(e[-500:]).max() < 0.95e-3                # settled in the band, no limit cycle
+    overshoot = np.max(np.sign(offset) * after)            # error of the step's own sign: beyond the point
+    assert overshoot < 0.3 * abs(offset) + 0.95e-3
+    assert np.abs(other[500:]).max() < 2e-3                # the other actuator stays at its point
