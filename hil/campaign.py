@@ -31,7 +31,8 @@ Every combination is a run: its overrides and faults on the base scenario, resol
 anything runs (a bad field, value or fault is exit 2 with one line naming it). Its id is a readable name and a
 hash of the resolved scenario, the runner and the repeat: DIR/runs/<id>/ holds scenario.toml, run.mcap and
 summary.json (hil run's, plus a ``campaign`` entry). A run whose summary.json says ok is not run again;
-a failed one only with ``--retry-failed``. DIR/results.csv has one row per run, DIR/report.md the report.
+a failed one only with ``--retry-failed``. Realtime runs go after the others, one at a time (a realtime run
+keeps the clock only with the cores to itself). DIR/results.csv has one row per run, DIR/report.md the report.
 
 Executors: ``local`` (``-j N`` worker processes; ``-j 1`` runs in this process) or ``dask://HOST:PORT``, an
 existing Dask distributed scheduler whose workers run the same function; DIR must be on a file system the
@@ -74,7 +75,8 @@ COLUMNS = ("id", "name", "status", "failure", "runner", "overrides", "faults", "
            "controller", "supply", "load_kg", "speed", "direction", "period_s",
            "E_PM_kJ", "E_IN_kJ", "E_OUT_kJ", "E_PM_measured_kJ", "E_IN_measured_kJ", "E_OUT_measured_kJ",
            "lift_rms_mm", "tilt_rms_mm", "lift_max_mm", "tilt_max_mm", "p_max_MPa", "p_min_chamber_MPa",
-           "cavitation_lift_s", "cavitation_tilt_s", "watchdog_trips", "relief_events", "relief_volume_l",
+           "cavitation_lift_s", "cavitation_tilt_s", "watchdog_trips", "watchdog_first_s", "relief_events",
+           "relief_volume_l",
            "sim_s", "wall_s", "rtf", "fault_kind", "fault_target", "fault_p_max_MPa", "fault_relief_events",
            "fault_watchdog_trips", "lift_rms_before_mm", "lift_rms_during_mm", "tilt_rms_before_mm",
            "tilt_rms_during_mm")
@@ -160,11 +162,14 @@ class RunPlan:
     faults: tuple[dict, ...]
     repeat: int
     group: str                          # the name without the fault axis: its healthy reference's group
+    realtime: bool
     scenario_toml: str = field(repr=False)
 
 
 @dataclass
 class Campaign:
+    """A campaign file expanded into its checked runs; ``text`` is the file as read."""
+
     name: str
     source: str
     description: str
@@ -257,7 +262,7 @@ def _digest(scenario_data: dict, runner: str, repeat: int) -> str:
     return hashlib.sha1(key.encode()).hexdigest()[:8]
 
 
-def _axes(raw: dict, label: str) -> list[list[_Element]]:
+def _axes(raw: dict) -> list[list[_Element]]:
     axes: list[list[_Element]] = []
     matrix = raw.get("matrix", {})
     if not isinstance(matrix, dict):
@@ -329,7 +334,8 @@ def _load(name: str, text: str, folder: Path | None, label: str) -> Campaign:
         raise CampaignError(f"TOML syntax error: {e}") from None
     for key in raw:
         if key not in TOP_FIELDS:
-            raise CampaignError(f"{key}: unknown field; fields: {', '.join(TOP_FIELDS)}{_did_you_mean(key, TOP_FIELDS)}")
+            raise CampaignError(f"{key}: unknown field; fields: {', '.join(TOP_FIELDS)}"
+                                f"{_did_you_mean(key, TOP_FIELDS)}")
     description = raw.get("description", "")
     base = raw.get("scenario", scn_mod.DEFAULT)
     for key, v in (("description", description), ("scenario", base)):
@@ -339,16 +345,18 @@ def _load(name: str, text: str, folder: Path | None, label: str) -> Campaign:
         base = str((folder / base).resolve())
     runner = raw.get("runner", "inprocess")
     if runner not in RUNNERS:
-        raise CampaignError(f"runner: must be one of {', '.join(RUNNERS)}, got {runner!r}{_did_you_mean(runner, RUNNERS)}")
+        raise CampaignError(f"runner: must be one of {', '.join(RUNNERS)}, got {runner!r}"
+                            f"{_did_you_mean(runner, RUNNERS)}")
     report = raw.get("report", "faults" if "faults" in raw else "runs")
     if report not in REPORTS:
-        raise CampaignError(f"report: must be one of {', '.join(REPORTS)}, got {report!r}{_did_you_mean(report, REPORTS)}")
+        raise CampaignError(f"report: must be one of {', '.join(REPORTS)}, got {report!r}"
+                            f"{_did_you_mean(report, REPORTS)}")
     repeats = _check_int(raw, "repeats", 1, 1)
     common = raw.get("set", {})
     if not isinstance(common, dict):
         raise CampaignError(f"set: must be a table [set] of overrides, got {common!r}")
     common_sets = _sets_of(common, "set")
-    axes = _axes(raw, label)
+    axes = _axes(raw)
     if repeats > 1:
         axes.append([_Element(f"r{i}", repeat=i) for i in range(repeats)])
     runs, seen = [], {}
@@ -376,7 +384,8 @@ def _load(name: str, text: str, folder: Path | None, label: str) -> Campaign:
             raise CampaignError(f"runs {seen[digest]} and {run_name} are the same run (same resolved scenario)")
         seen[digest] = run_name
         rid = f"{_slug(run_name)}-{digest}"
-        runs.append(RunPlan(rid, run_name, sets, faults, repeat, group, scn.dumps()))
+        runs.append(RunPlan(rid, run_name, sets, faults, repeat, group, scn.data["run"]["time"] == "realtime",
+                            scn.dumps()))
     return Campaign(name, label, description, base, runner, report, runs, text)
 
 
@@ -393,7 +402,8 @@ def list_builtin() -> list[tuple[str, str, int, str]]:
 def _task(c: Campaign, plan: RunPlan, out: Path) -> dict:
     return {"id": plan.id, "name": plan.name, "campaign": c.name, "runner": c.runner, "sets": list(plan.sets),
             "faults": [dict(f) for f in plan.faults], "repeat": plan.repeat, "group": plan.group,
-            "scenario_toml": plan.scenario_toml, "out": str(out / "runs" / plan.id)}
+            "scenario_toml": plan.scenario_toml, "out": str(out / "runs" / plan.id),
+            "realtime": plan.realtime}
 
 
 class _Probe:
@@ -538,8 +548,11 @@ def row_of(s: dict) -> dict:
     for k in ("lift_rms_mm", "tilt_rms_mm", "lift_max_mm", "tilt_max_mm"):
         row[k] = _get(s, "tracking", k)
     row["p_max_MPa"], row["p_min_chamber_MPa"] = _get(s, "pressure_MPa", "max"), _get(s, "pressure_MPa", "min_chamber")
-    row["cavitation_lift_s"], row["cavitation_tilt_s"] = _get(s, "cavitation_s", "lift"), _get(s, "cavitation_s", "tilt")
-    row["watchdog_trips"], row["relief_events"] = _get(s, "safety", "watchdog_trips"), _get(s, "safety", "relief_events")
+    for a in ("lift", "tilt"):
+        row[f"cavitation_{a}_s"] = _get(s, "cavitation_s", a)
+    row["watchdog_trips"], row["relief_events"] = (_get(s, "safety", k) for k in ("watchdog_trips", "relief_events"))
+    trips = [e.get("t_s") for e in s.get("events") or [] if e.get("kind") == "watchdog_trip"]
+    row["watchdog_first_s"] = min(trips) if trips else None
     vol = _get(s, "safety", "relief_volume_l")
     row["relief_volume_l"] = sum(vol) if vol else None
     row["sim_s"], row["rtf"] = _get(s, "timing", "sim_s"), _get(s, "timing", "rtf")
@@ -594,7 +607,7 @@ def _table7_markdown(rows: list[dict]) -> str:
 
     groups: dict = {}
     for r in _ok(rows):
-        sys_ = ("prop" if r["controller"] == "proportional" else "dvs") + ("_1pS" if r["supply"] == "common" else "_2pS")
+        sys_ = ("prop" if r["controller"] == "proportional" else "dvs") + _system(r)[-4:]
         key = (r["speed"], r["direction"], str(int(round(r["load_kg"]))), sys_)
         groups.setdefault(key, []).append([r[f"{k}_measured_kJ"] for k in ("E_PM", "E_IN", "E_OUT")])
     table: dict = {}
@@ -640,14 +653,16 @@ def _verdict(r: dict, ref: dict | None) -> str:
     if r["status"] != "ok":
         return "run failed"
     parts = []
-    if (r["fault_watchdog_trips"] or 0) > 0 or (r["watchdog_trips"] or 0) > 0:
-        parts.append("watchdog: safe state")
+    if (r["watchdog_trips"] or 0) > 0:
+        first = r.get("watchdog_first_s")
+        before = isinstance(first, float) and _fault_at(r) is not None and first < _fault_at(r)
+        parts.append(f"watchdog: safe state at {_f(first, '.2f')} s{' (before the fault)' if before else ''}")
     if (r["fault_relief_events"] or 0) > 0:
         parts.append("relief opened")
     for a in ("lift", "tilt"):
         b, d = r[f"{a}_rms_before_mm"], r[f"{a}_rms_during_mm"]
         if isinstance(b, (int, float)) and isinstance(d, (int, float)) and d > 1.5 * b + 0.5:
-            parts.append(f"{a} tracking x{d / b:.1f}" if b > 0 else f"{a} tracking worse")
+            parts.append(f"{a} tracking x{d / b:.1f}" if 0 < b and d < 100 * b else f"{a} tracking x>100")
     if ref and isinstance(ref.get("E_PM_kJ"), (int, float)) and isinstance(r["E_PM_kJ"], (int, float)):
         de = 100 * (r["E_PM_kJ"] - ref["E_PM_kJ"]) / ref["E_PM_kJ"]
         if abs(de) >= 5.0:
@@ -655,15 +670,22 @@ def _verdict(r: dict, ref: dict | None) -> str:
     return ", ".join(parts) or "no clear effect"
 
 
+def _fault_at(r: dict) -> float | None:
+    m = re.search(r"@([0-9.eE+-]+?)(?:-|,|$)", r["faults"] or "")
+    return float(m[1]) if m else None
+
+
 def _faults_markdown(rows: list[dict]) -> str:
     from hil import faults as F
 
     refs = {r["group"]: r for r in rows if not r["faults"] and r["status"] == "ok"}
     ref_of = {r["id"]: refs.get(r["group"]) for r in rows}
-    lines = ["Per fault run: the peak pressure, relief events and watchdog trips while the fault was active; the "
-             "tracking error (RMS) in the second before the fault and while it was active; E_PM and E_IN of the "
-             "whole run against the healthy reference run of the same combination. Outcome: watchdog and relief "
-             "events, tracking during > 1.5 x before + 0.5 mm, |E_PM change| >= 5 %.", ""]
+    lines = ["Per fault run: the peak pressure, relief events and watchdog trips while the fault was active (as the "
+             "plant measures them: `-` for faults the controller process applies, on the frames it sends or on its "
+             "own timing); the tracking error (RMS, as the controller measures it) in the second before the fault "
+             "and while it was active; E_PM and E_IN of the whole run against the healthy reference run of the same "
+             "combination. Outcome: watchdog trips (and when), relief events, tracking during > 1.5 x before + "
+             "0.5 mm, |E_PM change| >= 5 %.", ""]
     for r in rows:
         if not r["faults"]:
             lines.append(f"Healthy reference `{r['name']}`: {r['status']}, E_PM {_f(r['E_PM_kJ'])} kJ, E_IN "
@@ -673,8 +695,7 @@ def _faults_markdown(rows: list[dict]) -> str:
     head = ("| run | fault | status | p_max [MPa] | relief | watchdog | lift RMS before / during [mm] | "
             "tilt RMS before / during [mm] | E_PM [kJ] (vs healthy) | E_IN [kJ] | outcome |")
     for where in F.WHERE:
-        sel = [r for r in rows if r["faults"] and r["fault_kind"] in F.KINDS and F.KINDS[r["fault_kind"]].where == where]
-        sel += [r for r in rows if where == F.WHERE[0] and r["faults"] and r["fault_kind"] not in F.KINDS]
+        sel = [r for r in rows if r["faults"] and getattr(F.KINDS.get(r["fault_kind"]), "where", F.WHERE[0]) == where]
         if not sel:
             continue
         lines += ["", f"### {where} faults", "", head, "|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -839,24 +860,41 @@ def run(c: Campaign, out: Path, jobs: int = 1, executor: str = "local", retry_fa
                                                                      else f"Dask scheduler {address}")
         print(f"hil campaign {c.name}: {len(c.runs)} runs, {len(rows)} already finished, {len(tasks)} to run on "
               f"{where}; out {out}", file=stream, flush=True)
-    t0 = time.perf_counter()
+    t0, start = time.perf_counter(), time.time()
 
     def done(row):
         rows[row["id"]] = row
         prog.update(row)
+    shared = [t for t in tasks if not t["realtime"]]
+    alone = [t for t in tasks if t["realtime"]]
     try:
-        if tasks:
-            (_run_local(tasks, jobs, done) if address is None else _run_dask(tasks, address, done))
+        if shared:
+            (_run_local(shared, jobs, done) if address is None else _run_dask(shared, address, done))
+        for t in alone:                 # a realtime run keeps the clock only with the cores to itself
+            (_run_local([t], 1, done) if address is None else _run_dask([t], address, done))
     finally:
         prog.close()
         ordered = [rows[p.id] for p in c.runs if p.id in rows]
         write_csv(ordered, out / "results.csv")
-        wall = time.perf_counter() - t0
-        note = (f"This invocation ran {prog.ran} runs in {wall:.0f} s wall "
-                f"({'-j ' + str(jobs) if address is None else 'Dask ' + address}); the runs' own wall times add up "
-                f"to {sum(r['wall_s'] or 0.0 for r in ordered):.0f} s.")
-        (out / "report.md").write_text(report_markdown(c, ordered, note))
+        log = out / "invocations.jsonl"
+        if prog.ran:
+            with open(log, "a") as fh:
+                fh.write(json.dumps({"start": time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(start)),
+                                     "ran": prog.ran, "failed": prog.failed, "wall_s": time.perf_counter() - t0,
+                                     "executor": f"-j {jobs}" if address is None else f"Dask {address}"}) + "\n")
+        (out / "report.md").write_text(report_markdown(c, ordered, _invocations(log, ordered)))
     return ordered
+
+
+def _invocations(log: Path, rows: list[dict]) -> str:
+    """The report's line on how the runs were run: each invocation that ran some (DIR/invocations.jsonl)."""
+    try:
+        done = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+    except (OSError, ValueError):
+        done = []
+    ran = "; ".join(f"{d['start']}: {d['ran']} runs in {d['wall_s']:.0f} s wall ({d['executor']})" for d in done)
+    own = f"the runs' own wall times add up to {sum(r['wall_s'] or 0.0 for r in rows):.0f} s."
+    return f"Invocations that ran runs: {ran}; {own}" if done else own[0].upper() + own[1:]
 
 
 # ---------------------------------------------------------------------------------------------- command
