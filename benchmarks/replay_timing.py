@@ -182,9 +182,9 @@ def main(argv=None) -> int:
                         pub(batch)
 
                     src = FileSource(r, sel)
-                    t = time.perf_counter()
+                    t, cpu = time.perf_counter(), time.process_time()
                     st = Player(src, publish, rate=a.rate).run()
-                    wall = time.perf_counter() - t
+                    wall, cpu = time.perf_counter() - t, time.process_time() - cpu
                     src.close()
                     pub.close()
             finally:
@@ -196,7 +196,8 @@ def main(argv=None) -> int:
                 sub.wait()
         d = np.load(out)
         print(f"replayed {st.published} messages at rate {a.rate:g} in {wall:.3f} s "
-              f"(session {a.seconds / a.rate:.3f} s); {len(d['arrival_ns'])} of {n_samples} samples arrived"
+              f"(session {a.seconds / a.rate:.3f} s) using {cpu / wall * 100:.0f} % of a core; "
+              f"{len(d['arrival_ns'])} of {n_samples} samples arrived"
               + ("" if rc == 0 else " (INCOMPLETE)"))
         dev, lg = deviations(d["arrival_ns"], d["log_ns"], a.rate)
         pdev, plg = deviations(np.array(sent_wall, np.int64), np.array(sent_log, np.int64), a.rate)

@@ -450,8 +450,9 @@ class CanFrames:
 
 
 class ZenohPublisher:
-    """``publish(batch)`` for a ``Player``: frames on ``bus`` (a ``ZenohBus``), the rest on ``hil/rec/<topic>``
-    of the bus's session (reliable, congestion control BLOCK, as ``hil.run.topics.RecordingLink``)."""
+    """``publish(batch)`` for a ``Player``: frames on ``bus`` (a ``ZenohBus``; its ``clock`` is replaced by
+    the recorded stamps), the rest on ``hil/rec/<topic>`` of the bus's session (reliable, congestion control
+    BLOCK and priority as ``hil.run.topics.RecordingLink``; ``express`` by default: no batching delay)."""
 
     def __init__(self, bus, *, rebase: bool = False, can_layout=None, express: bool = True):
         import zenoh

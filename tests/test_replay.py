@@ -248,6 +248,39 @@ def test_can_frames_from_recorded_payloads(tmp_path):
         R.CanFrames(C.STANDARD[C.LOOP].layout)
 
 
+class FakeBus:
+    """What ZenohPublisher uses of a ZenohBus: send_batch (stamped by ``clock``) and the session's publishers."""
+
+    def __init__(self):
+        self.clock, self.batches, self.puts = None, [], []
+        self.session = self
+
+    def declare_publisher(self, key, **qos):
+        return type("Pub", (), {"put": lambda _, data: self.puts.append((key, data))})()
+
+    def send_batch(self, msgs):
+        self.batches.append((self.clock(), [m.arbitration_id for m in msgs]))
+
+
+def _frame(t_ns, aid, pub_ns=None):
+    data = C.STANDARD[C.CAN_RAW].layout.encode([aid, 1, 0, 0, 7] + [0] * 63)
+    return Message(C.CAN_RAW, t_ns, t_ns if pub_ns is None else pub_ns, data)
+
+
+def test_publisher_batches_frames_and_keeps_or_rebases_the_stamps():
+    loop = Message(C.LOOP, 5, 4, b"xyz")
+    tick = [_frame(5, 1), _frame(5, 2), loop, _frame(5, 3), _frame(5, 4, pub_ns=6)]
+    bus = FakeBus()
+    R.ZenohPublisher(bus)(tick)
+    assert bus.batches == [(5e-9, [1, 2]), (5e-9, [3]), (6e-9, [4])]     # runs of one publish time, in order
+    assert bus.puts == [("hil/rec/loop", topics.pack(4, b"xyz"))]
+    bus = FakeBus()
+    t = time.time()
+    R.ZenohPublisher(bus, rebase=True)(tick)
+    assert [ids for _, ids in bus.batches] == [[1, 2], [3], [4]]
+    assert all(ts >= t for ts, _ in bus.batches) and topics.unpack(bus.puts[0][1])[0] >= t * 1e9
+
+
 # ---------------------------------------------------------------------- controls
 def test_keys_and_lines_parse():
     cmds, rest = T.parse_keys(b" s+-\x1b[C\x1b[Dxq\x1b[")
