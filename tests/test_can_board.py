@@ -136,10 +136,12 @@ def test_malformed_and_foreign_frames_are_counted_and_ignored(bench):
         assert rogue.wait_for_peers(5.0)
         good = C.encode_raw(board.raw)
         bad_mode = bytearray(C.encode_dhpms(np.zeros(18), np.zeros(18), np.zeros(18))[0].data)
-        bad_mode[3] = 9
+        bad_mode[3] = 9                                     # an invalid mode, with a valid end-to-end CRC
+        bad_mode = C.layouts["DhpmsWindows0"]._sealed(bytes(bad_mode))
         rogue.send_batch([
             can.Message(arbitration_id=0x200, is_extended_id=False, is_fd=True, data=bytes(good[0].data[:32])),
-            can.Message(arbitration_id=0x100, is_extended_id=False, is_fd=True, data=bytes(8)),
+            can.Message(arbitration_id=0x100, is_extended_id=False, is_fd=True, data=bytes(6)),
+            can.Message(arbitration_id=0x100, is_extended_id=False, is_fd=True, data=bytes(8)),   # CRC wrong
             can.Message(arbitration_id=0x3FF, is_extended_id=False, is_fd=True, data=bytes(64)),
             can.Message(arbitration_id=0x100, is_extended_id=True, is_fd=True, data=bytes(6)),
             can.Message(arbitration_id=0x110, is_extended_id=False, is_fd=True, data=bytes(bad_mode)),
@@ -149,17 +151,17 @@ def test_malformed_and_foreign_frames_are_counted_and_ignored(bench):
         before = board.commands
         assert cb.wait_sync(2.0) == 7
         assert board.commands is before                     # nothing applied
-        assert cb.errors == {"bad_length": 2, "unknown_id": 2, "bad_value": 1, "not_data": 1}
+        assert cb.errors == {"bad_length": 2, "bad_crc": 1, "unknown_id": 2, "bad_value": 1, "not_data": 1}
         cb.step()
         f = io.wait_frame(timeout=2.0)                      # the board's frames still come through
         assert f.seq == board.raw.seq
         # frames of two senders have no order between them (the rogue's are routed through the board's
         # session): wait for the rogue's to reach the driver side too
         deadline = time.monotonic() + 3.0
-        while sum(io.errors.values()) < 5 and time.monotonic() < deadline:
+        while sum(io.errors.values()) < 6 and time.monotonic() < deadline:
             time.sleep(0.01)
             io.link.drain()
-        assert io.errors == {"bad_length": 2, "unknown_id": 2, "not_data": 1}
+        assert io.errors == {"bad_length": 2, "bad_crc": 1, "unknown_id": 2, "not_data": 1}
         assert io.link.ignored == {"DhpmsWindows0": 1, "Sync": 1}      # the board's frames: not for us
         assert np.all(np.isfinite(io.pressures.read_array()))
 

@@ -6,6 +6,7 @@ same values, on random data, and the codec must read what cantools encodes. The 
 within the documented quantisation for commands.
 """
 
+import binascii
 import math
 import zlib
 
@@ -77,7 +78,10 @@ def test_cantools_reads_every_frame_as_can_fd_with_its_rate():
         assert m.senders == [f.sender]
     meas = [DB.get_message_by_name(n) for n in SensorAssembler.PARTS]
     assert all(m.cycle_time == 1 for m in meas)
-    assert sum(len(m.signals) for m in meas) == 3 + 1 + 7 + 1 + 4 + 4 + 4 + 2 + 48   # seqs, time, codes, counts
+    assert sum(len(m.signals) for m in meas) == 3 + 1 + 7 + 1 + 4 + 4 + 4 + 2 + 48 + 3  # seqs, time, codes, counts, CRCs
+    for f in cat.FRAMES:                                   # every frame ends with its end-to-end CRC
+        last = max(DB.get_message_by_name(f.name).signals, key=lambda s: s.start)
+        assert last.name == "Crc" and last.length == 16 and last.start % 8 == 0
     assert [s.length for s in DB.get_message_by_name("MeasCoilTilt").signals if s.name.startswith("I_")] == [12] * 24
 
 
@@ -91,12 +95,28 @@ def test_compiled_layouts_agree_with_cantools_on_random_data(name):
         assert len(data) == m.length
         d = m.decode(data, decode_choices=False, scaling=False)
         assert [d[n] for n in lay.names] == vals
-        enc = m.encode(dict(zip(lay.names, vals)), scaling=False, strict=False)
+        assert d["Crc"] == binascii.crc_hqx(m.frame_id.to_bytes(2, "little") + data[:lay.crc_byte], 0xFFFF)
+        enc = m.encode({**dict(zip(lay.names, vals)), "Crc": d["Crc"]}, scaling=False, strict=False)
         assert lay.unpack(enc) == vals and enc == data
     bad = [random_value(rng, s) for s in lay.signals]
     bad[-1] = (1 << lay.signals[-1].length) + 5
     with pytest.raises(ValueError):
         lay.pack(bad)
+
+
+def test_a_flipped_bit_anywhere_before_the_crc_is_caught():
+    rng = np.random.default_rng(11)
+    for name in ("MeasPressCount", "ValveCommand", "DhpmsWindows0", "Sync"):
+        lay = C.layouts[name]
+        data = lay.pack([random_value(rng, s) for s in lay.signals])
+        for bit in range(8 * (lay.crc_byte + 2)):
+            bad = bytearray(data)
+            bad[bit // 8] ^= 1 << (bit % 8)
+            with pytest.raises(FrameError) as exc:
+                lay.unpack(bytes(bad))
+            assert exc.value.kind == "bad_crc"
+        msg = can.Message(arbitration_id=lay.frame_id, data=data, is_fd=True, is_extended_id=False)
+        assert C.decode(msg)[0] == name                    # intact: decodes
 
 
 # ---- measurements --------------------------------------------------------------------------------------------
@@ -205,7 +225,10 @@ def test_malformed_frames_raise_frame_errors_with_a_kind():
     good = C.encode_raw(random_raw(np.random.default_rng(1)))[0]
     cases = {
         "bad_length": [can.Message(arbitration_id=0x200, is_extended_id=False, is_fd=True, data=bytes(48)),
-                       can.Message(arbitration_id=0x100, is_extended_id=False, is_fd=True, data=bytes(8))],
+                       can.Message(arbitration_id=0x100, is_extended_id=False, is_fd=True, data=bytes(6))],
+        "bad_crc": [can.Message(arbitration_id=0x100, is_extended_id=False, is_fd=True, data=bytes(8)),
+                    can.Message(arbitration_id=0x200, is_extended_id=False, is_fd=True,
+                                data=bytes(good.data[:10]) + bytes([good.data[10] ^ 4]) + bytes(good.data[11:]))],
         "unknown_id": [can.Message(arbitration_id=0x555, is_extended_id=False, is_fd=True, data=bytes(8)),
                        can.Message(arbitration_id=0x200, is_extended_id=True, is_fd=True, data=bytes(good.data))],
         "not_data": [can.Message(arbitration_id=0x200, is_extended_id=False, is_remote_frame=True, dlc=8),
@@ -218,7 +241,8 @@ def test_malformed_frames_raise_frame_errors_with_a_kind():
             assert exc.value.kind == kind
     frames = C.encode_dhpms(np.zeros(18), np.zeros(18), np.zeros(18))
     data = bytearray(frames[0].data)
-    data[1] = 7                                             # mode 7 of port valve P0_A
+    data[1] = 7                                             # mode 7 of port valve P0_A, sent with a valid CRC
+    data = C.layouts["DhpmsWindows0"]._sealed(bytes(data))
     asm = CommandAssembler(C)
     with pytest.raises(FrameError) as exc:
         asm.feed(*C.decode(can.Message(arbitration_id=0x110, is_extended_id=False, is_fd=True, data=data)))

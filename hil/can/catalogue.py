@@ -9,7 +9,7 @@ the table the DBC file is generated from, so that the layout is written once:
     python -m hil.can.catalogue --table    # the frame table with rates and bus load (docs/bus.md)
 
 Layout rules (the codec relies on them): little-endian (Intel) signals laid out one after the other from
-bit 0 in table order; all frames CAN FD with bit rate switching (``VFrameFormat`` StandardCAN_FD), 11-bit
+bit 0 in table order, the last one of every frame a 16-bit end-to-end CRC (``Crc``, AUTOSAR E2E profile 5); all frames CAN FD with bit rate switching (``VFrameFormat`` StandardCAN_FD), 11-bit
 identifiers, lengths padded to a valid CAN FD length with zero bytes. Measurement frames carry raw codes and
 counts (scale 1): decoding to physical units is the drivers' job (``drivers.calibration``), exactly as with
 the in-memory backend. Commands carry physical values with the scale given here.
@@ -112,7 +112,7 @@ def _windows(frame_id: int, part: int) -> Frame:
                  "(valve i*3+j: piston i, port j = A, B, T)", per_s=100.0)
 
 
-FRAMES: tuple[Frame, ...] = (
+_TABLE: tuple[Frame, ...] = (
     Frame(0x010, "Sync", 4, "Controller", ("Board",), 1.0, "1 ms in lockstep (one per I/O period); not sent "
           "in realtime", (Sig("Period", 32, comment="I/O period the plant is to advance through; sent after "
                                                     "the commands of that period"),),
@@ -180,6 +180,26 @@ FRAMES: tuple[Frame, ...] = (
              for n in _coil_names("I", ("tilt",)))),
           "Sensor frame 3 of 3: tilt coil currents", per_s=1000.0),
 )
+
+# ---- end-to-end protection (AUTOSAR E2E profile 5's CRC) ------------------------------------------------------
+E2E_SIGNAL = "Crc"
+FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
+
+
+def _protected(f: Frame) -> Frame:
+    """The frame with its last signal ``Crc`` (16 bits, right after the others), the length grown to the next
+    valid CAN FD length where it does not fit. A real bus's CRC guards the link; this one guards the payload
+    from its sender to its receiver (a faulty transmitter, a gateway, a bit flipped in software)."""
+    need = (f.payload_bits + 16 + 7) // 8
+    length = next(n for n in FD_LENGTHS if n >= max(need, f.length))
+    crc = Sig(E2E_SIGNAL, 16, comment="CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF) over the frame id "
+                                      "(2 bytes, little-endian) and every byte before this signal (AUTOSAR E2E "
+                                      "profile 5); a frame whose CRC does not match is dropped and counted")
+    return Frame(f.frame_id, f.name, length, f.sender, f.receivers, f.period_ms, f.rate_note, (*f.signals, crc),
+                 f.comment, f.per_s)
+
+
+FRAMES: tuple[Frame, ...] = tuple(_protected(f) for f in _TABLE)
 
 BY_NAME = {f.name: f for f in FRAMES}
 BY_ID = {f.frame_id: f for f in FRAMES}

@@ -20,6 +20,7 @@ exact while an edge is less than 71.6 min old; older or none: -1).
 
 from __future__ import annotations
 
+import binascii
 import math
 import struct
 from collections import Counter
@@ -36,7 +37,7 @@ N_PORT_VALVES = 18
 
 
 class FrameError(ValueError):
-    """A received frame that is not applied. ``kind``: unknown_id, bad_length, bad_value, not_data."""
+    """A received frame that is not applied. ``kind``: unknown_id, bad_length, bad_crc, bad_value, not_data."""
 
     def __init__(self, kind: str, text: str):
         super().__init__(text)
@@ -58,8 +59,13 @@ class Layout:
         self.is_extended = message.is_extended_frame
         self.is_fd = message.is_fd
         sigs = sorted(message.signals, key=lambda s: s.start)
-        self.signals = sigs
-        self.names = [s.name for s in sigs]
+        crc = sigs[-1] if sigs and sigs[-1].name == cat.E2E_SIGNAL else None
+        if crc is not None and (crc.length != 16 or crc.start % 8):
+            raise ValueError(f"{self.name}: the end-to-end CRC must be a byte-aligned 16-bit signal")
+        self.crc_byte = crc.start // 8 if crc is not None else None
+        self._crc_seed = binascii.crc_hqx(int(self.frame_id).to_bytes(2, "little"), 0xFFFF)
+        self.signals = sigs[:-1] if crc is not None else sigs      # what the encoders give and decoders get
+        self.names = [s.name for s in self.signals]
         self.index = {n: i for i, n in enumerate(self.names)}
         fmt = "<"
         pos = 0
@@ -101,17 +107,27 @@ class Layout:
         fmt += "x" * (self.length - (pos + 7) // 8)
         self.struct = struct.Struct(fmt)
         assert self.struct.size == self.length, (self.name, fmt)
-        self.n = len(sigs)
+        self.n = len(self.signals)
         self._simple = all(it[0] == "s" for it in self._items)
-        self.scale = {s.name: float(s.scale) for s in sigs}
+        self.scale = {s.name: float(s.scale) for s in self.signals}
+
+    def crc(self, data) -> int:
+        """The frame's end-to-end CRC over its id and the bytes before the CRC signal."""
+        return binascii.crc_hqx(bytes(data[:self.crc_byte]), self._crc_seed)
 
     def slice(self, first: str, count: int) -> slice:
         i = self.index[first]
         return slice(i, i + count)
 
     def unpack(self, data) -> list[int]:
-        """Raw values of all signals (start-bit order). ``data`` must be ``length`` bytes."""
+        """Raw values of all signals but the CRC (start-bit order). ``data`` must be ``length`` bytes;
+        FrameError('bad_crc') when the end-to-end CRC does not match."""
         vals = self.struct.unpack(data)
+        if self.crc_byte is not None:
+            b = self.crc_byte
+            if data[b] | (data[b + 1] << 8) != self.crc(data):
+                raise FrameError("bad_crc", f"{self.name}: end-to-end CRC mismatch")
+            vals = vals[:-1]
         if self._simple:
             return list(vals)
         out: list = []
@@ -126,9 +142,21 @@ class Layout:
         return out
 
     def pack(self, values) -> bytes:
-        """``length`` bytes from raw values of all signals (start-bit order); ValueError if out of range."""
+        """``length`` bytes from raw values of all signals but the CRC (start-bit order), the CRC filled in;
+        ValueError if out of range."""
         if len(values) != self.n:
             raise ValueError(f"{self.name}: need {self.n} values, got {len(values)}")
+        if self.crc_byte is not None:
+            vals = values.tolist() if hasattr(values, "tolist") else list(values)
+            return self._sealed(self._pack([*vals, 0]))
+        return self._pack(values)
+
+    def _sealed(self, data: bytes) -> bytes:
+        crc = self.crc(data)
+        b = self.crc_byte
+        return data[:b] + bytes((crc & 0xFF, crc >> 8)) + data[b + 2:]
+
+    def _pack(self, values) -> bytes:
         if self._simple:
             try:
                 return self.struct.pack(*values)

@@ -66,11 +66,17 @@ def realtime_priority(priority: int) -> str:
     Returns what was done, for the result."""
     if priority <= 0:
         return "normal scheduling (rt_priority 0)"
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    threads = 0
+    try:                                    # every thread: Zenoh's I/O threads carry the frames and heartbeats
+        for tid in sorted(int(t) for t in os.listdir("/proc/self/task")):
+            try:
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+                threads += 1
+            except ProcessLookupError:
+                continue
     except (AttributeError, PermissionError, OSError) as exc:
         return f"normal scheduling: SCHED_FIFO refused ({exc})"
-    return f"SCHED_FIFO priority {priority}"
+    return f"SCHED_FIFO priority {priority} ({threads} threads)"
 
 
 def write_result(cfg: RunConfig, role: str, result: dict, session=None) -> None:
