@@ -703,3 +703,17 @@ def test_reader_cli(tmp_path, capsys):
     s = json.loads(capsys.readouterr().out)
     assert s["complete"] and s["event_counts"] == {"note": 1}
     assert main([str(tmp_path / "missing.mcap")]) == 2
+
+
+def test_the_recorders_fast_can_frame_encoding_is_the_channels_own():
+    import struct
+
+    from hil.run import recorder as R
+    from recordings import channels as C
+
+    lay = C.STANDARD[C.CAN_RAW].layout
+    for aid, n, flags, data in ((0x200, 64, 3, bytes(range(64))), (0x10, 6, 2, bytes(6)), (0x7FF, 0, 0, b"")):
+        fast = R._CAN_RAW.pack(R._CDR_LE, aid, n, flags, 0, data)
+        assert fast == lay.encode([aid, n, flags, 0, *data.ljust(64, b"\0")])
+        assert lay.decode(fast)["can_id"] == aid
+    assert isinstance(R._CAN_RAW, struct.Struct)

@@ -36,8 +36,11 @@ from hil.run.config import RunConfig, write_result
 
 # ZenohBus flag bits -> recordings.channels CAN_FLAG_* bits
 _FLAG_MAP = ((1, 1 << 0), (2, 1 << 1), (4, 1 << 2), (8, 1 << 3), (32, 1 << 4), (16, 1 << 5))
+_FLAGS = tuple(sum(dst for src, dst in _FLAG_MAP if f & src) for f in range(64))
 _SKIP_DECODE = ("Sync", "MeasPressCount", "MeasFlowTempCoilLift", "MeasCoilTilt")
 _FIRST = struct.Struct("<BBId")             # a ZenohBus sample's first frame header, after the version byte
+_CAN_RAW = struct.Struct("<4sIBBB64s")       # '/can/raw' as CDR: header, can_id u4, dlc, flags, bus u1, data u1[64]
+_CDR_LE = b"\x00\x01\x00\x00"
 SOURCES = ("plant", "controller")
 _TOPIC_SOURCE = {"/plant/truth": "plant", "/timing": "plant", "/loop": "controller",
                  "/controller/mbc": "controller", "/controller/dhpms": "controller",
@@ -148,11 +151,8 @@ class RecorderNode:
         for flags, n, aid, ts, data in frames:
             t = int(round(ts * 1e9))
             log_t = t if self.lockstep else recv_ns
-            f = 0
-            for src, dst in _FLAG_MAP:
-                if flags & src:
-                    f |= dst
-            self.rec.write(h_raw, t, [aid, n, f, 0, *bytes(data).ljust(64, b"\0")], log_time_ns=log_t)
+            self.rec.write_raw(h_raw, t, _CAN_RAW.pack(_CDR_LE, aid, n, _FLAGS[flags & 63], 0, bytes(data)),
+                               log_time_ns=log_t)
             self.frames += 1
             m = self._msg_by_id.get(aid)
             if m is None or m.name in _SKIP_DECODE:
