@@ -31,7 +31,10 @@ def in_process(duration: float | None) -> float:
 
     sets = [f"run.duration_s={duration}"] if duration else []
     loop = ClosedLoop(scenario.load("circle", sets).run_spec())
-    return loop.run().wall_s
+    cpu = os.times()
+    wall = loop.run().wall_s
+    now = os.times()
+    return wall, now.user + now.system - cpu.user - cpu.system
 
 
 def full_stack(duration: float | None, realtime: bool = False, record: bool = True) -> dict:
@@ -40,9 +43,13 @@ def full_stack(duration: float | None, realtime: bool = False, record: bool = Tr
 
     sets = [f"run.duration_s={duration}"] if duration else []
     with tempfile.TemporaryDirectory() as d:
-        s = Supervisor(scenario.load("circle", sets), pathlib.Path(d) / "run", realtime=realtime,
-                       record=record).run()
-        size = (pathlib.Path(d) / "run" / "run.mcap").stat().st_size if record else 0
+        run = pathlib.Path(d) / "run"
+        s = Supervisor(scenario.load("circle", sets), run, realtime=realtime, record=record).run()
+        size = (run / "run.mcap").stat().st_size if record else 0
+        if record:
+            import json
+
+            s["timing"]["cpu_s"]["recorder"] = json.loads((run / "recorder.json").read_text()).get("cpu_s")
     s["mcap_MB"] = size / 1e6
     return s
 
@@ -54,21 +61,24 @@ def main(argv=None) -> int:
     ap.add_argument("--no-record", action="store_true", help="skip the run with the recorder")
     a = ap.parse_args(argv)
     print(f"load average before: {os.getloadavg()[0]:.2f} (2 cores)")
-    t_mem = in_process(a.seconds)
+    t_mem, c_mem = in_process(a.seconds)
     runs = [("full stack, recorder off", full_stack(a.seconds, record=False))]
     if not a.no_record:
         runs.append(("full stack, every signal to MCAP", full_stack(a.seconds)))
-    t_mem2 = in_process(a.seconds)                 # again after, to see the machine's drift
-    mem = min(t_mem, t_mem2)
+    t_mem2, c_mem2 = in_process(a.seconds)         # again after, to see the machine's drift
+    mem, cmem = min(t_mem, t_mem2), min(c_mem, c_mem2)
     sim = runs[0][1]["timing"]["sim_s"]
     print(f"lockstep {sim:.1f} s circle (default scenario):")
     print(f"  in one process:                    {mem:6.2f} s loop wall  ({sim / mem:5.2f}x real time; "
-          f"before/after {t_mem:.2f}/{t_mem2:.2f} s)")
+          f"before/after {t_mem:.2f}/{t_mem2:.2f} s); CPU {cmem:.2f} s")
     for name, s in runs:
         tm = s["timing"]
         lw = tm["loop_wall_s"]
+        cpu = {k: v for k, v in tm["cpu_s"].items() if v is not None}
         print(f"  {name:<34} {lw:6.2f} s loop wall  ({sim / lw:5.2f}x real time) = x{lw / mem:.2f} of in-process; "
               f"{tm['wall_s']:.1f} s with start-up" + (f"; {s['mcap_MB']:.1f} MB MCAP" if s["mcap_MB"] else ""))
+        print(f"  {'':<34} CPU (whole processes, start-up included): "
+              + ", ".join(f"{k} {v:.2f} s" for k, v in cpu.items()) + f"; sum x{sum(cpu.values()) / cmem:.2f}")
     if a.realtime_seconds > 0:
         s = full_stack(a.realtime_seconds, realtime=True)
         tm = s["timing"]

@@ -46,12 +46,18 @@ class TruthSampler:
         b[S["stored"]] = np.nan                      # the stored-energy sum costs more than a period: at the end
         b[S["cavitating"]] = np.concatenate([p_cyl <= self._pvap + 1.0,
                                              s[L.S_P_CH:L.S_P_CH + L.N_PIST] <= self._pvap + 1.0])
-        rel = s[L.S_RELIEF:L.S_RELIEF + 3]
+        opened, any_open = self.relief(plant)
+        b[S["relief_open"]] = (*opened, any_open)
+        return b
+
+    def relief(self, plant) -> tuple[np.ndarray, bool]:
+        """Which relief valves passed oil during the period (DHPMS, cylinders, lines) and whether any did;
+        counts the events (a relief opening after a period without)."""
+        rel = plant.s[L.S_RELIEF:L.S_RELIEF + 3]
         opened = rel > self._relief_prev
         self._relief_prev = rel.copy()
         any_open = bool(opened.any())
         if any_open and not self._was_open:
             self.relief_events += 1
         self._was_open = any_open
-        b[S["relief_open"]] = (*opened, any_open)
-        return b
+        return opened, any_open

@@ -79,13 +79,21 @@ def realtime_priority(priority: int) -> str:
     return f"SCHED_FIFO priority {priority} ({threads} threads)"
 
 
+def cpu_seconds() -> float:
+    """CPU time this process has used (user + system, all threads): the cost of a run that does not depend
+    on what else the machine is doing."""
+    t = os.times()
+    return t.user + t.system
+
+
 def write_result(cfg: RunConfig, role: str, result: dict, session=None) -> None:
     """A process's result: to the run directory (written atomically: a reader never sees half of it) and,
     with ``session``, to the supervisor over Zenoh (``hil/result/<role>``, acknowledged), which is how a
     process started on another machine reports."""
     import socket
 
-    body = json.dumps({"pid": os.getpid(), "host": socket.gethostname(), **result}, indent=1, default=float)
+    body = json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "cpu_s": cpu_seconds(), **result},
+                      indent=1, default=float)
     path = cfg.result_path(role)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".json.tmp")

@@ -139,9 +139,12 @@ class PlantNode:
                 self._fault_event(ev)
 
     def _record(self, period_us: float, jitter_us: float, latency_us: float, compute_us: float, overrun: bool):
-        vec = self.truth.sample(self.plant)
         s = self.plant.s
         from plant_rt import layout as L
+        if self.cfg.record:
+            vec = self.truth.sample(self.plant)
+        else:
+            self.truth.relief(self.plant)                  # the relief events count in any case
         p_cyl = s[L.S_P_CYL:L.S_P_CYL + 4]
         p_now = max(float(p_cyl.max()), float(s[L.S_P_LINE:L.S_P_LINE + 2].max()))
         self.p_max = max(self.p_max, p_now)

@@ -245,7 +245,8 @@ class Supervisor:
                        "controller_jitter_us_p99": ct.get("period_jitter_us_p99"),
                        "controller_compute_us_p99": ct.get("compute_us_p99"),
                        "controller_overruns": ct.get("overruns", 0),
-                       "scheduling": {"plant": plant.get("scheduling"), "controller": ctl.get("scheduling")}},
+                       "scheduling": {"plant": plant.get("scheduling"), "controller": ctl.get("scheduling")},
+                       "cpu_s": {r: self._result(r).get("cpu_s") for r in ROLES}},
             "processes": {f"{r}_pid": (self.procs[r].pid if r in self.procs else self._result(r).get("pid"))
                           for r in ROLES}
             | {f"{r}_host": self._result(r).get("host") for r in ("plant", "controller")}
