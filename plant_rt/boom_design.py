@@ -3,24 +3,29 @@
 App. C's dimensioned figure of the mechanism is missing, so the link lengths, the base joint, the four
 cylinder attachment points and the circle are chosen here to meet the thesis's observable facts:
 
-  1. both step-test points and the whole circle inside both strokes (>= 20 mm margin), one elbow branch;
+  1. both step-test points and the whole circle inside both strokes, one elbow branch;
   2. with 200 kg the lowest natural frequency (eq. 10) is ~2.6 Hz at [2.0, 0.8] m, the lowest of the
      circle and the test points, and highest near [0.9, -1.1] m (5.1, Fig. 24, 7.1);
-  3. 300 kg held statically at <= 13 MPa in the loaded chamber (15 MPa limit of 7.2, margin for dynamics);
+  3. 300 kg held statically below 14 MPa in the loaded chamber (15 MPa limit of 7.2, margin for dynamics);
   4. the loading of 7.2 (numbered list after Fig. 52): the lift cylinder's load "constantly overruns towards
      the extending direction", so it pulls (rod side B carries the weight; retracting raises the boom) on
      the circle and at both test points for 0-300 kg; the tilt load "changes in both magnitude and
-     direction": with 100 kg the tilt force over the circle reaches both compression and tension
-     (>= 1.5 kN each way), the tip swinging like a pendulum under the tilt joint;
-  5. the fast circle needs peak cylinder inflow just below the DHPMS's maximum flow (6.1.9).
+     direction": with 100 kg the tilt force over the circle reaches both compression and tension, the tip
+     swinging like a pendulum under the tilt joint;
+  5. the fast circle needs peak cylinder inflow below the DHPMS's maximum flow (6.1.9);
+  6. the tilt recuperates (7.2 b, Fig. 52-53): where it retracts on the circle (in the [design]
+     direction), its load compresses it strongly enough for the MBC's PPr mode (:func:`ppr_force`) over
+     an arc, with the [design] recuperation load.
 
 Besides, the whole strokes must be usable (no toggle, no elbow or wrap change from end stop to end stop),
 the circle stays above the lower test point and the lift cylinder's base pin above the floor.
 
 ``python -m plant_rt.boom_design`` prints the figures of the geometry in ``hil/data/boom.toml`` (the
 comment block there). ``--optimise`` runs a differential-evolution search followed by Nelder-Mead and
-prints the geometry it finds; ``--from-toml`` puts the stored geometry into the initial population. The
-stored geometry came from a chain of such runs, each started from the previous result, rounded to 1 mm.
+prints the geometry it finds; ``--from-toml`` puts the stored geometry into the initial population.
+``--recuperation`` runs a local search from the stored geometry for the largest tilt recuperation force
+(6) with every hard constraint met. The stored geometry came from a chain of such runs, each started
+from the previous result, rounded to 1 mm.
 """
 
 from __future__ import annotations
@@ -43,15 +48,18 @@ LPM = 6e4  # (l/min) per (m^3/s)
 # millimetres and the tests' looser limits both hold).
 STROKE_MARGIN_FACTOR = 1.1    # x the [design] stroke margin
 PRESSURE_FACTOR = 0.99        # x the [design] static pressure limit
+FREQUENCY_MARGIN_HZ = (0.1, 0.01)  # f_low inside the [design] band by these at its low and high end
 FREQUENCY_ORDER_HZ = 0.02     # test points lowest / highest by at least this
-FLOW_TARGET, FLOW_MIN, FLOW_MAX = 0.95, 0.82, 0.98   # peak inflow of the fast circle / DHPMS maximum flow
+FLOW_TARGET, FLOW_MIN, FLOW_MAX = 0.88, 0.82, 0.90   # peak inflow of the fast circle / DHPMS maximum flow (0.98
+#                               left the DHPMS saturated on the fast circle, the other line starved)
 REACH_DEG = 15.0              # elbow angle kept this far from straight and from folded at all points
-REACH_SLACK_M = 0.06          # every point this far inside the annulus |L1 - L2| .. L1 + L2 around O
-TOGGLE_COS = 0.995            # |cos| of a cylinder's included angle at its stroke ends (no toggle, 5.7 deg)
-ARM_MIN_M = 0.08              # smallest moment arm at a design point
+REACH_SLACK_M = 0.055         # every point this far inside the annulus |L1 - L2| .. L1 + L2 around O
+TOGGLE_COS = 0.9992           # |cos| of a cylinder's included angle at its stroke ends (no toggle, 2.3 deg)
+ARM_MIN_M = 0.06              # smallest moment arm at a design point
 LIFT_PULL_MIN_N = 500.0       # lift cylinder pull (tension) for 0 and max_load_kg, everywhere
-TILT_FORCE_MIN_N = 1600.0     # tilt force with tilt_sign_load_kg over the circle: this much each way
-TILT_FORCE_GOAL_N = 3000.0    # soft target of the same (more is better)
+TILT_FORCE_FACTOR = 1.1       # x the [design] tilt_force_min_N each way over the circle
+RECUPERATION_FACTOR = 1.0     # x the PPr force (ppr_force) over the [design] recuperation arc
+RECUPERATION_GOAL = 1.2       # soft target of the same (more is better)
 TILT_DROP_M = 0.3             # where the tip passes the tilt joint's vertical it is this far below it
 LIFT_Q_MAX_DEG = 150.0        # |q1| over the whole lift stroke (no wrap of the inverse)
 TILT_Q_DEG = (10.0, 170.0)    # |q2| over the whole tilt stroke: never straight, never folded onto the lift link
@@ -110,13 +118,14 @@ def design_vector(P: dict) -> np.ndarray:
 
 
 @numba.njit(cache=True)
-def _pose_figures(g, pts, hyd, m_freq, m_max, m_tilt, omega_circle, n_circle, cx, cy):
+def _pose_figures(g, pts, hyd, m_freq, m_max, m_tilt, m_rec, omega_circle, n_circle, cx, cy):
     """Per tip point: cos q2, x1, r1, x2, r2, f_low [Hz] (m_freq), p1, p2 [Pa] (m_max), F1 (no load) [N],
     horizontal offset of the tip from the tilt joint [m], for circle points the peak inflow [m^3/s] of
     the two directions at the circle's angular speed omega_circle, F2 (m_max) [N], F1 (m_max) [N],
-    F2 (m_tilt) [N], vertical offset of the tip from the tilt joint [m]."""
+    F2 (m_tilt) [N], vertical offset of the tip from the tilt joint [m], for circle points the tilt piston
+    velocity [m/s] on the counter-clockwise circle, F2 (m_rec) [N]."""
     stroke1, stroke2, area_a, area_b, v_dead, v_hose, b_oil, b_hose = hyd
-    out = np.empty((pts.shape[0], 15))
+    out = np.empty((pts.shape[0], 17))
     for k in range(pts.shape[0]):
         x, y = pts[k, 0], pts[k, 1]
         dx, dy = x - g[boom.OX], y - g[boom.OY]
@@ -139,11 +148,14 @@ def _pose_figures(g, pts, hyd, m_freq, m_max, m_tilt, omega_circle, n_circle, cx
         out[k, 12] = f1
         h1, h2 = boom.bias_torques(g, q1, q2, 0.0, 0.0, m_tilt)
         out[k, 13] = h2 / r2
+        h1, h2 = boom.bias_torques(g, q1, q2, 0.0, 0.0, m_rec)
+        out[k, 16] = h2 / r2
         h1, h2 = boom.bias_torques(g, q1, q2, 0.0, 0.0, 0.0)
         out[k, 8] = h1 / r1
         out[k, 9] = g[boom.L2] * math.cos(q1 + q2)
         out[k, 14] = g[boom.L2] * math.sin(q1 + q2)
         out[k, 10] = 0.0
+        out[k, 15] = 0.0
         if k < n_circle:
             vx, vy = -omega_circle * (y - cy), omega_circle * (x - cx)
             s1, c1, s12, c12 = math.sin(q1), math.cos(q1), math.sin(q1 + q2), math.cos(q1 + q2)
@@ -158,6 +170,7 @@ def _pose_figures(g, pts, hyd, m_freq, m_max, m_tilt, omega_circle, n_circle, cx
                     q += area_a * xd if xd >= 0.0 else -area_b * xd
                 peak = max(peak, q)
             out[k, 10] = peak
+            out[k, 15] = r2 * qd2
     return out
 
 
@@ -190,6 +203,28 @@ def dhpms_max_flow(P: dict) -> float:
     return p["count"] * disp * P["dhpms"]["shaft"]["speed_rpm"] / 60.0
 
 
+def ppr_force(P: dict) -> float:
+    """Smallest tilt load force [N] at which the MBC can enter PPr (A->P, P->B, retracting), plus the
+    Coulomb friction that the retraction must overcome (5.3.2, Table 3; mbc.toml, eq. 6).
+
+    Inlet B at p_S - dp_in, outlet A at p_S + dp_out, inlet not below p_chamber_min, so p_S >=
+    p_chamber_min + dp_in and F = p_A A_A - p_B A_B >= p_chamber_min (A_A - A_B) + (dp_in + dp_out) A_A.
+    """
+    m = P["mbc"]
+    area_a, area_b = boom.cylinder_areas(P)
+    dp_in, dp_out = m["dp"]["target_Pa"], m["dp"]["outflow_target_Pa"]
+    force = m["pressure"]["chamber_min_Pa"] * (area_a - area_b) + (dp_in + dp_out) * area_a
+    return force + P["cylinders"]["friction"]["Fc_N"]
+
+
+def _recuperation(velocity, force, arc_deg: float, needed: float) -> tuple[float, float]:
+    """(force exceeded over arc_deg of the circle while the tilt retracts, arc [deg] with force >= needed)."""
+    n = len(force)
+    candidates = np.sort(np.where(velocity < 0.0, force, -np.inf))[::-1]
+    k = max(1, int(math.ceil(arc_deg / 360.0 * n)))
+    return float(candidates[k - 1]), float(360.0 / n * np.count_nonzero(candidates >= needed))
+
+
 def figures(P: dict, n_circle: int = 180) -> dict:
     """The design's achieved figures for constraints 1-5 (see the module docstring)."""
     b = P["boom"]
@@ -199,8 +234,11 @@ def figures(P: dict, n_circle: int = 180) -> dict:
     d = b["design"]
     omega = 2.0 * math.pi / b["circle"]["fast_period_s"]
     cx, cy = b["circle"]["centre_m"]
-    t = _pose_figures(g, pts, _hyd(P), d["frequency_load_kg"], d["max_load_kg"], d["tilt_sign_load_kg"], omega,
-                      n_circle, cx, cy)
+    t = _pose_figures(g, pts, _hyd(P), d["frequency_load_kg"], d["max_load_kg"], d["tilt_sign_load_kg"],
+                      d["recuperation_load_kg"], omega, n_circle, cx, cy)
+    needed = ppr_force(P)
+    sense = {"ccw": 1.0, "cw": -1.0}[d["recuperation_direction"]]
+    f_rec, arc_rec = _recuperation(sense * t[:n_circle, 15], t[:n_circle, 16], d["recuperation_arc_deg"], needed)
     c = P["cylinders"]
     s1, s2 = c["lift"]["stroke_m"], c["tilt"]["stroke_m"]
     lengths = []
@@ -237,6 +275,9 @@ def figures(P: dict, n_circle: int = 180) -> dict:
         "F_tilt_range_N": (float(t[:n_circle, 11].min()), float(t[:n_circle, 11].max())),
         "F_tilt_sign_load_range_N": (float(t[:n_circle, 13].min()), float(t[:n_circle, 13].max())),
         "peak_inflow_lpm": float(t[:n_circle, 10].max() * LPM),
+        "F_tilt_recuperation_N": f_rec,
+        "tilt_recuperation_arc_deg": arc_rec,
+        "F_ppr_N": needed,
         "circle_bottom_m": b["circle"]["centre_m"][1] - b["circle"]["radius_m"],
         "lower_test_point_y_m": b["test_points"]["high_frequency_m"][1],
         "lift_base_pivot_y_m": b["links"]["base_joint_m"][1] + b["lift_cylinder"]["base_point_m"][1],
@@ -249,8 +290,11 @@ def shortfalls(fig: dict, P: dict) -> dict:
     d = P["boom"]["design"]
     margin = STROKE_MARGIN_FACTOR * d["stroke_margin_m"]
     lo_arm = min(abs(v) for v in fig["lift_arm_range_m"] + fig["tilt_arm_range_m"])
+    lo, hi = d["frequency_band_hz"]
+    tilt_min = TILT_FORCE_FACTOR * d["tilt_force_min_N"]
     out = {
-        "frequency_band": abs(fig["f_low_hz"] - d["target_frequency_hz"]) / 0.1 - 1.0,
+        "frequency_band": max(lo + FREQUENCY_MARGIN_HZ[0] - fig["f_low_hz"], fig["f_low_hz"] - hi + FREQUENCY_MARGIN_HZ[1])
+        / 0.1,
         "lowest_at_low_point": (fig["f_low_hz"] + FREQUENCY_ORDER_HZ - fig["f_circle_range_hz"][0]) / 0.01,
         "highest_at_high_point": (fig["f_circle_range_hz"][1] + FREQUENCY_ORDER_HZ - fig["f_high_hz"]) / 0.01,
         "reach": (fig["cos_q2_max"] - math.cos(math.radians(REACH_DEG))) / 0.01,
@@ -264,8 +308,9 @@ def shortfalls(fig: dict, P: dict) -> dict:
         "pressure": (max(fig["p_lift_max_Pa"], fig["p_tilt_max_Pa"]) - PRESSURE_FACTOR * d["static_pressure_max_Pa"])
         / 0.1e6,
         "lift_pulls": (fig["F_lift_max_N"] + LIFT_PULL_MIN_N) / 200.0,
-        "tilt_tension": (fig["F_tilt_sign_load_range_N"][0] + TILT_FORCE_MIN_N) / 100.0,
-        "tilt_compression": (TILT_FORCE_MIN_N - fig["F_tilt_sign_load_range_N"][1]) / 100.0,
+        "tilt_tension": (fig["F_tilt_sign_load_range_N"][0] + tilt_min) / 100.0,
+        "tilt_compression": (tilt_min - fig["F_tilt_sign_load_range_N"][1]) / 100.0,
+        "tilt_recuperation": (RECUPERATION_FACTOR * fig["F_ppr_N"] - fig["F_tilt_recuperation_N"]) / 200.0,
         "tilt_pendulum": (fig["tilt_drop_at_crossing_m"] + TILT_DROP_M) / 0.02,
         "circle_above_lower_point": (fig["lower_test_point_y_m"] - fig["circle_bottom_m"]) / 0.01,
         "lift_pivot_above_floor": (d["floor_y_m"] - fig["lift_base_pivot_y_m"]) / 0.01,
@@ -280,25 +325,31 @@ def shortfalls(fig: dict, P: dict) -> dict:
 
 
 def penalty(fig: dict, P: dict) -> float:
-    """Heavily weighted squared constraint violations plus soft targets (2.6 Hz, 95 % of the DHPMS flow)."""
+    """Heavily weighted squared constraint violations plus soft targets (2.6 Hz, 88 % of the DHPMS flow,
+    tilt recuperation force)."""
     hard = sum(WEIGHTS.get(k, 1.0) * max(0.0, v) ** 2 for k, v in shortfalls(fig, P).items())
     soft = ((fig["f_low_hz"] - P["boom"]["design"]["target_frequency_hz"]) / 0.05) ** 2
     soft += sum(max(0.0, 0.1 - fig[k]) / 0.05 for k in ("lift_margin_m", "tilt_margin_m")) ** 2
     soft += ((fig["peak_inflow_lpm"] / fig["dhpms_max_lpm"] - FLOW_TARGET) / 0.02) ** 2
-    tilt = min(-fig["F_tilt_sign_load_range_N"][0], fig["F_tilt_sign_load_range_N"][1])
-    soft += (max(0.0, TILT_FORCE_GOAL_N - tilt) / 1000.0) ** 2
+    soft += (max(0.0, RECUPERATION_GOAL * fig["F_ppr_N"] - fig["F_tilt_recuperation_N"]) / 1000.0) ** 2
     return 100.0 * hard + soft
 
 
-def _objective(z, P):
+def _search_figures(z, P):
+    """(design P of z, its figures on 72 circle points) or None where the geometry breaks down."""
     Q = with_design(P, z)
     try:
         fig = figures(Q, n_circle=72)
     except (ValueError, ZeroDivisionError):
-        return 1e9
+        return None
     if not all(np.isfinite(v).all() for v in map(np.asarray, fig.values())):
-        return 1e9
-    return penalty(fig, Q)
+        return None
+    return Q, fig
+
+
+def _objective(z, P):
+    found = _search_figures(z, P)
+    return 1e9 if found is None else penalty(found[1], found[0])
 
 
 def _extra_geometry_penalty(z) -> float:
@@ -317,6 +368,28 @@ def optimise(P: dict, seed: int = 1, maxiter: int = 400, x0=None) -> np.ndarray:
     res = scipy.optimize.minimize(cost, res.x, method="Nelder-Mead", bounds=[b for _, b in VARIABLES],
                                   options={"maxiter": 20000, "xatol": 1e-5, "fatol": 1e-8})
     return res.x
+
+
+def maximise_recuperation(P: dict, x0, weights=(1.0, 10.0, 100.0, 1000.0), rounds: int = 3) -> np.ndarray:
+    """Local search from x0 for the largest tilt recuperation force (constraint 6) with every other hard
+    constraint of :func:`shortfalls` met: exterior quadratic penalty with growing weights, Nelder-Mead."""
+    bounds = [b for _, b in VARIABLES]
+
+    def cost(z, weight):
+        found = _search_figures(z, P)
+        if found is None:
+            return 1e9
+        Q, fig = found
+        miss = sum(max(0.0, v) ** 2 for k, v in shortfalls(fig, Q).items() if k != "tilt_recuperation")
+        return -fig["F_tilt_recuperation_N"] / 1000.0 + weight * (miss + _extra_geometry_penalty(z))
+
+    z = np.asarray(x0, dtype=float)
+    for weight in weights:
+        for _ in range(rounds):
+            z = scipy.optimize.minimize(cost, z, args=(weight,), method="Nelder-Mead", bounds=bounds,
+                                        options={"maxfev": 25000, "xatol": 1e-7, "fatol": 1e-10,
+                                                 "adaptive": True}).x
+    return z
 
 
 def report(P: dict) -> str:
@@ -353,6 +426,11 @@ def report(P: dict) -> str:
             *fig["tilt_offset_range_m"], -fig["tilt_drop_at_crossing_m"]),
         "5. peak cylinder inflow: fast {:.2f}, medium {:.2f}, slow {:.2f} l/min; DHPMS maximum {:.2f} l/min".format(
             *flows, fig["dhpms_max_lpm"]),
+        "6. tilt retracting on the {} circle with {:.0f} kg: compression above {:.0f} N over {:.0f} deg; above "
+        "the PPr force {:.0f} N over {:.0f} deg".format(
+            b["design"]["recuperation_direction"].upper(), b["design"]["recuperation_load_kg"],
+            fig["F_tilt_recuperation_N"], b["design"]["recuperation_arc_deg"], fig["F_ppr_N"],
+            fig["tilt_recuperation_arc_deg"]),
     ]
     out = [w for line in lines for w in textwrap.wrap(line, 104, subsequent_indent="   ")]
     return "\n".join("# " + s for s in out)
@@ -364,10 +442,15 @@ def main(argv=None) -> None:
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--maxiter", type=int, default=400)
     parser.add_argument("--from-toml", action="store_true", help="start the search from boom.toml's geometry")
+    parser.add_argument("--recuperation", action="store_true",
+                        help="local search from boom.toml's geometry for the largest tilt recuperation force")
     args = parser.parse_args(argv)
     P = params.load()
-    if args.optimise:
-        z = optimise(P, args.seed, args.maxiter, design_vector(P) if args.from_toml else None)
+    if args.optimise or args.recuperation:
+        if args.recuperation:
+            z = maximise_recuperation(P, design_vector(P))
+        else:
+            z = optimise(P, args.seed, args.maxiter, design_vector(P) if args.from_toml else None)
         for (name, _), value in zip(VARIABLES, z):
             print(f"{name} = {value:.4f}")
         P = with_design(P, z)

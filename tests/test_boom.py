@@ -345,3 +345,42 @@ def test_5_fast_circle_needs_the_dhpms_flow():
             inflow = sum(AREA_A * u if u > 0 else -AREA_B * u for u in sign * v)
             peak = max(peak, inflow)
     assert 0.8 * q_max <= peak <= q_max, f"peak inflow {peak * 6e4:.2f} l/min, DHPMS {q_max * 6e4:.2f} l/min"
+
+
+def ppr_entry_force():
+    """Smallest load force at which the MBC can enter PPr (A->P, P->B): bisection on the mode logic's own
+    feasibility test with its entering limits (controllers/mbc/modes.py, Table 3)."""
+    from controllers.mbc import modes
+    from controllers.mbc.config import MBCConfig
+
+    cfg = MBCConfig.from_params(P)
+    lo, hi = 0.0, 50e3
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        if modes.supply_interval(modes.MODES["PPr"], mid, 0.0, cfg.lim_enter, cfg.A_A, cfg.A_B) is None:
+            lo = mid
+        else:
+            hi = mid
+    return hi
+
+
+def test_6_tilt_load_allows_recuperation():
+    """7.2 b, Fig. 52-53: where the tilt retracts on the circle its load compresses it enough for the MBC's
+    recuperative PPr mode, with the friction of the retraction on top (eq. 6), over the design arc."""
+    from plant_rt import boom_design
+
+    needed = ppr_entry_force() + CYL["friction"]["Fc_N"]
+    assert boom_design.ppr_force(P) == pytest.approx(needed, rel=1e-9)
+    sense = {"ccw": 1.0, "cw": -1.0}[D["recuperation_direction"]]
+    c = B["circle"]
+    n, h = 360, 1e-6
+    arc = 0.0
+    for theta in 2 * math.pi * np.arange(n) / n:
+        p = np.array(c["centre_m"]) + c["radius_m"] * e(theta)
+        ahead = np.array(c["centre_m"]) + c["radius_m"] * e(theta + sense * h)
+        retracting = cylinder_lengths(*boom.tip_inverse(G, *ahead))[1] < cylinder_lengths(*boom.tip_inverse(G, *p))[1]
+        f2 = boom.static_cylinder_forces(P, *boom.tip_inverse(G, *p), D["recuperation_load_kg"])[1]
+        if retracting and f2 >= needed:
+            arc += 360.0 / n
+    assert arc >= D["recuperation_arc_deg"], \
+        f"tilt compressed by >= {needed:.0f} N while retracting over {arc:.0f} deg, need {D['recuperation_arc_deg']}"
