@@ -207,13 +207,17 @@ def test_encoder_velocity_decays_and_is_zero_after_the_timeout_at_rest():
     assert abs(plant.cylinders()["v"][0]) < 1e-4
     last = io.encoders.counts("lift")
     trace = []
-    run(plant, board, io, 300, each=lambda: trace.append((io.encoders.counts("lift"), io.encoders.velocity("lift"))))
+    run(plant, board, io, 1000, each=lambda: trace.append((io.encoders.counts("lift"), io.encoders.velocity("lift"))))
     counts, vel = np.array(trace).T
-    timeout = S["estimation"]["encoder"]["timeout_s"]
-    still = np.nonzero(np.diff(np.concatenate([[last], counts])) != 0)[0]
-    first_quiet = (still[-1] + 1) if still.size else 0
-    assert first_quiet + round(timeout / T) < len(vel)
-    assert np.all(vel[first_quiet + round(timeout / T) + 1:] == 0.0)
+    wait = round(S["estimation"]["encoder"]["timeout_s"] / T)
+    # the boom still creeps by single counts (friction's tanh law, eq. 6): every quiet stretch longer
+    # than the timeout reads zero from the timeout to the next count
+    edges = np.nonzero(np.diff(np.concatenate([[last], counts])) != 0)[0]
+    quiet = [(a + 1, b) for a, b in zip(np.concatenate([[-1], edges]), np.concatenate([edges, [len(vel)]]))
+             if b - a > wait + 1]
+    assert quiet, f"no stretch of {wait} samples without a count: edges at {edges.tolist()}"
+    for a, b in quiet:
+        assert np.all(vel[a + wait + 1:b] == 0.0)
     # just after the valves close the estimate follows the stopping cylinder down (no held value)
 
 
