@@ -70,7 +70,10 @@ def test_a_stuck_open_bt_valve_lets_the_pulling_lift_run_away():
     _, healthy = run()
     _, stuck = run(("valve_stuck_open:lift.BT.5@1",))
     window = after(healthy, 1.5)
-    assert stuck.log["pB"][window, 0].mean() < healthy.log["pB"][window, 0].mean() - 1e6
+    # pB falls only as far as the flow out through BT.5 needs (Q = v A_B at the runaway velocity), so the
+    # velocity is the clearer sign: the lift extends several times faster than its reference asks
+    assert stuck.log["pB"][window, 0].mean() < healthy.log["pB"][window, 0].mean() - 0.5e6
+    assert stuck.log["v"][window, 0].max() > 3 * healthy.log["v"][window, 0].max()
     assert stuck.tracking()["lift_max_mm"] > 50.0 > 5 * healthy.tracking()["lift_max_mm"]
     assert stuck.energy["E_PM"] > 1.5 * healthy.energy["E_PM"]
 
@@ -90,7 +93,9 @@ def test_a_load_change_raises_the_lift_rod_side_pressure_by_the_static_force_ove
     def force(r):
         return (r.log["pA"][window, 0] * a_a - r.log["pB"][window, 0] * a_b).mean()
     assert dF < 0.0                                                           # more load, more pull
-    assert force(heavy) - force(healthy) == pytest.approx(dF, abs=P["cylinders"]["friction"]["Fs_N"])
+    # within static friction, plus 10 % for an average over a window that is not a whole number of the boom's
+    # oscillation periods (the load change sets it ringing at its ~3 Hz)
+    assert force(heavy) - force(healthy) == pytest.approx(dF, abs=P["cylinders"]["friction"]["Fs_N"] + 0.1 * abs(dF))
     dp_b = heavy.log["pB"][window, 0].mean() - healthy.log["pB"][window, 0].mean()
     assert 0.6 * -dF / a_b < dp_b < -dF / a_b
     assert np.abs(heavy.log["x"][window, 0] - healthy.log["x"][window, 0]).max() < 2e-3   # held in place

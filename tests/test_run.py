@@ -161,9 +161,12 @@ def test_killing_the_controller_trips_the_watchdog_into_the_safe_state(tmp_path)
     dvs = truth["valve_opening"][after][:, :48]
     assert dvs.max() == 0.0                                # every DVS valve closed
     x = truth["x_cyl"][after]
-    # held by closed valves: only the oil's compressibility lets the boom ring (~0.2 mm at its 3-6 Hz);
-    # the circle moved the cylinders by tens of mm/s
-    assert np.ptp(x, axis=0).max() < 1e-3
+    # held by closed valves: the oil spring stops the boom (at most v / omega_n, omega_n >= 2 pi 2.7 Hz: a few
+    # tenths of a mm) and the closed valves' leakage lets the loaded lift creep (~2 mm/s at 12 MPa): the
+    # boom has stopped against the tens of mm/s of the circle
+    assert np.ptp(x, axis=0).max() < 2e-3
+    last = truth["t"][after] > truth["t"][after][-1] - 0.2
+    assert np.abs(truth["v_cyl"][after][last].mean(axis=0)).max() < 5e-3
 
 
 def test_killing_the_plant_stops_the_controller_with_a_clear_error(tmp_path):
