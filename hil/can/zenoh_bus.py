@@ -15,8 +15,8 @@ classic CAN (up to 8 bytes). Every frame carries the sender's wall-clock time of
 python-can's timestamp convention); ``timestamps="receiver"`` stamps at reception instead. Where the
 endpoints are: ``hil.can.config`` (defaults: loopback, multicast scouting off).
 
-Transport: all frames of a bus go through one Zenoh publisher (reliable, congestion control BLOCK, one
-priority), so they arrive complete and in the order sent. A Zenoh sample holds one or more frames
+Transport: all frames of a bus go through one Zenoh publisher (reliable, congestion control BLOCK unless
+``congestion="drop"``, one priority), so they arrive complete and in the order sent. A Zenoh sample holds one or more frames
 (``send_batch`` puts a whole I/O period's frames in one sample). Sample layout (little-endian)::
 
     u8 version (1), then per frame: u8 flags, u8 length, u32 arbitration id, f64 timestamp [s], length bytes
@@ -56,6 +56,7 @@ F_EXT, F_FD, F_BRS, F_ESI, F_RTR, F_ERR = 1, 2, 4, 8, 16, 32
 _FD_OK = frozenset((0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64))
 _PRIORITIES = ("real_time", "interactive_high", "interactive_low", "data_high", "data", "data_low", "background")
 _SHUTDOWN = object()
+_CONGESTION = {"block": lambda z: z.CongestionControl.BLOCK, "drop": lambda z: z.CongestionControl.DROP}
 _open_buses: "weakref.WeakSet[ZenohBus]" = weakref.WeakSet()
 
 
@@ -134,6 +135,8 @@ class ZenohBus(can.BusABC):
     :param timestamps: ``sender`` (the sender's clock at sending) or ``receiver`` (this clock at reception)
     :param queue_size: received frames held until read; more are dropped and counted as overruns
     :param linger_s: at shutdown, wait up to this long after the last send so that it leaves the machine
+    :param congestion: ``block`` (default: a slow receiver slows the sender, nothing is lost) or ``drop`` (a
+        congested link loses frames: a real-time sender never waits for a slow node, e.g. a recorder)
     :param clock: the sender's clock stamped on every frame (default ``time.time``; a lockstep node passes
         its simulated time so that a rerun sends bit-identical frames)
     """
@@ -143,7 +146,8 @@ class ZenohBus(can.BusABC):
                  receive_own_messages: bool = False,
                  fd: bool = True, bitrate: float | None = None, data_bitrate: float | None = None,
                  express: bool = True, priority: str = "real_time", timestamps: str = "sender",
-                 queue_size: int = 100_000, linger_s: float = 0.05, clock=None, **kwargs):
+                 queue_size: int = 100_000, linger_s: float = 0.05, clock=None, congestion: str = "block",
+                 **kwargs):
         import zenoh
 
         ignored = set(kwargs) - {"single_handle", "timing", "app_name", "serial", "poll_interval"}
@@ -156,6 +160,8 @@ class ZenohBus(can.BusABC):
             zenoh.KeyExpr(key)
         except Exception as exc:
             raise can.CanInitializationError(f"channel {key!r} is not a Zenoh key expression: {exc}") from exc
+        if congestion not in _CONGESTION:
+            raise ValueError(f"congestion must be 'block' or 'drop', got {congestion!r}")
         if timestamps not in ("sender", "receiver"):
             raise ValueError(f"timestamps must be 'sender' or 'receiver', got {timestamps!r}")
         prio = str(priority).lower()
@@ -183,7 +189,7 @@ class ZenohBus(can.BusABC):
         where = zenoh.Locality.ANY if self._own else zenoh.Locality.REMOTE
         try:
             self._pub = self._session.declare_publisher(
-                key, congestion_control=zenoh.CongestionControl.BLOCK, priority=getattr(zenoh.Priority, prio.upper()),
+                key, congestion_control=_CONGESTION[congestion](zenoh), priority=getattr(zenoh.Priority, prio.upper()),
                 express=bool(express), reliability=zenoh.Reliability.RELIABLE, allowed_destination=where)
             # the callback runs on the Zenoh thread that received the sample (it only parses and queues): no
             # Python thread of Zenoh's own, which would be a non-daemon thread keeping the interpreter from exiting

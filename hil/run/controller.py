@@ -90,10 +90,11 @@ class ControllerNode:
         self.k = 0
         clock = (lambda: self.k * self.dt) if self.lockstep else time.time
         self.bus = can.Bus(interface="zenoh", channel=cfg.channel, connect=cfg.endpoint, **cfg.zenoh_kwargs(),
+                           congestion="block" if self.lockstep else "drop",
                            clock=clock, connect_timeout=30.0)
         self.io = CanIO(self.bus, batch=self.lockstep, first_frame_timeout=cfg.frame_timeout_s)
         self.session = self.bus.session
-        self.rec = topics.RecordingLink(self.session, "controller", cfg.record)
+        self.rec = topics.RecordingLink(self.session, "controller", cfg.record, drop=not self.lockstep)
         self.token = topics.declare_alive(self.session, "controller")
         want = {"plant"} | ({"recorder"} if cfg.record else set())
         topics.wait_for(self.session, want, cfg.startup_timeout_s, "controller")
@@ -316,7 +317,7 @@ class ControllerNode:
     def finish(self) -> None:
         try:
             write_result(self.cfg, "controller", self.result(), self.session)
-            if not self.rec.finish(10.0):
+            if not self.rec.finish(10.0 if self.lockstep else 2.0):
                 print("controller: the recorder did not acknowledge the end of the recording", file=sys.stderr)
         finally:
             if self.slow_io is not None:

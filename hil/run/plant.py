@@ -78,11 +78,12 @@ class PlantNode:
         self.board = MockIOBoard(plant, SensorBoard(P, spec.seed))
         clock = (lambda: plant.t) if self.lockstep else time.time
         self.bus = can.Bus(interface="zenoh", channel=cfg.channel, connect=cfg.endpoint, **cfg.zenoh_kwargs(),
+                           congestion="block" if self.lockstep else "drop",
                            clock=clock, connect_timeout=30.0)
         self.cb = CanBoard(self.board, self.bus, heartbeat_every=10,
                            clock=(lambda: plant.t) if self.lockstep else time.monotonic)
         self.session = self.bus.session
-        self.rec = topics.RecordingLink(self.session, "plant", cfg.record)
+        self.rec = topics.RecordingLink(self.session, "plant", cfg.record, drop=not self.lockstep)
         from hil.can.netem import CanFaultFilter
         from hil.run import faulting
         from plant_rt.faults import FaultInjector
@@ -309,7 +310,7 @@ class PlantNode:
         try:
             self.event("run_end", message=f"plant: {self.status}, {self.periods_run} periods")
             write_result(self.cfg, "plant", self.result(), self.session)
-            if not self.rec.finish(10.0):
+            if not self.rec.finish(10.0 if self.lockstep else 2.0):
                 print("plant: the recorder did not acknowledge the end of the recording", file=sys.stderr)
         finally:
             if self.modbus is not None:

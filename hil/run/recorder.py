@@ -239,7 +239,10 @@ class RecorderNode:
                     else time.time_ns()
                 self.rec.write(self.handles["/summary"], end_ns, s, log_time_ns=end_ns)
             complete = {r: r in self.acked for r in ("plant", "controller")}
+            lost = {t: n - self.received[t] for counts in self.expected.values() for t, n in counts.items()
+                    if n > self.received[t]}
             self.rec.metadata("recording_status", {"complete": all(complete.values()), **complete,
+                                                   "lost_samples": lost,
                                                    "can_frames": self.frames, "decode_errors": self.decode_errors,
                                                    "unknown_topics": dict(self.unknown_topics)})
         finally:

@@ -11,7 +11,10 @@ Every node of a run opens one Zenoh session (the bus's, ``ZenohBus.session``) an
   topic; the recorder answers on ``hil/rec/ack/<role>`` once it has them all, and only then does the producer
   close its session (a session closed right after a burst can lose its tail).
 
-All publishers are reliable with congestion control BLOCK: nothing is dropped, a slow recorder slows the run.
+All publishers are reliable with congestion control BLOCK in lockstep: nothing is dropped, a slow recorder slows
+the run. In realtime the recording topics and the bus use DROP: a recorder that cannot keep up loses samples
+(counted: the end marker's counts against what arrived, in the recording's metadata) instead of stalling the
+plant's 1 ms period through backpressure.
 """
 
 from __future__ import annotations
@@ -52,10 +55,11 @@ class RecordingLink:
     """A producer's side: publishers per topic, counts, and the end handshake with the recorder.
     ``enabled=False`` (no recorder in the run) makes every call a no-op."""
 
-    def __init__(self, session, role: str, enabled: bool = True):
+    def __init__(self, session, role: str, enabled: bool = True, drop: bool = False):
         import zenoh
 
         self.session, self.role, self.enabled = session, role, enabled
+        self.drop = drop                 # realtime: a congested recorder loses samples, it never blocks the loop
         self.counts: Counter = Counter()
         self._pubs = {}
         self._zenoh = zenoh
@@ -71,8 +75,8 @@ class RecordingLink:
         if pub is None:
             z = self._zenoh
             pub = self._pubs[topic] = self.session.declare_publisher(
-                rec_key(topic), congestion_control=z.CongestionControl.BLOCK, reliability=z.Reliability.RELIABLE,
-                priority=z.Priority.REAL_TIME, express=False)
+                rec_key(topic), reliability=z.Reliability.RELIABLE, priority=z.Priority.REAL_TIME, express=False,
+                congestion_control=z.CongestionControl.DROP if self.drop else z.CongestionControl.BLOCK)
         pub.put(pack(t_ns, payload))
         self.counts[topic] += 1
 
