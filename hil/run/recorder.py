@@ -1,8 +1,8 @@
 """The recorder process of ``hil run``: every CAN frame and every node's signals into one MCAP file.
 
 ``python -m hil.run.recorder DIR/run.json``. A Zenoh client of the run's hub subscribing to the CAN bus
-(every frame to '/can/raw'; the low-rate frames, i.e. all but ``Sync`` and the 1 kHz measurements, also
-decoded with the DBC to '/can/decoded') and to ``hil/rec/**`` (the nodes' channels, already encoded:
+(every frame to '/can/raw'; the low-rate frames, i.e. all but ``Sync``/``SyncAck`` and the 1 kHz measurements,
+also decoded with the DBC to '/can/decoded') and to ``hil/rec/**`` (the nodes' channels, already encoded:
 '/plant/truth', '/timing', '/loop', '/controller/...', '/events'). Zenoh callbacks only queue; one thread
 writes (``recordings.writer.Recorder``: chunked, indexed, flushed every 0.5 s, so a killed run keeps all but
 its last half second). Times: lockstep runs are recorded in simulated time (log time = sample time: a
@@ -37,7 +37,7 @@ from hil.run.config import RunConfig, write_result
 # ZenohBus flag bits -> recordings.channels CAN_FLAG_* bits
 _FLAG_MAP = ((1, 1 << 0), (2, 1 << 1), (4, 1 << 2), (8, 1 << 3), (32, 1 << 4), (16, 1 << 5))
 _FLAGS = tuple(sum(dst for src, dst in _FLAG_MAP if f & src) for f in range(64))
-_SKIP_DECODE = ("Sync", "MeasPressCount", "MeasFlowTempCoilLift", "MeasCoilTilt")
+_SKIP_DECODE = ("Sync", "SyncAck", "MeasPressCount", "MeasFlowTempCoilLift", "MeasCoilTilt")
 _FIRST = struct.Struct("<BBId")             # a ZenohBus sample's first frame header, after the version byte
 _CAN_RAW = struct.Struct("<4sIBBB64s")       # '/can/raw' as CDR: header, can_id u4, dlc, flags, bus u1, data u1[64]
 _CDR_LE = b"\x00\x01\x00\x00"
@@ -65,7 +65,8 @@ class RecorderNode:
                             metadata={"run": {"time": cfg.time, "channel": cfg.channel, "endpoint": cfg.endpoint}})
         self.rec.attach("scenario.toml", scenario_text.encode(), "application/toml")
         self.rec.attach("catalogue.dbc", CATALOGUE_PATH.read_bytes(), "text/plain")
-        self.handles = C.declare(self.rec)
+        # the channels a run writes ('/sensors' and '/controller/timing' are not produced by the processes yet)
+        self.handles = C.declare(self.rec, [t for t in C.STANDARD if t not in (C.SENSORS, C.CONTROLLER_TIMING)])
         self.raw_layout = C.STANDARD[C.CAN_RAW].layout
         self.db = load()
         self._msg_by_id = {m.frame_id: m for m in self.db.messages}
