@@ -57,7 +57,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, Callable
 
-from hil.params import ParameterError
+from hil.params import ParameterError, flatten
 
 try:  # Python >= 3.11
     import tomllib
@@ -131,16 +131,6 @@ def _label(key: str, v: Any) -> str:
     return f"{_num(v)}{unit}" if unit else f"{last}{_num(v)}"
 
 
-def _flatten(tree: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in tree.items():
-        if isinstance(v, dict):
-            out.update(_flatten(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-
 @dataclass(frozen=True)
 class _Element:
     """One value of an axis: a label for the run's name, --set overrides, fault tables."""
@@ -182,7 +172,7 @@ class Campaign:
 
 def _sets_of(table: dict, where: str) -> tuple[str, ...]:
     out = []
-    for key, v in _flatten(table).items():
+    for key, v in flatten(table).items():
         try:
             out.append(f"{key}={_value_text(v)}")
         except TypeError:

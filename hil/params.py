@@ -51,6 +51,17 @@ def load(overrides: Mapping[str, Any] | None = None) -> dict:
     return params
 
 
+def flatten(tree: Mapping, prefix: str = "") -> dict:
+    """Nested tables as dotted keys ({"a": {"b": 1}} -> {"a.b": 1}): the form ``load(overrides)`` takes."""
+    out = {}
+    for k, v in tree.items():
+        if isinstance(v, Mapping):
+            out.update(flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
 def set_dotted(tree: dict, key: str, value: Any) -> None:
     """Set ``tree['a']['b']['c'] = value`` for ``key = 'a.b.c'``; the key must already exist.
 

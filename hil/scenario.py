@@ -251,16 +251,6 @@ def _check_plain(value: Any, path: str) -> Any:
     return value
 
 
-def _flatten(tree: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in tree.items():
-        if isinstance(v, dict):
-            out.update(_flatten(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-
 def _check_fault(fault: Any, path: str) -> dict:
     if not isinstance(fault, dict):
         raise _Invalid(f"{path}: must be a table with kind, target, at_s (and optional until_s), got {fault!r}")
@@ -305,7 +295,7 @@ def _check_layer(raw: dict, prefix: str) -> _Layer:
             elif key == "params":
                 if not isinstance(value, dict):
                     raise _Invalid(f"params: must be a table of dotted parameter keys, got {value!r}")
-                out[key] = _check_plain(_flatten(value), "params")
+                out[key] = _check_plain(hil_params.flatten(value), "params")
             elif key == "faults":
                 if not isinstance(value, list):
                     raise _Invalid(f"faults: must be an array of tables ([[faults]]), got {value!r}")

@@ -62,16 +62,6 @@ def _mpl():
     return Figure, FigureCanvasAgg
 
 
-def _flatten(tree: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in tree.items():
-        if isinstance(v, dict):
-            out.update(_flatten(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-
 class Run:
     """The channels of one recording, decoded once, with times in seconds from the time origin."""
 
@@ -134,7 +124,7 @@ class Run:
             from hil import params
 
             try:
-                self._params = params.load(_flatten(self.scenario.get("params", {})))
+                self._params = params.load(params.flatten(self.scenario.get("params", {})))
             except Exception as e:
                 self.notes.append(f"scenario parameter overrides not applied ({e}); defaults used")
                 self._params = params.load()

@@ -17,16 +17,15 @@ Records '/loop' (references, measurements, modes per period), '/controller/mbc' 
 from __future__ import annotations
 
 import math
-import signal
 import sys
 import time
-import traceback
 
 import numpy as np
 
 from hil.run import topics
+from hil.stack import LOOP_SLICES
 from hil.run.config import RunConfig, realtime_priority, write_result
-from hil.run.plant import Stop, _on_signal, wait_until
+from hil.run.process import Node, node_main, wait_until
 
 RUNNING, STOPPING = 1, 2
 
@@ -70,31 +69,21 @@ def _dhpms_vector(stack, p_line, speed, angle) -> list:
             *stack.q_est, math.nan, angle]
 
 
-class ControllerNode:
-    def __init__(self, cfg: RunConfig):
-        import can
+class ControllerNode(Node):
+    role = "controller"
 
+    def __init__(self, cfg: RunConfig):
         from drivers.can_backend import CanIO
-        from hil import params
-        from hil import scenario as scn_mod
         from hil import stack as S
         from hil.stack import ControllerStack, trajectory_of
         from recordings import channels as C
 
-        self.cfg = cfg
-        self.lockstep = cfg.time == "lockstep"
-        self.scn = scn_mod.load(cfg.scenario_file())
-        self.P = P = params.load(self.scn.params_overrides())
-        self.spec = spec = self.scn.run_spec(P)
-        self.dt = float(P["simulation"]["integration"]["io_period_s"])
         self.k = 0
-        clock = (lambda: self.k * self.dt) if self.lockstep else time.time
-        self.bus = can.Bus(interface="zenoh", channel=cfg.channel, connect=cfg.endpoint, **cfg.zenoh_kwargs(),
-                           congestion="block" if self.lockstep else "drop",
-                           clock=clock, connect_timeout=30.0)
+        clock = (lambda: self.k * self.dt) if cfg.time == "lockstep" else time.time
+        self._join(cfg, clock)
+        P, spec = self.P, self.spec
+        self.dt = float(P["simulation"]["integration"]["io_period_s"])
         self.io = CanIO(self.bus, batch=self.lockstep, first_frame_timeout=cfg.frame_timeout_s)
-        self.session = self.bus.session
-        self.rec = topics.RecordingLink(self.session, "controller", cfg.record, drop=not self.lockstep)
         self.token = topics.declare_alive(self.session, "controller")
         want = {"plant"} | ({"recorder"} if cfg.record else set())
         topics.wait_for(self.session, want, cfg.startup_timeout_s, "controller")
@@ -154,7 +143,8 @@ class ControllerNode:
 
     def _mode_events(self, k: int, row) -> None:
         """A 'mode_switch' event when an actuator's actual mode changes (Table 3 names)."""
-        modes = (int(row[20]), int(row[21]))
+        a, b = LOOP_SLICES["mode_a"].start, LOOP_SLICES["mode_a"].stop
+        modes = tuple(int(m) for m in row[a:b])
         prev = getattr(self, "_modes", None)
         self._modes = modes
         if prev is None or prev == modes:
@@ -176,12 +166,12 @@ class ControllerNode:
             return
         self.rec.publish("/loop", t, self.loop_layout.encode(row))
         if k % stack.every == 0 and stack.out is not None:
-            x, v = row[2:4], row[4:6]
+            x, v = row[LOOP_SLICES["x"]], row[LOOP_SLICES["v"]]
             self.rec.publish("/controller/mbc", t, self.mbc_layout.encode(_mbc_vector(stack, x, v)))
         if stack.dhpms.decisions != self._decisions:
             self._decisions = stack.dhpms.decisions
             self.rec.publish("/controller/dhpms", t, self.dhpms_layout.encode(
-                _dhpms_vector(stack, row[12:14], *stack.shaft)))
+                _dhpms_vector(stack, row[LOOP_SLICES["p_line"]], *stack.shaft)))
 
     def run(self) -> None:
         self._decisions = 0
@@ -331,26 +321,7 @@ class ControllerNode:
 
 
 def main(argv=None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    if len(argv) != 1:
-        print("usage: python -m hil.run.controller DIR/run.json", file=sys.stderr)
-        return 2
-    signal.signal(signal.SIGTERM, _on_signal)
-    signal.signal(signal.SIGINT, _on_signal)
-    cfg = RunConfig.load(argv[0])
-    node = None
-    try:
-        node = ControllerNode(cfg)
-        node.run()
-    except Stop as exc:
-        print(f"controller: stopped by {exc}", file=sys.stderr)
-        return 130
-    except Exception as exc:
-        if not isinstance(exc, TimeoutError):
-            traceback.print_exc()
-        print(f"controller: {type(exc).__name__}: {exc}", file=sys.stderr)
-        return 1
-    return 0
+    return node_main("controller", ControllerNode, argv)
 
 
 if __name__ == "__main__":

@@ -20,43 +20,23 @@ the machine coming to rest. Everything goes to the recorder: '/plant/truth', '/t
 
 from __future__ import annotations
 
-import signal
 import sys
 import time
-import traceback
 
 import numpy as np
 
 from hil.run import topics
+from plant_rt import layout as L
 from hil.run.config import RunConfig, realtime_priority, write_result
+from hil.run.process import Node, node_main, wait_until
 
 STOPPING = 2
 
 
-class Stop(Exception):
-    """SIGINT / SIGTERM from the supervisor."""
+class PlantNode(Node):
+    role = "plant"
 
-
-def _on_signal(signum, frame):
-    raise Stop(signal.Signals(signum).name)
-
-
-def wait_until(deadline: float, spin_s: float = 3e-4) -> None:
-    """Sleep until ``spin_s`` before the monotonic ``deadline``, then spin (sleep alone overshoots ~0.1 ms)."""
-    while True:
-        left = deadline - time.monotonic()
-        if left <= 0.0:
-            return
-        if left > spin_s:
-            time.sleep(left - spin_s)
-
-
-class PlantNode:
     def __init__(self, cfg: RunConfig):
-        import can
-
-        from hil import params
-        from hil import scenario as scn_mod
         from hil.lockstep import build_plant
         from hil.stack import trajectory_of
         from plant_rt.board import MockIOBoard
@@ -65,25 +45,16 @@ class PlantNode:
         from plant_rt.truth import TruthSampler
         from recordings import channels as C
 
-        self.cfg = cfg
-        self.lockstep = cfg.time == "lockstep"
-        self.scn = scn_mod.load(cfg.scenario_file())
-        self.P = P = params.load(self.scn.params_overrides())
-        self.spec = spec = self.scn.run_spec(P)
+        self._join(cfg, (lambda: self.plant.t) if cfg.time == "lockstep" else time.time)
+        P, spec = self.P, self.spec
         traj = trajectory_of(spec, P)
         self.plant = plant = build_plant(spec, P, traj(0.0))
         self.dt = plant.io_period
         self.duration = spec.duration_s or traj.duration
         self.n = int(round(self.duration / self.dt))
         self.board = MockIOBoard(plant, SensorBoard(P, spec.seed))
-        clock = (lambda: plant.t) if self.lockstep else time.time
-        self.bus = can.Bus(interface="zenoh", channel=cfg.channel, connect=cfg.endpoint, **cfg.zenoh_kwargs(),
-                           congestion="block" if self.lockstep else "drop",
-                           clock=clock, connect_timeout=30.0)
         self.cb = CanBoard(self.board, self.bus, heartbeat_every=10,
                            clock=(lambda: plant.t) if self.lockstep else time.monotonic)
-        self.session = self.bus.session
-        self.rec = topics.RecordingLink(self.session, "plant", cfg.record, drop=not self.lockstep)
         from hil.can.netem import CanFaultFilter
         from hil.run import faulting
         from plant_rt.faults import FaultInjector
@@ -141,7 +112,6 @@ class PlantNode:
 
     def _record(self, period_us: float, jitter_us: float, latency_us: float, compute_us: float, overrun: bool):
         s = self.plant.s
-        from plant_rt import layout as L
         if self.cfg.record:
             vec = self.truth.sample(self.plant)
         else:
@@ -276,7 +246,6 @@ class PlantNode:
 
     # ------------------------------------------------------------------ end
     def result(self) -> dict:
-        from plant_rt import layout as L
 
         e = self.plant.energy()
         s = self.plant.s
@@ -320,24 +289,7 @@ class PlantNode:
 
 
 def main(argv=None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    if len(argv) != 1:
-        print("usage: python -m hil.run.plant DIR/run.json", file=sys.stderr)
-        return 2
-    signal.signal(signal.SIGTERM, _on_signal)
-    signal.signal(signal.SIGINT, _on_signal)
-    cfg = RunConfig.load(argv[0])
-    try:
-        node = PlantNode(cfg)
-        node.run()
-    except Stop as exc:
-        print(f"plant: stopped by {exc}", file=sys.stderr)
-        return 130
-    except Exception as exc:
-        traceback.print_exc()
-        print(f"plant: {type(exc).__name__}: {exc}", file=sys.stderr)
-        return 1
-    return 0
+    return node_main("plant", PlantNode, argv)
 
 
 if __name__ == "__main__":

@@ -322,7 +322,9 @@ def main(argv=None) -> int:
     except SystemExit as exc:
         return 2 if exc.code else 0
     try:
-        scn = scn_mod.load(a.scenario, a.set, validate_fault=_fault_hook())
+        from hil.faults import validate
+
+        scn = scn_mod.load(a.scenario, a.set, validate_fault=validate)
         if a.fault:
             scn = _with_cli_faults(scn, a.fault)
         from hil import params
@@ -369,20 +371,10 @@ def main(argv=None) -> int:
     return 0
 
 
-def _fault_hook():
-    try:
-        from hil import faults
-    except ImportError:
-        return None
-    return getattr(faults, "validate", None)
-
-
 def _with_cli_faults(scn, specs):
     from hil import faults
 
-    extra = [faults.parse_cli(s) for s in specs]
-    tables = [f if isinstance(f, dict) else f.to_table() for f in extra]
-    scn.data["faults"] = list(scn.data.get("faults") or []) + tables
+    scn.data["faults"] = list(scn.data.get("faults") or []) + [faults.parse_cli(s).to_table() for s in specs]
     return scn
 
 
