@@ -3,12 +3,13 @@
 Every ``ZenohBus`` opens its own Zenoh session. Multicast scouting is always off (nothing leaves the machine
 unless an endpoint says so). A peer does not forward between two other peers, so the topology is one
 listening peer and the others connecting to it, normally as clients (routed through the listener), or with
-``gossip`` as peers that then also connect to each other directly.
+``gossip`` as peers that then also connect to each other directly. ``lowlatency`` selects Zenoh's low-latency
+unicast transport (opt-in: ~1/6 less CPU per sample, no QoS priorities; gossiping peers sometimes fail to link).
 
 Resolution, for each setting the first that is given: the constructor argument
 (``can.Bus(interface="zenoh", listen=..., connect=..., mode=...)``, ``--bus-kwargs`` of python-can's tools),
 then the environment (``HIL_CAN_MODE``, ``HIL_CAN_LISTEN``, ``HIL_CAN_CONNECT``, ``HIL_CAN_GOSSIP``,
-``HIL_ZENOH_CONFIG``), then the defaults:
+``HIL_CAN_LOWLATENCY``, ``HIL_ZENOH_CONFIG``), then the defaults:
 
 * nothing given (mode ``auto``): listen as a peer on ``tcp/127.0.0.1:7447``; if that port is taken, connect
   to it as a client. So the first process on a machine (the plant) becomes the listener and every later one
@@ -56,7 +57,7 @@ def _endpoints(value) -> tuple[str, ...] | None:
     return tuple(str(v) for v in value)
 
 
-def _flag(value) -> bool | None:
+def _flag(value, name: str) -> bool | None:
     if value is None or isinstance(value, bool):
         return value
     s = str(value).strip().lower()
@@ -64,7 +65,7 @@ def _flag(value) -> bool | None:
         return True
     if s in ("0", "false", "no", "off", ""):
         return False
-    raise ValueError(f"gossip must be true or false, got {value!r}")
+    raise ValueError(f"{name} must be true or false, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -78,6 +79,7 @@ class Endpoints:
     gossip: bool = False
     zenoh_config: str | None = None
     connect_timeout: float = 10.0
+    lowlatency: bool = False
     fallback: "Endpoints | None" = None
 
     def describe(self) -> str:
@@ -88,6 +90,8 @@ class Endpoints:
             parts.append("connect " + ",".join(self.connect))
         if self.gossip:
             parts.append("gossip")
+        if self.lowlatency:
+            parts.append("low-latency transport")
         return ", ".join(parts)
 
     def zenoh(self):
@@ -105,11 +109,17 @@ class Endpoints:
                                                      "period_increase_factor": 1.5}))
         cfg.insert_json5("scouting/multicast/enabled", "false")
         cfg.insert_json5("scouting/gossip/enabled", json.dumps(bool(self.gossip)))
+        if self.lowlatency:
+            # a sample is written to the link by the thread that puts it (no batching pipeline, no QoS
+            # priorities): ~1/6 less CPU per round trip on loopback (benchmarks/zenoh_transport.py);
+            # a peer without it still connects (the link falls back to the normal transport)
+            cfg.insert_json5("transport/unicast/lowlatency", "true")
+            cfg.insert_json5("transport/unicast/qos/enabled", "false")
         return cfg
 
 
 def resolve(mode: str | None = None, listen=None, connect=None, gossip=None, zenoh_config: str | None = None,
-            connect_timeout: float | None = None, env: dict | None = None) -> Endpoints:
+            connect_timeout: float | None = None, env: dict | None = None, lowlatency=None) -> Endpoints:
     """The session plan from arguments, then ``HIL_CAN_*`` environment variables, then the defaults."""
     env = os.environ if env is None else env
     mode = (mode if mode is not None else env.get("HIL_CAN_MODE") or "auto").strip().lower()
@@ -117,13 +127,15 @@ def resolve(mode: str | None = None, listen=None, connect=None, gossip=None, zen
         raise ValueError(f"zenoh bus mode must be one of {', '.join(MODES)}; got {mode!r}")
     listen = _endpoints(listen if listen is not None else env.get("HIL_CAN_LISTEN"))
     connect = _endpoints(connect if connect is not None else env.get("HIL_CAN_CONNECT"))
-    gossip = _flag(gossip if gossip is not None else env.get("HIL_CAN_GOSSIP")) or False
+    gossip = _flag(gossip if gossip is not None else env.get("HIL_CAN_GOSSIP"), "gossip") or False
+    lowlatency = _flag(lowlatency if lowlatency is not None else env.get("HIL_CAN_LOWLATENCY"), "lowlatency") or False
     zenoh_config = zenoh_config if zenoh_config is not None else (env.get("HIL_ZENOH_CONFIG") or None)
     connect_timeout = float(connect_timeout if connect_timeout is not None else
                             env.get("HIL_CAN_CONNECT_TIMEOUT") or 10.0)
     if not connect_timeout >= 0.0:
         raise ValueError(f"connect_timeout must be >= 0 s, got {connect_timeout}")
-    kw = {"gossip": gossip, "zenoh_config": zenoh_config, "connect_timeout": connect_timeout}
+    kw = {"gossip": gossip, "zenoh_config": zenoh_config, "connect_timeout": connect_timeout,
+          "lowlatency": lowlatency}
 
     if mode == "client":
         if listen:

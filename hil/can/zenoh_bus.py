@@ -26,15 +26,18 @@ Samples that do not parse are counted (``statistics().malformed``) and dropped. 
 and bytes per second and the load the frames would make on a real CAN FD bus (``hil.can.stats``).
 
 Close buses (``shutdown()``, a ``with`` block, python-can's tools do it): the session is closed there; any
-bus still open at interpreter exit is shut down by an ``atexit`` hook. Receiving never blocks inside Zenoh
-(frames are handed to a queue by a callback), so no thread is stuck in Zenoh at exit.
+bus still open at interpreter exit is shut down by an ``atexit`` hook.
+
+Receiving: samples wait in a Zenoh FIFO (no Python runs on Zenoh's threads) and are parsed by the thread that
+reads (``hil.can.fifo``); a blocked ``recv`` waits inside Zenoh with the GIL released and is woken by the next
+sample, at its timeout (to ~10 ms; shorter ones poll) or by ``shutdown``. With ``congestion="drop"`` the FIFO keeps the newest samples.
 """
 
 from __future__ import annotations
 
 import atexit
+import collections
 import logging
-import queue
 import struct
 import threading
 import time
@@ -46,6 +49,7 @@ from can.bus import CanProtocol
 from can.util import dlc2len, len2dlc
 
 from hil.can import config as _config
+from hil.can.fifo import SampleFifo
 from hil.can.stats import DATA_BITRATE, NOMINAL_BITRATE, BusStatistics, StatisticsCounter
 
 log = logging.getLogger(__name__)
@@ -55,7 +59,8 @@ _REC = struct.Struct("<BBId")
 F_EXT, F_FD, F_BRS, F_ESI, F_RTR, F_ERR = 1, 2, 4, 8, 16, 32
 _FD_OK = frozenset((0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64))
 _PRIORITIES = ("real_time", "interactive_high", "interactive_low", "data_high", "data", "data_low", "background")
-_SHUTDOWN = object()
+_WAKE = bytes((VERSION,))            # a sample of no frames: wakes a blocked reader, nothing else
+_FIFO_SAMPLES = 4096                 # samples (periods) Zenoh holds for a reader; full: the link waits (block)
 _CONGESTION = {"block": lambda z: z.CongestionControl.BLOCK, "drop": lambda z: z.CongestionControl.DROP}
 _open_buses: "weakref.WeakSet[ZenohBus]" = weakref.WeakSet()
 
@@ -147,7 +152,7 @@ class ZenohBus(can.BusABC):
                  fd: bool = True, bitrate: float | None = None, data_bitrate: float | None = None,
                  express: bool = True, priority: str = "real_time", timestamps: str = "sender",
                  queue_size: int = 100_000, linger_s: float = 0.05, clock=None, congestion: str = "block",
-                 **kwargs):
+                 lowlatency=None, **kwargs):
         import zenoh
 
         ignored = set(kwargs) - {"single_handle", "timing", "app_name", "serial", "poll_interval"}
@@ -168,7 +173,7 @@ class ZenohBus(can.BusABC):
         if prio not in _PRIORITIES:
             raise ValueError(f"priority must be one of {', '.join(_PRIORITIES)}; got {priority!r}")
         try:
-            plan = _config.resolve(mode, listen, connect, gossip, zenoh_config, connect_timeout)
+            plan = _config.resolve(mode, listen, connect, gossip, zenoh_config, connect_timeout, lowlatency=lowlatency)
             self._session, self.endpoints = _config.open_session(plan)
         except (ValueError, zenoh.ZError) as exc:
             raise can.CanInitializationError(f"zenoh bus {key!r}: {exc}") from exc
@@ -182,7 +187,10 @@ class ZenohBus(can.BusABC):
         self._linger = float(linger_s)
         self.clock = clock if clock is not None else time.time
         self._last_tx = 0.0
-        self._queue: queue.Queue = queue.Queue(maxsize=int(queue_size))
+        self._zenoh = zenoh
+        self._frames: collections.deque = collections.deque()
+        self._queue_size = int(queue_size)
+        self._rx_lock = threading.Lock()
         self._stats = StatisticsCounter(float(bitrate or NOMINAL_BITRATE), float(data_bitrate or DATA_BITRATE))
         self._send_lock = threading.Lock()
         self._closed = False
@@ -191,10 +199,11 @@ class ZenohBus(can.BusABC):
             self._pub = self._session.declare_publisher(
                 key, congestion_control=_CONGESTION[congestion](zenoh), priority=getattr(zenoh.Priority, prio.upper()),
                 express=bool(express), reliability=zenoh.Reliability.RELIABLE, allowed_destination=where)
-            # the callback runs on the Zenoh thread that received the sample (it only parses and queues): no
-            # Python thread of Zenoh's own, which would be a non-daemon thread keeping the interpreter from exiting
-            self._sub = self._session.declare_subscriber(
-                key, zenoh.handlers.Callback(self._on_sample, indirect=False), allowed_origin=where)
+            # samples wait in Zenoh's own FIFO and are parsed by the reading thread: no Python on Zenoh's threads
+            # (a callback there contends for the GIL with the reader every sample); origin ANY for the wake-ups
+            # (own frames do not come back: the publisher sends to remote sessions only)
+            self._fifo = SampleFifo(self._session, key, wake_payload=_WAKE, capacity=_FIFO_SAMPLES,
+                                    ring=congestion == "drop")
         except Exception:
             self._session.close()
             raise
@@ -202,58 +211,62 @@ class ZenohBus(can.BusABC):
         super().__init__(channel=key, can_filters=can_filters, **kwargs)
 
     # ------------------------------------------------------------------ receiving
-    def _on_sample(self, sample) -> None:
-        """Zenoh callback thread: sample -> frames -> queue (never raises: Zenoh would only print it)."""
+    def _take_sample(self, sample) -> None:
+        """A sample from the FIFO -> its frames on ``_frames``."""
+        data = sample.payload.to_bytes()
+        now = time.time()
         try:
-            now = time.time()
-            try:
-                records = unpack_frames(sample.payload.to_bytes())
-            except ValueError:
-                self._stats.count_malformed()
-                return
-            q, stats, ch = self._queue, self._stats, self.channel
-            for flags, n, aid, ts, data in records:
-                msg = can.Message(timestamp=now if self._receiver_time else ts, arbitration_id=aid,
-                                  is_extended_id=bool(flags & F_EXT), is_remote_frame=bool(flags & F_RTR),
-                                  is_error_frame=bool(flags & F_ERR), is_fd=bool(flags & F_FD),
-                                  bitrate_switch=bool(flags & F_BRS), error_state_indicator=bool(flags & F_ESI),
-                                  dlc=n, data=data, channel=ch, is_rx=True, check=False)
-                stats.count(False, n, bool(flags & F_EXT), bool(flags & F_FD), bool(flags & F_BRS),
-                            latency_s=now - ts)
-                try:
-                    q.put_nowait(msg)
-                except queue.Full:
-                    stats.count_overrun()
-        except Exception:                                   # pragma: no cover - never let Zenoh swallow silently
-            log.exception("zenoh bus %s: receive callback failed", self.channel)
+            records = unpack_frames(data)
+        except ValueError:
+            self._stats.count_malformed()
+            return
+        out, stats, ch, rx_time = self._frames, self._stats, self.channel, self._receiver_time
+        for flags, n, aid, ts, payload in records:
+            out.append(can.Message(timestamp=now if rx_time else ts, arbitration_id=aid,
+                                   is_extended_id=bool(flags & F_EXT), is_remote_frame=bool(flags & F_RTR),
+                                   is_error_frame=bool(flags & F_ERR), is_fd=bool(flags & F_FD),
+                                   bitrate_switch=bool(flags & F_BRS), error_state_indicator=bool(flags & F_ESI),
+                                   dlc=n, data=payload, channel=ch, is_rx=True, check=False))
+            stats.count(False, n, bool(flags & F_EXT), bool(flags & F_FD), bool(flags & F_BRS), latency_s=now - ts)
+        if len(out) > self._queue_size:
+            for _ in range(len(out) - self._queue_size):
+                out.popleft()
+                stats.count_overrun()
+
+    def _drain(self) -> None:
+        """Every sample waiting in the FIFO -> frames (never blocks)."""
+        try_recv = self._fifo.try_recv
+        with self._rx_lock:
+            while True:
+                s = try_recv()
+                if s is None:
+                    return
+                self._take_sample(s)
 
     def _recv_internal(self, timeout: float | None):
-        q = self._queue
-        try:
-            if timeout is None:
-                while True:                                  # wake up now and then to notice a shutdown
-                    if self._closed:
-                        raise can.CanOperationError(f"{self.channel_info} is shut down")
-                    try:
-                        msg = q.get(timeout=0.2)
-                        break
-                    except queue.Empty:
-                        continue
-            elif timeout <= 0:
-                msg = q.get_nowait()
-            else:
-                msg = q.get(timeout=timeout)
-        except queue.Empty:
+        """The next frame: from the frames already parsed, else the next sample (``hil.can.fifo``)."""
+        frames = self._frames
+        if not frames:
             if self._closed:
-                raise can.CanOperationError(f"{self.channel_info} is shut down") from None
-            return None, False
-        if msg is _SHUTDOWN:
-            try:
-                q.put_nowait(_SHUTDOWN)                      # wake any other reader too
-            except queue.Full:                               # pragma: no cover
-                pass
-            raise can.CanOperationError(f"{self.channel_info} is shut down")
-        return msg, False
+                raise can.CanOperationError(f"{self.channel_info} is shut down")
+            deadline = None if timeout is None else time.monotonic() + max(timeout, 0.0)
+            while not frames:
+                with self._rx_lock:
+                    s = self._fifo.try_recv()
+                    if s is not None:
+                        self._take_sample(s)
+                        continue
+                left = None if deadline is None else deadline - time.monotonic()
+                if left is not None and left <= 0.0:
+                    return None, False
+                s = self._fifo.recv(left)
+                if self._closed:
+                    raise can.CanOperationError(f"{self.channel_info} is shut down")
+                if s is None:
+                    return None, False
+                with self._rx_lock:
+                    self._take_sample(s)
+        return frames.popleft(), False
 
     @property
     def session(self):
@@ -262,7 +275,8 @@ class ZenohBus(can.BusABC):
 
     def pending(self) -> int:
         """Frames received and not read yet."""
-        return self._queue.qsize()
+        self._drain()
+        return len(self._frames)
 
     # ------------------------------------------------------------------ sending
     def _record(self, msg: can.Message, ts: float) -> bytes:
@@ -303,6 +317,8 @@ class ZenohBus(can.BusABC):
     # ------------------------------------------------------------------ status
     def statistics(self, window_s: float = 1.0) -> BusStatistics:
         """Frames, bytes and bus load over the last ``window_s`` (and totals): see ``hil.can.stats``."""
+        if not self._closed:
+            self._drain()
         return self._stats.snapshot(window_s)
 
     def peers_present(self) -> bool:
@@ -333,18 +349,14 @@ class ZenohBus(can.BusABC):
             wait = self._linger - (time.monotonic() - self._last_tx)
             if self._last_tx and wait > 0:
                 time.sleep(wait)
-            for ent in (self._sub, self._pub):
-                try:
-                    ent.undeclare()
-                except Exception:                             # pragma: no cover
-                    pass
+            self._fifo.close()                                # a reader blocked in recv sees the shutdown
+            try:
+                self._pub.undeclare()
+            except Exception:                                 # pragma: no cover
+                pass
             self._session.close()
         finally:
             _open_buses.discard(self)
-            try:
-                self._queue.put_nowait(_SHUTDOWN)
-            except queue.Full:                                # pragma: no cover
-                pass
 
 
 @atexit.register

@@ -172,6 +172,7 @@ class ControllerNode(Node):
             self._decisions = stack.dhpms.decisions
             self.rec.publish("/controller/dhpms", t, self.dhpms_layout.encode(
                 _dhpms_vector(stack, row[LOOP_SLICES["p_line"]], *stack.shaft)))
+        self.rec.flush()                                   # the period's records (and events) in one sample
 
     def run(self) -> None:
         self._decisions = 0

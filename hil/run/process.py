@@ -3,6 +3,7 @@ signals, pacing and their ``main``."""
 
 from __future__ import annotations
 
+import os
 import signal
 import sys
 import time
@@ -57,7 +58,8 @@ class Node:
 
 def node_main(role: str, make, argv=None) -> int:
     """``python -m hil.run.<role> DIR/run.json``: 0 done, 1 failed (the reason on the last stderr line),
-    2 bad usage, 130 stopped by a signal."""
+    2 bad usage, 130 stopped by a signal. ``HIL_PROFILE_DIR=DIR`` writes a cProfile of the run to
+    DIR/<role>.prof."""
     argv = sys.argv[1:] if argv is None else argv
     if len(argv) != 1:
         print(f"usage: python -m hil.run.{role} DIR/run.json", file=sys.stderr)
@@ -66,7 +68,18 @@ def node_main(role: str, make, argv=None) -> int:
     signal.signal(signal.SIGINT, _on_signal)
     cfg = RunConfig.load(argv[0])
     try:
-        make(cfg).run()
+        node = make(cfg)
+        prof_dir = os.environ.get("HIL_PROFILE_DIR")
+        if prof_dir:                                     # developers: cProfile of the node's loop
+            import cProfile
+
+            prof = cProfile.Profile()
+            try:
+                prof.runcall(node.run)
+            finally:
+                prof.dump_stats(os.path.join(prof_dir, f"{role}.prof"))
+        else:
+            node.run()
     except Stop as exc:
         print(f"{role}: stopped by {exc}", file=sys.stderr)
         return 130

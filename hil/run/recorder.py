@@ -2,9 +2,10 @@
 
 ``python -m hil.run.recorder DIR/run.json``. A Zenoh client of the run's hub subscribing to the CAN bus
 (every frame to '/can/raw'; the low-rate frames, i.e. all but ``Sync``/``SyncAck`` and the 1 kHz measurements,
-also decoded with the DBC to '/can/decoded') and to ``hil/rec/**`` (the nodes' channels, already encoded:
-'/plant/truth', '/timing', '/loop', '/controller/...', '/events'). Zenoh callbacks only queue; one thread
-writes (``recordings.writer.Recorder``: chunked, indexed, flushed every 0.5 s, so a killed run keeps all but
+also decoded with the DBC to '/can/decoded') and to ``hil/rec/**`` (the nodes' channels, already encoded, one
+sample per node and period: '/plant/truth', '/timing', '/loop', '/controller/...', '/events'). Samples wait
+in a Zenoh FIFO (``hil.can.fifo``; one for both when the bus is under ``hil/``) and the main thread writes
+them (``recordings.writer.Recorder``: chunked, indexed, flushed every 0.5 s, so a killed run keeps all but
 its last half second). Times: lockstep runs are recorded in simulated time (log time = sample time: a
 rerun gives the same recording); realtime runs on the Unix epoch, log time = time received.
 
@@ -14,7 +15,7 @@ lockstep period), whatever order the two links delivered them in. The source of 
 of its frames in the catalogue; frames of anyone else (a tool on the bus) are written as they come.
 
 A producer's end marker is acknowledged once all its samples are in; SIGTERM/SIGINT (from the supervisor)
-ends the recording after the queue is written, with DIR/summary.json as '/summary' if it is there.
+ends the recording after the samples already received are written, with DIR/summary.json as '/summary' if it is there.
 """
 
 from __future__ import annotations
@@ -22,7 +23,6 @@ from __future__ import annotations
 import collections
 import json
 import pathlib
-import queue
 import struct
 import signal
 import sys
@@ -31,6 +31,7 @@ import time
 import traceback
 from collections import Counter
 
+from hil.can.fifo import SampleFifo
 from hil.run import topics
 from hil.run.config import RunConfig, write_result
 
@@ -75,7 +76,6 @@ class RecorderNode:
         self._id_source = {f.frame_id: ("plant" if f.sender == "Board" else "controller") for f in FRAMES}
         self.streams = {src: collections.deque() for src in SOURCES}
         self.ended: set[str] = set()
-        self.q: queue.Queue = queue.Queue()
         self.received: Counter = Counter()
         self.expected: dict[str, dict] = {}
         self.acked: set[str] = set()
@@ -83,58 +83,74 @@ class RecorderNode:
         self.frames = 0
         self.unknown_topics: Counter = Counter()
         self.decode_errors = 0
-        self._lock = threading.Lock()
-        self._subs = [
-            self.session.declare_subscriber(cfg.channel, topics.callback(self._on_can)),
-            self.session.declare_subscriber(f"{topics.REC}/**", topics.callback(self._on_rec)),
-        ]
-        self._ack_pubs = {}
+        # one FIFO for the bus and the recording topics when the bus is under hil/ (one blocking wait), else two
+        self.channel = cfg.channel
+        rec_prefix = topics.REC + "/"
+        self._rec_prefix = rec_prefix
+        if cfg.channel.startswith("hil/"):
+            self.fifos = [SampleFifo(self.session, "hil/**", wake_key="hil/_wake", wake_payload=b"wake",
+                                     ring=not self.lockstep, capacity=1 << 16)]
+        else:
+            self.fifos = [SampleFifo(self.session, cfg.channel, wake_payload=bytes((1,)), ring=not self.lockstep,
+                                     capacity=1 << 16),
+                          SampleFifo(self.session, f"{topics.REC}/**", wake_key=f"{topics.REC}/_wake",
+                                     wake_payload=b"wake", ring=not self.lockstep, capacity=1 << 16)]
 
-    # ------------------------------------------------------------------ Zenoh threads: count and queue
-    def _on_can(self, sample) -> None:
-        self.q.put(("can", sample.payload.to_bytes(), time.time_ns()))
+    # ------------------------------------------------------------------ samples in
+    def _sample(self, sample) -> None:
+        """One sample of the bus or of the recording topics (in the order each producer sent them)."""
+        key = str(sample.key_expr)
+        data = sample.payload.to_bytes()
+        now = time.time_ns()
+        if key == self.channel:
+            if len(data) > 1:                                  # not a frameless (wake-up) sample
+                self._take_can(data, now)
+            return
+        if not key.startswith(self._rec_prefix):
+            return                                             # results, wake-ups: not for the recording
+        rest = key[len(self._rec_prefix):]
+        if rest.startswith("batch/"):
+            role = rest[6:]
+            try:
+                records = topics.unpack_batch(data)
+            except ValueError:
+                self.decode_errors += 1
+                return
+            for topic, t, payload in records:
+                self.received[topic] += 1
+                self._take(role if role in SOURCES else None, topic, t, payload, now)
+        elif rest.startswith("end/"):
+            role = rest[4:]
+            self.expected[role] = json.loads(data)["counts"]
+            self.ended.add(role)
+        elif rest.startswith("ack/") or rest.startswith("_"):
+            return
+        else:                                                  # one record (hil replay republishes so)
+            topic = "/" + rest
+            self.received[topic] += 1
+            try:
+                t, payload = topics.unpack(data)
+            except ValueError:
+                self.decode_errors += 1
+                return
+            self._take(self._source_of_topic(topic, payload), topic, t, payload, now)
+        if self.expected:
+            self._check_ends()
+        self._merge(final=False)
 
-    def _source_of(self, kind: str, data: bytes) -> tuple[str | None, int]:
-        """(source, log time) of a queued sample; source None: not part of the deterministic merge."""
-        try:
-            if kind == "can":
-                _, _, aid, ts = _FIRST.unpack_from(data, 1)
-                return self._id_source.get(aid), int(round(ts * 1e9))
-            t, payload = topics.unpack(data)
-        except (struct.error, ValueError):
-            return None, 0
-        src = _TOPIC_SOURCE.get(kind)
-        if src is None and kind == "/events":
+    def _source_of_topic(self, topic: str, payload: bytes) -> str | None:
+        src = _TOPIC_SOURCE.get(topic)
+        if src is None and topic == "/events":
             try:
                 src = json.loads(payload).get("source")
             except ValueError:
                 src = None
-        return (src if src in SOURCES else None), t
-
-    def _on_rec(self, sample) -> None:
-        key = str(sample.key_expr)
-        data = sample.payload.to_bytes()
-        if key.startswith(f"{topics.REC}/end/"):
-            role = key.rsplit("/", 1)[-1]
-            with self._lock:
-                self.expected[role] = json.loads(data)["counts"]
-            self._check_ends()
-            self.q.put(("end", role.encode(), 0))
-            return
-        if key.startswith(f"{topics.REC}/ack/"):
-            return
-        topic = topics.topic_of(key)
-        with self._lock:
-            self.received[topic] += 1
-        self.q.put((topic, data, time.time_ns()))
-        if self.expected:
-            self._check_ends()
+        return src if src in SOURCES else None
 
     def _check_ends(self) -> None:
-        with self._lock:
-            done = [r for r, counts in self.expected.items() if r not in self.acked
-                    and all(self.received[t] >= n for t, n in counts.items())]
-            self.acked.update(done)
+        done = [r for r, counts in self.expected.items() if r not in self.acked
+                and all(self.received[t] >= n for t, n in counts.items())]
+        self.acked.update(done)
         for role in done:
             self.session.put(f"{topics.REC}/ack/{role}", b"1")
 
@@ -165,12 +181,11 @@ class RecorderNode:
                 continue
             self.rec.write(h_dec, t, {"can_id": aid, "name": m.name, "signals": sig}, log_time_ns=log_t)
 
-    def _write_topic(self, topic: str, data: bytes, recv_ns: int) -> None:
+    def _write_topic(self, topic: str, t: int, payload: bytes, recv_ns: int) -> None:
         h = self.handles.get(topic)
         if h is None:
             self.unknown_topics[topic] += 1
             return
-        t, payload = topics.unpack(data)
         log_t = t if self.lockstep else recv_ns
         if topic == "/events":
             ev = json.loads(payload)
@@ -181,24 +196,28 @@ class RecorderNode:
         else:
             self.rec.write_raw(h, t, payload, log_time_ns=log_t)
 
-    def _write(self, kind: str, data: bytes, recv_ns: int) -> None:
-        if kind == "can":
-            self._write_can(data, recv_ns)
+    def _write(self, topic: str, t: int, payload: bytes, recv_ns: int) -> None:
+        if topic == "can":
+            self._write_can(payload, recv_ns)
         else:
-            self._write_topic(kind, data, recv_ns)
+            self._write_topic(topic, t, payload, recv_ns)
 
-    def _take(self, kind: str, data: bytes, recv_ns: int) -> None:
-        if kind == "end":
-            self.ended.add(data.decode())
-        elif not self.lockstep:
-            self._write(kind, data, recv_ns)
+    def _take_can(self, data: bytes, recv_ns: int) -> None:
+        """A bus sample: its source and log time are its first frame's sender (catalogue) and stamp."""
+        src, t = None, 0
+        if self.lockstep:
+            try:
+                _, _, aid, ts = _FIRST.unpack_from(data, 1)
+                src, t = self._id_source.get(aid), int(round(ts * 1e9))
+            except struct.error:
+                pass
+        self._take(src, "can", t, data, recv_ns)
+
+    def _take(self, src: str | None, topic: str, t: int, payload: bytes, recv_ns: int) -> None:
+        if not self.lockstep or src is None:
+            self._write(topic, t, payload, recv_ns)
         else:
-            src, t = self._source_of(kind, data)
-            if src is None:
-                self._write(kind, data, recv_ns)
-            else:
-                self.streams[src].append((t, kind, data, recv_ns))
-        self._merge(final=False)
+            self.streams[src].append((t, topic, payload, recv_ns))
 
     def _merge(self, final: bool) -> None:
         """Write the merged streams as far as both are known (all of them when ``final``)."""
@@ -212,19 +231,32 @@ class RecorderNode:
                 q = b
             else:
                 return
-            _, kind, data, recv_ns = q.popleft()
-            self._write(kind, data, recv_ns)
+            t, topic, payload, recv_ns = q.popleft()
+            self._write(topic, t, payload, recv_ns)
 
     def run(self) -> None:
         token = topics.declare_alive(self.session, "recorder")
         print("ready", flush=True)
+        fifos = self.fifos
         try:
-            while not (self.stop.is_set() and self.q.empty()):
-                try:
-                    kind, data, recv_ns = self.q.get(timeout=0.1)
-                except queue.Empty:
-                    continue
-                self._take(kind, data, recv_ns)
+            while not self.stop.is_set():
+                if len(fifos) == 1:
+                    s = fifos[0].recv(0.1)                    # wakes for SIGTERM within ~0.1 s
+                    if s is not None:
+                        self._sample(s)
+                        while (s := fifos[0].try_recv()) is not None:
+                            self._sample(s)
+                else:
+                    got = False
+                    for f in fifos:
+                        while (s := f.try_recv()) is not None:
+                            self._sample(s)
+                            got = True
+                    if not got:
+                        time.sleep(2e-4)
+            for f in fifos:                                   # what is already here
+                while (s := f.try_recv()) is not None:
+                    self._sample(s)
             self._merge(final=True)
         finally:
             token.undeclare()
@@ -248,8 +280,8 @@ class RecorderNode:
                                                    "unknown_topics": dict(self.unknown_topics)})
         finally:
             self.rec.close()
-            for s in self._subs:
-                s.undeclare()
+            for f in self.fifos:
+                f.close()
             self.session.close()
         write_result(self.cfg, "recorder", {"path": str(self.path), "messages": self.rec.messages_written,
                                             "can_frames": self.frames, "acked": sorted(self.acked),

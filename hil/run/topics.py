@@ -2,8 +2,12 @@
 
 Every node of a run opens one Zenoh session (the bus's, ``ZenohBus.session``) and, next to the CAN frames:
 
-* ``hil/rec/<topic>``: samples for the recorder, ``<q publish_time_ns`` + the payload already encoded for its
-  MCAP channel (packed CDR, or JSON); e.g. ``hil/rec/plant/truth`` is the '/plant/truth' channel;
+* ``hil/rec/batch/<role>``: a producer's records of one I/O period in one sample (one Zenoh sample per node
+  per period: each sample costs tens of microseconds of CPU on both sides); per record ``u8`` topic length,
+  the topic, ``<q publish_time_ns``, ``<I`` payload length, the payload already encoded for its MCAP channel
+  (packed CDR, or JSON);
+* ``hil/rec/<topic>``: one record, ``<q publish_time_ns`` + the payload; e.g. ``hil/rec/plant/truth`` is the
+  '/plant/truth' channel (``hil replay`` republishes recorded channels this way);
 * ``hil/alive/<role>``: a liveliness token per process (plant, controller, recorder): who is there;
 * ``hil/result/<role>``: a process's result (JSON) for the supervisor, acknowledged on
   ``hil/result/ack/<role>``;
@@ -29,6 +33,9 @@ REC = "hil/rec"
 ALIVE = "hil/alive"
 RESULT = "hil/result"
 _T = struct.Struct("<q")
+_REC_HDR = struct.Struct("<qI")              # batch record, after u8 length + topic: publish time [ns], length
+BATCH = REC + "/batch"
+MAX_BATCH = 256                              # records staged before a sample goes out without flush()
 ROLES = ("plant", "controller", "recorder")
 
 
@@ -51,6 +58,30 @@ def unpack(data: bytes) -> tuple[int, bytes]:
     return _T.unpack_from(data)[0], data[_T.size:]
 
 
+def pack_record(topic: str, t_ns: int, payload: bytes) -> bytes:
+    """One record of a batch sample."""
+    name = topic.encode()
+    return bytes((len(name),)) + name + _REC_HDR.pack(int(t_ns), len(payload)) + payload
+
+
+def unpack_batch(data: bytes) -> list[tuple[str, int, bytes]]:
+    """(topic, publish time [ns], payload) of every record of a batch; ValueError if it does not parse."""
+    out = []
+    pos, end, size = 0, len(data), _REC_HDR.size
+    while pos < end:
+        n = data[pos]
+        h = pos + 1 + n
+        if h + size > end:
+            raise ValueError("truncated recording batch")
+        t, m = _REC_HDR.unpack_from(data, h)
+        body = h + size
+        if body + m > end:
+            raise ValueError("truncated recording batch payload")
+        out.append((data[pos + 1:h].decode(), t, data[body:body + m]))
+        pos = body + m
+    return out
+
+
 class RecordingLink:
     """A producer's side: publishers per topic, counts, and the end handshake with the recorder.
     ``enabled=False`` (no recorder in the run) makes every call a no-op."""
@@ -61,24 +92,30 @@ class RecordingLink:
         self.session, self.role, self.enabled = session, role, enabled
         self.drop = drop                 # realtime: a congested recorder loses samples, it never blocks the loop
         self.counts: Counter = Counter()
-        self._pubs = {}
         self._zenoh = zenoh
         self._ack = threading.Event()
         self._ack_sub = None
+        self._staged: list[bytes] = []
         if enabled:
             self._ack_sub = session.declare_subscriber(f"{REC}/ack/{role}", callback(lambda s: self._ack.set()))
+            self._pub = session.declare_publisher(
+                f"{BATCH}/{role}", reliability=zenoh.Reliability.RELIABLE, priority=zenoh.Priority.REAL_TIME,
+                express=True, congestion_control=zenoh.CongestionControl.DROP if drop else zenoh.CongestionControl.BLOCK)
 
     def publish(self, topic: str, t_ns: int, payload: bytes) -> None:
+        """Stage a record; it goes out with the next ``flush()`` (the node's end of period)."""
         if not self.enabled:
             return
-        pub = self._pubs.get(topic)
-        if pub is None:
-            z = self._zenoh
-            pub = self._pubs[topic] = self.session.declare_publisher(
-                rec_key(topic), reliability=z.Reliability.RELIABLE, priority=z.Priority.REAL_TIME, express=False,
-                congestion_control=z.CongestionControl.DROP if self.drop else z.CongestionControl.BLOCK)
-        pub.put(pack(t_ns, payload))
+        self._staged.append(pack_record(topic, t_ns, payload))
         self.counts[topic] += 1
+        if len(self._staged) >= MAX_BATCH:
+            self.flush()
+
+    def flush(self) -> None:
+        """Send the staged records in one sample."""
+        if self._staged:
+            self._pub.put(b"".join(self._staged))
+            self._staged.clear()
 
     def publish_json(self, topic: str, t_ns: int, obj) -> None:
         from recordings.schemas import json_encode
@@ -89,6 +126,7 @@ class RecordingLink:
         """Send the end marker and wait for the recorder's acknowledgement (True when it came)."""
         if not self.enabled:
             return True
+        self.flush()
         z = self._zenoh
         pub = self.session.declare_publisher(f"{REC}/end/{self.role}", congestion_control=z.CongestionControl.BLOCK,
                                              reliability=z.Reliability.RELIABLE, priority=z.Priority.REAL_TIME)
