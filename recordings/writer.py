@@ -31,6 +31,7 @@ import atexit
 import os
 import platform
 import re
+import struct
 import threading
 import time
 import weakref
@@ -39,6 +40,7 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
+from mcap.records import MessageIndex
 from mcap.writer import CompressionType, IndexType, Writer
 
 from . import schemas as S
@@ -48,6 +50,49 @@ EVENTS_TOPIC = "/events"
 RECORDING_METADATA = "recording"
 _MESSAGE_RECORD_OVERHEAD = 9 + 2 + 4 + 8 + 8  # opcode + length + channel id + sequence + two times
 _U64 = 1 << 64
+_MESSAGE_HEADER = struct.Struct("<BQHIQQ")   # opcode 0x05, record length, channel id, sequence, log, publish
+
+
+class _Writer(Writer):
+    """mcap's ``Writer`` with a message path that packs the record in one go: the library's ``add_message``
+    builds a ``Message`` and writes it field by field (most of a recorder's CPU at ~10 k messages/s). The
+    bytes, statistics and indexes are the same (tests/test_recordings.py compares the files byte for byte);
+    when this mcap version's internals are not the expected ones it uses ``add_message``."""
+
+    def start(self, *args, **kwargs):
+        super().start(*args, **kwargs)
+        cb = getattr(self, "_Writer__chunk_builder", None)
+        self._fast = (cb is not None and hasattr(self, "_Writer__statistics")
+                      and hasattr(self, "_Writer__maybe_finalize_chunk")
+                      and hasattr(getattr(cb, "record_writer", None), "_buffer")
+                      and isinstance(getattr(cb, "message_indices", None), dict))
+
+    def add_message_fast(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int):
+        if not self._fast:
+            self.add_message(channel_id=channel_id, log_time=log_time, data=data, publish_time=publish_time,
+                             sequence=sequence)
+            return
+        st = self._Writer__statistics
+        if st.message_count == 0 or log_time < st.message_start_time:
+            st.message_start_time = log_time
+        if log_time > st.message_end_time:
+            st.message_end_time = log_time
+        st.channel_message_counts[channel_id] += 1
+        st.message_count += 1
+        cb = self._Writer__chunk_builder
+        if cb.num_messages == 0 or log_time < cb.message_start_time:
+            cb.message_start_time = log_time
+        if log_time > cb.message_end_time:
+            cb.message_end_time = log_time
+        index = cb.message_indices.get(channel_id)
+        if index is None:
+            index = cb.message_indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
+        buf = cb.record_writer._buffer
+        index.records.append((log_time, buf.tell()))
+        cb.num_messages += 1
+        buf.write(_MESSAGE_HEADER.pack(0x05, 22 + len(data), channel_id, sequence, log_time, publish_time))
+        buf.write(data)
+        self._Writer__maybe_finalize_chunk()
 
 EVENT_SCHEMA = S.json_object_schema(
     "hil.Event",
@@ -165,7 +210,7 @@ class Recorder:
         self._file = open(self.path, "wb")
         # The mcap Writer never closes a chunk by itself (huge chunk_size): this class decides when, so it
         # always knows which messages are on disk.
-        self._writer = Writer(self._file, chunk_size=1 << 62, compression=_COMPRESSION[compression],
+        self._writer = _Writer(self._file, chunk_size=1 << 62, compression=_COMPRESSION[compression],
                               index_types=IndexType.ALL, repeat_channels=True, repeat_schemas=True,
                               use_chunking=True, use_statistics=True, use_summary_offsets=True,
                               enable_crcs=True)
@@ -304,7 +349,7 @@ class Recorder:
             cid = handle.id
             seq = self._seq[cid]
             self._seq[cid] = (seq + 1) & 0xFFFFFFFF
-            self._writer.add_message(channel_id=cid, log_time=lt, data=data, publish_time=pt, sequence=seq)
+            self._writer.add_message_fast(cid, lt, data, pt, seq)
             self.messages_written += 1
             self._pending_messages += 1
             self._pending_bytes += _MESSAGE_RECORD_OVERHEAD + len(data)

@@ -22,6 +22,7 @@ import pytest
 from mcap.reader import NonSeekingReader, make_reader
 from mcap.stream_reader import breakup_chunk
 from mcap.records import Message as McapMessage
+from mcap.writer import CompressionType
 
 from recordings import (PackedLayout, Reader, Recorder, RecorderClosed, SchemaError, TruncatedRecordingWarning,
                         parse_idl, recover)
@@ -717,3 +718,40 @@ def test_the_recorders_fast_can_frame_encoding_is_the_channels_own():
         assert fast == lay.encode([aid, n, flags, 0, *data.ljust(64, b"\0")])
         assert lay.decode(fast)["can_id"] == aid
     assert isinstance(R._CAN_RAW, struct.Struct)
+
+
+@pytest.mark.parametrize("compression", [CompressionType.ZSTD, CompressionType.NONE])
+def test_fast_message_path_writes_the_library_s_bytes(compression):
+    """The recorder's one-pack message path (recordings.writer._Writer.add_message_fast) gives the same file
+    as mcap's own add_message: records, chunk indexes, statistics, summary (several channels, out-of-order
+    log times, several chunks)."""
+    import io
+
+    from mcap.writer import IndexType
+    from recordings.writer import _Writer
+
+    def write(fast: bool) -> bytes:
+        f = io.BytesIO()
+        w = _Writer(f, chunk_size=1 << 62, compression=compression, index_types=IndexType.ALL,
+                    repeat_channels=True, repeat_schemas=True, use_chunking=True, use_statistics=True,
+                    use_summary_offsets=True, enable_crcs=True)
+        w.start(profile="", library="test")
+        assert w._fast
+        sid = w.register_schema("s", "jsonschema", b"{}")
+        ch = [w.register_channel(f"/c{i}", "json", sid) for i in range(3)]
+        rng = np.random.default_rng(1)
+        for k in range(2000):
+            c = ch[k % 3]
+            lt = 5_000_000 + 1_000_000 * k + int(rng.integers(-3_000_000, 3_000_000))
+            data = bytes(rng.integers(0, 256, int(rng.integers(0, 80)), dtype=np.uint8))
+            if fast:
+                w.add_message_fast(c, lt, data, lt + 7, k & 0xFFFF)
+            else:
+                w.add_message(channel_id=c, log_time=lt, data=data, publish_time=lt + 7, sequence=k & 0xFFFF)
+            if k % 700 == 699:
+                w._Writer__finalize_chunk()
+        w.finish()
+        return f.getvalue()
+
+    fast, lib = write(True), write(False)
+    assert len(lib) > 100_000 and fast == lib

@@ -172,7 +172,7 @@ class ControllerNode(Node):
             self._decisions = stack.dhpms.decisions
             self.rec.publish("/controller/dhpms", t, self.dhpms_layout.encode(
                 _dhpms_vector(stack, row[LOOP_SLICES["p_line"]], *stack.shaft)))
-        self.rec.flush()                                   # the period's records (and events) in one sample
+        self.rec.end_period()                              # the records (and events) go out in batches
 
     def run(self) -> None:
         self._decisions = 0

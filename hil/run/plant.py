@@ -130,7 +130,7 @@ class PlantNode(Node):
         self.rec.publish("/timing", t, self.timing_layout.encode(
             [self.periods_run, period_us, jitter_us, latency_us, compute_us, overrun,
              age * 1e3 if np.isfinite(age) else -1.0, self.lockstep]))
-        self.rec.flush()                                   # the period's records (and events) in one sample
+        self.rec.end_period()                              # the records (and events) go out in batches
 
     def _watchdog(self) -> None:
         if self.cb.watchdog(self.cfg.watchdog_s):

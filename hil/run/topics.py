@@ -2,8 +2,9 @@
 
 Every node of a run opens one Zenoh session (the bus's, ``ZenohBus.session``) and, next to the CAN frames:
 
-* ``hil/rec/batch/<role>``: a producer's records of one I/O period in one sample (one Zenoh sample per node
-  per period: each sample costs tens of microseconds of CPU on both sides); per record ``u8`` topic length,
+* ``hil/rec/batch/<role>``: a producer's records of ``PERIODS_PER_BATCH`` I/O periods in one sample (each
+  Zenoh sample costs tens of microseconds of CPU on both sides: benchmarks/zenoh_transport.py, so a node
+  sends one per 10 ms instead of several per period); per record ``u8`` topic length,
   the topic, ``<q publish_time_ns``, ``<I`` payload length, the payload already encoded for its MCAP channel
   (packed CDR, or JSON);
 * ``hil/rec/<topic>``: one record, ``<q publish_time_ns`` + the payload; e.g. ``hil/rec/plant/truth`` is the
@@ -35,7 +36,8 @@ RESULT = "hil/result"
 _T = struct.Struct("<q")
 _REC_HDR = struct.Struct("<qI")              # batch record, after u8 length + topic: publish time [ns], length
 BATCH = REC + "/batch"
-MAX_BATCH = 256                              # records staged before a sample goes out without flush()
+MAX_BATCH = 256                              # records staged before a sample goes out anyway
+PERIODS_PER_BATCH = 10                       # end_period() calls per batch sample (10 ms of 1 ms periods)
 ROLES = ("plant", "controller", "recorder")
 
 
@@ -96,6 +98,7 @@ class RecordingLink:
         self._ack = threading.Event()
         self._ack_sub = None
         self._staged: list[bytes] = []
+        self._periods = 0
         if enabled:
             self._ack_sub = session.declare_subscriber(f"{REC}/ack/{role}", callback(lambda s: self._ack.set()))
             self._pub = session.declare_publisher(
@@ -103,7 +106,7 @@ class RecordingLink:
                 express=True, congestion_control=zenoh.CongestionControl.DROP if drop else zenoh.CongestionControl.BLOCK)
 
     def publish(self, topic: str, t_ns: int, payload: bytes) -> None:
-        """Stage a record; it goes out with the next ``flush()`` (the node's end of period)."""
+        """Stage a record; it goes out with a batch (``end_period``, ``flush``, ``finish``)."""
         if not self.enabled:
             return
         self._staged.append(pack_record(topic, t_ns, payload))
@@ -111,8 +114,15 @@ class RecordingLink:
         if len(self._staged) >= MAX_BATCH:
             self.flush()
 
+    def end_period(self) -> None:
+        """The node's I/O period is over: every ``PERIODS_PER_BATCH`` periods the staged records go out."""
+        self._periods += 1
+        if self._periods >= PERIODS_PER_BATCH:
+            self.flush()
+
     def flush(self) -> None:
         """Send the staged records in one sample."""
+        self._periods = 0
         if self._staged:
             self._pub.put(b"".join(self._staged))
             self._staged.clear()
