@@ -62,6 +62,7 @@ class CanLink:
         self.board_heartbeat = None
         self.board_heartbeat_time: float | None = None
         self._pending = getattr(bus, "pending", None)
+        self._batch = getattr(bus, "recv_batch", None)          # ZenohBus: a transport sample's frames per call
         self._out: list = []
         self._held = 0
         self._pinned = None                         # the frame a snapshot holds (None: the latest)
@@ -100,6 +101,12 @@ class CanLink:
 
     def drain(self) -> None:
         """Take every frame waiting on the bus."""
+        batch = self._batch
+        if batch is not None:
+            while msgs := batch(0.0):
+                for m in msgs:
+                    self._dispatch(m)
+            return
         if self._pending is not None and self._pending() == 0:
             return
         recv = self.bus.recv
@@ -140,6 +147,10 @@ class CanLink:
                         f"the last (period {self.raw.seq}) came {time.monotonic() - self.raw_time:.3f} s ago")
                 raise BoardTimeout(f"no {what} from the I/O board within {timeout:g} s on "
                                    f"{getattr(self.bus, 'channel_info', self.bus)}; {seen}")
+            if self._batch is not None:
+                for m in self._batch(left):
+                    self._dispatch(m)
+                continue
             m = self.bus.recv(left)
             if m is not None:
                 self._dispatch(m)

@@ -59,6 +59,8 @@ class CanBoard:
         self._hb = 0
         self._fields: set[str] = set()
         self._pending = getattr(bus, "pending", None)
+        # ZenohBus: every frame of a transport sample in one call (one recv per frame otherwise)
+        self._batch = getattr(bus, "recv_batch", None) if hasattr(bus, "unread") else None
         self.command_stamps: list | None = None           # a list: the sender stamps of command frames taken
         self.lockstep_ack = False                         # send SyncAck after each period's frames (lockstep)
         self.tx_filter = None                             # hil.can.netem.CanFaultFilter on what the board sends
@@ -105,7 +107,14 @@ class CanBoard:
     def poll(self) -> list[int]:
         """Take every frame waiting, apply the commands; the Sync periods seen, in order."""
         syncs = []
-        if self._pending is None or self._pending() > 0:
+        batch = self._batch
+        if batch is not None:
+            while msgs := batch(0.0):
+                for m in msgs:
+                    p = self._take(m)
+                    if p is not None:
+                        syncs.append(p)
+        elif self._pending is None or self._pending() > 0:
             recv = self.bus.recv
             while True:
                 m = recv(0.0)
@@ -121,6 +130,7 @@ class CanBoard:
         """Lockstep: frames in order up to the next Sync; applies the commands before it; returns its period.
         Raises TimeoutError when no Sync comes within ``timeout`` seconds (None: wait for ever)."""
         end = None if timeout is None else time.monotonic() + timeout
+        batch = self._batch
         try:
             while True:
                 left = None if end is None else end - time.monotonic()
@@ -128,6 +138,15 @@ class CanBoard:
                     raise TimeoutError(f"no lockstep sync from the controllers within {timeout:g} s on "
                                        f"{getattr(self.bus, 'channel_info', self.bus)} (last: period "
                                        f"{self.last_sync})")
+                if batch is not None:
+                    msgs = batch(left if left is None else max(left, 0.0))
+                    for i, m in enumerate(msgs):
+                        p = self._take(m)
+                        if p is not None:
+                            if i + 1 < len(msgs):
+                                self.bus.unread(msgs[i + 1:])   # the next period's commands stay on the bus
+                            return p
+                    continue
                 m = self.bus.recv(left if left is None else max(left, 0.0))
                 if m is None:
                     continue

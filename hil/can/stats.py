@@ -94,6 +94,7 @@ class StatisticsCounter:
         self.tx_frames = self.rx_frames = self.tx_bytes = self.rx_bytes = 0
         self.malformed = 0
         self.overruns = 0
+        self._times: dict[tuple, tuple[float, float]] = {}   # (length, ext, fd, brs) -> bus time, worst
 
     def _time(self, length: int, extended: bool, fd: bool, brs: bool) -> tuple[float, float]:
         nb, db, nbw, dbw = frame_bits(length, extended, fd, brs)
@@ -128,6 +129,38 @@ class StatisticsCounter:
                 self.rx_bytes += length
                 if latency_s is not None:
                     b[6].append(latency_s)
+            b[4] += t
+            b[5] += tw
+
+    def count_many(self, tx: bool, frames, latencies=None, now: float | None = None) -> None:
+        """``count`` for the frames of one transport sample at once (one lock, one bucket): ``frames`` holds
+        (length, extended, fd, brs) per frame, ``latencies`` (received frames) their one-way latencies [s]."""
+        times = self._times
+        t = tw = 0.0
+        nbytes = 0
+        for f in frames:
+            tt = times.get(f)
+            if tt is None:
+                tt = times[f] = self._time(*f)
+            t += tt[0]
+            tw += tt[1]
+            nbytes += f[0]
+        n = len(frames)
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            b = self._bucket(now)
+            if tx:
+                b[0] += n
+                b[2] += nbytes
+                self.tx_frames += n
+                self.tx_bytes += nbytes
+            else:
+                b[1] += n
+                b[3] += nbytes
+                self.rx_frames += n
+                self.rx_bytes += nbytes
+                if latencies:
+                    b[6].extend(latencies)
             b[4] += t
             b[5] += tw
 

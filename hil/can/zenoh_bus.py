@@ -221,13 +221,17 @@ class ZenohBus(can.BusABC):
             self._stats.count_malformed()
             return
         out, stats, ch, rx_time = self._frames, self._stats, self.channel, self._receiver_time
+        counted, lat = [], []
         for flags, n, aid, ts, payload in records:
-            out.append(can.Message(timestamp=now if rx_time else ts, arbitration_id=aid,
-                                   is_extended_id=bool(flags & F_EXT), is_remote_frame=bool(flags & F_RTR),
-                                   is_error_frame=bool(flags & F_ERR), is_fd=bool(flags & F_FD),
-                                   bitrate_switch=bool(flags & F_BRS), error_state_indicator=bool(flags & F_ESI),
+            ext, fd, brs = bool(flags & F_EXT), bool(flags & F_FD), bool(flags & F_BRS)
+            out.append(can.Message(timestamp=now if rx_time else ts, arbitration_id=aid, is_extended_id=ext,
+                                   is_remote_frame=bool(flags & F_RTR), is_error_frame=bool(flags & F_ERR),
+                                   is_fd=fd, bitrate_switch=brs, error_state_indicator=bool(flags & F_ESI),
                                    dlc=n, data=payload, channel=ch, is_rx=True, check=False))
-            stats.count(False, n, bool(flags & F_EXT), bool(flags & F_FD), bool(flags & F_BRS), latency_s=now - ts)
+            counted.append((n, ext, fd, brs))
+            lat.append(now - ts)
+        if counted:
+            stats.count_many(False, counted, lat)
         if len(out) > self._queue_size:
             for _ in range(len(out) - self._queue_size):
                 out.popleft()
@@ -243,30 +247,52 @@ class ZenohBus(can.BusABC):
                     return
                 self._take_sample(s)
 
-    def _recv_internal(self, timeout: float | None):
-        """The next frame: from the frames already parsed, else the next sample (``hil.can.fifo``)."""
+    def _fill(self, timeout: float | None) -> bool:
+        """Frames waiting, or else the next sample's parsed (``hil.can.fifo``); False on timeout."""
         frames = self._frames
-        if not frames:
+        if frames:
+            return True
+        if self._closed:
+            raise can.CanOperationError(f"{self.channel_info} is shut down")
+        deadline = None if timeout is None else time.monotonic() + max(timeout, 0.0)
+        while not frames:
+            with self._rx_lock:
+                s = self._fifo.try_recv()
+                if s is not None:
+                    self._take_sample(s)
+                    continue
+            left = None if deadline is None else deadline - time.monotonic()
+            if left is not None and left <= 0.0:
+                return False
+            s = self._fifo.recv(left)
             if self._closed:
                 raise can.CanOperationError(f"{self.channel_info} is shut down")
-            deadline = None if timeout is None else time.monotonic() + max(timeout, 0.0)
-            while not frames:
-                with self._rx_lock:
-                    s = self._fifo.try_recv()
-                    if s is not None:
-                        self._take_sample(s)
-                        continue
-                left = None if deadline is None else deadline - time.monotonic()
-                if left is not None and left <= 0.0:
-                    return None, False
-                s = self._fifo.recv(left)
-                if self._closed:
-                    raise can.CanOperationError(f"{self.channel_info} is shut down")
-                if s is None:
-                    return None, False
-                with self._rx_lock:
-                    self._take_sample(s)
-        return frames.popleft(), False
+            if s is None:
+                return False
+            with self._rx_lock:
+                self._take_sample(s)
+        return True
+
+    def _recv_internal(self, timeout: float | None):
+        if self._fill(timeout):
+            return self._frames.popleft(), False
+        return None, False
+
+    def recv_batch(self, timeout: float | None = None) -> list:
+        """Every frame received and not read yet, or else the frames of the next sample, waiting up to
+        ``timeout`` (None: no limit); [] on timeout. The I/O loops' reading path: one call per transport
+        sample instead of one ``recv`` per frame (no software filters are applied here)."""
+        frames = self._frames
+        if not self._fill(timeout):
+            return []
+        self._drain()
+        out = list(frames)
+        frames.clear()
+        return out
+
+    def unread(self, msgs) -> None:
+        """Put frames back in front of the ones waiting (a reader that took a batch and stops at a frame)."""
+        self._frames.extendleft(reversed(list(msgs)))
 
     @property
     def session(self):
@@ -296,20 +322,19 @@ class ZenohBus(can.BusABC):
         if self._closed:
             raise can.CanOperationError(f"{self.channel_info} is shut down")
         ts = self.clock()
-        parts = [bytes((VERSION,))]
+        parts = [_WAKE]                                        # the version byte
         counted = []
         for m in msgs:
             rec = self._record(m, ts)
             parts.append(rec)
-            counted.append((len(rec) - _REC.size if not m.is_remote_frame else int(m.dlc), m))
+            counted.append((len(rec) - _REC.size if not m.is_remote_frame else int(m.dlc), bool(m.is_extended_id),
+                            bool(m.is_fd), bool(m.bitrate_switch)))
         if not counted:
             return
         with self._send_lock:
             self._pub.put(b"".join(parts))
             self._last_tx = time.monotonic()
-        stats = self._stats
-        for n, m in counted:
-            stats.count(True, n, bool(m.is_extended_id), bool(m.is_fd), bool(m.bitrate_switch))
+        self._stats.count_many(True, counted)
 
     def flush_tx_buffer(self) -> None:
         """Nothing is buffered here (Zenoh sends at once with ``express``)."""
