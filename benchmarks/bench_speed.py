@@ -9,7 +9,8 @@
    Goal (issue 4): the full stack within 2x of in-process.
 2. realtime, a 60 s run: the plant's period jitter (start of each 1 ms cycle against its deadline), the
    command latency (a controller frame's send time to its application at a plant period start), overruns.
-   Goals: p99 jitter <= 100 us, 0 overruns, p99 latency <= 1 ms.
+   Goals: p99 jitter <= 100 us, 0 overruns, p99 latency <= 1 ms. Side by side, what the machine itself
+   allows: a bare 1 ms sleep loop alone in a process (SCHED_FIFO where allowed, 1 us timer slack), just before.
 No assertions: the figures vary with the machine's load (2 shared cores); the load average is printed.
 """
 
@@ -54,6 +55,38 @@ def full_stack(duration: float | None, realtime: bool = False, record: bool = Tr
     return s
 
 
+_BARE_LOOP = """
+import ctypes, json, os, sys, time
+ctypes.CDLL(None).prctl(29, 1000, 0, 0, 0)
+try:
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
+    fifo = True
+except (AttributeError, PermissionError, OSError):
+    fifo = False
+n = int(float(sys.argv[1]) * 1000)
+t0 = time.monotonic() + 0.01
+late = []
+for k in range(n):
+    d = t0 + k * 1e-3
+    while (left := d - time.monotonic()) > 0:
+        time.sleep(left)
+    late.append(time.monotonic() - d)
+late.sort()
+print(json.dumps({"fifo": fifo, "p50_us": late[n // 2] * 1e6, "p99_us": late[int(n * 0.99)] * 1e6,
+                  "max_us": late[-1] * 1e6, "late_pct": 100.0 * sum(x > 1e-3 for x in late) / n}))
+"""
+
+
+def bare_loop(seconds: float) -> dict:
+    """A bare 1 ms loop's lateness on this machine now (another process, nothing else in it)."""
+    import json
+    import subprocess
+
+    out = subprocess.run([sys.executable, "-c", _BARE_LOOP, str(seconds)], capture_output=True, text=True,
+                         check=True).stdout
+    return json.loads(out)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=None, help="lockstep run length (default: the whole circle)")
@@ -80,13 +113,19 @@ def main(argv=None) -> int:
         print(f"  {'':<34} CPU (whole processes, start-up included): "
               + ", ".join(f"{k} {v:.2f} s" for k, v in cpu.items()) + f"; sum x{sum(cpu.values()) / cmem:.2f}")
     if a.realtime_seconds > 0:
+        b = bare_loop(min(a.realtime_seconds, 20.0))
+        print(f"bare 1 ms sleep loop ({'SCHED_FIFO' if b['fifo'] else 'normal scheduling'}), "
+              f"{min(a.realtime_seconds, 20.0):.0f} s: lateness p50 {b['p50_us']:.0f} us, p99 {b['p99_us']:.0f} us, "
+              f"max {b['max_us'] / 1e3:.1f} ms, {b['late_pct']:.1f} % of periods more than 1 ms late")
         s = full_stack(a.realtime_seconds, realtime=True)
         tm = s["timing"]
         print(f"realtime {tm['sim_s']:.1f} s run: plant period jitter p99 {tm['period_jitter_us_p99']:.0f} us, "
               f"command latency p50 {tm['latency_us_p50']:.0f} us / p99 {tm['latency_us_p99']:.0f} us, "
               f"plant overruns {tm['overruns']}; controller jitter p99 {tm['controller_jitter_us_p99']:.0f} us, "
               f"compute p99 {tm['controller_compute_us_p99']:.0f} us, overruns {tm['controller_overruns']}")
-        print(f"  tracking: lift RMS {s['tracking']['lift_rms_mm']:.2f} mm, tilt RMS {s['tracking']['tilt_rms_mm']:.2f} mm")
+        print(f"  tracking: lift RMS {s['tracking']['lift_rms_mm']:.2f} mm, tilt RMS {s['tracking']['tilt_rms_mm']:.2f} mm; "
+              f"watchdog trips {s['safety']['watchdog_trips']}; CPU " +
+              ", ".join(f"{k} {v:.1f} s" for k, v in tm["cpu_s"].items() if v is not None))
     print(f"load average after: {os.getloadavg()[0]:.2f}")
     return 0
 

@@ -25,7 +25,7 @@ import numpy as np
 from hil.run import topics
 from hil.stack import LOOP_SLICES
 from hil.run.config import RunConfig, realtime_priority, write_result
-from hil.run.process import Node, node_main, wait_until
+from hil.run.process import Node, node_main, realtime_loop, wait_until
 
 RUNNING, STOPPING = 1, 2
 
@@ -185,7 +185,8 @@ class ControllerNode(Node):
                     self._lockstep()
                 else:
                     self.scheduling = realtime_priority(max(0, self.cfg.rt_priority - 10))
-                    self._realtime()
+                    with realtime_loop():
+                        self._realtime()
             finally:
                 self.loop_wall_s = time.perf_counter() - wall
         except BaseException as exc:

@@ -28,7 +28,7 @@ import numpy as np
 from hil.run import topics
 from plant_rt import layout as L
 from hil.run.config import RunConfig, realtime_priority, write_result
-from hil.run.process import Node, node_main, wait_until
+from hil.run.process import Node, node_main, realtime_loop, wait_until
 
 STOPPING = 2
 
@@ -154,7 +154,8 @@ class PlantNode(Node):
                 self._lockstep()
             else:
                 self.scheduling = realtime_priority(cfg.rt_priority)
-                self._realtime()
+                with realtime_loop():
+                    self._realtime()
         finally:
             self.finish(token)
 
