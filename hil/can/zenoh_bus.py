@@ -191,6 +191,7 @@ class ZenohBus(can.BusABC):
         self._frames: collections.deque = collections.deque()
         self._queue_size = int(queue_size)
         self._rx_lock = threading.Lock()
+        self.tap = None            # callable(sample bytes, send time): every sample this bus sends (a recorder link)
         self._stats = StatisticsCounter(float(bitrate or NOMINAL_BITRATE), float(data_bitrate or DATA_BITRATE))
         self._send_lock = threading.Lock()
         self._closed = False
@@ -331,10 +332,13 @@ class ZenohBus(can.BusABC):
                             bool(m.is_fd), bool(m.bitrate_switch)))
         if not counted:
             return
+        sample = b"".join(parts)
         with self._send_lock:
-            self._pub.put(b"".join(parts))
+            self._pub.put(sample)
             self._last_tx = time.monotonic()
         self._stats.count_many(True, counted)
+        if self.tap is not None:
+            self.tap(sample, ts)
 
     def flush_tx_buffer(self) -> None:
         """Nothing is buffered here (Zenoh sends at once with ``express``)."""

@@ -19,6 +19,10 @@ class RunConfig:
     channel: str = "hil/can0"
     time: str = "lockstep"
     record: bool = True
+    # where '/can/raw' comes from: "nodes" (lockstep default: the plant and the controller put every sample they
+    # send into their recording batches, so the recorder does not receive the 1 kHz bus) or "bus" (the recorder
+    # subscribes to the bus: realtime, and every frame of anyone, e.g. a replay being re-recorded)
+    record_can: str = "nodes"
     modbus_port: int | None = None        # the plant's Modbus TCP server (None: none)
     modbus_host: str = "127.0.0.1"
     watchdog_s: float = 0.05

@@ -87,6 +87,17 @@ class Node:
                            congestion=congestion, clock=clock, connect_timeout=30.0)
         self.session = self.bus.session
         self.rec = topics.RecordingLink(self.session, self.role, cfg.record, drop=not self.lockstep)
+        if cfg.record and taps_can(cfg):
+            rec = self.rec
+            self.bus.tap = lambda sample, ts: rec.publish(topics.CAN_SAMPLE, int(round(ts * 1e9)), sample)
+
+
+def taps_can(cfg: RunConfig) -> bool:
+    """Whether the nodes record the CAN samples they send (``RunConfig.record_can``; lockstep only: in realtime
+    the recorder takes the bus itself, with the time of reception)."""
+    if cfg.record_can not in ("nodes", "bus"):
+        raise ValueError(f"record_can must be 'nodes' or 'bus', got {cfg.record_can!r}")
+    return cfg.record_can == "nodes" and cfg.time == "lockstep"
 
 
 def node_main(role: str, make, argv=None) -> int:

@@ -87,7 +87,13 @@ class RecorderNode:
         self.channel = cfg.channel
         rec_prefix = topics.REC + "/"
         self._rec_prefix = rec_prefix
-        if cfg.channel.startswith("hil/"):
+        from hil.run.process import taps_can
+
+        self.taps = taps_can(cfg)
+        if self.taps:                                          # the nodes send their CAN samples with their records
+            self.fifos = [SampleFifo(self.session, f"{topics.REC}/**", wake_key=f"{topics.REC}/_wake",
+                                     wake_payload=b"wake", capacity=1 << 16)]
+        elif cfg.channel.startswith("hil/"):
             self.fifos = [SampleFifo(self.session, "hil/**", wake_key="hil/_wake", wake_payload=b"wake",
                                      ring=not self.lockstep, capacity=1 << 16)]
         else:
@@ -116,9 +122,13 @@ class RecorderNode:
             except ValueError:
                 self.decode_errors += 1
                 return
+            src = role if role in SOURCES else None
             for topic, t, payload in records:
                 self.received[topic] += 1
-                self._take(role if role in SOURCES else None, topic, t, payload, now)
+                if topic == topics.CAN_SAMPLE:
+                    self._take(src, "can", t, payload, now)
+                else:
+                    self._take(src, topic, t, payload, now)
         elif rest.startswith("end/"):
             role = rest[4:]
             self.expected[role] = json.loads(data)["counts"]

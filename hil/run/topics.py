@@ -7,6 +7,8 @@ Every node of a run opens one Zenoh session (the bus's, ``ZenohBus.session``) an
   sends one per 10 ms instead of several per period); per record ``u8`` topic length,
   the topic, ``<q publish_time_ns``, ``<I`` payload length, the payload already encoded for its MCAP channel
   (packed CDR, or JSON);
+  a record of topic ``/can/sample`` is a CAN bus sample the node sent, as it went on the bus (lockstep:
+  the recorder then need not receive the 1 kHz bus, ``RunConfig.record_can``);
 * ``hil/rec/<topic>``: one record, ``<q publish_time_ns`` + the payload; e.g. ``hil/rec/plant/truth`` is the
   '/plant/truth' channel (``hil replay`` republishes recorded channels this way);
 * ``hil/alive/<role>``: a liveliness token per process (plant, controller, recorder): who is there;
@@ -36,6 +38,7 @@ RESULT = "hil/result"
 _T = struct.Struct("<q")
 _REC_HDR = struct.Struct("<qI")              # batch record, after u8 length + topic: publish time [ns], length
 BATCH = REC + "/batch"
+CAN_SAMPLE = "/can/sample"                   # a batch record holding a bus sample as sent (ZenohBus layout)
 MAX_BATCH = 256                              # records staged before a sample goes out anyway
 PERIODS_PER_BATCH = 10                       # end_period() calls per batch sample (10 ms of 1 ms periods)
 ROLES = ("plant", "controller", "recorder")
