@@ -310,13 +310,14 @@ def _scenario(text: str, sets):
 def rerun(path, sets=(), *, counters: bool = False) -> Report:
     """Rerun the controllers on the recording ``path`` (``--set`` strings ``sets`` over its scenario) and
     compare; raises RerunError (bad file, realtime recording) or ParameterError (bad ``--set``)."""
-    from drivers.can_backend import RUNNING, STOPPING, BoardTimeout
+    from drivers.can_backend import STOPPING, BoardTimeout
     from drivers.replay_backend import ReplayIO
     from hil import params
     from hil.can.codec import default_codec
     from hil.can.netem import CanFaultFilter
     from hil.faults import TimingFaults
     from hil.run import faulting
+    from hil.run.controller import lockstep_period
     from hil.stack import LOOP_WIDTH, ControllerStack, trajectory_of
 
     codec = default_codec()
@@ -367,15 +368,7 @@ def rerun(path, sets=(), *, counters: bool = False) -> Report:
         now[0] = k
         if k:
             io.feed(rec.board.get(k, ()))
-        if io_faults.faults and io_faults.skip_step(k * dt):
-            rows[k] = rows[k - 1] if k else stack.row
-        else:
-            with io.snapshot():
-                rows[k] = stack.period(k)
-        if k % hb_every == 0:
-            io.heartbeat(RUNNING)
-        io.link.pump()
-        io.sync(k)
+        lockstep_period(io, stack, k, rows, io_faults, hb_every)
         cmp.frames_of(k, rec.controller.get(k, ()), io.take_sent())
     if n == stack.n_periods == rec.periods:
         now[0] = n

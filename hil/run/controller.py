@@ -69,6 +69,23 @@ def _dhpms_vector(stack, p_line, speed, angle) -> list:
             *stack.q_est, math.nan, angle]
 
 
+def lockstep_period(io, stack, k: int, rows, io_faults, hb_every: int, seq: int | None = None):
+    """One lockstep I/O period of the controllers on ``io`` (a CanIO or the rerun's ReplayIO): the stack on
+    the board's frame (``seq``: of that period; None: the latest), the heartbeat when due, the frames a bus
+    fault held back, ``Sync(k)``. An I/O timing fault may skip the step (the row of period k-1 stays).
+    The one loop body of the controller process and of ``hil rerun``."""
+    if io_faults.faults and io_faults.skip_step(k * stack.dt):
+        row = rows[k] = rows[k - 1] if k else stack.row
+    else:
+        with io.snapshot(seq=seq):                      # frame k, even if frame k+1 is already here
+            rows[k] = row = stack.period(k)
+    if k % hb_every == 0:
+        io.heartbeat(RUNNING)
+    io.link.pump()
+    io.sync(k)
+    return row
+
+
 class ControllerNode(Node):
     role = "controller"
 
@@ -220,15 +237,7 @@ class ControllerNode(Node):
         for k in range(self.n):
             self.k = k
             t0 = clock()
-            if self.io_faults.faults and self.io_faults.skip_step(k * self.dt):
-                row = self.rows[k] = self.rows[k - 1] if k else stack.row   # the I/O step does not run
-            else:
-                with io.snapshot(seq=k):                    # frame k, even if frame k+1 is already here
-                    self.rows[k] = row = stack.period(k)
-            if k % self.hb_every == 0:
-                io.heartbeat(RUNNING)
-            io.link.pump()
-            io.sync(k)
+            row = lockstep_period(io, stack, k, self.rows, self.io_faults, self.hb_every, seq=k)
             self._publish(k, row)
             self._progress(k)
             t1 = clock()
