@@ -35,7 +35,7 @@ def fake_bus(clock):
     b.channel = "hil/fake"; b.channel_info = "fake"; b._fd = True; b._receiver_time = False; b._own = False
     b._linger = 0.0; b.clock = clock; b._last_tx = 0.0; b._frames = collections.deque(); b._queue_size = 100000
     b._rx_lock = threading.Lock(); b._stats = StatisticsCounter(1e6, 5e6); b._send_lock = threading.Lock()
-    b._closed = False; b._fifo = _Fifo(); b._pub = _Pub(); b._is_shutdown = True; b._filters = None
+    b._closed = False; b._fifo = _Fifo(); b._pub = _Pub(); b._is_shutdown = True; b._filters = None; b.tap = None
     return b
 
 def main(n=6000):

@@ -46,7 +46,7 @@ class CanLink:
     """The bus, the latest decoded sensor frame, and the command sender shared by one CanIO's interfaces."""
 
     def __init__(self, bus, codec=None, *, first_frame_timeout: float = 5.0, batch: bool = False):
-        from hil.can.codec import SensorAssembler, default_codec, send_frames
+        from hil.can.codec import FrameError, Heartbeat, SensorAssembler, default_codec, send_frames
 
         self.bus = bus
         self.codec = codec if codec is not None else default_codec()
@@ -54,6 +54,7 @@ class CanLink:
         self.errors: Counter = Counter()
         self.ignored: Counter = Counter()
         self.sensors = SensorAssembler(self.codec, self.errors)
+        self._FrameError, self._Heartbeat, self._parts = FrameError, Heartbeat, frozenset(SensorAssembler.PARTS)
         self.first_frame_timeout = float(first_frame_timeout)
         self.batch = bool(batch)
         self.raw = None
@@ -74,15 +75,13 @@ class CanLink:
 
     # ------------------------------------------------------------------ receiving
     def _dispatch(self, msg) -> None:
-        from hil.can.codec import FrameError, Heartbeat, SensorAssembler
-
         self.frames_received += 1
         try:
             name, vals = self.codec.decode(msg)
-        except FrameError as exc:
+        except self._FrameError as exc:
             self.errors[exc.kind] += 1
             return
-        if name in SensorAssembler.PARTS:
+        if name in self._parts:
             raw = self.sensors.feed(name, vals)
             if raw is not None:
                 self.raw = raw
@@ -94,7 +93,7 @@ class CanLink:
         elif name == "SyncAck":
             self.acked_seq = vals[0]
         elif name == "BoardHeartbeat":
-            self.board_heartbeat = Heartbeat(*vals)
+            self.board_heartbeat = self._Heartbeat(*vals)
             self.board_heartbeat_time = time.monotonic()
         else:
             self.ignored[name] += 1

@@ -10,6 +10,7 @@ Defaults: 1 Mbit/s arbitration, 5 Mbit/s data, the rates of the lab's CAN FD bus
 
 from __future__ import annotations
 
+import collections
 import functools
 import threading
 import time
@@ -95,6 +96,7 @@ class StatisticsCounter:
         self.malformed = 0
         self.overruns = 0
         self._times: dict[tuple, tuple[float, float]] = {}   # (length, ext, fd, brs) -> bus time, worst
+        self._log: collections.deque = collections.deque()     # count_many's samples not folded yet
 
     def _time(self, length: int, extended: bool, fd: bool, brs: bool) -> tuple[float, float]:
         nb, db, nbw, dbw = frame_bits(length, extended, fd, brs)
@@ -133,21 +135,31 @@ class StatisticsCounter:
             b[5] += tw
 
     def count_many(self, tx: bool, frames, latencies=None, now: float | None = None) -> None:
-        """``count`` for the frames of one transport sample at once (one lock, one bucket): ``frames`` holds
-        (length, extended, fd, brs) per frame, ``latencies`` (received frames) their one-way latencies [s]."""
-        times = self._times
-        t = tw = 0.0
-        nbytes = 0
-        for f in frames:
-            tt = times.get(f)
-            if tt is None:
-                tt = times[f] = self._time(*f)
-            t += tt[0]
-            tw += tt[1]
-            nbytes += f[0]
-        n = len(frames)
-        now = time.monotonic() if now is None else now
-        with self._lock:
+        """``count`` for the frames of one transport sample: ``frames`` holds (length, extended, fd, brs) per
+        frame, ``latencies`` (received frames) their one-way latencies [s]. Only logged here (a deque append,
+        about a microsecond: this runs every I/O period on both sides of the bus); ``snapshot`` folds the log
+        into the buckets and totals."""
+        log = self._log
+        log.append((time.monotonic() if now is None else now, tx, frames, latencies))
+        if len(log) >= 4096:
+            with self._lock:
+                self._fold()
+
+    def _fold(self) -> None:
+        """The logged samples -> buckets and totals (under the lock)."""
+        log, times = self._log, self._times
+        while log:
+            now, tx, frames, latencies = log.popleft()
+            t = tw = 0.0
+            nbytes = 0
+            for f in frames:
+                tt = times.get(f)
+                if tt is None:
+                    tt = times[f] = self._time(*f)
+                t += tt[0]
+                tw += tt[1]
+                nbytes += f[0]
+            n = len(frames)
             b = self._bucket(now)
             if tx:
                 b[0] += n
@@ -176,6 +188,7 @@ class StatisticsCounter:
         """Totals, and rates over the last ``window_s`` of completed buckets (or since opening, if shorter)."""
         now = time.monotonic()
         with self._lock:
+            self._fold()
             cur = int((now - self._t0) / self.bucket_s)
             n = max(1, min(int(round(window_s / self.bucket_s)), self.n_buckets - 1))
             first = max(0, cur - n)
