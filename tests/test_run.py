@@ -162,8 +162,8 @@ def test_killing_the_controller_trips_the_watchdog_into_the_safe_state(tmp_path)
     assert dvs.max() == 0.0                                # every DVS valve closed
     x = truth["x_cyl"][after]
     # held by closed valves: the oil spring stops the boom (at most v / omega_n, omega_n >= 2 pi 2.7 Hz: a few
-    # tenths of a mm) and the closed valves' leakage lets the loaded lift creep (~2 mm/s at 12 MPa): the
-    # boom has stopped against the tens of mm/s of the circle
+    # tenths of a mm); the closed seat valves do not leak (tests/test_leakage_creep.py), what still moves in
+    # the first 0.5 s is the boom ringing on its oil springs (mm/s, dying out) against the circle's tens of mm/s
     assert np.ptp(x, axis=0).max() < 2e-3
     last = truth["t"][after] > truth["t"][after][-1] - 0.2
     assert np.abs(truth["v_cyl"][after][last].mean(axis=0)).max() < 5e-3
