@@ -8,7 +8,8 @@ what the proportional valve controller inverts.
 Measuring takes about 10 s, so the maps are kept like a lab's calibration sheet: once per process (an
 in-process LRU cache) and on disk, one small JSON file per key, until the "hardware" changes. The key is
 the sha256 of the full parameter dict ``P`` as canonical JSON (sorted keys) together with
-``CALIBRATION_VERSION``; any parameter change, relevant or not, measures anew. The directory is
+``CALIBRATION_VERSION`` and the source of the code the measurement runs (plant_rt/, drivers/, the DHPMS
+controller, this file); any parameter change, relevant or not, measures anew. The directory is
 ``$HIL_CACHE_DIR`` if set and non-empty, else ``$XDG_CACHE_HOME/dh-hil``, else ``~/.cache/dh-hil``;
 ``HIL_CACHE_DIR=off`` disables the disk cache (an empty value counts as unset). Files are written
 atomically (temp file + ``os.replace``), so concurrent processes never read half a file; a file that does
@@ -42,10 +43,24 @@ from plant_rt.sensors import SensorBoard
 
 log = logging.getLogger(__name__)
 
-# Part of the disk cache's key. BUMP IT whenever the measured maps could change for the same parameters:
-# measure_velocity, _measure_maps, the plant, board, sensors, drivers or DHPMS controller code they run
-# (or a dependency upgrade that changes their numbers). Old files are then simply never read again.
+# Part of the disk cache's key, with the source of the code the measurement runs (_code_digest: this file,
+# plant_rt/, drivers/, controllers/dhpms.py): bump it for what that does not see, e.g. a dependency upgrade
+# that changes the numbers. Old files are then simply never read again.
 CALIBRATION_VERSION = 1
+_ROOT = Path(__file__).resolve().parents[1]
+_CODE = ("hil/calibration.py", "plant_rt", "drivers", "controllers/dhpms.py")
+
+
+@functools.lru_cache(maxsize=1)
+def _code_digest() -> str:
+    """sha256 of the source files the maps come from (a changed plant or driver measures anew)."""
+    h = hashlib.sha256()
+    for part in _CODE:
+        path = _ROOT / part
+        for f in sorted(path.rglob("*.py")) if path.is_dir() else [path]:
+            h.update(str(f.relative_to(_ROOT)).encode())
+            h.update(f.read_bytes())
+    return h.hexdigest()
 
 CACHE_ENV = "HIL_CACHE_DIR"
 CACHE_OFF = "off"
@@ -115,8 +130,10 @@ def _jsonable(x):
 
 
 def cache_key(P: dict) -> str:
-    """sha256 of everything the maps depend on: the whole of ``P`` (canonical JSON) and the code's version."""
-    text = json.dumps({"calibration_version": CALIBRATION_VERSION, "params": P}, sort_keys=True,
+    """sha256 of everything the maps depend on: the whole of ``P`` (canonical JSON), the code's version and
+    its source."""
+    text = json.dumps({"calibration_version": CALIBRATION_VERSION, "code": _code_digest(), "params": P},
+                      sort_keys=True,
                       separators=(",", ":"), default=_jsonable, allow_nan=True)
     return hashlib.sha256(text.encode()).hexdigest()
 
