@@ -180,3 +180,22 @@ def test_realtime_loop_turns_the_cyclic_gc_off_and_back_on():
     with realtime_loop():
         assert not gc.isenabled() and gc.get_freeze_count() > 0
     assert gc.isenabled() and gc.get_freeze_count() == 0
+
+
+def test_a_service_port_is_announced_and_found():
+    """The plant announces its Modbus server's port (bound by the OS) with a liveliness token; the controller
+    finds it, or fails with a clear TimeoutError when there is none."""
+    import zenoh
+
+    e = config.endpoint(config.free_port())
+    s1 = zenoh.open(config.resolve(listen=e, env={}).zenoh())
+    s2 = zenoh.open(config.resolve(connect=e, env={}).zenoh())
+    try:
+        with pytest.raises(TimeoutError, match="no modbus service"):
+            topics.service_port(s2, "modbus", timeout=0.3)
+        token = topics.declare_service(s1, "modbus", 40123)
+        assert topics.service_port(s2, "modbus", timeout=5.0) == 40123
+        token.undeclare()
+    finally:
+        s2.close()
+        s1.close()

@@ -23,7 +23,8 @@ class RunConfig:
     # send into their recording batches, so the recorder does not receive the 1 kHz bus) or "bus" (the recorder
     # subscribes to the bus: realtime, and every frame of anyone, e.g. a replay being re-recorded)
     record_can: str = "nodes"
-    modbus_port: int | None = None        # the plant's Modbus TCP server (None: none)
+    modbus_port: int | None = None        # the plant's Modbus TCP server (None: none; 0: a port the OS picks, the
+    #                                       plant announces it on hil/service/modbus/<port>)
     modbus_host: str = "127.0.0.1"
     watchdog_s: float = 0.05
     heartbeat_s: float = 0.01

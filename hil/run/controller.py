@@ -220,7 +220,8 @@ class ControllerNode(Node):
             return
         from drivers.modbus_backend import ModbusSlowIO
 
-        self.slow_io = ModbusSlowIO(self.cfg.modbus_host, self.cfg.modbus_port)
+        port = self.cfg.modbus_port or topics.service_port(self.session, "modbus")   # 0: the plant's announced port
+        self.slow_io = ModbusSlowIO(self.cfg.modbus_host, port)
         self.identity = self.slow_io.identity()
         st = self.slow_io.drive_status()
         self.drive = {"enabled": st.enabled, "running": st.running, "speed_rad_s": st.speed_rad_s}

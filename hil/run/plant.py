@@ -140,8 +140,9 @@ class PlantNode(Node):
     # ------------------------------------------------------------------ loops
     def run(self) -> None:
         cfg = self.cfg
-        if self.modbus is not None:
-            self.modbus.start()                           # before the token: the controller connects on seeing it
+        service = None
+        if self.modbus is not None:                       # before the token: the controller connects on seeing it
+            service = topics.declare_service(self.session, "modbus", self.modbus.start())
         token = topics.declare_alive(self.session, "plant")
         try:
             want = {"controller"} | ({"recorder"} if cfg.record else set())
@@ -157,6 +158,8 @@ class PlantNode(Node):
                 with realtime_loop():
                     self._realtime()
         finally:
+            if service is not None:
+                service.undeclare()
             self.finish(token)
 
     def _lockstep(self) -> None:

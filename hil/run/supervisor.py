@@ -78,7 +78,7 @@ class Supervisor:
         self.cfg = RunConfig(out_dir=str(self.out), scenario_path=str(self.out / "scenario.toml"),
                              scenario_text=(self.out / "scenario.toml").read_text(),
                              endpoint=endpoint, time=time_mode, record=record,
-                             modbus_port=zcfg.free_port() if modbus else None,
+                             modbus_port=0 if modbus else None,
                              watchdog_s=bench["watchdog_ms"] / 1e3, heartbeat_s=bench["heartbeat_ms"] / 1e3,
                              frame_timeout_s=bench["frame_timeout_s"])
         self.cfg.dump(self.out / "run.json")

@@ -12,6 +12,8 @@ Every node of a run opens one Zenoh session (the bus's, ``ZenohBus.session``) an
 * ``hil/rec/<topic>``: one record, ``<q publish_time_ns`` + the payload; e.g. ``hil/rec/plant/truth`` is the
   '/plant/truth' channel (``hil replay`` republishes recorded channels this way);
 * ``hil/alive/<role>``: a liveliness token per process (plant, controller, recorder): who is there;
+* ``hil/service/<name>/<port>``: a liveliness token per service a process offers, e.g. the plant's Modbus TCP
+  server on the port the OS gave it (no port chosen in advance that another run could take meanwhile);
 * ``hil/result/<role>``: a process's result (JSON) for the supervisor, acknowledged on
   ``hil/result/ack/<role>``;
 * ``hil/rec/end/<role>`` (JSON ``{"counts": {topic: n}}``): a producer's last sample, the number it sent per
@@ -34,6 +36,7 @@ from collections import Counter
 
 REC = "hil/rec"
 ALIVE = "hil/alive"
+SERVICE = "hil/service"
 RESULT = "hil/result"
 _T = struct.Struct("<q")
 _REC_HDR = struct.Struct("<qI")              # batch record, after u8 length + topic: publish time [ns], length
@@ -183,6 +186,23 @@ def callback(fn):
 def declare_alive(session, role: str):
     """This process's liveliness token (undeclared when the session closes or the process dies)."""
     return session.liveliness().declare_token(f"{ALIVE}/{role}")
+
+
+def declare_service(session, name: str, port: int):
+    """Announce a service of this process on ``port`` (undeclared with the session, as the alive token)."""
+    return session.liveliness().declare_token(f"{SERVICE}/{name}/{int(port)}")
+
+
+def service_port(session, name: str, timeout: float = 5.0) -> int:
+    """The port a process announced for ``name``; TimeoutError when none is seen within ``timeout``."""
+    end = time.monotonic() + timeout
+    while True:
+        for rep in session.liveliness().get(f"{SERVICE}/{name}/*", timeout=0.3):
+            if rep.ok is not None:
+                return int(str(rep.ok.key_expr).rsplit("/", 1)[-1])
+        if time.monotonic() >= end:
+            raise TimeoutError(f"no {name} service announced on the bench within {timeout:g} s")
+        time.sleep(0.05)
 
 
 def present(session, timeout: float = 0.5) -> set[str]:
