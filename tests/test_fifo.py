@@ -199,3 +199,32 @@ def test_a_service_port_is_announced_and_found():
     finally:
         s2.close()
         s1.close()
+
+
+def test_the_supervisor_s_hub_takes_another_port_when_its_own_was_taken(tmp_path, monkeypatch):
+    """The hub's free port is picked when the run is set up and bound later; a parallel run can take it in
+    between: the hub then picks another and rewrites run.json (processes start after it)."""
+    import json
+    import socket
+
+    from hil import scenario
+    from hil.run.supervisor import Supervisor
+
+    taken = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    taken.bind(("127.0.0.1", 0))
+    taken.listen()
+    busy = taken.getsockname()[1]
+    real = config.free_port
+    ports = iter([busy])
+    monkeypatch.setattr(config, "free_port", lambda host="127.0.0.1": next(ports, None) or real(host))
+    try:
+        sup = Supervisor(scenario.load("circle", []), tmp_path / "run", modbus=False)
+        assert sup.hub_listen.endswith(f":{busy}")
+        sup._open_hub()
+        try:
+            endpoint = json.loads((tmp_path / "run" / "run.json").read_text())["endpoint"]
+            assert not endpoint.endswith(f":{busy}") and endpoint == sup.hub_listen
+        finally:
+            sup.hub.close()
+    finally:
+        taken.close()

@@ -72,6 +72,7 @@ class Supervisor:
         if unknown:
             raise ValueError(f"--external: unknown process {sorted(unknown)[0]!r}; processes: {', '.join(ROLES)}")
         self.hub_listen = hub or zcfg.endpoint(zcfg.free_port())
+        self._hub_picked = hub is None and connect is None and not external
         endpoint = connect or self.hub_listen.replace("0.0.0.0", "127.0.0.1")
         if {"plant", "controller"} & set(self.external):
             modbus = False                 # the slow I/O server binds the plant machine's loopback
@@ -112,8 +113,19 @@ class Supervisor:
 
         from hil.run import topics
 
-        plan = zcfg.resolve(mode="peer", listen=self.hub_listen, gossip=self.cfg.links == "direct")
-        self.hub, _ = zcfg.open_session(plan)
+        for attempt in range(5):
+            plan = zcfg.resolve(mode="peer", listen=self.hub_listen, gossip=self.cfg.links == "direct")
+            try:
+                self.hub, _ = zcfg.open_session(plan)
+                break
+            except Exception:
+                # the free port picked at set-up was taken meanwhile (parallel runs of a campaign): another one,
+                # unless the user gave the hub's endpoint
+                if not self._hub_picked or attempt == 4:
+                    raise
+                self.hub_listen = zcfg.endpoint(zcfg.free_port())
+                self.cfg.endpoint = self.hub_listen
+                self.cfg.dump(self.out / "run.json")
         self._result_sub = self.hub.declare_subscriber(f"{topics.RESULT}/*", topics.callback(self._on_result))
 
     def _on_result(self, sample) -> None:
