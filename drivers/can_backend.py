@@ -13,8 +13,10 @@ Decoding and estimation are the interfaces' (drivers/base.py): the same raw fram
 in memory. Frames that are not in the catalogue or malformed are counted in ``errors`` and ignored; frames
 for the board (commands of another controller, a log replayed into the bus) are counted in ``ignored``.
 
-Lockstep: ``sync(period)`` after the commands of a period, then ``wait_frame(after_seq)`` for the board's
-frame of that period (or its ``SyncAck`` when the frame was lost: the last frame then stays). Bus faults:
+Lockstep (``lockstep=True``): ``sync(period)`` after the commands of a period, then ``wait_frame(after_seq)``
+for the board's frame of that period (or its ``SyncAck`` when the frame was lost: the last frame then stays);
+frames are read up to that ``SyncAck`` and no further, and getters never read the bus, so what the controllers
+see in a period does not depend on what else has arrived by then. Bus faults:
 ``link.tx_filter`` (``hil.can.netem.CanFaultFilter``) acts on every frame sent but ``Sync``. Liveness: ``heartbeat()`` every 10 ms; ``frame_age()`` and ``board_heartbeat`` say
 whether the board is there; ``wait_frame`` raises ``BoardTimeout`` (a ``TimeoutError``) with a clear message.
 """
@@ -45,7 +47,8 @@ def _newer(seq: int, than: int) -> bool:
 class CanLink:
     """The bus, the latest decoded sensor frame, and the command sender shared by one CanIO's interfaces."""
 
-    def __init__(self, bus, codec=None, *, first_frame_timeout: float = 5.0, batch: bool = False):
+    def __init__(self, bus, codec=None, *, first_frame_timeout: float = 5.0, batch: bool = False,
+                 lockstep: bool = False):
         from hil.can.codec import FrameError, Heartbeat, SensorAssembler, default_codec, send_frames
 
         self.bus = bus
@@ -64,6 +67,10 @@ class CanLink:
         self.board_heartbeat_time: float | None = None
         self._pending = getattr(bus, "pending", None)
         self._batch = getattr(bus, "recv_batch", None)          # ZenohBus: a transport sample's frames per call
+        # lockstep: the controllers see the board's frames period by period, each period's up to its SyncAck and
+        # never a later one that has already arrived (what arrived when is wall-clock timing: with frames delayed
+        # by a bus fault, reading "what is there" made runs differ)
+        self.lockstep = bool(lockstep) and self._batch is not None and hasattr(bus, "unread")
         self._out: list = []
         self._held = 0
         self._pinned = None                         # the frame a snapshot holds (None: the latest)
@@ -99,7 +106,9 @@ class CanLink:
             self.ignored[name] += 1
 
     def drain(self) -> None:
-        """Take every frame waiting on the bus."""
+        """Take every frame waiting on the bus (lockstep: nothing; ``wait_frame`` reads up to the SyncAck)."""
+        if self.lockstep:
+            return
         batch = self._batch
         if batch is not None:
             while msgs := batch(0.0):
@@ -137,8 +146,11 @@ class CanLink:
                 return True                          # the board completed the period (its frame may be lost)
             return self.raw is not None and (after_seq is None or _newer(self.raw.seq, after_seq))
 
-        self.drain()
-        while not done():
+        lockstep = self.lockstep
+        at_boundary = False                          # lockstep: stopped right after the board's SyncAck
+        if not lockstep:
+            self.drain()
+        while not (done() and (at_boundary or not lockstep)):
             left = end - time.monotonic()
             if left <= 0.0:
                 what = "sensor frame" if after_seq is None else f"sensor frame after period {after_seq}"
@@ -147,8 +159,15 @@ class CanLink:
                 raise BoardTimeout(f"no {what} from the I/O board within {timeout:g} s on "
                                    f"{getattr(self.bus, 'channel_info', self.bus)}; {seen}")
             if self._batch is not None:
-                for m in self._batch(left):
+                msgs = self._batch(left)
+                ack = self.codec.SYNC_ACK_ID
+                for i, m in enumerate(msgs):
                     self._dispatch(m)
+                    if lockstep and m.arbitration_id == ack and done():
+                        if i + 1 < len(msgs):
+                            self.bus.unread(msgs[i + 1:])    # the board's next period: not seen before it
+                        at_boundary = True
+                        break
                 continue
             m = self.bus.recv(left)
             if m is not None:
@@ -265,7 +284,7 @@ class CanIO(base.BoardIO):
     board's sensors are built from). ``own_bus``: ``close()`` also shuts the bus down."""
 
     def __init__(self, bus, datasheet=None, *, codec=None, first_frame_timeout: float = 5.0, batch: bool = False,
-                 own_bus: bool = False):
+                 own_bus: bool = False, lockstep: bool = False):
         if datasheet is None:
             from hil import params
 
@@ -273,7 +292,8 @@ class CanIO(base.BoardIO):
         cal = base._calibration(datasheet)
         self.bus = bus
         self.own_bus = own_bus
-        self.link = link = CanLink(bus, codec, first_frame_timeout=first_frame_timeout, batch=batch)
+        self.link = link = CanLink(bus, codec, first_frame_timeout=first_frame_timeout, batch=batch,
+                                   lockstep=lockstep)
         self.pressures = CanPressureTransducers(link, cal)
         self.encoders = CanEncoders(link, cal)
         self.torque_speed = CanTorqueSpeedSensor(link, cal)

@@ -109,6 +109,22 @@ def test_rerun_gives_an_identical_recording(lockstep_run, tmp_path):
         assert a[topic] == b[topic], topic
 
 
+def test_a_run_with_delayed_frames_is_repeatable_too(tmp_path):
+    """A bus fault that delays the board's frames (they then arrive in later transport samples): the
+    controllers read each period's frames up to its SyncAck and never what has already arrived after it,
+    so two runs still give the same recording (reading "what is there" made the runs differ)."""
+    fault = ("--fault", "can_delay:MeasPressCount@0.5,delay_ms=5,jitter_ms=2", "--set", "run.duration_s=1.5")
+    recs = []
+    for name in ("a", "b"):
+        p = hil_run(tmp_path / name, *fault)
+        assert p.returncode == 0, p.stderr
+        recs.append(_channel_bytes(tmp_path / name / "run.mcap"))
+    a, b = recs
+    assert a["/can/raw"] and set(a) == set(b)
+    for topic in a:
+        assert a[topic] == b[topic], topic
+
+
 def _wait_for_progress(proc_out, t_min, timeout=120.0):
     end = time.monotonic() + timeout
     while time.monotonic() < end:

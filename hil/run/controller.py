@@ -100,7 +100,7 @@ class ControllerNode(Node):
         self._join(cfg, clock)
         P, spec = self.P, self.spec
         self.dt = float(P["simulation"]["integration"]["io_period_s"])
-        self.io = CanIO(self.bus, batch=self.lockstep, first_frame_timeout=cfg.frame_timeout_s)
+        self.io = CanIO(self.bus, batch=self.lockstep, lockstep=self.lockstep, first_frame_timeout=cfg.frame_timeout_s)
         self.token = topics.declare_alive(self.session, "controller")
         want = {"plant"} | ({"recorder"} if cfg.record else set())
         topics.wait_for(self.session, want, cfg.startup_timeout_s, "controller")
