@@ -115,24 +115,9 @@ class StatisticsCounter:
 
     def count(self, tx: bool, length: int, extended: bool, fd: bool, brs: bool,
               latency_s: float | None = None, now: float | None = None) -> None:
-        t, tw = self._time(length, extended, fd, brs)
-        now = time.monotonic() if now is None else now
-        with self._lock:
-            b = self._bucket(now)
-            if tx:
-                b[0] += 1
-                b[2] += length
-                self.tx_frames += 1
-                self.tx_bytes += length
-            else:
-                b[1] += 1
-                b[3] += length
-                self.rx_frames += 1
-                self.rx_bytes += length
-                if latency_s is not None:
-                    b[6].append(latency_s)
-            b[4] += t
-            b[5] += tw
+        """One frame sent (``tx``) or received (with its one-way latency)."""
+        self.count_many(tx, ((int(length), bool(extended), bool(fd), bool(brs)),),
+                        None if latency_s is None else (latency_s,), now)
 
     def count_many(self, tx: bool, frames, latencies=None, now: float | None = None) -> None:
         """``count`` for the frames of one transport sample: ``frames`` holds (length, extended, fd, brs) per
