@@ -15,8 +15,10 @@ Three parts, each usable alone:
 * ``ZenohPublisher``: '/can/raw' frames go out on a ``ZenohBus`` as CAN frames (the recorded id, flags and
   payload; consecutive frames of one log time and publish time in one ``send_batch``, stamped with the
   recorded publish time); every other topic on ``hil/rec/<topic>`` as ``<q publish_time_ns`` + the recorded
-  payload (``hil.run.topics``), which is what ``hil.run.recorder`` records. ``rebase=True`` stamps both with
-  the time of sending instead.
+  payload (``hil.run.topics``), which is what ``hil.run.recorder`` records (a recorder for a replay takes
+  the bus itself: ``record_can = "bus"`` in its run.json, or a realtime one; a lockstep run's recorder gets
+  the CAN frames from the plant and the controller instead). ``rebase=True`` stamps both with the time of
+  sending instead.
 * ``main``: the command (``hil replay -h``); terminal controls in ``recordings.replay_tty``.
 
 '/can/decoded' is what a recorder derives from the frames: it is not republished when '/can/raw' is (a
