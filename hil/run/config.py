@@ -29,6 +29,7 @@ class RunConfig:
     watchdog_s: float = 0.05
     heartbeat_s: float = 0.01
     frame_timeout_s: float = 2.0
+    stall_limit_s: float = 300.0          # lockstep: how long a peer whose process is alive may be silent
     startup_timeout_s: float = 180.0      # a cold numba cache compiles the plant for ~40-60 s
     safe_run_s: float = 0.5               # after a watchdog trip the plant keeps running this long in safe state
     rt_priority: int = 50                 # realtime: SCHED_FIFO priority of the plant (controller: 10 less), 0: off

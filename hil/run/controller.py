@@ -9,7 +9,8 @@ on ``drivers.can_backend.CanIO`` (nothing of the controllers changes; only the d
 * realtime: the stack runs on its own 1 ms timer on the latest frame received, commands are sent at once,
   the heartbeat every ``heartbeat_s``; period jitter, compute time and overruns are measured.
 
-The controller stops with a clear error (exit 1) when the board's frames stop for ``frame_timeout_s``.
+The controller stops with a clear error (exit 1) when the board's frames stop for ``frame_timeout_s`` (lockstep:
+and the plant process is gone, or silent for ``stall_limit_s``).
 Records '/loop' (references, measurements, modes per period), '/controller/mbc' (per motion step),
 '/controller/dhpms' (per DHPMS decision), '/controller/timing'; prints ``progress T TOTAL`` lines.
 """
@@ -25,7 +26,7 @@ import numpy as np
 from hil.run import topics
 from hil.stack import LOOP_SLICES
 from hil.run.config import RunConfig, realtime_priority, write_result
-from hil.run.process import Node, node_main, realtime_loop, wait_until
+from hil.run.process import Node, node_main, realtime_loop, wait_until, while_alive
 
 RUNNING, STOPPING = 1, 2
 
@@ -242,7 +243,9 @@ class ControllerNode(Node):
             self._publish(k, row)
             self._progress(k)
             t1 = clock()
-            io.wait_frame(k, cfg.frame_timeout_s)           # the board's frame after period k (or its SyncAck)
+            # the board's frame after period k (or its SyncAck); the plant may be slow (first steps on a cold
+            # numba cache), not lost, while its process is alive
+            while_alive(lambda t: io.wait_frame(k, t), cfg.frame_timeout_s, self.session, "plant", cfg.stall_limit_s)
             tm["compute_us"].append((t1 - t0) * 1e6)
             tm["wait_us"].append((clock() - t1) * 1e6)
         self.k = self.n

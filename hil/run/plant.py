@@ -14,7 +14,7 @@ run's hub, optionally the Modbus TCP slow I/O, waits for the controller (and the
 
 Watchdog: no controller heartbeat for ``watchdog_s`` (on the frames' clock) -> safe state (all valves
 closed, DHPMS to tank), recorded; lockstep also trips when no ``Sync`` comes for ``frame_timeout_s`` of wall
-time (the controller process is gone) and then runs ``safe_run_s`` on in safe state so the recording shows
+time and the controller process is gone (its liveliness token; a live one may be slow for ``stall_limit_s``) and then runs ``safe_run_s`` on in safe state so the recording shows
 the machine coming to rest. Everything goes to the recorder: '/plant/truth', '/timing', '/events'.
 """
 
@@ -28,7 +28,7 @@ import numpy as np
 from hil.run import topics
 from plant_rt import layout as L
 from hil.run.config import RunConfig, realtime_priority, write_result
-from hil.run.process import Node, node_main, realtime_loop, wait_until
+from hil.run.process import Node, node_main, realtime_loop, wait_until, while_alive
 
 STOPPING = 2
 
@@ -171,7 +171,8 @@ class PlantNode(Node):
         for k in range(self.n):
             if k >= lag:
                 try:                                       # the first sync may take the controllers' set-up
-                    period = cb.wait_sync(cfg.frame_timeout_s if k > lag else cfg.startup_timeout_s)
+                    period = while_alive(cb.wait_sync, cfg.frame_timeout_s if k > lag else cfg.startup_timeout_s,
+                                         self.session, "controller", cfg.stall_limit_s)
                 except TimeoutError as exc:
                     self.status = "controller lost"
                     if cb.state == 0:
@@ -191,7 +192,7 @@ class PlantNode(Node):
             wall = now
         try:
             for _ in range(lag + 1):                       # the controller's last syncs: it has every frame
-                cb.wait_sync(cfg.frame_timeout_s)
+                while_alive(cb.wait_sync, cfg.frame_timeout_s, self.session, "controller", cfg.stall_limit_s)
         except TimeoutError:
             self.status = "no final sync from the controller"
 

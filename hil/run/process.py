@@ -36,6 +36,23 @@ def wait_until(deadline: float, spin_s: float = 0.0) -> None:
             time.sleep(left - spin_s)
 
 
+def while_alive(wait, timeout: float, session, peer: str, limit_s: float):
+    """Lockstep: ``wait(timeout)`` again as long as the ``peer`` process is alive (its liveliness token) and
+    silent for less than ``limit_s`` in all. In lockstep a slow peer is not a lost one: a cold numba cache
+    compiles the plant's kernel at its first step and the MBC's at its first motion step (~1 min on a new
+    machine). Re-raises the wait's TimeoutError, saying which, when the peer is gone or past the limit."""
+    start = time.monotonic()
+    while True:
+        try:
+            return wait(timeout)
+        except TimeoutError as exc:
+            silent = time.monotonic() - start
+            gone = peer not in topics.present(session, 0.5)
+            if gone or silent >= limit_s:
+                why = f"the {peer} process is gone" if gone else f"the {peer} process is alive but silent for {silent:.0f} s"
+                raise type(exc)(f"{exc}; {why}") from None
+
+
 @contextlib.contextmanager
 def realtime_loop():
     """What a 1 ms loop wants from CPython and Linux: the cyclic garbage collector off (everything allocated
