@@ -228,3 +228,38 @@ def test_the_supervisor_s_hub_takes_another_port_when_its_own_was_taken(tmp_path
             sup.hub.close()
     finally:
         taken.close()
+
+
+def test_lockstep_waits_for_a_slow_peer_while_its_process_is_alive():
+    """while_alive: a wait that times out is repeated while the peer's liveliness token is there (a cold numba
+    cache makes the first steps take ~1 min), and fails saying why when the peer is gone or past the limit."""
+    import zenoh
+
+    from hil.run.process import while_alive
+
+    e = config.endpoint(config.free_port())
+    s1 = zenoh.open(config.resolve(listen=e, env={}).zenoh())
+    s2 = zenoh.open(config.resolve(connect=e, env={}).zenoh())
+    try:
+        calls = []
+
+        def slow(timeout, answer_on=3):
+            calls.append(timeout)
+            if len(calls) < answer_on:
+                raise TimeoutError("no sync within 0.01 s")
+            return "sync"
+
+        with pytest.raises(TimeoutError, match="the plant process is gone"):
+            while_alive(slow, 0.01, s2, "plant", limit_s=60.0)
+        assert len(calls) == 1
+        token = topics.declare_alive(s1, "plant")
+        time.sleep(0.3)
+        calls.clear()
+        assert while_alive(slow, 0.01, s2, "plant", limit_s=60.0) == "sync" and len(calls) == 3
+        calls.clear()
+        with pytest.raises(TimeoutError, match="alive but silent"):
+            while_alive(lambda t: slow(t, answer_on=10 ** 9), 0.01, s2, "plant", limit_s=0.5)
+        token.undeclare()
+    finally:
+        s2.close()
+        s1.close()
