@@ -10,7 +10,6 @@ period but the transport. Prints thread CPU time per period and where the CAN pa
 """
 import collections, sys, threading, time
 sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[1]))
-import numpy as np
 from hil.can.zenoh_bus import ZenohBus
 from hil.can.stats import StatisticsCounter
 

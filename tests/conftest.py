@@ -1,8 +1,28 @@
-"""Suite-wide fixtures."""
+"""Suite-wide fixtures and helpers."""
 
+import contextlib
 import os
 
 import pytest
+
+
+@contextlib.contextmanager
+def bus_pair(channel: str):
+    """Two ZenohBus nodes of ``channel`` on a free loopback port (one listens, one connects), both seeing the
+    other: (listener, connector, endpoint). Both are shut down after."""
+    import can
+
+    from hil.can import config
+
+    e = config.endpoint(config.free_port())
+    a = can.Bus(interface="zenoh", channel=channel, listen=e)
+    b = can.Bus(interface="zenoh", channel=channel, connect=e)
+    try:
+        assert a.wait_for_peers(5.0) and b.wait_for_peers(5.0)
+        yield a, b, e
+    finally:
+        b.shutdown()
+        a.shutdown()
 
 
 @pytest.fixture(scope="session", autouse=True)

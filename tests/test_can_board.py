@@ -15,7 +15,6 @@ import pytest
 from drivers.can_backend import BoardTimeout, CanIO
 from drivers.memory import InMemoryIO
 from hil import params
-from hil.can import config
 from hil.can.codec import Codec
 from plant_rt import boom
 from plant_rt import layout as L
@@ -24,6 +23,8 @@ from plant_rt.can_board import SAFE_STATE, CanBoard
 from plant_rt.fluid import oil_for_pressure
 from plant_rt.plant import Plant, PlantConfig
 from plant_rt.sensors import SensorBoard
+
+from conftest import bus_pair
 
 P = params.load()
 C = Codec()
@@ -37,11 +38,7 @@ def hold_lines(p, gauge=10e6):
 
 @pytest.fixture
 def bench():
-    e = config.endpoint(config.free_port())
-    board_bus = can.Bus(interface="zenoh", channel="hil/test-board", listen=e)
-    ctrl_bus = can.Bus(interface="zenoh", channel="hil/test-board", connect=e)
-    try:
-        assert board_bus.wait_for_peers(5.0) and ctrl_bus.wait_for_peers(5.0)
+    with bus_pair("hil/test-board") as (board_bus, ctrl_bus, e):
         plant = Plant(PlantConfig(load_kg=100.0), P)
         plant.set_pose(*boom.joints_from_cylinders(plant.geometry, 0.40, 0.35))
         board = MockIOBoard(plant, SensorBoard(P, 2))
@@ -50,9 +47,6 @@ def bench():
         cb.publish()                                        # the power-up frame the controller side waits for
         assert io.wait_frame(timeout=2.0).seq == 0
         yield plant, board, cb, io, ctrl_bus, e
-    finally:
-        ctrl_bus.shutdown()
-        board_bus.shutdown()
 
 
 def readings(io):

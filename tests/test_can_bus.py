@@ -17,6 +17,8 @@ import pytest
 from hil.can import config
 from hil.can.zenoh_bus import ZenohBus, fd_length
 
+from conftest import bus_pair
+
 PY = sys.executable
 #: wall-clock readings of two threads (or one that moved between cores) of this VM disagree by up to ~0.3 ms
 SLACK = 2e-3
@@ -42,15 +44,8 @@ def _recv_all(bus, n, timeout=5.0):
 
 @pytest.fixture
 def pair():
-    e = ep()
-    a = can.Bus(interface="zenoh", channel="hil/test-pair", listen=e)
-    b = can.Bus(interface="zenoh", channel="hil/test-pair", connect=e)
-    try:
-        assert a.wait_for_peers(5.0) and b.wait_for_peers(5.0)
+    with bus_pair("hil/test-pair") as (a, b, _):
         yield a, b
-    finally:
-        b.shutdown()
-        a.shutdown()
 
 
 ECHO = textwrap.dedent("""

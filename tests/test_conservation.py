@@ -3,7 +3,6 @@
 import numpy as np
 import pytest
 
-from plant_rt import layout as L
 from plant_rt.exercise import Exercise
 from plant_rt.plant import Plant, PlantConfig
 

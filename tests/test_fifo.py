@@ -13,18 +13,13 @@ from hil.can.fifo import TICK_S, SampleFifo
 from hil.run import topics
 from hil.run.process import realtime_loop
 
+from conftest import bus_pair
+
 
 @pytest.fixture
 def pair():
-    e = config.endpoint(config.free_port())
-    a = can.Bus(interface="zenoh", channel="hil/test-fifo", listen=e)
-    b = can.Bus(interface="zenoh", channel="hil/test-fifo", connect=e)
-    try:
-        assert a.wait_for_peers(5.0) and b.wait_for_peers(5.0)
+    with bus_pair("hil/test-fifo") as (a, b, _):
         yield a, b
-    finally:
-        b.shutdown()
-        a.shutdown()
 
 
 def fd(aid, data=b"\x00"):
@@ -92,11 +87,7 @@ def test_lockstep_board_stops_at_the_sync_and_keeps_the_next_period_s_commands()
 
     P = params.load()
     codec = Codec()
-    e = config.endpoint(config.free_port())
-    board_bus = can.Bus(interface="zenoh", channel="hil/test-unread", listen=e)
-    ctrl = can.Bus(interface="zenoh", channel="hil/test-unread", connect=e)
-    try:
-        assert board_bus.wait_for_peers(5.0) and ctrl.wait_for_peers(5.0)
+    with bus_pair("hil/test-unread") as (board_bus, ctrl, _):
         board = MockIOBoard(Plant(PlantConfig(load_kg=100.0), P), SensorBoard(P, 1))
         cb = CanBoard(board, board_bus)
         first, second = np.zeros(48, bool), np.zeros(48, bool)
@@ -107,9 +98,6 @@ def test_lockstep_board_stops_at_the_sync_and_keeps_the_next_period_s_commands()
         assert np.flatnonzero(board.commands.valves_on).tolist() == [3]
         assert cb.wait_sync(5.0) == 1
         assert np.flatnonzero(board.commands.valves_on).tolist() == [7]
-    finally:
-        ctrl.shutdown()
-        board_bus.shutdown()
 
 
 def test_sample_fifo_wake_ends_a_blocked_recv_and_is_never_returned():

@@ -5,7 +5,6 @@ import io
 import os
 import time
 
-import can
 import pytest
 import zenoh
 

@@ -12,7 +12,7 @@ from scipy import signal
 
 from hil import params
 from plant_rt import layout as L
-from plant_rt.sensors import (COIL_NAMES, ENCODER_NAMES, PRESSURE_NAMES, SENSOR_NAMES, SENSOR_UNITS, RawFrame,
+from plant_rt.sensors import (COIL_NAMES, SENSOR_NAMES, SENSOR_UNITS, RawFrame,
                               SensorBoard, SensorFault)
 
 P = params.load()

@@ -119,7 +119,7 @@ class CanFaultFilter:
         return frames
 
     def _apply(self, f: Fault, msg: can.Message, now_s: float) -> list[can.Message]:
-        i, p, c, rng = f.index, f.params, self.counts[f.index], self._rng[f.index]
+        p, c, rng = f.params, self.counts[f.index], self._rng[f.index]
         c["frames"] += 1
         k = f.kind
         if k == "can_drop":
