@@ -49,11 +49,13 @@ class CanLink:
 
     def __init__(self, bus, codec=None, *, first_frame_timeout: float = 5.0, batch: bool = False,
                  lockstep: bool = False):
-        from hil.can.codec import FrameError, Heartbeat, SensorAssembler, default_codec, send_frames
+        from hil.can.codec import (FrameError, Heartbeat, SensorAssembler, batch_reader, default_codec, read_until,
+                                   send_frames)
 
         self.bus = bus
         self.codec = codec if codec is not None else default_codec()
         self._send_frames = send_frames
+        self._read_until = read_until
         self.errors: Counter = Counter()
         self.ignored: Counter = Counter()
         self.sensors = SensorAssembler(self.codec, self.errors)
@@ -66,11 +68,11 @@ class CanLink:
         self.board_heartbeat = None
         self.board_heartbeat_time: float | None = None
         self._pending = getattr(bus, "pending", None)
-        self._batch = getattr(bus, "recv_batch", None)          # ZenohBus: a transport sample's frames per call
+        self._batch = batch_reader(bus)                        # ZenohBus: a transport sample's frames per call
         # lockstep: the controllers see the board's frames period by period, each period's up to its SyncAck and
         # never a later one that has already arrived (what arrived when is wall-clock timing: with frames delayed
         # by a bus fault, reading "what is there" made runs differ)
-        self.lockstep = bool(lockstep) and self._batch is not None and hasattr(bus, "unread")
+        self.lockstep = bool(lockstep) and self._batch is not None
         self._out: list = []
         self._held = 0
         self._pinned = None                         # the frame a snapshot holds (None: the latest)
@@ -148,6 +150,12 @@ class CanLink:
 
         lockstep = self.lockstep
         at_boundary = False                          # lockstep: stopped right after the board's SyncAck
+        ack = self.codec.SYNC_ACK_ID
+
+        def take(m):
+            self._dispatch(m)
+            return True if lockstep and m.arbitration_id == ack and done() else None
+
         if not lockstep:
             self.drain()
         while not (done() and (at_boundary or not lockstep)):
@@ -158,16 +166,8 @@ class CanLink:
                         f"the last (period {self.raw.seq}) came {time.monotonic() - self.raw_time:.3f} s ago")
                 raise BoardTimeout(f"no {what} from the I/O board within {timeout:g} s on "
                                    f"{getattr(self.bus, 'channel_info', self.bus)}; {seen}")
-            if self._batch is not None:
-                msgs = self._batch(left)
-                ack = self.codec.SYNC_ACK_ID
-                for i, m in enumerate(msgs):
-                    self._dispatch(m)
-                    if lockstep and m.arbitration_id == ack and done():
-                        if i + 1 < len(msgs):
-                            self.bus.unread(msgs[i + 1:])    # the board's next period: not seen before it
-                        at_boundary = True
-                        break
+            if self._batch is not None:                  # lockstep: the board's next period is not seen before it
+                at_boundary = self._read_until(self.bus, left, take) is not None
                 continue
             m = self.bus.recv(left)
             if m is not None:

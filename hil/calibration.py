@@ -215,33 +215,20 @@ def _store(path: Path, key: str, maps: tuple, measure_s: float) -> None:
                 pass
 
 
-class _Keyed:
-    """``P`` with its key: hashable by the key, so the LRU cache can hold maps of any parameters."""
-
-    __slots__ = ("key", "P")
-
-    def __init__(self, key: str, P: dict):
-        self.key, self.P = key, P
-
-    def __hash__(self):
-        return hash(self.key)
-
-    def __eq__(self, other):
-        return isinstance(other, _Keyed) and other.key == self.key
+_MEMO: dict[str, tuple] = {}          # key -> maps measured or loaded in this process
 
 
-@functools.lru_cache(maxsize=4)
-def _maps_cached(keyed: _Keyed) -> tuple:
-    path = cache_file(keyed.P, keyed.key)
+def _load_or_measure(key: str, P: dict) -> tuple:
+    path = cache_file(P, key)
     if path is not None:
-        maps = _load(path, keyed.key, keyed.P)
+        maps = _load(path, key, P)
         if maps is not None:
             log.debug("velocity maps from %s", path)
             return maps
     t0 = time.perf_counter()
-    maps = _measure_maps(keyed.P)
+    maps = _measure_maps(P)
     if path is not None and all(np.all(np.isfinite(m.velocities)) for m in maps):
-        _store(path, keyed.key, maps, time.perf_counter() - t0)
+        _store(path, key, maps, time.perf_counter() - t0)
     return maps
 
 
@@ -252,4 +239,8 @@ def velocity_maps(P: dict | None = None) -> list[VelocityMap]:
     """
     if P is None:
         P = params.load()
-    return list(_maps_cached(_Keyed(cache_key(P), P)))
+    key = cache_key(P)
+    maps = _MEMO.get(key)
+    if maps is None:
+        maps = _MEMO[key] = _load_or_measure(key, P)
+    return list(maps)

@@ -31,7 +31,7 @@ from collections import Counter
 
 import numpy as np
 
-from hil.can.codec import CommandAssembler, FrameError, default_codec, send_frames
+from hil.can.codec import CommandAssembler, FrameError, batch_reader, default_codec, read_until, send_frames
 from plant_rt.board import ActuatorCommands, MockIOBoard
 
 RUNNING, SAFE_STATE = 0, 1
@@ -59,8 +59,7 @@ class CanBoard:
         self._hb = 0
         self._fields: set[str] = set()
         self._pending = getattr(bus, "pending", None)
-        # ZenohBus: every frame of a transport sample in one call (one recv per frame otherwise)
-        self._batch = getattr(bus, "recv_batch", None) if hasattr(bus, "unread") else None
+        self._batch = batch_reader(bus)                   # ZenohBus: a transport sample's frames per call
         self.command_stamps: list | None = None           # a list: the sender stamps of command frames taken
         self.lockstep_ack = False                         # send SyncAck after each period's frames (lockstep)
         self.tx_filter = None                             # hil.can.netem.CanFaultFilter on what the board sends
@@ -138,14 +137,10 @@ class CanBoard:
                     raise TimeoutError(f"no lockstep sync from the controllers within {timeout:g} s on "
                                        f"{getattr(self.bus, 'channel_info', self.bus)} (last: period "
                                        f"{self.last_sync})")
-                if batch is not None:
-                    msgs = batch(left if left is None else max(left, 0.0))
-                    for i, m in enumerate(msgs):
-                        p = self._take(m)
-                        if p is not None:
-                            if i + 1 < len(msgs):
-                                self.bus.unread(msgs[i + 1:])   # the next period's commands stay on the bus
-                            return p
+                if batch is not None:                      # the next period's commands stay on the bus
+                    p = read_until(self.bus, left if left is None else max(left, 0.0), self._take)
+                    if p is not None:
+                        return p
                     continue
                 m = self.bus.recv(left if left is None else max(left, 0.0))
                 if m is None:

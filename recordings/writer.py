@@ -48,9 +48,10 @@ from . import schemas as S
 FORMAT_VERSION = "hil-recording/1"
 EVENTS_TOPIC = "/events"
 RECORDING_METADATA = "recording"
-_MESSAGE_RECORD_OVERHEAD = 9 + 2 + 4 + 8 + 8  # opcode + length + channel id + sequence + two times
 _U64 = 1 << 64
 _MESSAGE_HEADER = struct.Struct("<BQHIQQ")   # opcode 0x05, record length, channel id, sequence, log, publish
+_MESSAGE_RECORD_OVERHEAD = _MESSAGE_HEADER.size
+_MESSAGE_BODY_HEADER = _MESSAGE_HEADER.size - 9    # what the record length counts before the data
 
 
 class _Writer(Writer):
@@ -90,7 +91,8 @@ class _Writer(Writer):
         buf = cb.record_writer._buffer
         index.records.append((log_time, buf.tell()))
         cb.num_messages += 1
-        buf.write(_MESSAGE_HEADER.pack(0x05, 22 + len(data), channel_id, sequence, log_time, publish_time))
+        buf.write(_MESSAGE_HEADER.pack(0x05, _MESSAGE_BODY_HEADER + len(data), channel_id, sequence, log_time,
+                                       publish_time))
         buf.write(data)
         self._Writer__maybe_finalize_chunk()
 

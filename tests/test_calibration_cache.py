@@ -16,9 +16,9 @@ from hil import params
 def cache(tmp_path, monkeypatch):
     d = tmp_path / "cache"
     monkeypatch.setenv("HIL_CACHE_DIR", str(d))
-    cal._maps_cached.cache_clear()          # the in-process cache would hide the disk (a new process has none)
+    cal._MEMO.clear()                   # the in-process cache would hide the disk (a new process has none)
     yield d
-    cal._maps_cached.cache_clear()
+    cal._MEMO.clear()
 
 
 @pytest.fixture
@@ -35,7 +35,7 @@ def calls(monkeypatch):
 
 
 def new_process():
-    cal._maps_cached.cache_clear()
+    cal._MEMO.clear()
 
 
 def files(d):

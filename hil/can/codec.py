@@ -533,6 +533,26 @@ def default_codec() -> Codec:
     return _default
 
 
+def batch_reader(bus):
+    """Whether ``bus`` reads a transport sample's frames in one call and can put frames back
+    (``ZenohBus.recv_batch`` / ``unread``): the I/O loops' reading path; None for any other python-can bus."""
+    return bus.recv_batch if hasattr(bus, "recv_batch") and hasattr(bus, "unread") else None
+
+
+def read_until(bus, timeout: float | None, take):
+    """The frames of the next transport sample through ``take`` (frame -> None to go on, or a value at the
+    frame that ends what the reader wants); the frames after that one are put back on the bus, for the next
+    reader. Returns that value, or None (all taken, or nothing within ``timeout``). Needs ``batch_reader``."""
+    msgs = bus.recv_batch(timeout)
+    for i, m in enumerate(msgs):
+        r = take(m)
+        if r is not None:
+            if i + 1 < len(msgs):
+                bus.unread(msgs[i + 1:])
+            return r
+    return None
+
+
 def send_frames(bus, msgs) -> None:
     """Send one I/O period's frames: in one Zenoh sample where the bus can (``ZenohBus.send_batch``), else one
     by one (any other python-can bus)."""

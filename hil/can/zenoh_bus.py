@@ -16,8 +16,8 @@ python-can's timestamp convention); ``timestamps="receiver"`` stamps at receptio
 endpoints are: ``hil.can.config`` (defaults: loopback, multicast scouting off).
 
 Transport: all frames of a bus go through one Zenoh publisher (reliable, congestion control BLOCK unless
-``congestion="drop"``, one priority), so they arrive complete and in the order sent. A Zenoh sample holds one or more frames
-(``send_batch`` puts a whole I/O period's frames in one sample). Sample layout (little-endian)::
+``congestion="drop"``, one priority), so they arrive complete and in the order sent. A Zenoh sample holds one
+or more frames (``send_batch`` puts a whole I/O period's frames in one sample). Sample layout (little-endian)::
 
     u8 version (1), then per frame: u8 flags, u8 length, u32 arbitration id, f64 timestamp [s], length bytes
     flags: 1 extended id, 2 FD, 4 bit rate switch, 8 error state indicator, 16 remote, 32 error frame
@@ -30,7 +30,8 @@ bus still open at interpreter exit is shut down by an ``atexit`` hook.
 
 Receiving: samples wait in a Zenoh FIFO (no Python runs on Zenoh's threads) and are parsed by the thread that
 reads (``hil.can.fifo``); a blocked ``recv`` waits inside Zenoh with the GIL released and is woken by the next
-sample, at its timeout (to ~10 ms; shorter ones poll) or by ``shutdown``. With ``congestion="drop"`` the FIFO keeps the newest samples.
+sample, at its timeout (to ~10 ms; shorter ones poll) or by ``shutdown``. With ``congestion="drop"`` the FIFO
+keeps the newest samples.
 """
 
 from __future__ import annotations
@@ -59,7 +60,8 @@ _REC = struct.Struct("<BBId")
 F_EXT, F_FD, F_BRS, F_ESI, F_RTR, F_ERR = 1, 2, 4, 8, 16, 32
 _FD_OK = frozenset((0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64))
 _PRIORITIES = ("real_time", "interactive_high", "interactive_low", "data_high", "data", "data_low", "background")
-_WAKE = bytes((VERSION,))            # a sample of no frames: wakes a blocked reader, nothing else
+_HEADER = bytes((VERSION,))          # a sample's first byte
+_WAKE = _HEADER                      # a sample of no frames: wakes a blocked reader (hil.can.fifo), nothing else
 _FIFO_SAMPLES = 4096                 # samples (periods) Zenoh holds for a reader; full: the link waits (block)
 _CONGESTION = {"block": lambda z: z.CongestionControl.BLOCK, "drop": lambda z: z.CongestionControl.DROP}
 _open_buses: "weakref.WeakSet[ZenohBus]" = weakref.WeakSet()
@@ -187,7 +189,6 @@ class ZenohBus(can.BusABC):
         self._linger = float(linger_s)
         self.clock = clock if clock is not None else time.time
         self._last_tx = 0.0
-        self._zenoh = zenoh
         self._frames: collections.deque = collections.deque()
         self._queue_size = int(queue_size)
         self._rx_lock = threading.Lock()
@@ -257,15 +258,8 @@ class ZenohBus(can.BusABC):
             raise can.CanOperationError(f"{self.channel_info} is shut down")
         deadline = None if timeout is None else time.monotonic() + max(timeout, 0.0)
         while not frames:
-            with self._rx_lock:
-                s = self._fifo.try_recv()
-                if s is not None:
-                    self._take_sample(s)
-                    continue
-            left = None if deadline is None else deadline - time.monotonic()
-            if left is not None and left <= 0.0:
-                return False
-            s = self._fifo.recv(left)
+            left = None if deadline is None else max(deadline - time.monotonic(), 0.0)
+            s = self._fifo.recv(left)                          # takes a waiting sample at once
             if self._closed:
                 raise can.CanOperationError(f"{self.channel_info} is shut down")
             if s is None:
@@ -323,7 +317,7 @@ class ZenohBus(can.BusABC):
         if self._closed:
             raise can.CanOperationError(f"{self.channel_info} is shut down")
         ts = self.clock()
-        parts = [_WAKE]                                        # the version byte
+        parts = [_HEADER]
         counted = []
         for m in msgs:
             rec = self._record(m, ts)

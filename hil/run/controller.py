@@ -161,8 +161,7 @@ class ControllerNode(Node):
 
     def _mode_events(self, k: int, row) -> None:
         """A 'mode_switch' event when an actuator's actual mode changes (Table 3 names)."""
-        a, b = LOOP_SLICES["mode_a"].start, LOOP_SLICES["mode_a"].stop
-        modes = tuple(int(m) for m in row[a:b])
+        modes = tuple(int(m) for m in row[LOOP_SLICES["mode_a"]])
         prev = getattr(self, "_modes", None)
         self._modes = modes
         if prev is None or prev == modes:
@@ -305,7 +304,8 @@ class ControllerNode(Node):
             "scheduling": getattr(self, "scheduling", "normal scheduling (lockstep)"),
             "tracking": S.tracking(log), "modes": S.mode_times(log, self.dt, self.stack.mode_name),
             "energy_measured_kJ": {k: v / 1e3 for k, v in self.stack.energy_measured().items()},
-            "motion_steps": self.stack.motion_steps, "mode_switches": self.mode_switches, "skipped_steps": self.stack.skipped_steps,
+            "motion_steps": self.stack.motion_steps, "mode_switches": self.mode_switches,
+            "skipped_steps": self.stack.skipped_steps,
             "bus": {"errors": dict(self.io.errors), "frames_received": self.io.link.frames_received},
             "timing": {"period_jitter_us_p99": p99(tm["jitter_us"]), "compute_us_p99": p99(tm["compute_us"]),
                        "compute_us_mean": float(np.mean(tm["compute_us"])) if tm["compute_us"] else None,

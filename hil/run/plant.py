@@ -14,8 +14,8 @@ run's hub, optionally the Modbus TCP slow I/O, waits for the controller (and the
 
 Watchdog: no controller heartbeat for ``watchdog_s`` (on the frames' clock) -> safe state (all valves
 closed, DHPMS to tank), recorded; lockstep also trips when no ``Sync`` comes for ``frame_timeout_s`` of wall
-time and the controller process is gone (its liveliness token; a live one may be slow for ``stall_limit_s``) and then runs ``safe_run_s`` on in safe state so the recording shows
-the machine coming to rest. Everything goes to the recorder: '/plant/truth', '/timing', '/events'.
+time and the controller process is gone (its liveliness token; a live one may be slow for ``stall_limit_s``),
+and then runs ``safe_run_s`` on in safe state so the recording shows the machine coming to rest. Everything goes to the recorder: '/plant/truth', '/timing', '/events'.
 """
 
 from __future__ import annotations

@@ -23,17 +23,13 @@ def _on_signal(signum, frame):
     raise Stop(signal.Signals(signum).name)
 
 
-def wait_until(deadline: float, spin_s: float = 0.0) -> None:
-    """Sleep until the monotonic ``deadline`` (spinning for the last ``spin_s``). No spin by default: under
-    ``realtime_loop`` the timer slack is 1 us and SCHED_FIFO threads wake on time, while a spinning process
-    takes the CPU the others need (2 cores, 3 processes: with a 0.3 ms spin the realtime plant used 16.3 s of
-    CPU for 17 s, without 11.2 s; plant period jitter p99 118 -> 52 ms, overruns 3816 -> 2126)."""
-    while True:
-        left = deadline - time.monotonic()
-        if left <= 0.0:
-            return
-        if left > spin_s:
-            time.sleep(left - spin_s)
+def wait_until(deadline: float) -> None:
+    """Sleep until the monotonic ``deadline``. No spin: under ``realtime_loop`` the timer slack is 1 us and
+    SCHED_FIFO threads wake on time, while a spinning process takes the CPU the others need (2 cores, 3
+    processes: with a 0.3 ms spin the realtime plant used 16.3 s of CPU for 17 s, without 11.2 s; plant period
+    jitter p99 118 -> 52 ms, overruns 3816 -> 2126)."""
+    while (left := deadline - time.monotonic()) > 0.0:
+        time.sleep(left)
 
 
 def while_alive(wait, timeout: float, session, peer: str, limit_s: float):
@@ -49,7 +45,8 @@ def while_alive(wait, timeout: float, session, peer: str, limit_s: float):
             silent = time.monotonic() - start
             gone = peer not in topics.present(session, 0.5)
             if gone or silent >= limit_s:
-                why = f"the {peer} process is gone" if gone else f"the {peer} process is alive but silent for {silent:.0f} s"
+                why = (f"the {peer} process is gone" if gone else
+                       f"the {peer} process is alive but silent for {silent:.0f} s")
                 raise type(exc)(f"{exc}; {why}") from None
 
 

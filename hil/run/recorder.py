@@ -32,6 +32,7 @@ import traceback
 from collections import Counter
 
 from hil.can.fifo import SampleFifo
+from hil.can.zenoh_bus import unpack_frames
 from hil.run import topics
 from hil.run.config import RunConfig, write_result
 
@@ -125,10 +126,7 @@ class RecorderNode:
             src = role if role in SOURCES else None
             for topic, t, payload in records:
                 self.received[topic] += 1
-                if topic == topics.CAN_SAMPLE:
-                    self._take(src, "can", t, payload, now)
-                else:
-                    self._take(src, topic, t, payload, now)
+                self._take(src, "can" if topic == topics.CAN_SAMPLE else topic, t, payload, now)
         elif rest.startswith("end/"):
             role = rest[4:]
             self.expected[role] = json.loads(data)["counts"]
@@ -166,8 +164,6 @@ class RecorderNode:
 
     # ------------------------------------------------------------------ the writer thread (main)
     def _write_can(self, payload: bytes, recv_ns: int) -> None:
-        from hil.can.zenoh_bus import unpack_frames
-
         try:
             frames = unpack_frames(payload)
         except ValueError:

@@ -98,7 +98,6 @@ class RecordingLink:
         import zenoh
 
         self.session, self.role, self.enabled = session, role, enabled
-        self.drop = drop                 # realtime: a congested recorder loses samples, it never blocks the loop
         self.counts: Counter = Counter()
         self._zenoh = zenoh
         self._ack = threading.Event()
@@ -197,21 +196,23 @@ def service_port(session, name: str, timeout: float = 5.0) -> int:
     """The port a process announced for ``name``; TimeoutError when none is seen within ``timeout``."""
     end = time.monotonic() + timeout
     while True:
-        for rep in session.liveliness().get(f"{SERVICE}/{name}/*", timeout=0.3):
-            if rep.ok is not None:
-                return int(str(rep.ok.key_expr).rsplit("/", 1)[-1])
+        ports = _token_leaves(session, f"{SERVICE}/{name}/*", 0.3)
+        if ports:
+            return min(int(p) for p in ports)
         if time.monotonic() >= end:
             raise TimeoutError(f"no {name} service announced on the bench within {timeout:g} s")
         time.sleep(0.05)
 
 
+def _token_leaves(session, pattern: str, timeout: float) -> set[str]:
+    """The last key chunks of the liveliness tokens matching ``pattern`` seen now."""
+    return {str(rep.ok.key_expr).rsplit("/", 1)[-1]
+            for rep in session.liveliness().get(pattern, timeout=timeout) if rep.ok is not None}
+
+
 def present(session, timeout: float = 0.5) -> set[str]:
     """The roles whose liveliness tokens are seen now."""
-    out = set()
-    for rep in session.liveliness().get(f"{ALIVE}/*", timeout=timeout):
-        if rep.ok is not None:
-            out.add(str(rep.ok.key_expr).rsplit("/", 1)[-1])
-    return out
+    return _token_leaves(session, f"{ALIVE}/*", timeout)
 
 
 def wait_for(session, roles, timeout: float, what: str = "") -> None:
