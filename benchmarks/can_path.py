@@ -4,7 +4,7 @@
 
 In one thread, period by period and interleaved (so that the machine's drift hits both alike): the in-process
 loop (``hil.lockstep.ClosedLoop``: stack + board) and the same stack and board with the CAN path between them
-(``drivers.can_backend.CanIO`` <-> ``plant_rt.can_board.CanBoard`` on two ``ZenohBus`` objects whose Zenoh
+(``drivers.can_backend.CanIO`` <-> ``hil.board.can_board.CanBoard`` on two ``ZenohBus`` objects whose Zenoh
 publisher and FIFO are replaced by a direct hand-over of the sample bytes): everything the processes do per
 period but the transport. Prints thread CPU time per period and where the CAN path's share goes.
 """
@@ -42,7 +42,7 @@ def main(n=6000):
     from hil.lockstep import ClosedLoop, build_plant
     from hil.stack import ControllerStack, trajectory_of
     from plant_rt.board import MockIOBoard
-    from plant_rt.can_board import CanBoard
+    from hil.board.can_board import CanBoard
     from plant_rt.sensors import SensorBoard
     from drivers.can_backend import CanIO
     scn = scenario.load("circle", [])

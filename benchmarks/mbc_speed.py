@@ -22,7 +22,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 import numpy as np  # noqa: E402
 
 from controllers.mbc import ActuatorMeasurement, MBCController  # noqa: E402
-from hil import params  # noqa: E402
+from machine import params  # noqa: E402
 
 
 def run(variant: str, supply: str, steps: int, tank_Pa: float) -> dict:

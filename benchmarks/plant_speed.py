@@ -66,7 +66,7 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=5.0)
     ap.add_argument("--repeats", type=int, default=5)
     a = ap.parse_args()
-    from hil import params
+    from machine import params
     prod = params.load()["simulation"]["integration"]["step_s"]
     with tempfile.TemporaryDirectory() as cache:
         cold = startup(cache)

@@ -145,7 +145,8 @@ def main(argv=None) -> int:
 
     from hil.can import config
     from recordings import Reader
-    from recordings.replay import FileSource, Player, ZenohPublisher, select_topics
+    from recordings.replay import FileSource, Player, select_topics
+    from hil.replay import ZenohPublisher
 
     with tempfile.TemporaryDirectory() as tmp:
         path = pathlib.Path(tmp) / "session.mcap"

@@ -29,7 +29,8 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from controllers.mbc.config import ACTUATORS, DFCUS, ValveParams
+from controllers.mbc.config import ValveParams
+from machine.catalogue import ACTUATORS, DFCUS
 from controllers.mbc.controller import _act_meas, _pair
 
 N_STATES = 64
@@ -93,7 +94,7 @@ class EmulatedPropController:
 
     def __init__(self, P: dict | None = None, supply: str = "independent"):
         if P is None:
-            from hil import params
+            from machine import params
 
             P = params.load()
         if supply not in ("independent", "common"):

@@ -3,7 +3,7 @@
 Sections 5 (Fig. 23: look-up tables of tip x, y; inverse kinematics), 6.1.9 (circle at constant peripheral
 velocity, no start/end smoothing), 7.1 (steps of +-2/4/8/16 mm in actuator space towards the two test
 points; trapezoids), 7.3 (circle CW and CCW at three speeds, Fig. 58). A trajectory is a function of time
-returning the two cylinder position references [m]; the geometry is the boom's (hil/data/boom.toml), the
+returning the two cylinder position references [m]; the geometry is the boom's (machine/data/boom.toml), the
 same one the machine is built to.
 """
 
@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from plant_rt import boom
+from machine import boom
 
 SPEEDS = ("fast", "medium", "slow")
 DIRECTIONS = ("cw", "ccw")

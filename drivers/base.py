@@ -1,7 +1,7 @@
 """Board-style driver interfaces: one interface per kind of I/O, many backends (as python-can's ``BusABC``).
 
 Each interface is an abstract base class whose public methods speak physical units and channel names
-(``drivers.channels``). A backend implements only the small protected hooks (``_read_*`` returns raw codes,
+(``machine.catalogue``). A backend implements only the small protected hooks (``_read_*`` returns raw codes,
 counts and board timestamps; ``_write_*`` takes commands) — the decoding from raw codes (``Calibration``) and
 the estimation (M/T velocity, valve state) live here, so the in-memory backend and the CAN backend give the
 same readings from the same raw data. No plant type appears in an interface.
@@ -22,8 +22,8 @@ from typing import Mapping
 
 import numpy as np
 
-from drivers import channels as ch
-from drivers.calibration import Calibration
+from machine import catalogue as ch
+from machine.calibration import Calibration
 from drivers.estimators import CounterUnwrap, EdgeRate
 
 TWO_PI = 2.0 * math.pi
@@ -330,7 +330,7 @@ class ValveState(IntEnum):
 
 class ValveDrivers(_Polled):
     """The 48 DVS coil drivers: on/off commands (the board does boost and hold), current readback [A] and the
-    state derived from both: OFF, BOOST (boost_s from an on command), HOLD, FAULT (hil/data/sensors.toml
+    state derived from both: OFF, BOOST (boost_s from an on command), HOLD, FAULT (machine/data/sensors.toml
     [diagnosis.coil]). A missing boost shows only if the driver is polled during the boost; a lost hold or a
     current in an off coil show at any poll rate."""
 
@@ -338,7 +338,7 @@ class ValveDrivers(_Polled):
 
     def __init__(self, datasheet):
         super().__init__(datasheet)
-        n = ch.N_VALVES
+        n = ch.N_DVS
         self._on = np.zeros(n, dtype=bool)
         self._t_on = np.full(n, -(1 << 62), dtype=np.int64)
         self._t_off = np.full(n, -(1 << 62), dtype=np.int64)
@@ -381,8 +381,8 @@ class ValveDrivers(_Polled):
     def set_all(self, on) -> None:
         """New on/off command for all 48 valves (held until the next)."""
         on = np.asarray(on, dtype=bool).reshape(-1)
-        if on.size != ch.N_VALVES:
-            raise ValueError(f"need {ch.N_VALVES} valve commands, got {on.size}")
+        if on.size != ch.N_DVS:
+            raise ValueError(f"need {ch.N_DVS} valve commands, got {on.size}")
         self.poll()
         now = self.t_us if self.t_us is not None else 0
         rising, falling = on & ~self._on, ~on & self._on
@@ -401,7 +401,7 @@ class ValveDrivers(_Polled):
         self.set_all(cmd)
 
     def close_all(self) -> None:
-        self.set_all(np.zeros(ch.N_VALVES, dtype=bool))
+        self.set_all(np.zeros(ch.N_DVS, dtype=bool))
 
     @property
     def command(self) -> np.ndarray:

@@ -3,7 +3,7 @@
 Exactly as ``drivers.memory.InMemoryIO``, but the raw frame comes from the bus and commands go to it:
 
 * reads take the latest complete sensor frame received (the three measurement frames of one I/O period,
-  assembled and decoded into a ``plant_rt.sensors.RawFrame`` by ``hil.can.codec``); every getter first takes
+  assembled and decoded into a ``plant_rt.sensors.RawFrame`` by ``machine.can.codec``); every getter first takes
   the frames waiting on the bus, so "latest" means latest at the call. ``with io.snapshot():`` holds one frame
   for a whole control step (realtime mode: frames keep coming while a step reads its sensors);
 * writes send the interface's command frame at once (``batch=True``: they are queued and sent with
@@ -49,7 +49,7 @@ class CanLink:
 
     def __init__(self, bus, codec=None, *, first_frame_timeout: float = 5.0, batch: bool = False,
                  lockstep: bool = False):
-        from hil.can.codec import (FrameError, Heartbeat, SensorAssembler, batch_reader, default_codec, read_until,
+        from machine.can.codec import (FrameError, Heartbeat, SensorAssembler, batch_reader, default_codec, read_until,
                                    send_frames)
 
         self.bus = bus
@@ -280,13 +280,13 @@ class CanPrimeMover(base.PrimeMover):
 
 class CanIO(base.BoardIO):
     """All interfaces on the bench bus. ``bus``: an open python-can bus (``can.Bus(interface="zenoh", ...)``);
-    ``datasheet``: the sensors table to decode with (default: hil/data/sensors.toml, the calibration sheet the
+    ``datasheet``: the sensors table to decode with (default: machine/data/sensors.toml, the calibration sheet the
     board's sensors are built from). ``own_bus``: ``close()`` also shuts the bus down."""
 
     def __init__(self, bus, datasheet=None, *, codec=None, first_frame_timeout: float = 5.0, batch: bool = False,
                  own_bus: bool = False, lockstep: bool = False):
         if datasheet is None:
-            from hil import params
+            from machine import params
 
             datasheet = params.load()["sensors"]
         cal = base._calibration(datasheet)

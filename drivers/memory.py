@@ -12,7 +12,7 @@ import copy
 import numpy as np
 
 from drivers import base
-from plant_rt.board import ActuatorCommands
+from machine.frames import ActuatorCommands
 
 
 class _Link:

@@ -1,6 +1,6 @@
 """The Modbus TCP backend of ``drivers.slow_io.SlowIO``: the board's slow I/O read with pymodbus's sync client.
 
-Register map: hil/data/modbus.toml (docs/modbus.md). Every reading is one request (a whole span of registers
+Register map: machine/data/modbus.toml (docs/modbus.md). Every reading is one request (a whole span of registers
 at once); the values are as fresh as the board's last register update (``identity()['uptime_s']``). A server
 that is not there, or stops answering, raises ``SlowIOUnavailable`` (a ``ConnectionError``) naming host:port;
 a request the board refuses raises ``SlowIORefused`` with the Modbus exception code.
@@ -11,7 +11,8 @@ from __future__ import annotations
 from pymodbus.client import ModbusTcpClient
 from pymodbus.exceptions import ModbusException
 
-from drivers.slow_io import RegisterMap, SlowIO, SlowIORefused
+from machine.modbus import RegisterMap, SlowIORefused
+from drivers.slow_io import SlowIO
 
 _READ = {"input": "read_input_registers", "holding": "read_holding_registers", "coil": "read_coils",
          "discrete": "read_discrete_inputs"}

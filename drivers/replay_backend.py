@@ -1,7 +1,7 @@
 """The replay backend: the CAN backend of the drivers fed from recorded frames, in one process.
 
 ``ReplayIO`` is a ``drivers.can_backend.CanIO`` on a ``ReplayBus``: the same ``CanLink`` decodes the frames
-with the same ``hil.can.codec``, so the controllers read exactly what the controller process read from the
+with the same ``machine.can.codec``, so the controllers read exactly what the controller process read from the
 bench bus. ``feed(frames)`` puts frames on the bus (the board's frames of a recording: ``message_of``
 rebuilds a ``can.Message`` from a '/can/raw' record); what the controllers send is captured, stamped with
 ``clock``, and taken with ``take_sent()``.

@@ -1,18 +1,15 @@
 """Slow I/O of the lab's boards: PT100 oil temperatures and the prime mover drive (REFERENCE section 4: the oil
-temperature is a "slow" signal; thesis 4.4, Table 1), as a register map on Modbus TCP.
+temperature is a "slow" signal; thesis 4.4, Table 1), as registers on Modbus TCP (map: ``machine.modbus``).
 
-* ``RegisterMap``: hil/data/modbus.toml parsed and checked, with each register's encoding (value = raw * scale,
-  32-bit values high word first). Both ends use it: the board (plant_rt/modbus_board.py) and the drivers. It
-  imports nothing from the plant, so a controller process needs no plant code.
-* ``SlowIO``: the board-style interface in physical units and channel names (``drivers.channels``).
+* ``SlowIO``: the board-style interface in physical units and channel names (``machine.catalogue``).
   A backend implements two register hooks, ``_read`` and ``_write``; the decoding lives here, so the in-memory
   backend and the Modbus backend give the same readings from the same registers.
-* ``MemorySlowIO(board)``: in-process backend on a ``MockIOBoard``, through the same register image the Modbus
-  server serves (``plant_rt.modbus_board.SlowIOModule``); writes act at once, as in ``drivers.memory``.
-  ``drivers.modbus_backend.ModbusSlowIO`` is the Modbus TCP backend.
+* ``MemorySlowIO(module, clock)``: in-process backend on the board's slow-I/O module (the register image the
+  Modbus server serves, ``plant_rt.slow_io_module.SlowIOModule``), updated at ``clock()`` at every call, so
+  writes act at once, as in ``drivers.memory``. ``drivers.modbus_backend.ModbusSlowIO`` is the Modbus TCP backend.
 
 A write the board refuses (outside a holding register's [min, max], enabling a faulted drive, an address
-that does not exist) raises ``SlowIORefused`` with the Modbus exception code.
+that does not exist) raises ``machine.modbus.SlowIORefused`` with the Modbus exception code.
 """
 
 from __future__ import annotations
@@ -20,155 +17,9 @@ from __future__ import annotations
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import Mapping
 
-from drivers import channels as ch
-from hil import params
-
-KINDS = ("input", "holding", "coil", "discrete")
-BIT_KINDS = ("coil", "discrete")
-WRITABLE = ("holding", "coil")
-#: format -> (registers, lowest raw value, highest raw value)
-FORMATS = {"uint16": (1, 0, 0xFFFF), "int16": (1, -0x8000, 0x7FFF), "uint32": (2, 0, 0xFFFFFFFF),
-           "int32": (2, -0x80000000, 0x7FFFFFFF), "bit": (1, 0, 1)}
-#: Modbus exception codes used by the board
-ILLEGAL_FUNCTION, ILLEGAL_ADDRESS, ILLEGAL_VALUE = 1, 2, 3
-EXCEPTION_NAMES = {1: "illegal function", 2: "illegal data address", 3: "illegal data value",
-                   4: "server device failure", 6: "server device busy", 11: "gateway target failed to respond"}
-
-
-class SlowIORefused(ValueError):
-    """The board refused a request; ``code`` is the Modbus exception code."""
-
-    def __init__(self, code: int, message: str):
-        super().__init__(f"{message} (Modbus exception {code}: {EXCEPTION_NAMES.get(code, 'unknown')})")
-        self.code = int(code)
-
-
-@dataclass(frozen=True)
-class Register:
-    """One entry of the register map (hil/data/modbus.toml ``[[register]]``)."""
-
-    kind: str                   # input | holding | coil | discrete
-    address: int                # 0-based protocol address
-    name: str
-    format: str                 # FORMATS
-    what: str
-    unit: str = ""
-    scale: float = 1.0          # value = raw * scale
-    minimum: float | None = None
-    maximum: float | None = None
-    channel: str | None = None  # the sensor channel a temperature register carries
-    bits: tuple[str, ...] = ()  # names of a status word's bits, bit 0 first
-
-    @property
-    def size(self) -> int:
-        return FORMATS[self.format][0]
-
-    def raw(self, value: float, saturate: bool = False) -> int:
-        """The raw integer of ``value``; out of the format's range: clipped if ``saturate``, else ValueError."""
-        if not math.isfinite(value):
-            raise ValueError(f"{self.name}: value must be finite, got {value}")
-        r = round(value / self.scale)
-        _, lo, hi = FORMATS[self.format]
-        if lo <= r <= hi:
-            return r
-        if saturate:
-            return min(max(r, lo), hi)
-        raise ValueError(f"{self.name}: {value} {self.unit} does not fit {self.format} with scale {self.scale:g}")
-
-    def encode(self, value: float, saturate: bool = False) -> list[int]:
-        """Register words of ``value`` (16-bit, unsigned, high word first)."""
-        r = self.raw(value, saturate) & ((1 << (16 * self.size)) - 1)
-        return [(r >> (16 * (self.size - 1 - i))) & 0xFFFF for i in range(self.size)]
-
-    def decode_raw(self, words) -> int:
-        """The raw integer from the register words (sign applied for int formats)."""
-        r = 0
-        for w in words:
-            r = (r << 16) | (int(w) & 0xFFFF)
-        if self.format.startswith("int") and r >= 1 << (16 * self.size - 1):
-            r -= 1 << (16 * self.size)
-        return r
-
-    def decode(self, words) -> float | int:
-        """The value of the register words: an int for scale 1, else a float in ``unit``."""
-        r = self.decode_raw(words)
-        return r if self.scale == 1 else r * self.scale
-
-    def accepts(self, raw: int) -> bool:
-        """Whether a write of ``raw`` is within [min, max] (holding registers)."""
-        v = raw * self.scale
-        eps = 1e-9 * max(1.0, abs(v))
-        return ((self.minimum is None or v >= self.minimum - eps)
-                and (self.maximum is None or v <= self.maximum + eps))
-
-
-class RegisterMap:
-    """The register map: ``map['speed_setpoint']``, ``map.table('input')`` (address order), ``map.size(kind)``.
-
-    Checked on load: known kinds and formats, unique names, each table contiguous from address 0 (one request
-    reads a whole table), bits only in coil / discrete tables, temperature channels that exist.
-    """
-
-    def __init__(self, tree: Mapping):
-        self.server = dict(tree["server"])
-        self.identity = dict(tree["identity"])
-        self.drive = dict(tree["drive"])
-        regs = []
-        for e in tree["register"]:
-            kind, fmt = e["type"], e["format"]
-            if kind not in KINDS or fmt not in FORMATS or ((fmt == "bit") != (kind in BIT_KINDS)):
-                raise ValueError(f"register {e.get('name')!r}: type {kind!r} with format {fmt!r} is not allowed")
-            if e.get("channel") is not None and e["channel"] not in ch.TEMPERATURE_NAMES:
-                raise ValueError(f"register {e['name']!r}: unknown channel {e['channel']!r}")
-            regs.append(Register(kind, int(e["address"]), e["name"], fmt, e["what"], e.get("unit", ""),
-                                 float(e.get("scale", 1.0)), e.get("min"), e.get("max"), e.get("channel"),
-                                 tuple(e.get("bits", ()))))
-        self._by_name = {r.name: r for r in regs}
-        if len(self._by_name) != len(regs):
-            raise ValueError("register names must be unique")
-        self._tables = {}
-        for kind in KINDS:
-            table = tuple(sorted((r for r in regs if r.kind == kind), key=lambda r: r.address))
-            nxt = 0
-            for r in table:
-                if r.address != nxt:
-                    raise ValueError(f"{kind} table: {r.name} at {r.address}, expected {nxt} (contiguous from 0)")
-                nxt += r.size
-            self._tables[kind] = table
-
-    @classmethod
-    def load(cls) -> "RegisterMap":
-        """The map of hil/data/modbus.toml."""
-        return cls(params.load()["modbus"])
-
-    def __getitem__(self, name: str) -> Register:
-        try:
-            return self._by_name[name]
-        except KeyError:
-            raise KeyError(f"no register {name!r}; registers: {', '.join(self._by_name)}") from None
-
-    def __iter__(self):
-        return (r for kind in KINDS for r in self._tables[kind])
-
-    def table(self, kind: str) -> tuple[Register, ...]:
-        return self._tables[kind]
-
-    def size(self, kind: str) -> int:
-        """Registers (or bits) in a table."""
-        t = self._tables[kind]
-        return t[-1].address + t[-1].size if t else 0
-
-    def decode(self, kind: str, words, start: int = 0) -> dict[str, float | int]:
-        """Values of the registers of ``kind`` fully inside ``words`` read from address ``start``."""
-        out = {}
-        for r in self._tables[kind]:
-            i = r.address - start
-            if i >= 0 and i + r.size <= len(words):
-                out[r.name] = r.decode(words[i:i + r.size])
-        return out
-
+from machine import catalogue as ch
+from machine.modbus import BIT_KINDS, RegisterMap
 
 @dataclass(frozen=True)
 class DriveStatus:
@@ -284,19 +135,18 @@ class SlowIO(ABC):
 
 
 class MemorySlowIO(SlowIO):
-    """In-process backend: a ``SlowIOModule`` on the board (the Modbus server's register image, no transport),
-    updated at every call at the board's time, so writes reach ``board.commands`` at once."""
+    """In-process backend: the board's slow-I/O module (``read``, ``write``, ``update(now_s)``, ``map``; the Modbus
+    server's register image, no transport), updated at ``clock()`` (the board's time) at every call."""
 
-    def __init__(self, board, regmap: RegisterMap | None = None):
-        from plant_rt.modbus_board import SlowIOModule   # here, not at the top: ModbusSlowIO needs no plant code
-        self.module = SlowIOModule(board, regmap)
-        super().__init__(self.module.map)
-        self._board = board
+    def __init__(self, module, clock):
+        self.module = module
+        super().__init__(module.map)
+        self._clock = clock
 
     def _read(self, kind, address, count):
-        self.module.update(self._board.plant.t)
+        self.module.update(self._clock())
         return self.module.read(kind, address, count)
 
     def _write(self, kind, address, values):
         self.module.write(kind, address, values)
-        self.module.update(self._board.plant.t)
+        self.module.update(self._clock())

@@ -8,7 +8,7 @@ what the proportional valve controller inverts.
 Measuring takes about 10 s, so the maps are kept like a lab's calibration sheet: once per process (an
 in-process LRU cache) and on disk, one small JSON file per key, until the "hardware" changes. The key is
 the sha256 of the full parameter dict ``P`` as canonical JSON (sorted keys) together with
-``CALIBRATION_VERSION`` and the source of the code the measurement runs (plant_rt/, drivers/, the DHPMS
+``CALIBRATION_VERSION`` and the source of the code the measurement runs (machine/, plant_rt/, drivers/, the DHPMS
 controller, this file); any parameter change, relevant or not, measures anew. The directory is
 ``$HIL_CACHE_DIR`` if set and non-empty, else ``$XDG_CACHE_HOME/dh-hil``, else ``~/.cache/dh-hil``;
 ``HIL_CACHE_DIR=off`` disables the disk cache (an empty value counts as unset). Files are written
@@ -35,8 +35,8 @@ import numpy as np
 from controllers.dhpms import DHPMSController
 from controllers.prop_valve import VelocityMap
 from drivers.memory import InMemoryIO
-from hil import params
-from plant_rt import boom
+from machine import boom, params
+from machine.catalogue import ACTUATORS
 from plant_rt.board import MockIOBoard
 from plant_rt.plant import Plant, PlantConfig
 from plant_rt.sensors import SensorBoard
@@ -44,11 +44,11 @@ from plant_rt.sensors import SensorBoard
 log = logging.getLogger(__name__)
 
 # Part of the disk cache's key, with the source of the code the measurement runs (_code_digest: this file,
-# plant_rt/, drivers/, controllers/dhpms.py): bump it for what that does not see, e.g. a dependency upgrade
+# machine/, plant_rt/, drivers/, controllers/dhpms.py): bump it for what that does not see, e.g. a dependency upgrade
 # that changes the numbers. Old files are then simply never read again.
 CALIBRATION_VERSION = 1
 _ROOT = Path(__file__).resolve().parents[1]
-_CODE = ("hil/calibration.py", "plant_rt", "drivers", "controllers/dhpms.py")
+_CODE = ("hil/calibration.py", "machine", "plant_rt", "drivers", "controllers/dhpms.py")
 
 
 @functools.lru_cache(maxsize=1)
@@ -64,7 +64,6 @@ def _code_digest() -> str:
 
 CACHE_ENV = "HIL_CACHE_DIR"
 CACHE_OFF = "off"
-ACTUATORS = ("lift", "tilt")
 
 
 def measure_velocity(P: dict, actuator: int, command: float, load_kg: float = 100.0, seed: int = 0) -> float:

@@ -57,7 +57,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, Callable
 
-from hil.params import ParameterError, flatten
+from machine.params import ParameterError, flatten
 
 try:  # Python >= 3.11
     import tomllib
@@ -181,7 +181,7 @@ def _sets_of(table: dict, where: str) -> tuple[str, ...]:
 
 
 def _fault_tables(raw: Any, where: str) -> tuple[dict, ...]:
-    from hil import faults as F
+    from machine import faults as F
 
     if not isinstance(raw, list):
         raise CampaignError(f"{where}: must be an array of fault tables, got {raw!r}")
@@ -208,7 +208,7 @@ def _parse_toml(set_text: str) -> Any:
 
 
 def _fault_axis(raw: Any, reference: bool) -> list[_Element]:
-    from hil import faults as F
+    from machine import faults as F
 
     if not isinstance(raw, list):
         raise CampaignError(f"faults: must be an array of tables ([[faults]]), got {raw!r}")
@@ -315,7 +315,7 @@ def load(source: str | os.PathLike) -> Campaign:
 
 
 def _load(name: str, text: str, folder: Path | None, label: str) -> Campaign:
-    from hil import faults as F
+    from machine import faults as F
     from hil import scenario as scn_mod
 
     try:
@@ -403,7 +403,7 @@ class _Probe:
 
     def __init__(self, loop):
         from hil.run import faulting
-        from plant_rt import layout as L
+        from machine import layout as L
 
         self.s, self.L = loop.plant.s, L
         self.windows = faulting.WindowStats()
@@ -440,11 +440,11 @@ class _Probe:
 
 def _run_inprocess(scn, out: Path) -> dict:
     """The run on hil.lockstep, with the bench summary's fields (truth pressures, reliefs, fault effects)."""
-    from hil import faults as F
-    from hil import params
+    from machine import faults as F
+    from machine import params
     from hil.lockstep import ClosedLoop, summary, write_recording
     from hil.run import faulting
-    from plant_rt import layout as L
+    from machine import layout as L
 
     P = params.load(scn.params_overrides())
     faults = F.parse_all(scn.data["faults"])
@@ -479,7 +479,7 @@ def _run_bench(scn, out: Path) -> dict:
 def run_one(task: dict) -> dict:
     """Run one campaign run (a ``_task`` dict) into its directory; returns its results.csv row. Picklable, for
     worker processes and Dask workers; a failing run gives a failed row, never an exception."""
-    from hil import faults as F
+    from machine import faults as F
     from hil import scenario as scn_mod
 
     out = Path(task["out"])
@@ -557,7 +557,7 @@ def row_of(s: dict) -> dict:
 
 
 def _fault_text(table: dict) -> str:
-    from hil import faults as F
+    from machine import faults as F
 
     try:
         return str(F.parse(table))
@@ -593,7 +593,8 @@ def _system(r: dict) -> str:
 
 
 def _table7_markdown(rows: list[dict]) -> str:
-    from hil import params, report
+    from machine import params
+    from hil import report
 
     groups: dict = {}
     for r in _ok(rows):
@@ -612,7 +613,8 @@ def _table7_markdown(rows: list[dict]) -> str:
 
 
 def _simulation_markdown(rows: list[dict]) -> str:
-    from hil import experiment, params
+    from hil import experiment
+    from machine import params
 
     table: dict = {}
     for r in _ok(rows):
@@ -666,7 +668,7 @@ def _fault_at(r: dict) -> float | None:
 
 
 def _faults_markdown(rows: list[dict]) -> str:
-    from hil import faults as F
+    from machine import faults as F
 
     refs = {r["group"]: r for r in rows if not r["faults"] and r["status"] == "ok"}
     ref_of = {r["id"]: refs.get(r["group"]) for r in rows}

@@ -20,7 +20,7 @@ import argparse
 import sys
 import time
 
-from hil.params import ParameterError
+from machine.params import ParameterError
 
 COMMANDS = {"run": "run a scenario on the bench (separate processes over the virtual CAN bus)",
             "scenarios": "list the built-in scenarios",
@@ -107,14 +107,14 @@ def main(argv=None) -> int:
                 print(f"{name:<{w}}  {text}")
             return 0
         if cmd == "faults":
-            from hil import faults
+            from machine import faults
             print(faults.describe_kinds())
             return 0
         if cmd == "rerun":
             from hil import rerun
             return rerun.main(rest)
         if cmd == "replay":
-            from recordings import replay
+            from hil import replay
             return replay.main(rest)
         if cmd == "campaign":
             from hil import campaign
@@ -134,7 +134,7 @@ def main(argv=None) -> int:
             from hil import experiment
             return experiment.main(rest)
         if cmd == "params":
-            from hil import params
+            from machine import params
             for name in params.files():
                 print(name)
             return 0

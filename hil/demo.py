@@ -13,8 +13,9 @@ import time
 import numpy as np
 
 from controllers.dhpms import DHPMSController
-from hil import params
-from plant_rt import layout as L
+from machine import params
+from machine.catalogue import valve_index
+from machine import layout as L
 from plant_rt.coil_drive import CoilDriveStage
 from plant_rt.plant import Plant, PlantConfig
 
@@ -25,10 +26,6 @@ SCHEDULE = (
     (1.0, 3.0, {"lift.PA": (2, 3), "lift.BT": (3, 4), "tilt.PB": (2, 3), "tilt.AT": (3, 4)}),
     (3.5, 5.5, {"lift.PB": (2, 3), "lift.AT": (3, 4), "tilt.PA": (2, 3), "tilt.BT": (3, 4)}),
 )
-
-
-def valve_index(actuator: str, dfcu: str, bit: int) -> int:
-    return L.ACTUATORS.index(actuator) * 24 + L.DFCUS.index(dfcu) * 6 + bit
 
 
 def schedule_command(t: float) -> np.ndarray:

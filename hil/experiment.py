@@ -18,7 +18,8 @@ import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 
-from hil import params, report
+from machine import params
+from hil import report
 from hil.lockstep import ClosedLoop, RunSpec
 
 SYSTEMS = {"prop_1pS": ("proportional", "common"), "prop_2pS": ("proportional", "independent"),

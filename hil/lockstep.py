@@ -3,7 +3,7 @@
 Per 1 ms I/O period the controller stack (``hil.stack``: the thesis's controllers behind the drivers)
 runs on the board's latest sensor frame, then the board advances the plant one period. The controllers see
 only the drivers. Deterministic: the same spec and seed give bit-identical results. Plant, board, sensor and controller-timing
-faults (``faults=``, ``hil.faults.Fault``s) act as in ``hil run``; bus faults need the bench bus. The same stack runs
+faults (``faults=``, ``machine.faults.Fault``s) act as in ``hil run``; bus faults need the bench bus. The same stack runs
 in the controller process of ``hil run`` with the CAN backend instead (``hil.run``).
 """
 
@@ -15,11 +15,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from drivers.memory import InMemoryIO
-from hil import params
+from machine import params
 from hil.stack import CONTROLLERS, VALVES_OF, ControllerStack, lowest_natural_frequency, trajectory_of
 from hil import stack as _stack
-from plant_rt import boom
-from plant_rt import layout as L
+from machine import boom
+from machine import layout as L
 from plant_rt.board import MockIOBoard
 from plant_rt.plant import Plant, PlantConfig
 from plant_rt.sensors import SensorBoard
@@ -97,7 +97,7 @@ class ClosedLoop:
         self.injector = self.timing = None
         self.fault_events: list = []
         if self.faults:
-            from hil.faults import FaultError, TimingFaults
+            from machine.faults import FaultError, TimingFaults
             from plant_rt.faults import FaultInjector
 
             bus = [str(f) for f in self.faults if f.where == "bus"]

@@ -151,7 +151,7 @@ def read_recording(path, codec=None) -> Recording:
     """The scenario, the frames grouped by period and the '/loop' rows of ``path``; RerunError if it is not a
     readable lockstep recording of ``hil run``."""
     from drivers.replay_backend import message_of
-    from hil.can.codec import FrameError, default_codec
+    from machine.can.codec import FrameError, default_codec
     from hil.stack import LOOP_SIGNALS, LOOP_WIDTH
     from recordings.reader import Reader, RecordingError
 
@@ -241,7 +241,7 @@ class _Compare:
         d.max_abs = max(d.max_abs, diff)
 
     def _group(self, msgs) -> dict[str, list]:
-        from hil.can.codec import FrameError
+        from machine.can.codec import FrameError
 
         out: dict[str, list] = {}
         for m in msgs:
@@ -296,7 +296,7 @@ class _Compare:
 
 # ---------------------------------------------------------------------------------------------- the rerun
 def _scenario(text: str, sets):
-    from hil import faults
+    from machine import faults
     from hil import scenario as scn_mod
 
     with tempfile.NamedTemporaryFile("w", suffix=".toml", prefix="rerun-scenario-", delete=False) as f:
@@ -312,10 +312,10 @@ def rerun(path, sets=(), *, counters: bool = False) -> Report:
     compare; raises RerunError (bad file, realtime recording) or ParameterError (bad ``--set``)."""
     from drivers.can_backend import STOPPING, BoardTimeout
     from drivers.replay_backend import ReplayIO
-    from hil import params
-    from hil.can.codec import default_codec
+    from machine import params
+    from machine.can.codec import default_codec
     from hil.can.netem import CanFaultFilter
-    from hil.faults import TimingFaults
+    from machine.faults import TimingFaults
     from hil.run import faulting
     from hil.run.controller import lockstep_period
     from hil.stack import LOOP_WIDTH, ControllerStack, trajectory_of
@@ -382,7 +382,7 @@ def rerun(path, sets=(), *, counters: bool = False) -> Report:
 
 
 def main(argv=None) -> int:
-    from hil.params import ParameterError
+    from machine.params import ParameterError
 
     ap = argparse.ArgumentParser(prog="hil rerun", description="Feed a lockstep recording's sensor frames to the "
                                  "controllers (open loop) and report, signal by signal, where their outputs differ "

@@ -14,7 +14,7 @@ the ``--set`` it comes from, the field path and what is allowed.
     [run]        seed, time, duration_s, motion_dt_s
     [plant]      tank_gauge_Pa
     [bench]      watchdog_ms, heartbeat_ms, frame_timeout_s
-    [params]     dotted overrides of hil/data ("mbc.dp.target_Pa" = 1.6e6)
+    [params]     dotted overrides of machine/data ("mbc.dp.target_Pa" = 1.6e6)
     [[faults]]   kind, target, at_s, until_s, ... (plain tables; kinds are checked by a caller's hook)
 """
 
@@ -32,7 +32,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from hil import params as hil_params
+from machine import params as hil_params
 
 try:  # Python >= 3.11
     import tomllib
@@ -122,7 +122,7 @@ def _schema() -> dict[str, dict[str, _Field]]:
     """The sections and their fields, in file order (imported lazily: the choices live in heavy modules)."""
     from controllers.trajectory import DIRECTIONS, SPEEDS
     from hil.lockstep import CONTROLLERS
-    from plant_rt.layout import ACTUATORS
+    from machine.layout import ACTUATORS
     from plant_rt.plant import SUPPLY_TYPES, VALVE_TYPES
 
     points = tuple(k[:-2] for k in hil_params.load()["boom"]["test_points"] if k.endswith("_m"))
@@ -477,7 +477,7 @@ class Scenario:
         return {"name": self.name, "source": self.source, "sets": list(self.sets), **copy.deepcopy(self.data)}
 
     def params_overrides(self) -> dict:
-        """Dotted-key overrides for ``hil.params.load``, checked against the parameter files."""
+        """Dotted-key overrides for ``machine.params.load``, checked against the parameter files."""
         overrides = dict(self.data["params"])
         _check_params(overrides, lambda key: f"scenario {self.name}: ")
         return overrides
@@ -485,7 +485,7 @@ class Scenario:
     def trajectory(self, P: dict):
         """The reference of [trajectory]: a Circle, Steps or Trapezoid on the boom of ``P``."""
         from controllers.trajectory import Circle, Kinematics, Steps, Trapezoid
-        from plant_rt.layout import ACTUATORS
+        from machine.layout import ACTUATORS
 
         tr = self.data["trajectory"]
         if tr["kind"] == "circle":

@@ -21,9 +21,10 @@ from controllers.mbc.controller import ActuatorMeasurement, MBCController
 from controllers.position import PositionController
 from controllers.prop_valve import ProportionalValveController
 from controllers.trajectory import Circle
-from hil import params
-from plant_rt import boom
-from plant_rt import layout as L
+from machine import params
+from machine import boom
+from machine import catalogue
+from machine import layout as L
 
 CONTROLLERS = {"mbc_orig": "MBC_Orig", "mbc_two_act": "MBC_TwoActMod", "mbc_pres_tank": "MBC_PresTankMod",
                "emulated_prop": None, "proportional": None}
@@ -188,9 +189,9 @@ class ControllerStack:
             out = self.valve_ctl.step(v_cst, t)
         self.out = out
         on = np.zeros(L.N_DVS, dtype=bool)
-        for a, name in enumerate(L.ACTUATORS):
+        for a, name in enumerate(catalogue.ACTUATORS):
             for d, u in enumerate(out[name].states):
-                for b in range(L.N_BITS):
+                for b in range(catalogue.BITS):
                     on[a * 24 + d * 6 + b] = bool((int(u) >> b) & 1)
         io.valves.set_all(on)
         self.p_ref = np.array(out.pS_ref_line, float)
@@ -221,7 +222,7 @@ def mode_times(log: dict, dt: float, name_of=None) -> dict:
     """Seconds spent in each actual mode, per actuator; ``name_of(number)`` names the mode (the MBC
     variant's numbering of Table 3), else the number is the key."""
     out = {}
-    for a, name in enumerate(L.ACTUATORS):
+    for a, name in enumerate(catalogue.ACTUATORS):
         m = log["mode_a"][:, a]
         out[name] = {(name_of(int(k)) if name_of else str(int(k))): float((m == k).sum() * dt)
                      for k in np.unique(m)}

@@ -9,25 +9,12 @@ backend (in memory here, CAN over Zenoh in the bench).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import numpy as np
 
-from plant_rt import layout as L
+from machine import layout as L
+from machine.frames import ActuatorCommands
 from plant_rt.coil_drive import CoilDriveStage
 from plant_rt.plant import Plant
-
-
-@dataclass
-class ActuatorCommands:
-    """Everything the boards accept from the controllers, held until replaced."""
-
-    valves_on: np.ndarray = field(default_factory=lambda: np.zeros(L.N_DVS, dtype=bool))
-    spool: np.ndarray = field(default_factory=lambda: np.zeros(L.N_ACT))          # amplifier command -1..1
-    dhpms_mode: np.ndarray = field(default_factory=lambda: np.zeros(L.N_DHV))
-    dhpms_on: np.ndarray = field(default_factory=lambda: np.zeros(L.N_DHV))
-    dhpms_off: np.ndarray = field(default_factory=lambda: np.zeros(L.N_DHV))
-    speed_ref: float | None = None                                              # rad/s; None: keep
 
 
 class MockIOBoard:

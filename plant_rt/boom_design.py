@@ -20,7 +20,7 @@ cylinder attachment points and the circle are chosen here to meet the thesis's o
 Besides, the whole strokes must be usable (no toggle, no elbow or wrap change from end stop to end stop),
 the circle stays above the lower test point and the lift cylinder's base pin above the floor.
 
-``python -m plant_rt.boom_design`` prints the figures of the geometry in ``hil/data/boom.toml`` (the
+``python -m plant_rt.boom_design`` prints the figures of the geometry in ``machine/data/boom.toml`` (the
 comment block there). ``--optimise`` runs a differential-evolution search followed by Nelder-Mead and
 prints the geometry it finds; ``--from-toml`` puts the stored geometry into the initial population.
 ``--recuperation`` runs a local search from the stored geometry for the largest tilt recuperation force
@@ -39,8 +39,8 @@ import numba
 import numpy as np
 import scipy.optimize
 
-from hil import params
-from plant_rt import boom
+from machine import params
+from machine import boom
 
 LPM = 6e4  # (l/min) per (m^3/s)
 

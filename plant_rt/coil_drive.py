@@ -12,7 +12,7 @@ import numpy as np
 
 
 class CoilDriveStage:
-    """48 boost/hold drivers for the DVS coils (valve numbering of ``plant_rt.layout``)."""
+    """48 boost/hold drivers for the DVS coils (valve numbering of ``machine.layout``)."""
 
     def __init__(self, P: dict, io_period_s: float, n: int = 48):
         coil = P["dvs"]["coil"]

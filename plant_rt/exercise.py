@@ -12,8 +12,8 @@ import math
 
 import numpy as np
 
-from plant_rt import boom
-from plant_rt import layout as L
+from machine import boom
+from machine import layout as L
 from plant_rt.coil_drive import CoilDriveStage
 from plant_rt.plant import Plant
 

@@ -3,7 +3,7 @@
 ``FaultInjector`` is called by the plant process once per I/O period, before the board steps:
 
 * valves (``valve_stuck_closed``/``_open``, ``valve_slow``): the kernel inputs ``valve_stuck`` and
-  ``valve_extra_delay`` (``plant_rt.layout``); the coil and the shaft-angle windows keep working, the poppet
+  ``valve_extra_delay`` (``machine.layout``); the coil and the shaft-angle windows keep working, the poppet
   does not follow (or follows late);
 * coil drivers (``coil_no_boost``, ``coil_hold_lost``): the board's driver stage (``plant_rt.coil_drive``);
 * sensors: ``SensorBoard.inject`` (raw codes and counts; the drivers decode them as usual);
@@ -11,7 +11,7 @@
 
 Several faults on one place combine in index order (the later one wins a field it sets); when the last ends,
 the value the place had before the first started is restored. Bus and timing faults are not the plant's:
-they are ignored here (``hil.can.netem``, ``hil.faults.TimingFaults``).
+they are ignored here (``hil.can.netem``, ``machine.faults.TimingFaults``).
 """
 
 from __future__ import annotations
@@ -19,8 +19,8 @@ from __future__ import annotations
 from dataclasses import asdict, replace
 from typing import Any, Iterable
 
-from hil.faults import (VALVE_NAMES, Fault, FaultError, FaultEvent, Schedule, fault_rng, leak_conductance)
-from plant_rt import layout as L
+from machine.faults import (VALVE_NAMES, Fault, FaultError, FaultEvent, Schedule, fault_rng, leak_conductance)
+from machine import layout as L
 from plant_rt.sensors import SensorFault
 
 PLANT_SIDE = ("plant", "board", "sensor")
@@ -43,7 +43,7 @@ class FaultInjector:
     """Starts and ends the plant, board and sensor faults of a run; ``before_period(t)`` once per I/O period.
 
     ``board`` is needed for coil faults, ``sensors`` (the board's ``SensorBoard`` by default) for sensor
-    faults; ``seed`` seeds the random sensor faults (one stream per fault, ``hil.faults.fault_rng``).
+    faults; ``seed`` seeds the random sensor faults (one stream per fault, ``machine.faults.fault_rng``).
     """
 
     def __init__(self, faults: Iterable[Fault], plant, board=None, sensors=None, seed: int = 0):

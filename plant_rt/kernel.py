@@ -23,9 +23,9 @@ import math
 import numpy as np
 from numba import njit
 
-from plant_rt import boom
+from machine import boom
 from plant_rt.fluid import enthalpy, oil_for_pressure, pressure_of
-from plant_rt.layout import *  # noqa: F401,F403  (index constants)
+from machine.layout import *  # noqa: F401,F403  (index constants)
 from plant_rt.orifice import eq3, sqrt_orifice
 from plant_rt.valves import armature_step, coil_step, crossing_time
 

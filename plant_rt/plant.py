@@ -1,6 +1,6 @@
 """The emulated machine as a system with explicit inputs, state and outputs (in the manner of Drake).
 
-``Plant`` builds the compiled kernel's arrays from the parameter files (``hil.params``), advances one I/O
+``Plant`` builds the compiled kernel's arrays from the parameter files (``machine.params``), advances one I/O
 period per ``step()`` and exposes the true physical state and sensor-level truth by name. It knows
 nothing of CAN, Zenoh or MCAP: the mock I/O board and the in-memory drivers sit on top of it.
 """
@@ -12,9 +12,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hil import params as hil_params
-from plant_rt import boom, kernel
-from plant_rt import layout as L
+from machine import params as hil_params
+from machine import boom
+from plant_rt import kernel
+from machine import catalogue
+from machine import layout as L
 from plant_rt.fluid import oil_for_pressure, stored_energy
 from plant_rt.orifice import valve_rows
 
@@ -44,7 +46,7 @@ class PlantConfig:
 
 
 class _View:
-    """Named numpy views into a flat array, laid out by ``plant_rt.layout``."""
+    """Named numpy views into a flat array, laid out by ``machine.layout``."""
 
     def __init__(self, array: np.ndarray, fields: dict[str, tuple[int, int]]):
         object.__setattr__(self, "_a", array)
@@ -190,7 +192,7 @@ class Plant:
         dt = P["fluid"]["orifice"]["laminar_dp_Pa"]
         at, bt = self.tank_notch_sets(P, self.tank_gauge)
         rows = []
-        for act in L.ACTUATORS:
+        for act in catalogue.ACTUATORS:
             for notch in ("PA", at, "PB", bt):
                 v = P["valves"][act][notch]
                 rows.append(valve_rows(v["Kv1"], v["x1"], v["b1"], v["Kv2"], v["x2"], v["b2"], dt))
@@ -233,7 +235,7 @@ class Plant:
             stroke = prm[L.P_CSTROKE + a]
             if not (0.0 <= xa <= stroke) or not math.isfinite(xa):
                 raise hil_params.ParameterError(
-                    f"the pose puts the {L.ACTUATORS[a]} cylinder at x = {xa * 1e3:.1f} mm, outside its stroke "
+                    f"the pose puts the {catalogue.ACTUATORS[a]} cylinder at x = {xa * 1e3:.1f} mm, outside its stroke "
                     f"0..{stroke * 1e3:.0f} mm")
         s[L.S_Q], s[L.S_Q + 1] = q1, q2
         s[L.S_QD:L.S_QD + 2] = 0.0
@@ -327,11 +329,11 @@ class Plant:
         return {"E_PM": float(s[L.S_E_PM]), "E_IN": s[L.S_E_IN:L.S_E_IN + 2].copy(),
                 "E_OUT": s[L.S_E_OUT:L.S_E_OUT + 2].copy(), "E_tank": float(s[L.S_E_TANK]),
                 "E_load_change": float(s[L.S_E_LOAD]),
-                "losses": dict(zip(L.LOSS_NAMES, s[L.S_LOSS:L.S_LOSS + L.N_LOSS].tolist()))}
+                "losses": dict(zip(catalogue.LOSS_NAMES, s[L.S_LOSS:L.S_LOSS + L.N_LOSS].tolist()))}
 
 
 def coil_times(coil: dict) -> tuple[float, float]:
-    """Electrical part of the DVS switching delays with the nominal drive (hil/data/dvs.toml [coil]).
+    """Electrical part of the DVS switching delays with the nominal drive (machine/data/dvs.toml [coil]).
 
     Opening: time for the boost to raise the current from 0 to i_pull. Closing: time for the current to
     fall from the hold level to i_drop through the flyback clamp.

@@ -1,6 +1,6 @@
 """The sensor side of the lab's boards: what the sensors and converters output, as raw codes, once per I/O period.
 
-Thesis section 4.4 (Table 1) names the chain; hil/data/sensors.toml holds its numbers and their sources.
+Thesis section 4.4 (Table 1) names the chain; machine/data/sensors.toml holds its numbers and their sources.
 ``SensorBoard.sample(plant)`` turns the plant's truth at the end of a 1 ms period into a ``RawFrame``:
 
 * analogue channels (7 Trafag NAH pressures, the T40B torque, 48 coil currents, 2 PT100 temperatures):
@@ -31,31 +31,11 @@ from types import MappingProxyType
 
 import numpy as np
 
-from plant_rt import layout as L
+from machine import layout as L
 
-# ---- the sensor catalogue --------------------------------------------------------------------------------
-PRESSURE_NAMES = ("pressure.line.A", "pressure.line.B", "pressure.lift.A", "pressure.lift.B",
-                  "pressure.tilt.A", "pressure.tilt.B", "pressure.tank")
-ENCODER_NAMES = ("encoder.lift", "encoder.tilt")
-FLOW_NAMES = ("flow.line.A", "flow.line.B")
-TORQUE_NAME = "torque.shaft"
-SPEED_NAME = "speed.shaft"
-TEMPERATURE_NAMES = ("temperature.oil.tank", "temperature.oil.return")
-#: coil a*24 + d*6 + k of plant_rt.layout: actuator a, DFCU d (PA, AT, PB, BT), bit k
-COIL_NAMES = tuple(f"coil.{a}.{d}.{k}" for a in L.ACTUATORS for d in L.DFCUS for k in range(L.N_BITS))
-SENSOR_NAMES = (PRESSURE_NAMES + ENCODER_NAMES + FLOW_NAMES + (TORQUE_NAME, SPEED_NAME)
-                + TEMPERATURE_NAMES + COIL_NAMES)
-
-#: what a fault's bias / noise acts on, per sensor (gain is a factor on the same measurand)
-SENSOR_UNITS = {
-    **{n: "Pa (gauge pressure)" for n in PRESSURE_NAMES},
-    **{n: "m (cylinder position; gain scales the travel since the board started)" for n in ENCODER_NAMES},
-    **{n: "m^3/s (flow, integrated by the meter)" for n in FLOW_NAMES},
-    TORQUE_NAME: "N m",
-    SPEED_NAME: "rad/s (shaft speed, integrated into the pulse count; gain scales the angle increments)",
-    **{n: "degC" for n in TEMPERATURE_NAMES},
-    **{n: "A (coil current)" for n in COIL_NAMES},
-}
+from machine.catalogue import (COIL_NAMES, COUNTER_NAMES, PRESSURE_NAMES, SENSOR_NAMES, TEMPERATURE_NAMES,
+                               TORQUE_NAME)
+from machine.frames import RawFrame
 
 
 @dataclass(frozen=True)
@@ -88,31 +68,9 @@ class SensorFault:
     missed_counts: float = 0.0
 
 
-@dataclass(frozen=True)
-class RawFrame:
-    """One I/O period of the boards' raw outputs. Arrays are read-only; orders follow the catalogue."""
-
-    seq: int                        # frame number since the board started (0 = power-up frame)
-    t_us: int                       # board timestamp at the end of the period [us]
-    pressure_code: np.ndarray       # int16[7] ADC codes, PRESSURE_NAMES order
-    encoder_count: np.ndarray       # uint32[2] quadrature counts (32-bit, wrap), ENCODER_NAMES order
-    encoder_edge_us: np.ndarray     # int64[2] board time of the last count edge [us]; -1 before the first
-    flow_count: np.ndarray          # uint32[2] flow meter quadrature counts, FLOW_NAMES order
-    flow_edge_us: np.ndarray        # int64[2]
-    torque_code: int                # int16 ADC code of the torque flange's voltage output
-    shaft_count: int                # uint32 speed pick-up quadrature count
-    shaft_edge_us: int              # board time of its last edge [us]; -1 before the first
-    shaft_index_count: int          # uint32 shaft_count latched at the last reference pulse
-    shaft_index_us: int             # board time of the last reference pulse [us]; -1 before the first
-    temperature_code: np.ndarray    # uint16[2] RTD converter codes (R / R_ref * 2^bits), TEMPERATURE_NAMES order
-    coil_code: np.ndarray           # uint16[48] coil current ADC codes, COIL_NAMES order
-
-
 # ---- the board ---------------------------------------------------------------------------------------------
 #: analogue channels in one vector: the linear ones (pressures, torque, coil currents), then the PT100s
 ANALOG_NAMES = PRESSURE_NAMES + (TORQUE_NAME,) + COIL_NAMES + TEMPERATURE_NAMES
-#: counter channels in one vector: encoders, flow meters, the speed pick-up
-COUNTER_NAMES = ENCODER_NAMES + FLOW_NAMES + (SPEED_NAME,)
 _NP, _NC = len(PRESSURE_NAMES), len(COIL_NAMES)
 _TQ = _NP                           # torque index in the analogue vector
 _CO = slice(_NP + 1, _NP + 1 + _NC)  # coil currents
@@ -126,7 +84,7 @@ _ARRAY_FIELDS = ("pressure_code", "encoder_count", "encoder_edge_us", "flow_coun
 class SensorBoard:
     """The lab's sensors and converter boards, sampled once per I/O period: ``sample(plant) -> RawFrame``.
 
-    ``P`` is the parameter tree of ``hil.params.load()`` (``P['sensors']`` is hil/data/sensors.toml);
+    ``P`` is the parameter tree of ``machine.params.load()`` (``P['sensors']`` is machine/data/sensors.toml);
     ``seed`` makes the noise and the counters' initial phases reproducible. ``datasheet`` is the sensors
     table as a lab's calibration sheet: what the drivers decode with (faults do not change it).
 
@@ -311,7 +269,7 @@ class SensorBoard:
     def sample(self, plant) -> RawFrame:
         """The raw frame at the end of the period the plant has just completed.
 
-        Reads only the plant's public truth: ``plant.t``, ``plant.s`` / ``plant.u`` by ``plant_rt.layout``
+        Reads only the plant's public truth: ``plant.t``, ``plant.s`` / ``plant.u`` by ``machine.layout``
         and ``plant.cylinders()``. Sampling twice at the same time returns the same frame.
         """
         t = float(plant.t)

@@ -4,7 +4,7 @@ Section 6.1.4 / App. C model a valve as a delay plus a rate limiter (open 6 + 4 
 DVS; 1 + 0.5 ms for the DHPMS port valves). Section 4.2 adds the drive: a 4 ms 48 V boost, then 12 V hold.
 The coil here is a first-order R-L circuit whose current pulls the armature in above ``i_pull`` and lets
 it drop below ``i_drop``; the electrical time to those thresholds is part of the delays above (see
-hil/data/dvs.toml), so a nominal drive reproduces the thesis's switching times while a missing boost or a
+machine/data/dvs.toml), so a nominal drive reproduces the thesis's switching times while a missing boost or a
 lost hold are real faults. Event times are resolved inside an integration step, so the valve's motion
 does not depend on the step size.
 """

@@ -1,17 +1,10 @@
 """The bench's standard recording channels: topic names, kinds and field lists.
 
 Plain data, no coupling to the plant or controller code: the processes that own the values fill them in
-this order. Sizes follow the machine (2 actuators x 4 DFCUs x 6 valves = 48 DVS valves, 6 DHPMS pistons x 3
-port valves = 18, so 66 on/off valves; 6 DHPMS chambers, 2 supply lines, 4 cylinder chambers, 2 joints).
-
-Array order, everywhere:
-
-* DVS valve ``a*24 + d*6 + k``: actuator a (0 lift, 1 tilt), DFCU d (0 PA, 1 AT, 2 PB, 3 BT), bit k
-  (0 = smallest orifice); DHPMS port valve ``48 + i*3 + j`` in ``valve_opening``, or ``i*3 + j`` in
-  DHPMS-only arrays: piston i (0..5 = pistons 1..6), port j (0 line A, 1 line B, 2 tank). ``VALVE_NAMES``
-  spells them as the fault targets do (``lift.PA.0`` .. ``tilt.BT.5``, ``dhpms.1.A`` .. ``dhpms.6.T``).
-* cylinder chambers ``2*a + c`` (c = 0 A side, 1 B side); lines 0 = A, 1 = B.
-* DFCU state codes: the 6-bit valve pattern of a DFCU (bit k = valve k open), ``a*4 + d``.
+this order. Sizes, array orders and names follow the machine's catalogue (``machine.catalogue``: 48 DVS valves
+then 18 DHPMS port valves in ``valve_opening``, spelled as ``machine.catalogue.VALVE_NAMES``; 6 DHPMS
+chambers, 2 supply lines, 4 cylinder chambers, 2 joints). DFCU state codes: the 6-bit valve pattern of a DFCU
+(bit k = valve k open), ``a*4 + d``.
 
 Units: SI (Pa, m, m/s, rad, rad/s, N m, m^3/s, A, J); times in the message times (ns), ``t`` in s.
 Use ``declare(rec)`` to declare them all on a ``Recorder`` and get the handles.
@@ -22,30 +15,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
+from machine.catalogue import N_ACT, N_CYL_CH, N_DFCU, N_DVS, N_LINES, N_LOSS, N_ON_OFF, N_PORT_VALVES, PISTONS
+
 from . import schemas as S
 from .writer import _struct_name_for
-
-N_ACT, N_DFCU, N_BITS = 2, 4, 6
-N_DVS = N_ACT * N_DFCU * N_BITS          # 48
-N_PIST, N_PORT = 6, 3
-N_DHV = N_PIST * N_PORT                  # 18
-N_VALVES = N_DVS + N_DHV                 # 66
-N_CHAMBERS = 6
-N_LINES = 2
-N_CYL_CH = 4
-ACTUATORS = ("lift", "tilt")
-DFCUS = ("PA", "AT", "PB", "BT")
-PORTS = ("A", "B", "T")
-LOSS_PLACES = (
-    "dhpms_valves_A", "dhpms_valves_B", "dhpms_valves_T", "dhpms_relief", "dhpms_leakage", "dhpms_friction",
-    "lift_PA", "lift_AT", "lift_PB", "lift_BT", "tilt_PA", "tilt_AT", "tilt_PB", "tilt_BT",
-    "lift_compensator", "tilt_compensator", "valve_leakage", "anti_cavitation", "cylinder_relief",
-    "line_relief", "line_leak", "lift_friction", "tilt_friction", "lift_end_stop", "tilt_end_stop",
-)
-N_LOSS = len(LOSS_PLACES)
-
-VALVE_NAMES = tuple([f"{a}.{d}.{k}" for a in ACTUATORS for d in DFCUS for k in range(N_BITS)]
-                    + [f"dhpms.{i + 1}.{p}" for i in range(N_PIST) for p in PORTS])
 
 # ---- topics ------------------------------------------------------------------------------------------
 PLANT_TRUTH = "/plant/truth"
@@ -116,7 +89,7 @@ def _arr(code: str, n: int) -> str:
 PLANT_TRUTH_FIELDS: dict[str, str] = {
     "t": "f8",                                   # plant time of the sample [s]
     "theta": "f8", "omega": "f8", "torque": "f8",  # DHPMS shaft angle [rad], speed [rad/s], torque [N m]
-    "p_chamber": _arr("f8", N_CHAMBERS),         # DHPMS chamber pressures [Pa]
+    "p_chamber": _arr("f8", PISTONS),         # DHPMS chamber pressures [Pa]
     "p_line": _arr("f8", N_LINES),               # supply line pressures [Pa]
     "p_cyl": _arr("f8", N_CYL_CH),               # cylinder chamber pressures [Pa]
     "q": _arr("f8", 2), "qd": _arr("f8", 2),     # boom joint angles [rad] and rates [rad/s]
@@ -124,18 +97,18 @@ PLANT_TRUTH_FIELDS: dict[str, str] = {
     "tip": _arr("f8", 2),                        # tip position x, y [m]
     "q_line": _arr("f8", N_LINES),               # DHPMS flow into each line [m^3/s]
     "q_cyl": _arr("f8", N_CYL_CH),               # flow into each cylinder chamber [m^3/s]
-    "valve_opening": _arr("f8", N_VALVES),       # 0..1, 48 DVS then 18 DHPMS port valves
+    "valve_opening": _arr("f8", N_ON_OFF),       # 0..1, 48 DVS then 18 DHPMS port valves
     "coil_current": _arr("f8", N_DVS),           # DVS coil currents [A]
     "E_PM": "f8", "E_IN": _arr("f8", N_LINES), "E_OUT": _arr("f8", N_ACT),  # energies since start [J]
-    "losses": _arr("f8", N_LOSS),                # dissipated energy by place (LOSS_PLACES) [J]
+    "losses": _arr("f8", N_LOSS),                # dissipated energy by place (LOSS_NAMES) [J]
     "stored": "f8",                              # stored energy (oil + boom) [J]
-    "cavitating": _arr("bool", N_CYL_CH + N_CHAMBERS),
+    "cavitating": _arr("bool", N_CYL_CH + PISTONS),
     "relief_open": _arr("bool", 4),              # DHPMS, lines, cylinder reliefs
 }
 
 SENSORS_FIELDS: dict[str, str] = {
     "t": "f8", "seq": "u4",
-    "p_line": _arr("f8", N_LINES), "p_cyl": _arr("f8", N_CYL_CH), "p_chamber": _arr("f8", N_CHAMBERS),
+    "p_line": _arr("f8", N_LINES), "p_cyl": _arr("f8", N_CYL_CH), "p_chamber": _arr("f8", PISTONS),
     "x_cyl": _arr("f8", N_ACT), "v_cyl": _arr("f8", N_ACT),
     "shaft_speed": "f8", "shaft_angle": "f8", "torque": "f8",
     "q_flow": _arr("f8", N_LINES), "oil_temp": _arr("f8", 2),
@@ -164,8 +137,8 @@ CONTROLLER_MBC_FIELDS: dict[str, str] = {
 
 CONTROLLER_DHPMS_FIELDS: dict[str, str] = {
     "t": "f8",
-    "piston_mode": _arr("i4", N_PIST),            # per piston: 0 idle, 1 pump A, 2 pump B, -1 motor A, -2 motor B
-    "port_cmd": _arr("bool", N_DHV),              # i*3 + j
+    "piston_mode": _arr("i4", PISTONS),            # per piston: 0 idle, 1 pump A, 2 pump B, -1 motor A, -2 motor B
+    "port_cmd": _arr("bool", N_PORT_VALVES),              # i*3 + j
     "p_ref": _arr("f8", N_LINES), "p_meas": _arr("f8", N_LINES),
     "q_demand": _arr("f8", N_LINES), "q_est": _arr("f8", N_LINES),
     "shaft_speed_ref": "f8", "shaft_angle": "f8",

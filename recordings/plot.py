@@ -33,6 +33,8 @@ from typing import Any, Callable
 
 import numpy as np
 
+from machine import catalogue as cat
+
 from . import channels as C
 from .inspect import (UnreadableRecording, controller_of, fault_windows, open_reader, scenario_of,
                       time_origin_ns, variant_of)
@@ -114,14 +116,14 @@ class Run:
         return 0 if self.common else a
 
     def line_title(self, a: int) -> str:
-        act = C.ACTUATORS[a]
+        act = cat.ACTUATORS[a]
         return f"{act}: common line A" if self.common else f"{act}: line {LINE_NAMES[a]}"
 
     @property
     def params(self) -> dict:
-        """The parameters of the run: hil/data with the scenario's overrides (their defaults if those fail)."""
+        """The parameters of the run: machine/data with the scenario's overrides (their defaults if those fail)."""
         if self._params is None:
-            from hil import params
+            from machine import params
 
             try:
                 self._params = params.load(params.flatten(self.scenario.get("params", {})))
@@ -201,7 +203,7 @@ def fig_tracking(run: Run, opts: Options):
     t = lp["_t"]
     moving = lp["moving"] > 0.5
     fig, axes = _figure(run, opts, "positions, velocities and tracking", 3, 2)
-    for a, act in enumerate(C.ACTUATORS):
+    for a, act in enumerate(cat.ACTUATORS):
         ax = axes[0, a]
         ax.plot(t, lp["x_ref"][:, a] * MM, "k--", lw=1.0, label="x_ref")
         ax.plot(t, lp["x"][:, a] * MM, lw=1.0, label="x (encoder)")
@@ -248,7 +250,7 @@ def fig_modes(run: Run, opts: Options):
     dt = float(np.median(np.diff(t))) if t.size > 1 else 0.0
     fig, axes = _figure(run, opts, f"target and actual modes ({run.variant.name if run.variant else 'mode numbers'})",
                         1, 2)
-    for a, act in enumerate(C.ACTUATORS):
+    for a, act in enumerate(cat.ACTUATORS):
         ax = axes[0, a]
         ax.step(t, mt[:, a], where="post", color="k", ls="--", lw=1.6, alpha=0.6, label="target")
         ax.step(t, ma[:, a], where="post", color="tab:blue", lw=1.0, label="actual")
@@ -270,12 +272,12 @@ def fig_dfcu(run: Run, opts: Options):
     mb = _need(run, C.CONTROLLER_MBC)
     t = mb["_t"]
     u = mb["dfcu_state"]
-    fig, axes = _figure(run, opts, "DFCU states", C.N_DFCU, 2)
-    full = 2 ** C.N_BITS - 1
-    for a, act in enumerate(C.ACTUATORS):
-        for d, dn in enumerate(C.DFCUS):
+    fig, axes = _figure(run, opts, "DFCU states", cat.N_DFCU, 2)
+    full = 2 ** cat.BITS - 1
+    for a, act in enumerate(cat.ACTUATORS):
+        for d, dn in enumerate(cat.DFCUS):
             ax = axes[d, a]
-            ax.step(t, u[:, a * C.N_DFCU + d], where="post", lw=1.0)
+            ax.step(t, u[:, a * cat.N_DFCU + d], where="post", lw=1.0)
             ax.set_ylim(-3, full + 3)
             ax.set_yticks([0, 16, 32, 48, full])
             ax.set_ylabel(f"{dn} state")
@@ -322,7 +324,7 @@ def tank_pressure(run: Run) -> tuple[np.ndarray, np.ndarray, str] | None:
         code = _bits(data, sig.start, sig.length, sig.is_signed)
     else:
         code = np.array([msg.decode(bytes(row), decode_choices=False)["P_tank"] for row in data])
-    from drivers.calibration import Calibration
+    from machine.calibration import Calibration
 
     cal = Calibration.from_datasheet(run.params["sensors"])
     p = cal.pressure.value(cal.pressure_adc.volts(code * sig.scale + sig.offset))
@@ -343,7 +345,7 @@ def fig_pressures(run: Run, opts: Options):
         raise Skip("no /loop or /plant/truth messages in the recording")
     tank = tank_pressure(run)
     fig, axes = _figure(run, opts, "pressures", 2, 2)
-    for a, act in enumerate(C.ACTUATORS):
+    for a, act in enumerate(cat.ACTUATORS):
         li = run.line_of(a)
         ax = axes[0, a]
         if lp is not None:
@@ -395,7 +397,7 @@ def fig_flows(run: Run, opts: Options):
             ax.step(dh["_t"], dh["q_est"][:, li] * LPM, "k--", where="post", lw=1.0,
                     label="flow reference of the DHPMS (DVS estimate)")
         if run.common and mb is not None:
-            for a, act in enumerate(C.ACTUATORS):
+            for a, act in enumerate(cat.ACTUATORS):
                 if _finite(mb["q_est"][:, a]):
                     ax.step(mb["_t"], mb["q_est"][:, a] * LPM, where="post", ls=":", lw=1.0,
                             label=f"{act} DVS estimate")
@@ -453,7 +455,7 @@ def fig_power(run: Run, opts: Options):
                   "from the transducers", fontsize=9)
     for li in lines:
         ax1.plot(t, p_in[:, li] * KW, lw=0.9, label=f"P_IN line {LINE_NAMES[li]}")
-    for a, act in enumerate(C.ACTUATORS):
+    for a, act in enumerate(cat.ACTUATORS):
         ax1.plot(t, p_out[:, a] * KW, lw=0.9, ls="--", label=f"P_OUT {act}")
     ax1.axhline(0.0, color="k", lw=0.5)
     ax1.set_ylabel("power [kW]")

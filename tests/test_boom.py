@@ -1,4 +1,4 @@
-"""Tests of the boom model (plant_rt/boom.py) and of the chosen geometry (hil/data/boom.toml).
+"""Tests of the boom model (machine/boom.py) and of the chosen geometry (machine/data/boom.toml).
 
 Expectations are computed here from the TOML values with plain vector geometry and textbook mechanics,
 not with the module's own formulas. The design constraints are those of REFERENCE 1 and thesis 5.1,
@@ -10,8 +10,8 @@ import math
 import numpy as np
 import pytest
 
-from hil import params
-from plant_rt import boom
+from machine import params
+from machine import boom
 
 P = params.load()
 B = P["boom"]

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from hil import calibration as cal
-from hil import params
+from machine import params
 
 
 @pytest.fixture

@@ -9,7 +9,7 @@ import json
 import pytest
 
 from hil import campaign as C
-from hil import faults as F
+from machine import faults as F
 from hil import scenario as S
 from recordings.reader import Reader
 

@@ -1,4 +1,4 @@
-"""The CAN backend (drivers/can_backend.py) and the board side (plant_rt/can_board.py) over a real Zenoh bus.
+"""The CAN backend (drivers/can_backend.py) and the board side (hil/board/can_board.py) over a real Zenoh bus.
 
 One process, two buses (the controller's and the board's sessions) on loopback. The same MockIOBoard is read
 through InMemoryIO and through CanIO + CanBoard: every reading must be identical, period by period, because
@@ -14,12 +14,12 @@ import pytest
 
 from drivers.can_backend import BoardTimeout, CanIO
 from drivers.memory import InMemoryIO
-from hil import params
-from hil.can.codec import Codec
-from plant_rt import boom
-from plant_rt import layout as L
+from machine import params
+from machine.can.codec import Codec
+from machine import boom
+from machine import layout as L
 from plant_rt.board import MockIOBoard
-from plant_rt.can_board import SAFE_STATE, CanBoard
+from hil.board.can_board import SAFE_STATE, CanBoard
 from plant_rt.fluid import oil_for_pressure
 from plant_rt.plant import Plant, PlantConfig
 from plant_rt.sensors import SensorBoard

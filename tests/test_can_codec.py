@@ -1,4 +1,4 @@
-"""The bench bus catalogue (hil/can/catalogue.dbc) and the codec (hil/can/codec.py), checked against cantools.
+"""The bench bus catalogue (machine/can/catalogue.dbc) and the codec (machine/can/codec.py), checked against cantools.
 
 cantools is the reference reading of the DBC file: every frame the codec packs must decode with cantools to the
 same values, on random data, and the codec must read what cantools encodes. The board's data round trip
@@ -14,13 +14,15 @@ import can
 import numpy as np
 import pytest
 
-from hil import params
-from hil.can import catalogue as cat
-from hil.can.codec import (Codec, CommandAssembler, FrameError, SensorAssembler, decode_commands, decode_raw)
-from hil.can.stats import frame_bits, frame_time
-from plant_rt.board import ActuatorCommands, MockIOBoard
+from machine import params
+from machine.can import catalogue as cat
+from machine.can.codec import (Codec, CommandAssembler, FrameError, SensorAssembler, decode_commands, decode_raw)
+from machine.can.timing import frame_bits, frame_time
+from machine.frames import ActuatorCommands
+from plant_rt.board import MockIOBoard
 from plant_rt.plant import Plant, PlantConfig
-from plant_rt.sensors import RawFrame, SensorBoard
+from machine.frames import RawFrame
+from plant_rt.sensors import SensorBoard
 
 C = Codec()
 DB = cat.load()
@@ -65,7 +67,7 @@ def random_value(rng, sig) -> int:
 
 # ---- the catalogue -------------------------------------------------------------------------------------------
 def test_the_dbc_file_is_generated_from_the_table():
-    assert cat.CATALOGUE_PATH.read_text() == cat.dbc_text(), "run: python -m hil.can.catalogue"
+    assert cat.CATALOGUE_PATH.read_text() == cat.dbc_text(), "run: python -m machine.can.catalogue"
 
 
 def test_cantools_reads_every_frame_as_can_fd_with_its_rate():

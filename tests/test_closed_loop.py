@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from controllers.trajectory import Kinematics, Steps
-from hil import params
+from machine import params
 from hil.lockstep import ClosedLoop, RunSpec
 
 P = params.load()

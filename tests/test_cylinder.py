@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
-from hil import params
-from plant_rt import boom
-from plant_rt import layout as L
+from machine import params
+from machine import boom
+from machine import layout as L
 from plant_rt.coil_drive import CoilDriveStage
 from plant_rt.fluid import oil_for_pressure
 from plant_rt.plant import Plant, PlantConfig

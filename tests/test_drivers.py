@@ -12,14 +12,13 @@ import numpy as np
 import pytest
 
 from drivers import base
-from drivers import channels as ch
-from drivers.calibration import Calibration
+from machine import catalogue as ch
+from machine.calibration import Calibration
 from drivers.estimators import CounterUnwrap, EdgeRate
 from drivers.memory import InMemoryIO
-from hil import params
-from plant_rt import boom
-from plant_rt import layout as L
-from plant_rt import sensors
+from machine import params
+from machine import boom
+from machine import layout as L
 from plant_rt.board import MockIOBoard
 from plant_rt.exercise import dhpms_windows
 from plant_rt.fluid import oil_for_pressure
@@ -66,12 +65,13 @@ def extend_lift(io):
 
 
 # ---- the contract ------------------------------------------------------------------------------------------
-def test_the_driver_catalogue_matches_the_board():
-    assert ch.SENSOR_NAMES == sensors.SENSOR_NAMES
-    assert (ch.PRESSURE_NAMES, ch.ENCODER_NAMES, ch.FLOW_NAMES, ch.COIL_NAMES) == \
-        (sensors.PRESSURE_NAMES, sensors.ENCODER_NAMES, sensors.FLOW_NAMES, sensors.COIL_NAMES)
-    assert ch.N_VALVES == L.N_DVS and ch.N_PORT_VALVES == L.N_DHV
+def test_the_catalogue_numbers_valves_as_the_plant_arrays():
     assert ch.valve_index("tilt", "PB", 5) == 1 * 24 + 2 * 6 + 5 and ch.port_index(4, "T") == 4 * 3 + 2
+    assert ch.VALVE_NAMES[ch.valve_index("tilt", "PB", 5)] == "tilt.PB.5"
+    assert ch.VALVE_NAMES[ch.N_DVS + ch.port_index(4, "T")] == "dhpms.5.T"
+    assert ch.COIL_NAMES[ch.valve_index("lift", "AT", 2)] == "coil.lift.AT.2"
+    with pytest.raises(IndexError):
+        ch.valve_index("lift", "PA", ch.BITS)
 
 
 class CodePressures(base.PressureTransducers):
@@ -306,7 +306,7 @@ def test_valve_driver_reads_back_boost_then_hold():
     boost = round(P["dvs"]["coil"]["boost_s"] / T)
     assert states[:boost] == [base.ValveState.BOOST] * boost
     assert states[boost:] == [base.ValveState.HOLD] * (40 - boost)
-    tau, r = 0.030 / 12.0, 12.0                          # R-L coil of hil/data/dvs.toml: 2.5 ms
+    tau, r = 0.030 / 12.0, 12.0                          # R-L coil of machine/data/dvs.toml: 2.5 ms
     i_boost_end = 48.0 / r * (1 - math.exp(-boost * T / tau))
     assert amps[boost - 1] == pytest.approx(i_boost_end, abs=0.06)                 # ~3.2 A, above i_pull
     assert np.all(np.diff(amps[:boost]) > 0) and amps[boost - 1] > P["dvs"]["coil"]["i_pull_A"]

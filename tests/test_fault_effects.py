@@ -13,12 +13,12 @@ import functools
 import numpy as np
 import pytest
 
-from hil import faults as F
-from hil import params
+from machine import faults as F
+from machine import params
 from hil import scenario as S
 from hil.lockstep import ClosedLoop
-from plant_rt import boom
-from plant_rt import layout as L
+from machine import boom
+from machine import layout as L
 
 P = params.load()
 MOVING = 1.0                     # the reference starts moving after the 1 s hold

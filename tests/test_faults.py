@@ -1,4 +1,4 @@
-"""Fault injection (hil/faults.py, plant_rt/faults.py, the sensor faults of plant_rt/sensors.py).
+"""Fault injection (machine/faults.py, plant_rt/faults.py, the sensor faults of plant_rt/sensors.py).
 
 Parsing and its messages; then every plant, board and sensor kind applied to a real Plant / MockIOBoard /
 SensorBoard with its physical consequence checked (sensor faults on the drivers' decoded readings); then the
@@ -11,16 +11,17 @@ import numpy as np
 import pytest
 
 from drivers.memory import InMemoryIO
-from hil import faults as F
-from hil import params
-from hil.can import catalogue
-from plant_rt import boom
-from plant_rt import layout as L
-from plant_rt.board import ActuatorCommands, MockIOBoard
+from machine import faults as F
+from machine import params
+from machine.can import catalogue
+from machine import boom
+from machine import layout as L
+from machine.frames import ActuatorCommands
+from plant_rt.board import MockIOBoard
 from plant_rt.faults import FaultInjector
 from plant_rt.plant import Plant, PlantConfig
-from plant_rt.sensors import COUNTER_NAMES, SENSOR_NAMES, SensorBoard, SensorFault
-from recordings import channels
+from machine.catalogue import COUNTER_NAMES, SENSOR_NAMES, VALVE_NAMES
+from plant_rt.sensors import SensorBoard, SensorFault
 
 P = params.load()
 ISSUE_KINDS = ("valve_stuck_closed valve_stuck_open valve_slow coil_no_boost coil_hold_lost sensor_bias sensor_gain "
@@ -47,9 +48,9 @@ def test_the_registry_has_the_issues_kinds_and_targets():
         for group in k.one_of:
             assert all(any(p.name == n for p in k.params) for n in group)
     t = F.targets()
-    assert t["valve"] == channels.VALVE_NAMES and len(t["valve"]) == 66
+    assert t["valve"] == VALVE_NAMES and len(t["valve"]) == 66
     assert t["valve"][3] == "lift.PA.3" and t["valve"][47] == "tilt.BT.5" and t["valve"][48] == "dhpms.1.A"
-    assert t["dvs_valve"] == channels.VALVE_NAMES[:48]
+    assert t["dvs_valve"] == VALVE_NAMES[:48]
     assert t["sensor"] == SENSOR_NAMES and t["counter"] == COUNTER_NAMES
     assert set(t["can"]) == {"*"} | {f.name for f in catalogue.FRAMES}
     text = F.describe_kinds()

@@ -78,10 +78,10 @@ def test_lockstep_board_stops_at_the_sync_and_keeps_the_next_period_s_commands()
     Sync; the rest stays on the bus for the next call (ZenohBus.unread)."""
     import numpy as np
 
-    from hil import params
-    from hil.can.codec import Codec
+    from machine import params
+    from machine.can.codec import Codec
     from plant_rt.board import MockIOBoard
-    from plant_rt.can_board import CanBoard
+    from hil.board.can_board import CanBoard
     from plant_rt.plant import Plant, PlantConfig
     from plant_rt.sensors import SensorBoard
 

@@ -7,12 +7,12 @@ chamber's oil W (reference volume, plant_rt/fluid.py) changes only by the flows 
 
 so with dV_B/dt = -A_B v the lift's creep is v = (Q_out - Q_in + C dp/dt) / (A_B (1 + p/B)), C = dW/dp.
 
-* DVS: the on/off valves are normally closed KSDER seat valves (thesis 4.2; hil/data/dvs.toml [check]: they
+* DVS: the on/off valves are normally closed KSDER seat valves (thesis 4.2; machine/data/dvs.toml [check]: they
   block both ways, no anti-cavitation checks) and Appendix B gives flow parameters of open valves only. A
   closed valve (opening 0) has no flow in plant_rt/kernel.py, and the cylinders have no internal or external
   leakage: Q = 0, so the trapped oil holds the load and the steady creep is zero. Whatever moves after a trip
   is the boom ringing on its oil springs, damped by eq. 6 friction, and it dies out.
-* Proportional valves: the spool's laminar land leakage (hil/data/proportional.toml spool.leak_m3_s_Pa;
+* Proportional valves: the spool's laminar land leakage (machine/data/proportional.toml spool.leak_m3_s_Pa;
   the "some leakage" of thesis 7.1): Q_in = g (p_s - p), Q_out = g (p - p_T) per chamber, so the rod side of
   the pulling lift empties at g (2 p_B - p_s - p_T) and the lift extends at that flow over A_B.
 """
@@ -24,8 +24,8 @@ import math
 import numpy as np
 import pytest
 
-from hil import params
-from plant_rt import layout as L
+from machine import params
+from machine import layout as L
 from plant_rt.board import MockIOBoard
 from plant_rt.plant import Plant, PlantConfig
 

@@ -11,7 +11,7 @@ import pytest  # noqa: E402
 from controllers.mbc import (ActuatorMeasurement, MBCController, MBCOutput, Measurement,  # noqa: E402
                              get_variant)
 from controllers.mbc.config import ConfigError  # noqa: E402
-from hil import params  # noqa: E402
+from machine import params  # noqa: E402
 
 P = params.load()
 CYL = P["cylinders"]["common"]

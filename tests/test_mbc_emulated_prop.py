@@ -10,7 +10,7 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 from controllers.emulated_prop import EmulatedPropController  # noqa: E402
-from hil import params  # noqa: E402
+from machine import params  # noqa: E402
 
 P = params.load()
 E = P["mbc"]["emulated_prop"]

@@ -16,7 +16,7 @@ import pytest  # noqa: E402
 from controllers.mbc import MBCController  # noqa: E402
 from controllers.mbc.config import MBCConfig  # noqa: E402
 from controllers.mbc.modes import MODES, chamber_refs, supply_interval  # noqa: E402
-from hil import params  # noqa: E402
+from machine import params  # noqa: E402
 
 P = params.load()
 M = P["mbc"]

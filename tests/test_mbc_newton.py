@@ -19,7 +19,7 @@ from scipy.optimize import fsolve  # noqa: E402
 
 from controllers.mbc.config import MBCConfig, ValveParams  # noqa: E402
 from controllers.mbc.search import StateSearch  # noqa: E402
-from hil import params  # noqa: E402
+from machine import params  # noqa: E402
 
 P = params.load()
 PATM = P["fluid"]["ambient"]["p_atm_Pa"]

@@ -13,7 +13,7 @@ from controllers.mbc import MBCController  # noqa: E402
 from controllers.mbc.config import MBCConfig, ValveParams  # noqa: E402
 from controllers.mbc.search import StateSearch  # noqa: E402
 from controllers.mbc.valve_model import reduced_series  # noqa: E402
-from hil import params  # noqa: E402
+from machine import params  # noqa: E402
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from test_mbc_newton import AA, AB, dfcu, residuals  # noqa: E402

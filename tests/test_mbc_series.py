@@ -9,7 +9,7 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 from controllers.mbc.valve_model import reduced_series  # noqa: E402
-from hil import params  # noqa: E402
+from machine import params  # noqa: E402
 
 P = params.load()
 SERIES = reduced_series(P["mbc"]["series"])

@@ -13,7 +13,7 @@ from scipy import signal  # noqa: E402
 from controllers.mbc import MBCController  # noqa: E402
 from controllers.mbc.signal_processing import (NonlinearLoadForceFilter, SecondOrderLowPass,  # noqa: E402
                                                VelocityHysteresis)
-from hil import params  # noqa: E402
+from machine import params  # noqa: E402
 
 P = params.load()
 

@@ -15,7 +15,7 @@ import pytest  # noqa: E402
 
 from controllers.mbc.config import ValveParams, tank_notch_names  # noqa: E402
 from controllers.mbc.valve_model import ValveModel, dfcu_nb, orifice_flow, orifice_nb  # noqa: E402
-from hil import params  # noqa: E402
+from machine import params  # noqa: E402
 
 P = params.load()
 PATM = P["fluid"]["ambient"]["p_atm_Pa"]

@@ -1,8 +1,8 @@
-"""The slow I/O on Modbus TCP (plant_rt/modbus_board.py, drivers/slow_io.py, drivers/modbus_backend.py).
+"""The slow I/O on Modbus TCP (hil/board/modbus_server.py, drivers/slow_io.py, drivers/modbus_backend.py).
 
 A real pymodbus server on 127.0.0.1 (a free port) on a real MockIOBoard, read by the real sync client through
 ``ModbusSlowIO`` (and by a bare pymodbus client where the wire format itself is the point). The register map
-is hil/data/modbus.toml; docs/modbus.md must show it as generated.
+is machine/data/modbus.toml; docs/modbus.md must show it as generated.
 """
 
 import pathlib
@@ -13,14 +13,17 @@ import numpy as np
 import pytest
 from pymodbus.client import ModbusTcpClient
 
-from drivers.calibration import Calibration
+from machine.calibration import Calibration
 from drivers.memory import InMemoryIO
 from drivers.modbus_backend import ModbusSlowIO, SlowIOUnavailable
-from drivers.slow_io import ILLEGAL_ADDRESS, ILLEGAL_VALUE, MemorySlowIO, RegisterMap, SlowIORefused
-from hil import params
-from plant_rt import layout as L
+from machine.modbus import ILLEGAL_ADDRESS, ILLEGAL_VALUE, RegisterMap, SlowIORefused
+from drivers.slow_io import MemorySlowIO
+from machine import params
+from machine import layout as L
 from plant_rt.board import MockIOBoard
-from plant_rt.modbus_board import DOC_BEGIN, DOC_END, ModbusBoardServer, register_map_markdown
+from machine.modbus import DOC_BEGIN, DOC_END, register_map_markdown
+from plant_rt.slow_io_module import SlowIOModule
+from hil.board.modbus_server import ModbusBoardServer
 from plant_rt.plant import Plant, PlantConfig
 from plant_rt.sensors import SensorBoard
 
@@ -59,7 +62,7 @@ def test_doc_shows_the_register_map():
     text = DOC.read_text(encoding="utf-8")
     generated = text.split(DOC_BEGIN, 1)[1].split(DOC_END, 1)[0]
     assert generated.strip() == register_map_markdown(MAP).strip(), \
-        "docs/modbus.md is stale: python -m plant_rt.modbus_board docs/modbus.md"
+        "docs/modbus.md is stale: python -m machine.modbus docs/modbus.md"
 
 
 def test_map_is_contiguous_and_refuses_gaps():
@@ -240,7 +243,7 @@ def test_reads_while_the_plant_updates(bench):
 
 def test_memory_backend_reads_the_same(bench):
     board, srv, io, port = bench
-    mem = MemorySlowIO(board)
+    mem = MemorySlowIO(SlowIOModule(board), lambda: board.plant.t)
     assert mem.temperatures() == io.temperatures()
     assert mem.drive_status() == io.drive_status()
     mem.set_speed(40.0)                                                     # in memory: acts at once

@@ -5,7 +5,7 @@ import math
 import can
 import numpy as np
 
-from hil import faults as F
+from machine import faults as F
 from hil.can.netem import CanFaultFilter
 
 VALVE, SPEED, MEAS = 0x100, 0x102, 0x200

@@ -4,7 +4,7 @@ import math
 
 import pytest
 
-from hil import params
+from machine import params
 from plant_rt.orifice import eq3, sqrt_orifice, valve_rows
 
 P = params.load()

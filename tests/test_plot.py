@@ -169,7 +169,7 @@ def test_power_figure_integrates_the_recorded_powers_to_the_booked_energies(synt
     assert curves["E_PM"].get_ydata()[-1] == pytest.approx(1.0 * T_END)        # 1 kW over the run [kJ]
     assert curves["E_IN"].get_ydata()[-1] == pytest.approx(0.5 * T_END)
     assert curves["E_PM booked"].get_ydata()[-1] == pytest.approx(1.0 * T_END)
-    from hil import params
+    from machine import params
 
     cyl = params.load()["cylinders"]["common"]
     aa = math.pi / 4 * cyl["bore_m"] ** 2

@@ -5,9 +5,9 @@ import math
 import pytest
 from scipy.optimize import brentq
 
-from hil import params
-from plant_rt import boom
-from plant_rt import layout as L
+from machine import params
+from machine import boom
+from machine import layout as L
 from plant_rt.plant import Plant, PlantConfig
 from tests.test_cylinder import AA, hold_line
 

@@ -26,6 +26,7 @@ from mcap.writer import CompressionType
 
 from recordings import (PackedLayout, Reader, Recorder, RecorderClosed, SchemaError, TruncatedRecordingWarning,
                         parse_idl, recover)
+from machine import catalogue as cat
 from recordings import channels as C
 from recordings.schemas import CDR_LE_HEADER
 
@@ -408,7 +409,7 @@ def test_standard_channels_fill_and_read(tmp_path):
     with Recorder(path, epoch="sim") as rec:
         hs = C.declare(rec)
         truth = hs[C.PLANT_TRUTH].new_record()
-        truth["valve_opening"][C.VALVE_NAMES.index("dhpms.6.T")] = 1.0
+        truth["valve_opening"][cat.VALVE_NAMES.index("dhpms.6.T")] = 1.0
         truth["p_line"] = [20e6, 10e6]
         rec.write(hs[C.PLANT_TRUTH], 1_000_000, truth, log_time_ns=1_000_000)
         frame = hs[C.CAN_RAW].new_record()
@@ -420,23 +421,16 @@ def test_standard_channels_fill_and_read(tmp_path):
         rec.write(hs[C.SUMMARY], 2_000_000, {"energy_kJ": {"E_PM": 1.0}, "faults": []}, log_time_ns=2_000_000)
     with Reader(path) as r:
         t = r.to_arrays(C.PLANT_TRUTH)
-        assert t["valve_opening"].shape == (1, C.N_VALVES) and t["valve_opening"][0, 65] == 1.0
+        assert t["valve_opening"].shape == (1, cat.N_ON_OFF) and t["valve_opening"][0, 65] == 1.0
         assert t["p_line"].tolist() == [[20e6, 10e6]]
         f = r.to_arrays(C.CAN_RAW)
         assert f["can_id"][0] == 0x18FF0010 and f["data"][0, :12].tolist() == list(range(12))
         assert f["_publish_time_ns"][0] == 1_000_100 and f["_log_time_ns"][0] == 1_000_200
         assert [m.topic for m in r.messages()] == [C.PLANT_TRUTH, C.CAN_RAW, C.CAN_DECODED, C.SUMMARY]
-    assert len(C.VALVE_NAMES) == 66 and C.VALVE_NAMES[0] == "lift.PA.0" and C.VALVE_NAMES[47] == "tilt.BT.5"
-    assert C.VALVE_NAMES[48] == "dhpms.1.A"
+    assert len(cat.VALVE_NAMES) == 66 and cat.VALVE_NAMES[0] == "lift.PA.0" and cat.VALVE_NAMES[47] == "tilt.BT.5"
+    assert cat.VALVE_NAMES[48] == "dhpms.1.A"
     sl = C.field_slices(C.PLANT_TRUTH_FIELDS)
     assert sl["t"] == slice(0, 1) and sl["valve_opening"].stop - sl["valve_opening"].start == 66
-
-
-def test_standard_sizes_match_the_plant_layout():
-    layout = pytest.importorskip("plant_rt.layout")
-    assert (C.N_DVS, C.N_DHV, C.N_LINES, C.N_CYL_CH) == (layout.N_DVS, layout.N_DHV, layout.N_LINES,
-                                                         layout.N_CYL_CH)
-    assert C.LOSS_PLACES == layout.LOSS_NAMES and C.ACTUATORS == layout.ACTUATORS and C.DFCUS == layout.DFCUS
 
 
 # ---- crash tolerance -------------------------------------------------------------------------------------------

@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 
 from controllers.mbc.variants import MBC_ORIG
-from hil import params
+from machine import params
 from hil.lockstep import ClosedLoop, RunSpec
-from plant_rt import layout as L
+from machine import layout as L
 
 P = params.load()
 PPR = MBC_ORIG.number("PPr")

@@ -13,8 +13,9 @@ from hil.can.zenoh_bus import ZenohBus
 from hil.run import topics
 from recordings import Message, Reader, Recorder
 from recordings import channels as C
+from hil import replay as HR
 from recordings import replay as R
-from recordings import replay_tty as T
+from hil import replay_tty as T
 
 S = 1_000_000_000
 
@@ -270,12 +271,12 @@ def test_publisher_batches_frames_and_keeps_or_rebases_the_stamps():
     loop = Message(C.LOOP, 5, 4, b"xyz")
     tick = [_frame(5, 1), _frame(5, 2), loop, _frame(5, 3), _frame(5, 4, pub_ns=6)]
     bus = FakeBus()
-    R.ZenohPublisher(bus)(tick)
+    HR.ZenohPublisher(bus)(tick)
     assert bus.batches == [(5e-9, [1, 2]), (5e-9, [3]), (6e-9, [4])]     # runs of one publish time, in order
     assert bus.puts == [("hil/rec/loop", topics.pack(4, b"xyz"))]
     bus = FakeBus()
     t = time.time()
-    R.ZenohPublisher(bus, rebase=True)(tick)
+    HR.ZenohPublisher(bus, rebase=True)(tick)
     assert [ids for _, ids in bus.batches] == [[1, 2], [3], [4]]
     assert all(ts >= t for ts, _ in bus.batches) and topics.unpack(bus.puts[0][1])[0] >= t * 1e9
 
@@ -363,7 +364,7 @@ def test_terminal_keys_in_cbreak_mode_and_the_terminal_restored():
 def test_errors_exit_2_with_one_line(tmp_path, capsys, args, what):
     path = tmp_path / "r.mcap"
     _record(path)
-    assert R.main([a.format(path=path) for a in args]) == 2
+    assert HR.main([a.format(path=path) for a in args]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("hil replay: ") and what in err
 
@@ -384,7 +385,7 @@ def test_replay_onto_zenoh_delivers_every_message_in_order(tmp_path):
             sel = R.select_topics(r)
             expected = list(r.messages(sel, raw=True))
             src = R.FileSource(r, sel)
-            pub = R.ZenohPublisher(tx)
+            pub = HR.ZenohPublisher(tx)
             assert pub.wait_for_subscribers(sel, 10.0) == []
             st = R.Player(src, pub, origin_ns=r.start_ns, rate=1000.0).run()
             src.close()

@@ -2,7 +2,8 @@
 
 import pytest
 
-from hil import params, report
+from machine import params
+from hil import report
 
 T = params.load()["thesis_results"]
 

@@ -5,10 +5,10 @@ import json
 import numpy as np
 import pytest
 
-from hil import params
+from machine import params
 from hil import scenario as S
 from hil.lockstep import RunSpec
-from plant_rt import boom
+from machine import boom
 from plant_rt.plant import Plant, PlantConfig
 
 P = params.load()
@@ -34,7 +34,7 @@ EXPECTED = {"circle", "circle-ccw", "circle-fast", "circle-slow", "circle-common
 
 
 def test_the_built_ins_are_there_each_with_its_own_description():
-    from hil.faults import KINDS
+    from machine.faults import KINDS
 
     per_fault = {"fault-" + kind.replace("_", "-") for kind in KINDS}   # one built-in per fault kind
     assert set(S.builtin_names()) == EXPECTED | per_fault

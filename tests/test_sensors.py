@@ -1,4 +1,4 @@
-"""The sensor board (plant_rt/sensors.py): raw codes computed by hand from hil/data/sensors.toml.
+"""The sensor board (plant_rt/sensors.py): raw codes computed by hand from machine/data/sensors.toml.
 
 A stub plant (time, state and input arrays, cylinder positions) drives the board where exact inputs are
 needed; the real plant is used in tests/test_drivers.py.
@@ -10,10 +10,11 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from hil import params
-from plant_rt import layout as L
-from plant_rt.sensors import (COIL_NAMES, SENSOR_NAMES, SENSOR_UNITS, RawFrame,
-                              SensorBoard, SensorFault)
+from machine import params
+from machine import layout as L
+from machine.catalogue import COIL_NAMES, SENSOR_NAMES, SENSOR_UNITS
+from machine.frames import RawFrame
+from plant_rt.sensors import SensorBoard, SensorFault
 
 P = params.load()
 S = P["sensors"]
@@ -23,7 +24,7 @@ Q_PA = LSB_V * 25e6 / 10.0                  # one code in Pa: 250 bar over 10 V 
 
 
 class StubPlant:
-    """Just what the board reads: t, s, u (plant_rt.layout) and cylinders()['x']."""
+    """Just what the board reads: t, s, u (machine.layout) and cylinders()['x']."""
 
     def __init__(self):
         self.s = np.zeros(L.N_STATE)

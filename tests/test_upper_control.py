@@ -8,7 +8,7 @@ import pytest
 from controllers.position import PositionController, gain_eq1
 from controllers.prop_valve import ProportionalValveController, VelocityMap
 from controllers.trajectory import Circle, Kinematics, Steps, Trapezoid, step_offsets
-from hil import params
+from machine import params
 
 P = params.load()
 

@@ -1,6 +1,6 @@
 """Typed, validated view of the parameters the MBC uses.
 
-Everything comes from ``hil.params.load()``: ``P['mbc']`` (hil/data/mbc.toml), ``P['valves']``
+Everything comes from ``machine.params.load()``: ``P['mbc']`` (machine/data/mbc.toml), ``P['valves']``
 (Appendix B), ``P['cylinders']``, ``P['fluid']`` and ``P['supply']['tank']``. The controller never reads
 the plant's internals: only these shared parameter files, which describe the same physical machine.
 """
@@ -12,10 +12,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-ACTUATORS = ("lift", "tilt")
-DFCUS = ("PA", "AT", "PB", "BT")
-PA, AT, PB, BT = 0, 1, 2, 3
-N_VALVES = 6
+from machine.catalogue import BITS
+
+PA, AT, PB, BT = 0, 1, 2, 3            # DFCU indices, machine.catalogue.DFCUS order
 
 
 class ConfigError(ValueError):
@@ -67,7 +66,7 @@ class ValveParams:
             rows = []
             for name in sets:
                 row = [float(a) for a in v[name][key]]
-                if len(row) != N_VALVES:
+                if len(row) != BITS:
                     raise ConfigError(f"valves.{actuator}.{name}.{key} has {len(row)} values, need 6")
                 rows.append(row)
             arr[key.lower()] = np.ascontiguousarray(rows, dtype=np.float64)

@@ -23,7 +23,9 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from .config import ACTUATORS, MBCConfig, ValveParams
+from machine.catalogue import ACTUATORS
+
+from .config import MBCConfig, ValveParams
 from .modes import MODES, ActualModeLogic, TargetModeLogic, chamber_refs, choose_pair
 from .search import R_COST, R_PA, R_PB, R_QS, R_QT, R_V, StateSearch
 from .signal_processing import ActuatorSignals, VelocityHysteresis
@@ -196,14 +198,14 @@ class MBCController:
     """MBC of both actuators (lift, tilt) with one of the variants of 6.1.6-6.1.8.
 
     ``variant``: 'MBC_Orig' | 'MBC_TwoActMod' | 'MBC_PresTankMod'; ``supply``: 'independent' (2 pS) or
-    'common' (1 pS). ``P`` is ``hil.params.load()`` (loaded if omitted). ``motion_dt`` overrides
+    'common' (1 pS). ``P`` is ``machine.params.load()`` (loaded if omitted). ``motion_dt`` overrides
     mbc.rates.motion_step_s (20 ms or 40 ms).
     """
 
     def __init__(self, P: dict | None = None, variant: str = "MBC_Orig", supply: str = "independent",
                  motion_dt: float | None = None):
         if P is None:
-            from hil import params
+            from machine import params
 
             P = params.load()
         if supply not in SUPPLY_MODES:

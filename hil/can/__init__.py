@@ -1,10 +1,9 @@
-"""The bench bus: CAN FD frames of one catalogue (``catalogue.dbc``) carried over Eclipse Zenoh.
+"""The bench bus's transport: CAN FD frames of the bus catalogue (``machine.can``) carried over Eclipse Zenoh.
 
 * ``hil.can.zenoh_bus.ZenohBus``: the python-can interface ``zenoh`` (``can.Bus(interface="zenoh")``);
 * ``hil.can.config``: where sessions listen and connect (loopback by default);
-* ``hil.can.catalogue``: the frame table the DBC file is generated from; ``load()`` reads the DBC;
-* ``hil.can.codec``: frames <-> ``RawFrame`` / ``ActuatorCommands``;
-* ``hil.can.stats``: bus load of CAN FD frames.
+* ``hil.can.stats``: bus statistics and the load of a run's frames on a real CAN FD bus;
+* ``hil.can.netem``: bus faults (drop, delay, corrupt, ...).
 
 See docs/bus.md. Importing this package imports neither Zenoh nor python-can.
 """

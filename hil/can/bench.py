@@ -18,9 +18,9 @@ import numpy as np
 def _board_process(endpoint: str, channel: str, periods: int, seed: int) -> None:
     import can
 
-    from hil import params
+    from machine import params
     from plant_rt.board import MockIOBoard
-    from plant_rt.can_board import CanBoard
+    from hil.board.can_board import CanBoard
     from plant_rt.plant import Plant, PlantConfig
     from plant_rt.sensors import SensorBoard
 
@@ -38,7 +38,7 @@ def _board_process(endpoint: str, channel: str, periods: int, seed: int) -> None
 
 def _in_process(periods: int, seed: int) -> float:
     from drivers.memory import InMemoryIO
-    from hil import params
+    from machine import params
     from plant_rt.board import MockIOBoard
     from plant_rt.plant import Plant, PlantConfig
     from plant_rt.sensors import SensorBoard

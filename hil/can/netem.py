@@ -10,7 +10,7 @@ jitter] of its scheduled time; a frame is released by the first call at or after
 frame until ``gap`` later frames of the same message have passed, or until the fault ends. Frames already
 delayed when their fault ends are still delivered on time (they are on the wire).
 
-Deterministic: every fault draws from its own generator (``hil.faults.fault_rng(seed, fault)``), so adding a
+Deterministic: every fault draws from its own generator (``machine.faults.fault_rng(seed, fault)``), so adding a
 fault does not change what another one does. ``counts`` / ``stats()`` give per-fault figures for the summary;
 ``take_events()`` drains the start/end events.
 """
@@ -24,7 +24,7 @@ from typing import Iterable
 
 import can
 
-from hil.faults import T_EPS, Fault, FaultEvent, Schedule, can_id, fault_rng
+from machine.faults import T_EPS, Fault, FaultEvent, Schedule, can_id, fault_rng
 
 ORDER = ("can_drop", "can_burst_loss", "can_duplicate", "can_corrupt", "can_reorder", "can_delay")
 

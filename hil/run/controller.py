@@ -107,7 +107,7 @@ class ControllerNode(Node):
         topics.wait_for(self.session, want, cfg.startup_timeout_s, "controller")
         self.io.wait_frame(None, cfg.startup_timeout_s)          # the board's frame at power-up
         from hil.can.netem import CanFaultFilter
-        from hil.faults import TimingFaults
+        from machine.faults import TimingFaults
         from hil.run import faulting
 
         self.faults = faulting.scenario_faults(self.scn)

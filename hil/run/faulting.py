@@ -3,7 +3,7 @@
 Faults act where they happen: the plant process injects plant, board and sensor faults
 (``plant_rt.faults.FaultInjector``) and the bus faults on frames the board sends; the controller process
 the bus faults on frames the controllers send and the controller host's timing faults
-(``hil.faults.TimingFaults``). A CAN fault on every frame (``*``) acts on both sides. ``Sync``/``SyncAck``,
+(``machine.faults.TimingFaults``). A CAN fault on every frame (``*``) acts on both sides. ``Sync``/``SyncAck``,
 the lockstep protocol of the bench, are never faulted.
 """
 
@@ -15,14 +15,14 @@ import numpy as np
 
 
 def scenario_faults(scn) -> list:
-    from hil import faults as F
+    from machine import faults as F
 
     return F.parse_all(scn.data.get("faults") or [])
 
 
 def _sender(fault) -> str:
-    from hil import faults as F
-    from hil.can.catalogue import FRAMES
+    from machine import faults as F
+    from machine.can.catalogue import FRAMES
 
     ident = F.can_id(fault.target)
     if ident is None:

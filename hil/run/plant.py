@@ -26,7 +26,7 @@ import time
 import numpy as np
 
 from hil.run import topics
-from plant_rt import layout as L
+from machine import layout as L
 from hil.run.config import RunConfig, realtime_priority, write_result
 from hil.run.process import Node, node_main, realtime_loop, wait_until, while_alive
 
@@ -40,9 +40,9 @@ class PlantNode(Node):
         from hil.lockstep import build_plant
         from hil.stack import trajectory_of
         from plant_rt.board import MockIOBoard
-        from plant_rt.can_board import CanBoard
+        from hil.board.can_board import CanBoard
         from plant_rt.sensors import SensorBoard
-        from plant_rt.truth import TruthSampler
+        from hil.board.truth import TruthSampler
         from recordings import channels as C
 
         self._join(cfg, (lambda: self.plant.t) if cfg.time == "lockstep" else time.time)
@@ -71,7 +71,7 @@ class PlantNode(Node):
         self.timing_layout = C.STANDARD[C.TIMING].layout
         self.modbus = None
         if cfg.modbus_port is not None:
-            from plant_rt.modbus_board import ModbusBoardServer
+            from hil.board.modbus_server import ModbusBoardServer
 
             self.modbus = ModbusBoardServer(self.board, host=cfg.modbus_host, port=cfg.modbus_port)
         self.events: list[dict] = []

@@ -87,7 +87,7 @@ class Node:
     def _join(self, cfg: RunConfig, clock) -> None:
         import can
 
-        from hil import params
+        from machine import params
         from hil import scenario as scn_mod
 
         self.cfg = cfg

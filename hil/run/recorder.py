@@ -52,7 +52,7 @@ _TOPIC_SOURCE = {"/plant/truth": "plant", "/timing": "plant", "/loop": "controll
 class RecorderNode:
     def __init__(self, cfg: RunConfig):
         from hil.can import config as zcfg
-        from hil.can.catalogue import CATALOGUE_PATH, load
+        from machine.can.catalogue import CATALOGUE_PATH, load
         from recordings import channels as C
         from recordings.writer import Recorder
 
@@ -72,7 +72,7 @@ class RecorderNode:
         self.raw_layout = C.STANDARD[C.CAN_RAW].layout
         self.db = load()
         self._msg_by_id = {m.frame_id: m for m in self.db.messages}
-        from hil.can.catalogue import FRAMES
+        from machine.can.catalogue import FRAMES
 
         self._id_source = {f.frame_id: ("plant" if f.sender == "Board" else "controller") for f in FRAMES}
         self.streams = {src: collections.deque() for src in SOURCES}

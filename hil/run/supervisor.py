@@ -311,7 +311,7 @@ def main(argv=None) -> int:
     import argparse
 
     from hil import scenario as scn_mod
-    from hil.params import ParameterError
+    from machine.params import ParameterError
 
     ap = argparse.ArgumentParser(prog="hil run", description="Run a scenario on the bench: plant, controllers "
                                  "and recorder as separate processes over the virtual CAN bus (Zenoh).")
@@ -334,12 +334,12 @@ def main(argv=None) -> int:
     except SystemExit as exc:
         return 2 if exc.code else 0
     try:
-        from hil.faults import validate
+        from machine.faults import validate
 
         scn = scn_mod.load(a.scenario, a.set, validate_fault=validate)
         if a.fault:
             scn = _with_cli_faults(scn, a.fault)
-        from hil import params
+        from machine import params
 
         P = params.load(scn.params_overrides())
         scn.run_spec(P)
@@ -384,7 +384,7 @@ def main(argv=None) -> int:
 
 
 def _with_cli_faults(scn, specs):
-    from hil import faults
+    from machine import faults
 
     scn.data["faults"] = list(scn.data.get("faults") or []) + [faults.parse_cli(s).to_table() for s in specs]
     return scn

@@ -1,5 +1,5 @@
 """The mock I/O board on the bench bus: a ``MockIOBoard`` whose commands come from CAN frames and whose sensor
-frame of each I/O period goes out as CAN frames (catalogue: hil/can/catalogue.dbc, docs/bus.md).
+frame of each I/O period goes out as CAN frames (catalogue: machine/can/catalogue.dbc, docs/bus.md).
 
 No process management and no timing here (the plant process's supervisor owns the loop):
 
@@ -31,8 +31,9 @@ from collections import Counter
 
 import numpy as np
 
-from hil.can.codec import CommandAssembler, FrameError, batch_reader, default_codec, read_until, send_frames
-from plant_rt.board import ActuatorCommands, MockIOBoard
+from machine.can.codec import CommandAssembler, FrameError, batch_reader, default_codec, read_until, send_frames
+from machine.frames import ActuatorCommands
+from plant_rt.board import MockIOBoard
 
 RUNNING, SAFE_STATE = 0, 1
 

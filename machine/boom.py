@@ -1,4 +1,4 @@
-"""Rigid-body model of the two-cylinder boom (thesis 6.1.1, App. C; geometry: ``hil/data/boom.toml``).
+"""Rigid-body model of the two-cylinder boom (thesis 6.1.1, App. C; geometry: ``machine/data/boom.toml``).
 
 A planar 2-DOF arm: the lift link turns about the base joint O, the tilt link about the tilt joint at the
 end of the lift link; a point load mass sits at the tip of the tilt link. Gravity is -y. The cylinders are

@@ -1,17 +1,11 @@
-"""The mock I/O board's slow I/O on Modbus TCP: PT100 oil temperatures, the prime mover drive (enable, speed
-setpoint, status), the board's identity (REFERENCE section 4: the oil temperature is "slow"; thesis 4.4).
+"""The mock I/O board's slow-I/O module: PT100 oil temperatures, the prime mover drive (enable, speed setpoint,
+status), the board's identity (REFERENCE section 4: the oil temperature is "slow"; thesis 4.4), as a register
+image without transport (the register map: ``machine.modbus``; the Modbus TCP server on it:
+``hil.board.modbus_server``).
 
-The register map is hil/data/modbus.toml (``drivers.slow_io.RegisterMap``; docs/modbus.md is generated from it
-by ``register_map_markdown``). Two layers:
-
-* ``SlowIOModule(board)``: the slow-I/O module without transport: a register image per table and the drive's
-  logic. ``read`` / ``write`` come from any thread (a write is checked and stored, ``SlowIORefused`` if the
-  board refuses it); ``update(now_s)``, called by the plant loop, applies what was written to the board and
-  refreshes the input image. Everything under one lock.
-* ``ModbusBoardServer(board, host, port, device_id)``: a pymodbus TCP server on that module, its asyncio loop
-  in a daemon thread of the plant process. pymodbus 3.16 serves a copy of the data it is given, so the
-  registers are not pushed into it: a ``SimDevice`` action copies the module's image into the served registers
-  at every request, and hands every write to the module first (its refusal becomes the Modbus exception).
+``SlowIOModule(board)``: a register image per table and the drive's logic. ``read`` / ``write`` come from any
+thread (a write is checked and stored, ``SlowIORefused`` if the board refuses it); ``update(now_s)``, called by
+the plant loop, applies what was written to the board and refreshes the input image. Everything under one lock.
 
 The drive (dhpms.shaft: a speed-controlled electric drive following its reference at max_accel_rad_s2): its
 speed reference is the plant input ``shaft_speed_ref``, the one CAN SpeedSetpoint writes (``board.apply`` with
@@ -21,24 +15,21 @@ update, whoever wrote it, and the shaft coasts down at the rate limit. At power-
 plant starts with. The communication watchdog (heartbeat_timeout_ms > 0) faults an enabled drive whose
 heartbeat register has not changed for that long (plant time, seen at updates).
 
-The PT100 module reports degrees: it linearises the board's RTD converter codes with the drivers' IEC 60751
-calibration (one implementation of the formula), from the board's datasheet.
+The PT100 module reports degrees: it linearises the board's RTD converter codes with the IEC 60751
+calibration of ``machine.calibration`` (one implementation of the formula), from the board's datasheet.
 """
 
 from __future__ import annotations
 
-import asyncio
 import copy
-import sys
 import threading
 
-from drivers.calibration import Calibration
-from drivers.slow_io import (BIT_KINDS, ILLEGAL_ADDRESS, ILLEGAL_VALUE, KINDS, WRITABLE, RegisterMap,
-                             SlowIORefused)
-from plant_rt import layout as L
-from plant_rt.sensors import TEMPERATURE_NAMES
+from machine.calibration import Calibration
+from machine import layout as L
+from machine.catalogue import TEMPERATURE_NAMES
+from machine.modbus import (BIT_KINDS, ILLEGAL_ADDRESS, ILLEGAL_VALUE, KINDS, STATUS_BITS, WRITABLE, RegisterMap,
+                            SlowIORefused)
 
-STATUS_BITS = ("ready", "enabled", "running", "at_speed", "fault", "external_setpoint")
 _INPUTS = {"board_id", "firmware_version", "serial_number", "io_period_us", "uptime_ms", "update_interval_ms",
            "drive_state", "shaft_speed", "speed_reference", "shaft_torque", "watchdog_trips"}
 _HOLDING = ("drive_enable", "speed_setpoint", "heartbeat_timeout_ms", "heartbeat")
@@ -58,7 +49,7 @@ def _check(regmap: RegisterMap) -> None:
     if tuple(r.name for r in regmap.table("discrete")) != STATUS_BITS or regmap["drive_state"].bits != STATUS_BITS:
         problems.append(f"discrete inputs and drive_state bits must be {STATUS_BITS}")
     if problems:
-        raise ValueError("hil/data/modbus.toml does not match plant_rt/modbus_board.py: " + "; ".join(problems))
+        raise ValueError("machine/data/modbus.toml does not match plant_rt/slow_io_module.py: " + "; ".join(problems))
 
 
 class SlowIOModule:
@@ -215,162 +206,3 @@ class SlowIOModule:
     @property
     def fault(self) -> bool:
         return self._fault
-
-
-# ---- the Modbus TCP server -----------------------------------------------------------------------------------
-_FC_KIND = {1: "coil", 5: "coil", 15: "coil", 2: "discrete", 3: "holding", 6: "holding", 16: "holding",
-            22: "holding", 23: "holding", 4: "input"}
-_SIM_KINDS = ("coil", "discrete", "holding", "input")          # the order of SimDevice's four blocks
-
-
-class ModbusBoardServer:
-    """A Modbus TCP server on the board's ``SlowIOModule``, in a daemon thread of the plant process.
-
-    ``start()`` binds (port 0: a free one) and returns the port; ``update(now_s)`` every 10-100 ms of plant time
-    (hil/data/modbus.toml server.update_period_s) from the plant loop; ``stop()`` at the end.
-    """
-
-    def __init__(self, board, host: str = "127.0.0.1", port: int = 0, device_id: int = 1,
-                 regmap: RegisterMap | None = None):
-        self.module = SlowIOModule(board, regmap)
-        self.map = self.module.map
-        self.host, self.port, self.device_id = host, int(port), int(device_id)
-        self._thread: threading.Thread | None = None
-        self._loop: asyncio.AbstractEventLoop | None = None
-        self._server = None
-        self._error: BaseException | None = None
-
-    def update(self, now_s: float) -> None:
-        """Take the clients' writes to the board and the board's slow values into the registers."""
-        self.module.update(now_s)
-
-    # ------------------------------------------------------------------ server thread
-    def _device(self):
-        from pymodbus.pdu.device import ModbusDeviceIdentification
-        from pymodbus.simulator import DataType, SimData, SimDevice
-
-        def block(kind):
-            n = self.map.size(kind)
-            if kind in BIT_KINDS:
-                return [SimData(0, count=n, values=False, datatype=DataType.BITS)]
-            return [SimData(0, count=n, values=0, datatype=DataType.REGISTERS)]
-
-        ident = self.map.identity
-        major, minor = ident["firmware"]
-        identity = ModbusDeviceIdentification(info_name={
-            "VendorName": ident["vendor"], "ProductCode": f"0x{int(ident['board_id']):04X}",
-            "MajorMinorRevision": f"{major}.{minor}", "ProductName": ident["product"],
-            "ModelName": f"serial {ident['serial_number']}"})
-        return SimDevice(self.device_id, simdata=tuple(block(k) for k in _SIM_KINDS), action=self._action,
-                         identity=identity), identity
-
-    async def _action(self, function_code, start_address, address, count, registers, set_values):
-        """Every request: a write goes to the module first; then the served block is the module's image."""
-        from pymodbus.constants import ExcCodes
-        from pymodbus.simulator.simutils import SimUtils
-
-        kind = _FC_KIND.get(function_code)
-        if kind is None:
-            return ExcCodes.ILLEGAL_FUNCTION
-        try:
-            if set_values is not None:
-                self.module.write(kind, address, [int(v) for v in set_values])
-        except SlowIORefused as exc:
-            return ExcCodes(exc.code)
-        image = self.module.image(kind)
-        if kind in BIT_KINDS:
-            image = SimUtils.bitsToRegisters([bool(b) for b in image] + [False] * (-len(image) % 16))
-        registers[:len(image)] = image
-        return None
-
-    async def _serve(self, ready: threading.Event) -> None:
-        from pymodbus.server import ModbusTcpServer
-
-        try:
-            device, identity = self._device()
-            self._server = ModbusTcpServer(device, address=(self.host, self.port), identity=identity)
-            await self._server.serve_forever(background=True)
-            self.port = self._server.transport.sockets[0].getsockname()[1]
-        except BaseException as exc:
-            self._error = exc
-            ready.set()
-            return
-        ready.set()
-        await self._server.serving
-
-    def start(self, timeout: float = 5.0) -> int:
-        """Start serving; returns the bound port."""
-        if self._thread is not None:
-            raise RuntimeError("the Modbus server is already running")
-        ready = threading.Event()
-        self._loop = loop = asyncio.new_event_loop()
-        self._thread = threading.Thread(target=loop.run_until_complete, args=(self._serve(ready),),
-                                        name="modbus-server", daemon=True)
-        self._thread.start()
-        if not ready.wait(timeout) or self._error is not None:
-            err = self._error
-            self.stop()
-            raise OSError(f"Modbus TCP server could not listen on {self.host}:{self.port}: "
-                          f"{err or 'address in use or not available'}") from err
-        return self.port
-
-    def stop(self, timeout: float = 5.0) -> None:
-        """Close the listener and every connection; join the thread."""
-        if self._thread is None:
-            return
-        if self._server is not None and self._loop.is_running():
-            asyncio.run_coroutine_threadsafe(self._server.shutdown(), self._loop).result(timeout)
-        self._thread.join(timeout)
-        if not self._thread.is_alive():
-            self._loop.close()
-        self._thread = self._server = None
-
-    def __enter__(self):
-        self.start()
-        return self
-
-    def __exit__(self, *exc):
-        self.stop()
-        return False
-
-
-# ---- documentation ------------------------------------------------------------------------------------------
-DOC_BEGIN = "<!-- register map: generated from hil/data/modbus.toml by plant_rt.modbus_board.register_map_markdown() -->"
-DOC_END = "<!-- end of the generated register map -->"
-_TITLES = {"input": "Input registers (function 4, read)", "holding": "Holding registers (functions 3, 6, 16)",
-           "coil": "Coils (functions 1, 5, 15)", "discrete": "Discrete inputs (function 2, read)"}
-
-
-def register_map_markdown(regmap: RegisterMap | None = None) -> str:
-    """The register map as Markdown tables, one per table (docs/modbus.md holds this between DOC_BEGIN/END)."""
-    m = regmap if regmap is not None else RegisterMap.load()
-    out = []
-    for kind in ("input", "holding", "coil", "discrete"):
-        out += [f"### {_TITLES[kind]}", "", "| address | name | format | unit | scale | range | what |",
-                "|---|---|---|---|---|---|---|"]
-        for r in m.table(kind):
-            addr = str(r.address) if r.size == 1 else f"{r.address}-{r.address + r.size - 1}"
-            rng = "" if r.minimum is None and r.maximum is None else f"{r.minimum:g} .. {r.maximum:g}"
-            scale = "" if r.format == "bit" else f"{r.scale:g}"
-            what = r.what + (f"; bits: {', '.join(f'{i} {b}' for i, b in enumerate(r.bits))}" if r.bits else "")
-            what = what.replace("|", "\\|")
-            out.append(f"| {addr} | `{r.name}` | {r.format} | {r.unit} | {scale} | {rng} | {what} |")
-        out.append("")
-    return "\n".join(out).rstrip("\n") + "\n"
-
-
-def _write_doc(path: str) -> None:
-    with open(path, encoding="utf-8") as fh:
-        text = fh.read()
-    head, rest = text.split(DOC_BEGIN, 1)
-    _, tail = rest.split(DOC_END, 1)
-    with open(path, "w", encoding="utf-8") as fh:
-        fh.write(f"{head}{DOC_BEGIN}\n{register_map_markdown()}{DOC_END}{tail}")
-
-
-if __name__ == "__main__":
-    # python -m plant_rt.modbus_board [docs/modbus.md]: print the tables, or rewrite them in that file
-    if len(sys.argv) > 1:
-        _write_doc(sys.argv[1])
-    else:
-        print(register_map_markdown(), end="")

@@ -30,7 +30,7 @@ Command-line form (``--fault``), the same fields in one word::
 
 Values are numbers (``1``, ``2.5``, ``1e-3``) or words (``line_leak@1,line=tilt,flow_l_min=2,at_Pa=10e6``).
 ``at_s``/``until_s`` are run time [s] (simulated time in lockstep); a fault is active for at_s <= t < until_s.
-Errors are ``FaultError`` (a ``hil.params.ParameterError``, exit 2 in the CLI) naming the field path.
+Errors are ``FaultError`` (a ``machine.params.ParameterError``, exit 2 in the CLI) naming the field path.
 """
 
 from __future__ import annotations
@@ -44,9 +44,9 @@ from typing import Any, Callable, Iterable, Mapping
 
 import numpy as np
 
-from hil.params import ParameterError
-from plant_rt import layout as L
-from plant_rt import sensors as _sensors
+from machine.params import ParameterError
+from machine import catalogue as _cat
+from machine.catalogue import DVS_VALVE_NAMES, VALVE_NAMES
 
 WHERE = ("plant", "board", "sensor", "bus", "timing")
 #: tolerance on fault times: a fault due at 2.0 s starts in the period that begins at 1.9999999999 s
@@ -58,10 +58,6 @@ class FaultError(ParameterError):
 
 
 # ---- targets -----------------------------------------------------------------------------------------------
-DVS_VALVE_NAMES = tuple(f"{a}.{d}.{k}" for a in L.ACTUATORS for d in L.DFCUS for k in range(L.N_BITS))
-PORT_VALVE_NAMES = tuple(f"dhpms.{i + 1}.{p}" for i in range(L.N_PIST) for p in L.PORTS)
-#: index = slot in the plant's valve_stuck / valve_extra_delay inputs (same order as recordings.channels)
-VALVE_NAMES = DVS_VALVE_NAMES + PORT_VALVE_NAMES
 LINE_NAMES = ("line.A", "line.B")
 _LINE_ALIASES = {"a": "line.A", "1": "line.A", "lift": "line.A", "b": "line.B", "2": "line.B", "tilt": "line.B"}
 LOOP_NAMES = ("motion", "io")
@@ -70,8 +66,8 @@ ALL_FRAMES = "*"
 
 @functools.lru_cache(maxsize=1)
 def can_messages() -> tuple[tuple[str, int], ...]:
-    """(name, arbitration id) of every frame in the bus catalogue (hil/can/catalogue.dbc, read with cantools)."""
-    from hil.can import catalogue
+    """(name, arbitration id) of every frame in the bus catalogue (machine/can/catalogue.dbc, read with cantools)."""
+    from machine.can import catalogue
 
     return tuple((m.name, int(m.frame_id)) for m in catalogue.load().messages)
 
@@ -88,7 +84,7 @@ class TargetKind:
 
 
 def _sensor_form() -> str:
-    plain = [n for n in _sensors.SENSOR_NAMES if not n.startswith("coil.")]
+    plain = [n for n in _cat.SENSOR_NAMES if not n.startswith("coil.")]
     return ", ".join(plain) + ", coil.lift.PA.0 .. coil.tilt.BT.5"
 
 
@@ -100,8 +96,8 @@ TARGET_KINDS: dict[str, TargetKind] = {t.name: t for t in (
     TargetKind("valve", "valve", "lift.PA.0 .. tilt.BT.5, dhpms.1.A .. dhpms.6.T", lambda: VALVE_NAMES),
     TargetKind("dvs_valve", "DVS valve", "lift.PA.0 .. tilt.BT.5 (actuator.DFCU.bit, bit 0 = smallest orifice)",
                lambda: DVS_VALVE_NAMES),
-    TargetKind("sensor", "sensor", "", lambda: _sensors.SENSOR_NAMES),
-    TargetKind("counter", "counter input", ", ".join(_sensors.COUNTER_NAMES), lambda: _sensors.COUNTER_NAMES),
+    TargetKind("sensor", "sensor", "", lambda: _cat.SENSOR_NAMES),
+    TargetKind("counter", "counter input", ", ".join(_cat.COUNTER_NAMES), lambda: _cat.COUNTER_NAMES),
     TargetKind("can", "CAN message", "", lambda: (ALL_FRAMES,) + tuple(n for n, _ in can_messages())),
     TargetKind("loop", "controller loop", "motion (the motion-control step), io (the I/O-period cycle)",
                lambda: LOOP_NAMES, default="motion"),
@@ -534,7 +530,7 @@ def describe_kinds() -> str:
     for tk in TARGET_KINDS.values():
         lines.append(f"  {tk.noun}: {_form(tk)}")
     lines += ["", "Sensor units (bias, noise sigma, spike amplitude, drift rate per s):"]
-    lines += [f"  {n}: {u}" for n, u in _sensors.SENSOR_UNITS.items() if not n.startswith("coil.")]
+    lines += [f"  {n}: {u}" for n, u in _cat.SENSOR_UNITS.items() if not n.startswith("coil.")]
     lines.append("  coil.*: A (coil current)")
     return "\n".join(lines)
 

@@ -1,6 +1,6 @@
-"""Bench bus frames <-> the board's data: ``plant_rt.sensors.RawFrame`` and ``plant_rt.board.ActuatorCommands``.
+"""Bench bus frames <-> the board's data: ``machine.frames.RawFrame`` and ``machine.frames.ActuatorCommands``.
 
-The packers are compiled from ``hil/can/catalogue.dbc`` (read with cantools at import): byte-aligned integer
+The packers are compiled from ``machine/can/catalogue.dbc`` (read with cantools at import): byte-aligned integer
 signals become one precompiled ``struct`` format per frame, runs of other widths (the 12-bit coil currents, the
 1-bit valve commands) are packed with integer shifts. tests/test_can_codec.py checks them against cantools on random
 data. Everything here works on raw integers as the DBC defines them; scaling is applied only to the command
@@ -29,11 +29,11 @@ from dataclasses import dataclass
 import can
 import numpy as np
 
-from hil.can import catalogue as cat
+from machine.can import catalogue as cat
+from machine.catalogue import N_DVS, N_PORT_VALVES
+from machine.frames import ActuatorCommands, RawFrame
 
 TWO_PI = 2.0 * math.pi
-N_VALVES = 48
-N_PORT_VALVES = 18
 
 
 class FrameError(ValueError):
@@ -306,8 +306,8 @@ class Codec:
     # ------------------------------------------------------------------ commands
     def encode_valves(self, on) -> can.Message:
         on = np.asarray(on, dtype=bool).reshape(-1)
-        if on.size != N_VALVES:
-            raise ValueError(f"need {N_VALVES} valve commands, got {on.size}")
+        if on.size != N_DVS:
+            raise ValueError(f"need {N_DVS} valve commands, got {on.size}")
         return self.message("ValveCommand", on.astype(np.int64))
 
     def encode_prop(self, spool) -> can.Message:
@@ -414,7 +414,6 @@ class SensorAssembler:
         return self.build(parts["MeasPressCount"], parts["MeasFlowTempCoilLift"], parts["MeasCoilTilt"])
 
     def build(self, va, vb, vc):
-        from plant_rt.sensors import RawFrame
 
         sp, itq, se, sea, isc, isa, iic, iia, iseq, it = self.codec._a
         bseq, sf, sfa, stemp, sci = self.codec._b
@@ -501,7 +500,6 @@ class CommandAssembler:
 
 def decode_commands(codec: Codec, msgs, base=None):
     """An ``ActuatorCommands`` from command frames (applied in order over ``base`` or the defaults)."""
-    from plant_rt.board import ActuatorCommands
 
     cmd = ActuatorCommands() if base is None else base
     asm = CommandAssembler(codec)

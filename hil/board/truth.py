@@ -1,12 +1,12 @@
 """The plant's truth at the end of an I/O period as one flat vector (the '/plant/truth' channel's fields,
 recordings.channels.PLANT_TRUTH_FIELDS, in order): what the recorder keeps next to what the sensors said.
-Reads only the plant's public state (``plant.s`` by ``plant_rt.layout``), never changes it."""
+Reads only the plant's public state (``plant.s`` by ``machine.layout``), never changes it."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from plant_rt import layout as L
+from machine import layout as L
 from recordings import channels as C
 
 SLICES = C.field_slices(C.PLANT_TRUTH_FIELDS)

@@ -3,33 +3,17 @@
 The compiled loop works on flat float64 arrays; these module-level ints (compile-time constants for
 numba) name their slots. ``plant_rt.plant`` wraps them in named views for Python users.
 
-Valve numbering: DVS valve ``a*24 + d*6 + k`` for actuator a (0 lift, 1 tilt), DFCU d (0 PA, 1 AT,
-2 PB, 3 BT) and bit k (0 = smallest orifice); DHPMS port valve ``i*3 + j`` for piston i (0..5) and
-port j (0 line A, 1 line B, 2 tank). Cylinder chambers: ``2*a + c`` (c = 0 A side, 1 B side).
+Sizes, names and the numbering of valves, chambers and lines are the machine's catalogue
+(``machine.catalogue``).
 """
 
-N_ACT = 2
-N_DFCU = 4
-N_BITS = 6
-N_DVS = N_ACT * N_DFCU * N_BITS  # 48
-N_PIST = 6
-N_PORT = 3
-N_DHV = N_PIST * N_PORT  # 18
-N_CYL_CH = 4
-N_LINES = 2
+from machine.catalogue import N_ACT, N_CYL_CH, N_DVS, N_LINES, N_LOSS, PORTS
+from machine.catalogue import N_PORT_VALVES as N_DHV
+from machine.catalogue import PISTONS as N_PIST
 
-ACTUATORS = ("lift", "tilt")
-DFCUS = ("PA", "AT", "PB", "BT")
-PORTS = ("A", "B", "T")
+N_PORT = len(PORTS)
 
-# Loss places (energy dissipated, J)
-LOSS_NAMES = (
-    "dhpms_valves_A", "dhpms_valves_B", "dhpms_valves_T", "dhpms_relief", "dhpms_leakage", "dhpms_friction",
-    "lift_PA", "lift_AT", "lift_PB", "lift_BT", "tilt_PA", "tilt_AT", "tilt_PB", "tilt_BT",
-    "lift_compensator", "tilt_compensator", "valve_leakage", "anti_cavitation", "cylinder_relief",
-    "line_relief", "line_leak", "lift_friction", "tilt_friction", "lift_end_stop", "tilt_end_stop",
-)
-N_LOSS = len(LOSS_NAMES)
+# Loss places (energy dissipated, J): offsets into LOSS_NAMES
 L_DHV = 0            # + port
 L_DH_RELIEF = 3
 L_DH_LEAK = 4

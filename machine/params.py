@@ -1,4 +1,4 @@
-"""The bench's parameters: one source of truth, the TOML files in ``hil/data``.
+"""The bench's parameters: one source of truth, the TOML files in ``machine/data``.
 
 Each file names the thesis section its values come from, or says that a value is a project choice and
 why. Code reads them here and nowhere else; overrides use dotted keys (``dhpms.shaft.speed_rpm``) and
@@ -24,7 +24,7 @@ class ParameterError(ValueError):
 
 
 def _read(name: str) -> dict:
-    with resources.files("hil.data").joinpath(f"{name}.toml").open("rb") as fh:
+    with resources.files("machine.data").joinpath(f"{name}.toml").open("rb") as fh:
         return tomllib.load(fh)
 
 
@@ -34,15 +34,15 @@ def load_valves() -> dict:
 
 
 def files() -> list[str]:
-    """Names of the parameter files (``hil/data/NAME.toml``); each is the first part of a dotted key."""
-    names = [f.name[:-5] for f in resources.files("hil.data").iterdir() if f.name.endswith(".toml")]
+    """Names of the parameter files (``machine/data/NAME.toml``); each is the first part of a dotted key."""
+    names = [f.name[:-5] for f in resources.files("machine.data").iterdir() if f.name.endswith(".toml")]
     return sorted(n for n in names if n != VALVE_FILE)
 
 
 def load(overrides: Mapping[str, Any] | None = None) -> dict:
     """All parameter files as one nested dict, with dotted-key ``overrides`` applied and checked.
 
-    ``params['valves']`` holds Appendix B; every other file ``hil/data/NAME.toml`` is ``params[NAME]``.
+    ``params['valves']`` holds Appendix B; every other file ``machine/data/NAME.toml`` is ``params[NAME]``.
     """
     params = {name: _read(name) for name in files()}
     params["valves"] = load_valves()

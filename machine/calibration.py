@@ -1,6 +1,6 @@
 """Raw codes to physical units: the calibration the drivers apply, built from the sensors' data sheet.
 
-The data sheet is the ``sensors`` table (hil/data/sensors.toml, or whatever a backend reads it from): ranges,
+The data sheet is the ``sensors`` table (machine/data/sensors.toml, or whatever a backend reads it from): ranges,
 output spans, converter resolutions, pulse counts. Decoding lives here, in the driver layer, so that every
 backend (in memory, CAN) hands the interfaces the same raw codes and gets the same readings.
 """
