@@ -32,6 +32,7 @@ import numpy as np
 from controllers.mbc.config import ValveParams
 from machine.catalogue import ACTUATORS, DFCUS
 from controllers.mbc.controller import _act_meas, _pair
+from machine import params
 
 N_STATES = 64
 
@@ -94,8 +95,6 @@ class EmulatedPropController:
 
     def __init__(self, P: dict | None = None, supply: str = "independent"):
         if P is None:
-            from machine import params
-
             P = params.load()
         if supply not in ("independent", "common"):
             raise ValueError(f"supply must be 'independent' or 'common', got {supply!r}")

@@ -182,7 +182,7 @@ def controls(player, *, total_s: float | None = None, quiet: bool = False, stdin
             _LineThread(player, stdin, stdout, stderr, total_s).start()
         yield
         return
-    import termios
+    import termios  # POSIX only: here, so that the line controls work where there is no terminal module
     import tty
 
     saved = termios.tcgetattr(fd)

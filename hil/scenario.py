@@ -32,7 +32,14 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from machine import params as hil_params
+from machine import params
+from controllers.trajectory import DIRECTIONS, SPEEDS
+from hil.lockstep import CONTROLLERS
+from machine.catalogue import ACTUATORS
+from machine.catalogue import SUPPLY_TYPES, VALVE_TYPES
+from hil.lockstep import VALVES_OF
+from controllers.trajectory import Circle, Kinematics, Steps, Trapezoid
+from hil.lockstep import RunSpec
 
 try:  # Python >= 3.11
     import tomllib
@@ -51,7 +58,7 @@ STEPS_SETTLE_S = 3.0            # a steps run lasts until this long after the st
 FaultHook = Callable[[dict, str], None]
 
 
-class ScenarioError(hil_params.ParameterError):
+class ScenarioError(params.ParameterError):
     """A scenario file, extends chain or --set that is not valid; the message names where and what."""
 
 
@@ -119,13 +126,9 @@ class _Field:
 
 @functools.cache
 def _schema() -> dict[str, dict[str, _Field]]:
-    """The sections and their fields, in file order (imported lazily: the choices live in heavy modules)."""
-    from controllers.trajectory import DIRECTIONS, SPEEDS
-    from hil.lockstep import CONTROLLERS
-    from machine.layout import ACTUATORS
-    from plant_rt.plant import SUPPLY_TYPES, VALVE_TYPES
+    """The sections and their fields, in file order."""
 
-    points = tuple(k[:-2] for k in hil_params.load()["boom"]["test_points"] if k.endswith("_m"))
+    points = tuple(k[:-2] for k in params.load()["boom"]["test_points"] if k.endswith("_m"))
     positive = _number(0.0, lo_open=True)
     return {
         "system": {"valves": _Field(_choice(VALVE_TYPES)), "supply": _Field(_choice(SUPPLY_TYPES)),
@@ -295,7 +298,7 @@ def _check_layer(raw: dict, prefix: str) -> _Layer:
             elif key == "params":
                 if not isinstance(value, dict):
                     raise _Invalid(f"params: must be a table of dotted parameter keys, got {value!r}")
-                out[key] = _check_plain(hil_params.flatten(value), "params")
+                out[key] = _check_plain(params.flatten(value), "params")
             elif key == "faults":
                 if not isinstance(value, list):
                     raise _Invalid(f"faults: must be an array of tables ([[faults]]), got {value!r}")
@@ -397,8 +400,6 @@ def _resolve(layers: list[_Layer], validate_fault: FaultHook | None) -> dict:
     data["params"] = dict(merged["params"])
     data["faults"] = copy.deepcopy(merged["faults"])
 
-    from hil.lockstep import VALVES_OF
-
     system = data["system"]
     want = VALVES_OF[system["controller"]]
     if system["valves"] != want:
@@ -438,11 +439,11 @@ def _resolve(layers: list[_Layer], validate_fault: FaultHook | None) -> dict:
 def _check_params(overrides: dict, prefix_of: Callable[[str], str]) -> None:
     if not overrides:
         return
-    P = hil_params.load()
+    P = params.load()
     for key, value in overrides.items():
         try:
-            hil_params.set_dotted(P, key, value)
-        except hil_params.ParameterError as e:
+            params.set_dotted(P, key, value)
+        except params.ParameterError as e:
             raise ScenarioError(f"{prefix_of(key)}params.{key}: {e}") from None
 
 
@@ -484,8 +485,6 @@ class Scenario:
 
     def trajectory(self, P: dict):
         """The reference of [trajectory]: a Circle, Steps or Trapezoid on the boom of ``P``."""
-        from controllers.trajectory import Circle, Kinematics, Steps, Trapezoid
-        from machine.layout import ACTUATORS
 
         tr = self.data["trajectory"]
         if tr["kind"] == "circle":
@@ -500,10 +499,9 @@ class Scenario:
 
     def run_spec(self, P: dict | None = None):
         """The lockstep ``RunSpec`` of this scenario; ``P`` defaults to the parameters with [params] applied."""
-        from hil.lockstep import RunSpec
 
         if P is None:
-            P = hil_params.load(self.params_overrides())
+            P = params.load(self.params_overrides())
         d = self.data
         tr, run = d["trajectory"], d["run"]
         return RunSpec(controller=d["system"]["controller"], supply=d["system"]["supply"],

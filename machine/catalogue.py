@@ -26,6 +26,8 @@ N_PORT_VALVES = PISTONS * len(PORTS)      # 18 DHPMS port valves
 N_ON_OFF = N_DVS + N_PORT_VALVES          # 66 on/off valves
 N_LINES = len(LINES)
 N_CYL_CH = 2 * N_ACT                      # cylinder chambers
+VALVE_TYPES = ("dvs", "proportional")     # the two valve systems (DVS 4.3, proportional valves 6.1.5 / 7.3)
+SUPPLY_TYPES = ("independent", "common")  # two independent supply lines, or both actuators on line A (7.3)
 
 #: every on/off valve, as the fault targets and the recordings spell them
 DVS_VALVE_NAMES = tuple(f"{a}.{d}.{k}" for a in ACTUATORS for d in DFCUS for k in range(BITS))

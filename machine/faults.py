@@ -47,6 +47,7 @@ import numpy as np
 from machine.params import ParameterError
 from machine import catalogue as _cat
 from machine.catalogue import DVS_VALVE_NAMES, VALVE_NAMES
+from machine.can import catalogue
 
 WHERE = ("plant", "board", "sensor", "bus", "timing")
 #: tolerance on fault times: a fault due at 2.0 s starts in the period that begins at 1.9999999999 s
@@ -67,7 +68,6 @@ ALL_FRAMES = "*"
 @functools.lru_cache(maxsize=1)
 def can_messages() -> tuple[tuple[str, int], ...]:
     """(name, arbitration id) of every frame in the bus catalogue (machine/can/catalogue.dbc, read with cantools)."""
-    from machine.can import catalogue
 
     return tuple((m.name, int(m.frame_id)) for m in catalogue.load().messages)
 

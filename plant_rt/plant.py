@@ -12,21 +12,20 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from machine import params as hil_params
+from machine import params
 from machine import boom
 from plant_rt import kernel
 from machine import catalogue
+from machine.catalogue import SUPPLY_TYPES, VALVE_TYPES
 from machine import layout as L
 from plant_rt.fluid import oil_for_pressure, stored_energy
 from plant_rt.orifice import valve_rows
 
-VALVE_TYPES = ("dvs", "proportional")
-SUPPLY_TYPES = ("independent", "common")
 
 
 def _choice(name: str, value: str, allowed: tuple[str, ...]) -> str:
     if value not in allowed:
-        raise hil_params.ParameterError(f"{name} must be one of {', '.join(allowed)}; got {value!r}")
+        raise params.ParameterError(f"{name} must be one of {', '.join(allowed)}; got {value!r}")
     return value
 
 
@@ -75,8 +74,8 @@ class Plant:
         _choice("system.valves", cfg.valves, VALVE_TYPES)
         _choice("system.supply", cfg.supply, SUPPLY_TYPES)
         if not 0.0 <= cfg.load_kg <= 300.0:
-            raise hil_params.ParameterError(f"load.mass_kg must be within 0..300 kg (section 6.1.9); got {cfg.load_kg}")
-        self.P = P = P if P is not None else hil_params.load()
+            raise params.ParameterError(f"load.mass_kg must be within 0..300 kg (section 6.1.9); got {cfg.load_kg}")
+        self.P = P = P if P is not None else params.load()
         self.geometry = boom.geometry_vector(P)
         self.prm = self._parameters(P, cfg)
         self.rows = self._valve_rows(P, cfg)
@@ -97,7 +96,7 @@ class Plant:
         h = cfg.step_s or integ["step_s"]
         nstep = integ["io_period_s"] / h
         if abs(nstep - round(nstep)) > 1e-9 or nstep < 1:
-            raise hil_params.ParameterError(
+            raise params.ParameterError(
                 f"simulation.integration.step_s must divide the I/O period {integ['io_period_s']} s; got {h}")
         bulk = fl["oil"]["bulk_modulus_Pa"]
         patm = fl["ambient"]["p_atm_Pa"]
@@ -234,7 +233,7 @@ class Plant:
         for a, xa in ((0, x[0]), (1, x[2])):
             stroke = prm[L.P_CSTROKE + a]
             if not (0.0 <= xa <= stroke) or not math.isfinite(xa):
-                raise hil_params.ParameterError(
+                raise params.ParameterError(
                     f"the pose puts the {catalogue.ACTUATORS[a]} cylinder at x = {xa * 1e3:.1f} mm, outside its stroke "
                     f"0..{stroke * 1e3:.0f} mm")
         s[L.S_Q], s[L.S_Q + 1] = q1, q2
@@ -270,7 +269,7 @@ class Plant:
     def set_load(self, mass_kg: float) -> None:
         """Tip load for the next periods (a load change during a run is a plant event)."""
         if not 0.0 <= mass_kg <= 300.0:
-            raise hil_params.ParameterError(f"load mass must be within 0..300 kg; got {mass_kg}")
+            raise params.ParameterError(f"load mass must be within 0..300 kg; got {mass_kg}")
         self.u[L.U_MASS] = mass_kg
 
     # ------------------------------------------------------------------ running
@@ -341,10 +340,10 @@ def coil_times(coil: dict) -> tuple[float, float]:
     r, tau = coil["resistance_ohm"], coil["inductance_H"] / coil["resistance_ohm"]
     i_boost, i_hold = coil["boost_V"] / r, coil["hold_V"] / r
     if not (i_hold < coil["i_pull_A"] < i_boost and coil["i_drop_A"] < i_hold):
-        raise hil_params.ParameterError("dvs.coil: need hold current < i_pull < boost current and i_drop < hold current")
+        raise params.ParameterError("dvs.coil: need hold current < i_pull < boost current and i_drop < hold current")
     t_pull = -tau * math.log(1.0 - coil["i_pull_A"] / i_boost)
     if t_pull >= coil["boost_s"]:
-        raise hil_params.ParameterError("dvs.coil: the boost must reach i_pull before it ends")
+        raise params.ParameterError("dvs.coil: the boost must reach i_pull before it ends")
     i_fb = -coil["flyback_V"] / r
     t_drop = -tau * math.log((coil["i_drop_A"] - i_fb) / (i_hold - i_fb))
     return t_pull, t_drop

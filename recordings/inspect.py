@@ -24,6 +24,8 @@ except ModuleNotFoundError:  # pragma: no cover
     import tomli as tomllib
 
 from .reader import Reader, RecordingError
+from controllers.mbc.variants import get_variant
+import datetime as dt
 
 SCENARIO_ATTACHMENT = "scenario.toml"
 STATUS_METADATA = "recording_status"
@@ -78,7 +80,6 @@ def controller_of(scenario: dict) -> str:
 
 def variant_of(scenario: dict):
     """The MBC variant of the run's controller (its mode numbering, Table 3), or None (no DVS modes)."""
-    from controllers.mbc.variants import get_variant
 
     ctl = controller_of(scenario)
     if not ctl.startswith("mbc_"):
@@ -99,8 +100,6 @@ def describe_epoch(reader: Reader) -> str:
     if ep == "sim":
         return "sim (simulated time, lockstep)"
     if ep == "unix":
-        import datetime as dt
-
         start = reader.start_ns
         if start is None:
             return "unix"

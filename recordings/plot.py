@@ -39,6 +39,9 @@ from . import channels as C
 from .inspect import (UnreadableRecording, controller_of, fault_windows, open_reader, scenario_of,
                       time_origin_ns, variant_of)
 from .reader import Reader
+from machine import params
+import cantools
+from machine.calibration import Calibration
 
 DPI = 100
 WIDTH_IN = 12.0
@@ -123,8 +126,6 @@ class Run:
     def params(self) -> dict:
         """The parameters of the run: machine/data with the scenario's overrides (their defaults if those fail)."""
         if self._params is None:
-            from machine import params
-
             try:
                 self._params = params.load(params.flatten(self.scenario.get("params", {})))
             except Exception as e:
@@ -308,7 +309,6 @@ def tank_pressure(run: Run) -> tuple[np.ndarray, np.ndarray, str] | None:
     dbc = next((a for a in run.reader.attachments() if a.name == "catalogue.dbc"), None)
     if raw is None or dbc is None:
         return None
-    import cantools
 
     try:
         db = cantools.database.load_string(bytes(dbc.data).decode("utf-8"), "dbc")
@@ -324,7 +324,6 @@ def tank_pressure(run: Run) -> tuple[np.ndarray, np.ndarray, str] | None:
         code = _bits(data, sig.start, sig.length, sig.is_signed)
     else:
         code = np.array([msg.decode(bytes(row), decode_choices=False)["P_tank"] for row in data])
-    from machine.calibration import Calibration
 
     cal = Calibration.from_datasheet(run.params["sensors"])
     p = cal.pressure.value(cal.pressure_adc.volts(code * sig.scale + sig.offset))

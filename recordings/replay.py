@@ -33,6 +33,8 @@ from dataclasses import dataclass
 from typing import Callable, Iterable, Iterator
 
 from .reader import Message, Reader
+from recordings import channels as C
+import can
 
 CAN_RAW = "/can/raw"
 CAN_DECODED = "/can/decoded"
@@ -409,8 +411,6 @@ class CanFrames:
     """'/can/raw' payloads (the bench's CanFrame layout, ``recordings.channels``) -> ``can.Message``."""
 
     def __init__(self, layout=None):
-        from recordings import channels as C
-
         layout = layout if layout is not None else C.STANDARD[CAN_RAW].layout
         want = {"can_id": ("u4", 1), "dlc": ("u1", 1), "flags": ("u1", 1), "data": ("u1", C.CAN_MAX_DATA)}
         fields = {f.name: f for f in layout.fields}
@@ -424,8 +424,6 @@ class CanFrames:
         self._C = C
 
     def message(self, data: bytes):
-        import can
-
         if len(data) < self._size:
             raise ValueError(f"a '/can/raw' message of {len(data)} bytes (the layout has {self._size})")
         C = self._C

@@ -38,6 +38,7 @@ from dataclasses import dataclass
 from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
+import base64
 
 CDR_LE_HEADER = b"\x00\x01\x00\x00"
 SCHEMA_ENCODING_OMGIDL = "omgidl"
@@ -509,7 +510,6 @@ def _json_default(o: Any):
     if isinstance(o, np.generic):
         return o.item()
     if isinstance(o, (bytes, bytearray, memoryview)):
-        import base64
         return base64.b64encode(bytes(o)).decode("ascii")
     if isinstance(o, (set, frozenset, tuple)):
         return list(o)

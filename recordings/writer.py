@@ -44,6 +44,7 @@ from mcap.records import MessageIndex
 from mcap.writer import CompressionType, IndexType, Writer
 
 from . import schemas as S
+from importlib.metadata import PackageNotFoundError, version
 
 FORMAT_VERSION = "hil-recording/1"
 EVENTS_TOPIC = "/events"
@@ -166,7 +167,6 @@ def _check_time(t: Any, what: str) -> int:
 
 
 def _versions() -> dict[str, str]:
-    from importlib.metadata import PackageNotFoundError, version
     out = {"python": platform.python_version()}
     for pkg in ("mcap", "numpy", "dh-hil-bench", "zstandard", "lz4"):
         try:

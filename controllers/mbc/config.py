@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from machine.catalogue import BITS
+from .valve_model import reduced_series
 
 PA, AT, PB, BT = 0, 1, 2, 3            # DFCU indices, machine.catalogue.DFCUS order
 
@@ -139,8 +140,6 @@ class MBCConfig:
 
     @classmethod
     def from_params(cls, P: dict, motion_dt: float | None = None) -> "MBCConfig":
-        from .valve_model import reduced_series
-
         m = P["mbc"]
         cyl = P["cylinders"]["common"]
         A_A = math.pi / 4 * cyl["bore_m"] ** 2

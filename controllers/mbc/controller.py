@@ -30,6 +30,7 @@ from .modes import MODES, ActualModeLogic, TargetModeLogic, chamber_refs, choose
 from .search import R_COST, R_PA, R_PB, R_QS, R_QT, R_V, StateSearch
 from .signal_processing import ActuatorSignals, VelocityHysteresis
 from .variants import Variant, get_variant
+from machine import params
 
 NAN = float("nan")
 SUPPLY_MODES = ("independent", "common")
@@ -205,8 +206,6 @@ class MBCController:
     def __init__(self, P: dict | None = None, variant: str = "MBC_Orig", supply: str = "independent",
                  motion_dt: float | None = None):
         if P is None:
-            from machine import params
-
             P = params.load()
         if supply not in SUPPLY_MODES:
             raise ValueError(f"supply must be one of {SUPPLY_MODES}, got {supply!r}")

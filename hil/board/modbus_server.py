@@ -13,6 +13,11 @@ import threading
 
 from machine.modbus import BIT_KINDS, RegisterMap, SlowIORefused
 from plant_rt.slow_io_module import SlowIOModule
+from pymodbus.pdu.device import ModbusDeviceIdentification
+from pymodbus.simulator import DataType, SimData, SimDevice
+from pymodbus.constants import ExcCodes
+from pymodbus.simulator.simutils import SimUtils
+from pymodbus.server import ModbusTcpServer
 
 # ---- the Modbus TCP server -----------------------------------------------------------------------------------
 _FC_KIND = {1: "coil", 5: "coil", 15: "coil", 2: "discrete", 3: "holding", 6: "holding", 16: "holding",
@@ -43,9 +48,6 @@ class ModbusBoardServer:
 
     # ------------------------------------------------------------------ server thread
     def _device(self):
-        from pymodbus.pdu.device import ModbusDeviceIdentification
-        from pymodbus.simulator import DataType, SimData, SimDevice
-
         def block(kind):
             n = self.map.size(kind)
             if kind in BIT_KINDS:
@@ -63,8 +65,6 @@ class ModbusBoardServer:
 
     async def _action(self, function_code, start_address, address, count, registers, set_values):
         """Every request: a write goes to the module first; then the served block is the module's image."""
-        from pymodbus.constants import ExcCodes
-        from pymodbus.simulator.simutils import SimUtils
 
         kind = _FC_KIND.get(function_code)
         if kind is None:
@@ -81,8 +81,6 @@ class ModbusBoardServer:
         return None
 
     async def _serve(self, ready: threading.Event) -> None:
-        from pymodbus.server import ModbusTcpServer
-
         try:
             device, identity = self._device()
             self._server = ModbusTcpServer(device, address=(self.host, self.port), identity=identity)

@@ -31,6 +31,7 @@ import json
 import os
 import socket
 from dataclasses import dataclass
+import zenoh
 
 DEFAULT_CHANNEL = "hil/can0"
 DEFAULT_PORT = 7447
@@ -96,7 +97,6 @@ class Endpoints:
 
     def zenoh(self):
         """The ``zenoh.Config`` of this plan."""
-        import zenoh
 
         cfg = zenoh.Config.from_file(self.zenoh_config) if self.zenoh_config else zenoh.Config()
         cfg.insert_json5("mode", json.dumps(self.mode))
@@ -161,7 +161,6 @@ def resolve(mode: str | None = None, listen=None, connect=None, gossip=None, zen
 
 def open_session(plan: Endpoints):
     """Open the Zenoh session of ``plan``; returns (session, the plan actually used)."""
-    import zenoh
 
     try:
         return zenoh.open(plan.zenoh()), plan

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import threading
 import time
+import zenoh
 
 TICK_S = 0.01
 _NEVER = object()                     # a recv blocked without a deadline (ended by a sample or wake())
@@ -35,8 +36,6 @@ class SampleFifo:
 
     def __init__(self, session, key: str, *, wake_key: str | None = None, wake_payload: bytes = b"",
                  capacity: int = 4096, ring: bool = False, origin=None):
-        import zenoh
-
         self._zenoh = zenoh
         self.session = session
         self.key = key

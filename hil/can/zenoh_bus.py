@@ -52,6 +52,7 @@ from can.util import dlc2len, len2dlc
 from hil.can import config as _config
 from hil.can.fifo import SampleFifo
 from hil.can.stats import DATA_BITRATE, NOMINAL_BITRATE, BusStatistics, StatisticsCounter
+import zenoh
 
 log = logging.getLogger(__name__)
 
@@ -155,8 +156,6 @@ class ZenohBus(can.BusABC):
                  express: bool = True, priority: str = "real_time", timestamps: str = "sender",
                  queue_size: int = 100_000, linger_s: float = 0.05, clock=None, congestion: str = "block",
                  lowlatency=None, **kwargs):
-        import zenoh
-
         ignored = set(kwargs) - {"single_handle", "timing", "app_name", "serial", "poll_interval"}
         if ignored:
             log.warning("ZenohBus ignores the unknown argument(s) %s", ", ".join(sorted(ignored)))

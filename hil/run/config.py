@@ -7,6 +7,8 @@ import json
 import os
 import pathlib
 from dataclasses import asdict, dataclass, field
+import socket
+from hil.run import topics
 
 TIME_MODES = ("lockstep", "realtime")
 
@@ -96,7 +98,6 @@ def write_result(cfg: RunConfig, role: str, result: dict, session=None) -> None:
     """A process's result: to the run directory (written atomically: a reader never sees half of it) and,
     with ``session``, to the supervisor over Zenoh (``hil/result/<role>``, acknowledged), which is how a
     process started on another machine reports."""
-    import socket
 
     body = json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "cpu_s": cpu_seconds(), **result},
                       indent=1, default=float)
@@ -106,8 +107,6 @@ def write_result(cfg: RunConfig, role: str, result: dict, session=None) -> None:
     tmp.write_text(body)
     os.replace(tmp, path)
     if session is not None:
-        from hil.run import topics
-
         topics.deliver(session, f"{topics.RESULT}/{role}", body.encode(), f"{topics.RESULT}/ack/{role}", 2.0)
 
 

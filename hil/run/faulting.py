@@ -12,18 +12,15 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from machine import faults as F
+from machine.can.catalogue import FRAMES
 
 
 def scenario_faults(scn) -> list:
-    from machine import faults as F
-
     return F.parse_all(scn.data.get("faults") or [])
 
 
 def _sender(fault) -> str:
-    from machine import faults as F
-    from machine.can.catalogue import FRAMES
-
     ident = F.can_id(fault.target)
     if ident is None:
         return "*"

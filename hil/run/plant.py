@@ -29,6 +29,17 @@ from hil.run import topics
 from machine import layout as L
 from hil.run.config import RunConfig, realtime_priority, write_result
 from hil.run.process import Node, node_main, realtime_loop, wait_until, while_alive
+from hil.lockstep import build_plant
+from hil.stack import trajectory_of
+from plant_rt.board import MockIOBoard
+from hil.board.can_board import CanBoard
+from plant_rt.sensors import SensorBoard
+from hil.board.truth import TruthSampler
+from recordings import channels as C
+from hil.can.netem import CanFaultFilter
+from hil.run import faulting
+from plant_rt.faults import FaultInjector
+from hil.board.modbus_server import ModbusBoardServer
 
 STOPPING = 2
 
@@ -37,14 +48,6 @@ class PlantNode(Node):
     role = "plant"
 
     def __init__(self, cfg: RunConfig):
-        from hil.lockstep import build_plant
-        from hil.stack import trajectory_of
-        from plant_rt.board import MockIOBoard
-        from hil.board.can_board import CanBoard
-        from plant_rt.sensors import SensorBoard
-        from hil.board.truth import TruthSampler
-        from recordings import channels as C
-
         self._join(cfg, (lambda: self.plant.t) if cfg.time == "lockstep" else time.time)
         P, spec = self.P, self.spec
         traj = trajectory_of(spec, P)
@@ -55,9 +58,6 @@ class PlantNode(Node):
         self.board = MockIOBoard(plant, SensorBoard(P, spec.seed))
         self.cb = CanBoard(self.board, self.bus, heartbeat_every=10,
                            clock=(lambda: plant.t) if self.lockstep else time.monotonic)
-        from hil.can.netem import CanFaultFilter
-        from hil.run import faulting
-        from plant_rt.faults import FaultInjector
 
         self.faults = faulting.scenario_faults(self.scn)
         self.injector = FaultInjector(self.faults, plant, self.board, seed=spec.seed)
@@ -71,8 +71,6 @@ class PlantNode(Node):
         self.timing_layout = C.STANDARD[C.TIMING].layout
         self.modbus = None
         if cfg.modbus_port is not None:
-            from hil.board.modbus_server import ModbusBoardServer
-
             self.modbus = ModbusBoardServer(self.board, host=cfg.modbus_host, port=cfg.modbus_port)
         self.events: list[dict] = []
         self.timing = {"period_us": [], "jitter_us": [], "latency_us": [], "overruns": 0}
@@ -92,8 +90,6 @@ class PlantNode(Node):
         self.rec.publish_json("/events", self.t_ns(), ev)
 
     def _fault_event(self, ev) -> None:
-        from hil.run import faulting
-
         self.windows.on_event(ev, self.truth.relief_events, self.cb.watchdog_trips)
         rec = faulting.event_record(ev, "plant")
         self.events.append(rec)

@@ -13,6 +13,11 @@ import traceback
 
 from hil.run import topics
 from hil.run.config import RunConfig
+import ctypes
+import can
+from machine import params
+from hil import scenario as scn_mod
+import cProfile
 
 
 class Stop(Exception):
@@ -71,8 +76,6 @@ def realtime_loop():
 def _timer_slack_ns(ns: int) -> bool:
     """prctl(PR_SET_TIMERSLACK) for this thread (Linux); False where it is not available."""
     try:
-        import ctypes
-
         return ctypes.CDLL(None, use_errno=True).prctl(29, int(ns), 0, 0, 0) == 0
     except (OSError, AttributeError):
         return False
@@ -85,11 +88,6 @@ class Node:
     role = ""
 
     def _join(self, cfg: RunConfig, clock) -> None:
-        import can
-
-        from machine import params
-        from hil import scenario as scn_mod
-
         self.cfg = cfg
         self.lockstep = cfg.time == "lockstep"
         self.scn = scn_mod.load(cfg.scenario_file())
@@ -129,7 +127,6 @@ def node_main(role: str, make, argv=None) -> int:
         node = make(cfg)
         prof_dir = os.environ.get("HIL_PROFILE_DIR")
         if prof_dir:                                     # developers: cProfile of the node's loop
-            import cProfile
 
             prof = cProfile.Profile()
             try:

@@ -35,6 +35,12 @@ from hil.can.fifo import SampleFifo
 from hil.can.zenoh_bus import unpack_frames
 from hil.run import topics
 from hil.run.config import RunConfig, write_result
+from hil.can import config as zcfg
+from machine.can.catalogue import CATALOGUE_PATH, load
+from recordings import channels as C
+from recordings.writer import Recorder
+from machine.can.catalogue import FRAMES
+from hil.run.process import taps_can
 
 # ZenohBus flag bits -> recordings.channels CAN_FLAG_* bits
 _FLAG_MAP = ((1, 1 << 0), (2, 1 << 1), (4, 1 << 2), (8, 1 << 3), (32, 1 << 4), (16, 1 << 5))
@@ -51,11 +57,6 @@ _TOPIC_SOURCE = {"/plant/truth": "plant", "/timing": "plant", "/loop": "controll
 
 class RecorderNode:
     def __init__(self, cfg: RunConfig):
-        from hil.can import config as zcfg
-        from machine.can.catalogue import CATALOGUE_PATH, load
-        from recordings import channels as C
-        from recordings.writer import Recorder
-
         self.cfg = cfg
         self.lockstep = cfg.time == "lockstep"
         out = pathlib.Path(cfg.out_dir)
@@ -72,7 +73,6 @@ class RecorderNode:
         self.raw_layout = C.STANDARD[C.CAN_RAW].layout
         self.db = load()
         self._msg_by_id = {m.frame_id: m for m in self.db.messages}
-        from machine.can.catalogue import FRAMES
 
         self._id_source = {f.frame_id: ("plant" if f.sender == "Board" else "controller") for f in FRAMES}
         self.streams = {src: collections.deque() for src in SOURCES}
@@ -88,7 +88,6 @@ class RecorderNode:
         self.channel = cfg.channel
         rec_prefix = topics.REC + "/"
         self._rec_prefix = rec_prefix
-        from hil.run.process import taps_can
 
         self.taps = taps_can(cfg)
         if self.taps:                                          # the nodes send their CAN samples with their records

@@ -25,6 +25,10 @@ import threading
 import time
 
 from hil.run.config import RunConfig, read_result
+from hil.can import config as zcfg
+from hil.run import topics
+from hil.run import faulting
+from machine import faults
 
 ROLES = ("recorder", "plant", "controller")
 
@@ -54,8 +58,6 @@ class Supervisor:
     def __init__(self, scn, out_dir: pathlib.Path, *, realtime: bool = False, record: bool = True,
                  modbus: bool = True, progress=None, stream=sys.stdout, hub: str | None = None,
                  connect: str | None = None, external=()):
-        from hil.can import config as zcfg
-
         self.scn = scn
         self.out = out_dir
         self.stream = stream
@@ -109,10 +111,6 @@ class Supervisor:
                     self.progress(*self.sim)
 
     def _open_hub(self):
-        from hil.can import config as zcfg
-
-        from hil.run import topics
-
         for attempt in range(5):
             plan = zcfg.resolve(mode="peer", listen=self.hub_listen, gossip=self.cfg.links == "direct")
             try:
@@ -129,8 +127,6 @@ class Supervisor:
         self._result_sub = self.hub.declare_subscriber(f"{topics.RESULT}/*", topics.callback(self._on_result))
 
     def _on_result(self, sample) -> None:
-        from hil.run import topics
-
         role = str(sample.key_expr).rsplit("/", 1)[-1]
         try:
             self.results[role] = json.loads(sample.payload.to_bytes())
@@ -234,7 +230,6 @@ class Supervisor:
         sim_s = float(plant.get("sim_s", ctl.get("sim_s", 0.0)) or 0.0)
         pt, ct = plant.get("timing", {}), ctl.get("timing", {})
         events = sorted(plant.get("events", []) + ctl.get("events", []), key=lambda e: e.get("t_s", 0.0))
-        from hil.run import faulting
 
         faults = faulting.merge(faulting.scenario_faults(self.scn), plant.get("fault_windows"),
                                 ctl.get("fault_effects"), (plant.get("netem") or []) + (ctl.get("netem") or []))
@@ -384,8 +379,6 @@ def main(argv=None) -> int:
 
 
 def _with_cli_faults(scn, specs):
-    from machine import faults
-
     scn.data["faults"] = list(scn.data.get("faults") or []) + [faults.parse_cli(s).to_table() for s in specs]
     return scn
 

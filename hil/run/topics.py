@@ -33,6 +33,8 @@ import struct
 import threading
 import time
 from collections import Counter
+import zenoh
+from recordings.schemas import json_encode
 
 REC = "hil/rec"
 ALIVE = "hil/alive"
@@ -95,8 +97,6 @@ class RecordingLink:
     ``enabled=False`` (no recorder in the run) makes every call a no-op."""
 
     def __init__(self, session, role: str, enabled: bool = True, drop: bool = False):
-        import zenoh
-
         self.session, self.role, self.enabled = session, role, enabled
         self.counts: Counter = Counter()
         self._zenoh = zenoh
@@ -133,8 +133,6 @@ class RecordingLink:
             self._staged.clear()
 
     def publish_json(self, topic: str, t_ns: int, obj) -> None:
-        from recordings.schemas import json_encode
-
         self.publish(topic, t_ns, json_encode(obj))
 
     def finish(self, timeout: float = 10.0) -> bool:
@@ -156,7 +154,6 @@ class RecordingLink:
 
 def deliver(session, key: str, payload: bytes, ack_key: str, timeout: float) -> bool:
     """Put ``payload`` on ``key`` until an acknowledgement comes on ``ack_key`` (True) or ``timeout``."""
-    import zenoh
 
     got = threading.Event()
     sub = session.declare_subscriber(ack_key, callback(lambda s: got.set()))
@@ -177,7 +174,6 @@ def deliver(session, key: str, payload: bytes, ack_key: str, timeout: float) -> 
 def callback(fn):
     """A Zenoh subscriber handler that runs ``fn`` on the Zenoh thread itself (no Python thread of
     zenoh-python's own: that one is not a daemon and would keep a failed process from exiting)."""
-    import zenoh
 
     return zenoh.handlers.Callback(fn, indirect=False)
 

@@ -290,7 +290,7 @@ def dbc_text() -> str:
 @functools.lru_cache(maxsize=None)
 def load(path: str | None = None):
     """The catalogue as a cantools database (read from ``catalogue.dbc``)."""
-    import cantools
+    import cantools  # 0.2 s to import: only where the DBC file is read (the frame table serves fault targets, docs)
 
     return cantools.database.load_file(str(path or CATALOGUE_PATH), database_format="dbc", strict=True)
 

@@ -1,4 +1,4 @@
-"""What the bench bus costs a lockstep I/O period: ``python -m hil.can.bench [--periods N] [--batch]``.
+"""What the bench bus costs a lockstep I/O period: ``python benchmarks/bus_period.py [--periods N] [--batch]``.
 
 Runs the mock I/O board (plant + sensors) in a child process on a ZenohBus and the driver side (CanIO) here;
 each period: commands + ``Sync`` -> the board applies them, steps, publishes its three measurement frames ->
@@ -10,20 +10,26 @@ from __future__ import annotations
 
 import argparse
 import multiprocessing as mp
+import pathlib
+import sys
 import time
 
+import can
 import numpy as np
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+
+from drivers.can_backend import CanIO  # noqa: E402
+from drivers.memory import InMemoryIO  # noqa: E402
+from hil.board.can_board import CanBoard  # noqa: E402
+from hil.can import config  # noqa: E402
+from machine import params  # noqa: E402
+from plant_rt.board import MockIOBoard  # noqa: E402
+from plant_rt.plant import Plant, PlantConfig  # noqa: E402
+from plant_rt.sensors import SensorBoard  # noqa: E402
 
 
 def _board_process(endpoint: str, channel: str, periods: int, seed: int) -> None:
-    import can
-
-    from machine import params
-    from plant_rt.board import MockIOBoard
-    from hil.board.can_board import CanBoard
-    from plant_rt.plant import Plant, PlantConfig
-    from plant_rt.sensors import SensorBoard
-
     P = params.load()
     board = MockIOBoard(Plant(PlantConfig(load_kg=100.0), P), SensorBoard(P, seed))
     with can.Bus(interface="zenoh", channel=channel, listen=endpoint) as bus:
@@ -37,12 +43,6 @@ def _board_process(endpoint: str, channel: str, periods: int, seed: int) -> None
 
 
 def _in_process(periods: int, seed: int) -> float:
-    from drivers.memory import InMemoryIO
-    from machine import params
-    from plant_rt.board import MockIOBoard
-    from plant_rt.plant import Plant, PlantConfig
-    from plant_rt.sensors import SensorBoard
-
     P = params.load()
     board = MockIOBoard(Plant(PlantConfig(load_kg=100.0), P), SensorBoard(P, seed))
     io = InMemoryIO(board)
@@ -57,14 +57,10 @@ def _in_process(periods: int, seed: int) -> float:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m hil.can.bench", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python benchmarks/bus_period.py", description=__doc__.splitlines()[0])
     ap.add_argument("--periods", type=int, default=3000)
     ap.add_argument("--batch", action="store_true", help="send each period's commands with its Sync")
     args = ap.parse_args(argv)
-    import can
-
-    from drivers.can_backend import CanIO
-    from hil.can import config
 
     n, seed = args.periods, 1
     t_mem = _in_process(n, seed)
