@@ -3,11 +3,17 @@
 Each file names the thesis section its values come from, or says that a value is a project choice and
 why. Code reads them here and nowhere else; overrides use dotted keys (``dhpms.shaft.speed_rpm``) and
 are checked against the files, so a typo names the key and what exists instead of being ignored.
+
+Every overridden number must be finite and within its range: a file declares a value's range next to it
+(``speed_rpm_range = [0.0, 3000.0]`` beside ``speed_rpm``; the loader takes these keys out of the tree), and
+a value whose file declares none is held to the range of its unit (``UNIT_RANGES``, by the key's unit suffix).
 """
 
 from __future__ import annotations
 
 import copy
+import functools
+import math
 from importlib import resources
 from typing import Any, Mapping
 
@@ -23,9 +29,68 @@ class ParameterError(ValueError):
     """A parameter key or value that does not exist or is not allowed."""
 
 
+RANGE_SUFFIX = "_range"
+
+#: the range of a value by the unit its key ends with, where its file declares none: (suffix, low, high, what).
+#: The first suffix that matches applies; rates (``_m_s``, ``_rad_s``, ...) are no times.
+UNIT_RANGES = (
+    ("bulk_modulus_Pa", 1.0e7, 1.0e11, "a bulk modulus [Pa]"),
+    ("_Pa", -1.0e5, 1.0e8, "a gauge pressure [Pa]: vacuum .. 100 MPa"),
+    ("_m_s", -math.inf, math.inf, "a velocity"),
+    ("_mm_s", -math.inf, math.inf, "a velocity"),
+    ("_rad_s", -math.inf, math.inf, "a rate"),
+    ("_m3_s", -math.inf, math.inf, "a flow"),
+    ("_per_s", -math.inf, math.inf, "a rate"),
+    ("_s", 0.0, 3600.0, "a time [s]: 0 .. 1 h"),
+    ("_kg", 0.0, 1.0e4, "a mass [kg]: 0 .. 10 t"),
+)
+
+
 def _read(name: str) -> dict:
     with resources.files("machine.data").joinpath(f"{name}.toml").open("rb") as fh:
-        return tomllib.load(fh)
+        tree = tomllib.load(fh)
+    _take_ranges(tree, f"{name}.", {})
+    return tree
+
+
+def _take_ranges(tree: dict, prefix: str, ranges: dict) -> dict:
+    """Move every ``KEY_range = [low, high]`` of ``tree`` (beside ``KEY``) into ``ranges[prefix + KEY]``."""
+    for key in list(tree):
+        value = tree[key]
+        if isinstance(value, dict):
+            _take_ranges(value, f"{prefix}{key}.", ranges)
+        elif key.endswith(RANGE_SUFFIX) and key[:-len(RANGE_SUFFIX)] in tree:
+            ok = (isinstance(value, list) and len(value) == 2
+                  and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)
+                  and value[0] <= value[1])
+            if not ok:
+                raise ParameterError(f"{prefix}{key}: a range is [low, high], got {value!r}")
+            ranges[prefix + key[:-len(RANGE_SUFFIX)]] = (float(value[0]), float(value[1]))
+            del tree[key]
+    return ranges
+
+
+@functools.cache
+def ranges() -> dict[str, tuple[float, float]]:
+    """The ranges the parameter files declare, by dotted key."""
+    out: dict = {}
+    for name in files():
+        with resources.files("machine.data").joinpath(f"{name}.toml").open("rb") as fh:
+            _take_ranges(tomllib.load(fh), f"{name}.", out)
+    return out
+
+
+def range_of(key: str) -> tuple[float, float, str]:
+    """(low, high, what) for a dotted parameter key (list elements ``key[i]`` share their list's range)."""
+    base = key.split("[", 1)[0]
+    declared = ranges().get(base)
+    if declared is not None:
+        return declared[0], declared[1], "its declared range"
+    last = base.rsplit(".", 1)[-1]
+    for suffix, lo, hi, what in UNIT_RANGES:
+        if last.endswith(suffix):
+            return lo, hi, what
+    return -math.inf, math.inf, "a finite number"
 
 
 def load_valves() -> dict:
@@ -90,11 +155,11 @@ def _coerce(key: str, old: Any, value: Any) -> Any:
         raise ParameterError(f"parameter '{key}' must be true or false, got {value!r}")
     if isinstance(old, float):
         if isinstance(value, (int, float)) and not isinstance(value, bool):
-            return float(value)
+            return _in_range(key, float(value))
         raise ParameterError(f"parameter '{key}' must be a number, got {value!r}")
     if isinstance(old, int):
         if isinstance(value, int) and not isinstance(value, bool):
-            return value
+            return int(_in_range(key, value))
         raise ParameterError(f"parameter '{key}' must be an integer, got {value!r}")
     if isinstance(old, list):
         if not isinstance(value, list) or len(value) != len(old):
@@ -105,3 +170,12 @@ def _coerce(key: str, old: Any, value: Any) -> Any:
             return value
         raise ParameterError(f"parameter '{key}' must be a string, got {value!r}")
     return copy.deepcopy(value)
+
+
+def _in_range(key: str, value: float) -> float:
+    if not math.isfinite(value):
+        raise ParameterError(f"parameter '{key}' must be a finite number, got {value!r}")
+    lo, hi, what = range_of(key)
+    if not lo <= value <= hi:
+        raise ParameterError(f"parameter '{key}' = {value!r} is out of range: {what}, {lo:g} .. {hi:g}")
+    return value
