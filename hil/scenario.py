@@ -32,7 +32,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from machine import params
+from machine import faults, params
 from controllers.trajectory import DIRECTIONS, SPEEDS
 from hil.lockstep import CONTROLLERS
 from machine.catalogue import ACTUATORS
@@ -54,6 +54,8 @@ KINDS = ("circle", "steps", "trapezoid")
 TOP_FIELDS = ("description", "extends")
 FAULT_FIELDS = ("kind", "target", "at_s", "until_s")
 STEPS_SETTLE_S = 3.0            # a steps run lasts until this long after the step (the 4 s of Steps' default)
+MAX_DURATION_S = 3600.0         # the longest run (one hour of machine time: a recording of ~3 GB)
+MAX_TANK_GAUGE_PA = 5.0e6       # the tank line's pressure at most: its return filter and coolers are rated for it
 
 FaultHook = Callable[[dict, str], None]
 
@@ -89,7 +91,7 @@ def _choice(options: Sequence[Any]) -> Callable[[Any], Any]:
 def _number(lo: float | None = None, hi: float | None = None, lo_open: bool = False,
             nonzero: bool = False) -> Callable[[Any], float]:
     if lo is not None and hi is not None:
-        what = f"a number in {lo:g}..{hi:g}"
+        what = f"a number > {lo:g} and <= {hi:g}" if lo_open else f"a number in {lo:g}..{hi:g}"
     elif lo is not None:
         what = f"a number {'>' if lo_open else '>='} {lo:g}"
     else:
@@ -129,23 +131,26 @@ def _schema() -> dict[str, dict[str, _Field]]:
     """The sections and their fields, in file order."""
 
     points = tuple(k[:-2] for k in params.load()["boom"]["test_points"] if k.endswith("_m"))
-    positive = _number(0.0, lo_open=True)
+    seconds = _number(0.0, MAX_DURATION_S)
     return {
         "system": {"valves": _Field(_choice(VALVE_TYPES)), "supply": _Field(_choice(SUPPLY_TYPES)),
                    "controller": _Field(_choice(tuple(CONTROLLERS)))},
         "trajectory": {"kind": _Field(_choice(KINDS)), "direction": _Field(_choice(DIRECTIONS)),
-                       "speed": _Field(_choice(SPEEDS)), "period_s": _Field(positive, optional=True),
-                       "hold_s": _Field(_number(0.0)), "point": _Field(_choice(points)),
-                       "actuator": _Field(_choice(ACTUATORS)), "step_mm": _Field(_number()),
-                       "t_step_s": _Field(_number(0.0)), "stroke_mm": _Field(_number(nonzero=True)),
-                       "velocity_mm_s": _Field(positive), "ramp_s": _Field(positive)},
+                       "speed": _Field(_choice(SPEEDS)),
+                       "period_s": _Field(_number(0.0, MAX_DURATION_S, lo_open=True), optional=True),
+                       "hold_s": _Field(seconds), "point": _Field(_choice(points)),
+                       "actuator": _Field(_choice(ACTUATORS)), "step_mm": _Field(_number(-1000.0, 1000.0)),
+                       "t_step_s": _Field(seconds), "stroke_mm": _Field(_number(-1000.0, 1000.0, nonzero=True)),
+                       "velocity_mm_s": _Field(_number(0.0, 1000.0, lo_open=True)),
+                       "ramp_s": _Field(_number(0.0, 60.0, lo_open=True))},
         "load": {"mass_kg": _Field(_number(0.0, 300.0))},
         "run": {"seed": _Field(_integer(0)), "time": _Field(_choice(TIME_MODES)),
-                "duration_s": _Field(positive, optional=True), "motion_dt_s": _Field(_choice(MOTION_DTS)),
+                "duration_s": _Field(_number(0.0, MAX_DURATION_S, lo_open=True), optional=True),
+                "motion_dt_s": _Field(_choice(MOTION_DTS)),
                 "command_delay_periods": _Field(_choice(COMMAND_DELAYS))},
-        "plant": {"tank_gauge_Pa": _Field(_number(0.0), optional=True)},
-        "bench": {"watchdog_ms": _Field(positive), "heartbeat_ms": _Field(positive),
-                  "frame_timeout_s": _Field(positive)},
+        "plant": {"tank_gauge_Pa": _Field(_number(0.0, MAX_TANK_GAUGE_PA), optional=True)},
+        "bench": {"watchdog_ms": _Field(_number(2.0, 10000.0)), "heartbeat_ms": _Field(_number(1.0, 10000.0)),
+                  "frame_timeout_s": _Field(_number(0.05, 600.0))},
     }
 
 
@@ -189,16 +194,23 @@ class _Source:
 
     def read(self) -> dict:
         if self.builtin:
-            text = _builtin_dir().joinpath(f"{self.builtin}.toml").read_text(encoding="utf-8")
+            raw = _builtin_dir().joinpath(f"{self.builtin}.toml").read_bytes()
         else:
             try:
-                text = self.path.read_text(encoding="utf-8")
+                raw = self.path.read_bytes()
             except OSError as e:
                 raise ScenarioError(f"{self.prefix}cannot read: {e.strerror or e}") from None
+        try:
+            text = raw.decode("utf-8")
+        except UnicodeDecodeError as e:
+            raise ScenarioError(f"{self.prefix}not UTF-8 text (byte {e.start}: {raw[e.start:e.start + 1]!r}); "
+                                f"TOML files are UTF-8") from None
         try:
             return tomllib.loads(text)
         except tomllib.TOMLDecodeError as e:
             raise ScenarioError(f"{self.prefix}TOML syntax error: {e}") from None
+        except RecursionError:
+            raise ScenarioError(f"{self.prefix}tables or arrays nested too deep to read") from None
 
     def resolve(self, ref: str) -> "_Source":
         """The scenario that ``extends = ref`` names: a built-in name, else a path relative to this file."""
@@ -298,7 +310,11 @@ def _check_layer(raw: dict, prefix: str) -> _Layer:
             elif key == "params":
                 if not isinstance(value, dict):
                     raise _Invalid(f"params: must be a table of dotted parameter keys, got {value!r}")
-                out[key] = _check_plain(params.flatten(value), "params")
+                try:
+                    flat = params.flatten(value)
+                except params.ParameterError as e:
+                    raise _Invalid(f"params: {e}") from None
+                out[key] = _check_plain(flat, "params")
             elif key == "faults":
                 if not isinstance(value, list):
                     raise _Invalid(f"faults: must be an array of tables ([[faults]]), got {value!r}")
@@ -504,12 +520,21 @@ class Scenario:
             P = params.load(self.params_overrides())
         d = self.data
         tr, run = d["trajectory"], d["run"]
-        return RunSpec(controller=d["system"]["controller"], supply=d["system"]["supply"],
+        spec = RunSpec(controller=d["system"]["controller"], supply=d["system"]["supply"],
                        load_kg=d["load"]["mass_kg"], speed=tr["speed"], direction=tr["direction"],
                        period_s=tr["period_s"], hold_s=tr["hold_s"], seed=run["seed"],
                        motion_dt=run["motion_dt_s"], tank_gauge_Pa=d["plant"]["tank_gauge_Pa"],
                        trajectory=self.trajectory(P), duration_s=run["duration_s"],
                        command_delay_periods=run["command_delay_periods"])
+        duration = spec.duration_s or spec.trajectory.duration
+        if duration > MAX_DURATION_S:
+            raise ScenarioError(f"scenario {self.name}: the run lasts {duration:g} s; at most {MAX_DURATION_S:g} s "
+                                f"(run.duration_s, or the trajectory's periods and holds)")
+        try:
+            faults.check_in_run(faults.parse_all(d["faults"]), duration)
+        except faults.FaultError as e:
+            raise ScenarioError(f"scenario {self.name}: {e}") from None
+        return spec
 
     def dumps(self) -> str:
         """The resolved scenario as TOML; ``load`` of it gives the same ``data``."""

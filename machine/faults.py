@@ -63,6 +63,11 @@ LINE_NAMES = ("line.A", "line.B")
 _LINE_ALIASES = {"a": "line.A", "1": "line.A", "lift": "line.A", "b": "line.B", "2": "line.B", "tilt": "line.B"}
 LOOP_NAMES = ("motion", "io")
 ALL_FRAMES = "*"
+#: the lockstep protocol's own frames: never faulted (docs/bus.md), so not a fault target
+PROTOCOL_FRAMES = ("Sync", "SyncAck")
+#: the largest bias, noise, spike or drift rate a sensor fault may give, by the measurand's unit (SENSOR_UNITS):
+#: a hundred times the largest measurand of the machine, beyond which every transducer and converter clips
+SENSOR_FAULT_LIMITS = {"Pa": 1.0e8, "m": 10.0, "m^3/s": 1.0, "N m": 1.0e4, "rad/s": 1.0e4, "degC": 1.0e3, "A": 100.0}
 
 
 @functools.lru_cache(maxsize=1)
@@ -89,7 +94,8 @@ def _sensor_form() -> str:
 
 
 def _can_form() -> str:
-    return ", ".join(f"{n} (0x{i:03X})" for n, i in can_messages()) + ", * (every frame)"
+    return (", ".join(f"{n} (0x{i:03X})" for n, i in can_messages() if n not in PROTOCOL_FRAMES)
+            + ", * (every frame)")
 
 
 TARGET_KINDS: dict[str, TargetKind] = {t.name: t for t in (
@@ -98,7 +104,8 @@ TARGET_KINDS: dict[str, TargetKind] = {t.name: t for t in (
                lambda: DVS_VALVE_NAMES),
     TargetKind("sensor", "sensor", "", lambda: _cat.SENSOR_NAMES),
     TargetKind("counter", "counter input", ", ".join(_cat.COUNTER_NAMES), lambda: _cat.COUNTER_NAMES),
-    TargetKind("can", "CAN message", "", lambda: (ALL_FRAMES,) + tuple(n for n, _ in can_messages())),
+    TargetKind("can", "CAN message", "",
+               lambda: (ALL_FRAMES,) + tuple(n for n, _ in can_messages() if n not in PROTOCOL_FRAMES)),
     TargetKind("loop", "controller loop", "motion (the motion-control step), io (the I/O-period cycle)",
                lambda: LOOP_NAMES, default="motion"),
     TargetKind("load", "load", "load (the boom's tip load)", lambda: ("load",), default="load"),
@@ -139,6 +146,9 @@ def resolve_target(target_kind: str, raw: Any, where: str) -> str:
             ident = None
         for n, i in can_messages():
             if ident == i or text.lower() == n.lower():
+                if n in PROTOCOL_FRAMES:
+                    raise FaultError(f"{where}: {n} is the lockstep protocol's own frame, never faulted (docs/bus.md); "
+                                     f"{tk.noun}s: {_form(tk)}")
                 return n
     if target_kind == "line" and text.lower() in _LINE_ALIASES:
         return _LINE_ALIASES[text.lower()]
@@ -452,10 +462,31 @@ def parse(table: Mapping[str, Any], where: str = "faults[0]", index: int | None 
         missing = [n for n in given[0] if n not in rest]
         if missing:
             raise FaultError(f"{where}{sep}{missing[0]}: missing; {kind} needs {'+'.join(given[0])} together")
+    if spec.target == "sensor":
+        _check_sensor_magnitudes(spec, target, params, where, sep)
     if kind == "can_delay" and params["jitter_ms"] > params["delay_ms"]:
         raise FaultError(f"{where}{sep}jitter_ms: must be <= delay_ms = {params['delay_ms']:g} ms; "
                          f"got {params['jitter_ms']:g}")
     return Fault(kind, target, at_s, until_s, params, index)
+
+
+def _check_sensor_magnitudes(spec: KindSpec, target: str, params: dict, where: str, sep: str) -> None:
+    """A bias, noise, spike or drift beyond ``SENSOR_FAULT_LIMITS`` of the target's measurand is refused."""
+    unit = _cat.SENSOR_UNITS[target].split(" (", 1)[0]
+    limit = SENSOR_FAULT_LIMITS[unit]
+    for p in spec.params:
+        if p.unit.startswith(_UNIT) and p.name in params and abs(params[p.name]) > limit:
+            per = " per s" if p.unit.endswith("per s") else ""
+            raise FaultError(f"{where}{sep}{p.name}: must be within +-{limit:g} {unit}{per} for {target} (beyond "
+                             f"it every transducer clips); got {params[p.name]!r}")
+
+
+def check_in_run(faults: Iterable[Fault], duration_s: float, where: str = "faults") -> None:
+    """A fault that starts at or after the end of the run would never act: ``FaultError`` naming it."""
+    for f in faults:
+        if f.at_s >= duration_s - T_EPS:
+            raise FaultError(f"{where}[{f.index}].at_s: {f.at_s:g} s is not inside the run (0 .. {duration_s:g} s): "
+                             f"{f.kind} would never act")
 
 
 def validate(table: Mapping[str, Any], where: str) -> None:

@@ -116,12 +116,18 @@ def load(overrides: Mapping[str, Any] | None = None) -> dict:
     return params
 
 
-def flatten(tree: Mapping, prefix: str = "") -> dict:
-    """Nested tables as dotted keys ({"a": {"b": 1}} -> {"a.b": 1}): the form ``load(overrides)`` takes."""
+MAX_DEPTH = 16                  # the deepest nesting of tables a parameter key can have (the files have 4)
+
+
+def flatten(tree: Mapping, prefix: str = "", _depth: int = 0) -> dict:
+    """Nested tables as dotted keys ({"a": {"b": 1}} -> {"a.b": 1}): the form ``load(overrides)`` takes.
+    Tables nested deeper than ``MAX_DEPTH`` are a ``ParameterError`` (no key of the files is that deep)."""
+    if _depth > MAX_DEPTH:
+        raise ParameterError(f"'{prefix.rstrip('.')}': tables nested deeper than {MAX_DEPTH}; no parameter is")
     out = {}
     for k, v in tree.items():
         if isinstance(v, Mapping):
-            out.update(flatten(v, f"{prefix}{k}."))
+            out.update(flatten(v, f"{prefix}{k}.", _depth + 1))
         else:
             out[f"{prefix}{k}"] = v
     return out

@@ -41,6 +41,17 @@ def error(text_or_table, where="faults[2]"):
 
 
 # ---- registry and parsing ----------------------------------------------------------------------------------
+def test_faults_that_could_never_act_are_refused():
+    with pytest.raises(F.FaultError, match="Sync is the lockstep protocol's own frame, never faulted"):
+        F.parse_cli("can_drop:Sync@1")
+    with pytest.raises(F.FaultError, match=r"bias: must be within \+-1e\+08 Pa for pressure.lift.A"):
+        F.parse_cli("sensor_bias:pressure.lift.A@1,bias=1e300")
+    with pytest.raises(F.FaultError, match=r"at_s: 100 s is not inside the run \(0 .. 1 s\)"):
+        F.check_in_run([F.parse_cli("valve_stuck_closed:lift.PA.5@100")], 1.0)
+    assert F.parse_cli("sensor_bias:pressure.lift.A@1,bias=1e6").params["bias"] == 1e6
+    F.check_in_run([F.parse_cli("valve_stuck_closed:lift.PA.5@0.5")], 1.0)
+
+
 def test_the_registry_has_the_issues_kinds_and_targets():
     assert list(F.KINDS) == ISSUE_KINDS
     for k in F.KINDS.values():
@@ -52,7 +63,7 @@ def test_the_registry_has_the_issues_kinds_and_targets():
     assert t["valve"][3] == "lift.PA.3" and t["valve"][47] == "tilt.BT.5" and t["valve"][48] == "dhpms.1.A"
     assert t["dvs_valve"] == VALVE_NAMES[:48]
     assert t["sensor"] == SENSOR_NAMES and t["counter"] == COUNTER_NAMES
-    assert set(t["can"]) == {"*"} | {f.name for f in catalogue.FRAMES}
+    assert set(t["can"]) == {"*"} | {f.name for f in catalogue.FRAMES} - {"Sync", "SyncAck"}
     text = F.describe_kinds()
     for k in F.KINDS.values():
         assert f"\n{k.name}  [{k.where}]" in text
@@ -97,7 +108,7 @@ def test_error_messages_name_the_field_and_what_exists():
         "faults[2].extra_delay_ms: must be within 0 < extra_delay_ms <= 1000 ms; got -2.0")
     assert "must be a finite number; got 'fast'" in error(
         {"kind": "valve_slow", "target": "lift.PA.1", "at_s": 1, "extra_delay_ms": "fast"})
-    assert "must be an integer" in error({"kind": "can_corrupt", "target": "Sync", "at_s": 1, "bytes": 1.5})
+    assert "must be an integer" in error({"kind": "can_corrupt", "target": "ValveCommand", "at_s": 1, "bytes": 1.5})
     assert error({"kind": "valve_stuck_open", "target": "lift.PA.1", "at_s": 5, "until_s": 2}) == (
         "faults[2].until_s: must be after at_s = 5 s; got 2")
     assert "faults[2].at_s: must be >= 0 s" in error({"kind": "valve_stuck_open", "target": "lift.PA.1", "at_s": -1})
@@ -111,7 +122,7 @@ def test_error_messages_name_the_field_and_what_exists():
     assert "faults[2].at_Pa: missing; line_leak needs flow_l_min+at_Pa together" in error(
         {"kind": "line_leak", "target": "line.A", "at_s": 1, "flow_l_min": 2})
     assert "faults[2].jitter_ms: must be <= delay_ms" in error(
-        {"kind": "can_delay", "target": "Sync", "at_s": 1, "delay_ms": 1, "jitter_ms": 2})
+        {"kind": "can_delay", "target": "ValveCommand", "at_s": 1, "delay_ms": 1, "jitter_ms": 2})
     assert "faults[2]: a fault must be a table" in error(["valve_slow"])
 
 
@@ -389,7 +400,7 @@ def test_faults_are_checked_against_the_machine():
     FaultInjector([F.parse_cli("valve_stuck_open:dhpms.1.A@0")], b.plant, b)
     with pytest.raises(F.FaultError, match="need the I/O board"):
         FaultInjector([F.parse_cli("coil_no_boost:lift.PA.1@0")], b.plant)
-    inj = FaultInjector(F.parse_all(cli=["can_drop:Sync@0", "skipped_step@0"]), b.plant, b)
+    inj = FaultInjector(F.parse_all(cli=["can_drop:ValveCommand@0", "skipped_step@0"]), b.plant, b)
     assert inj.faults == [] and inj.before_period() == []
 
 

@@ -121,13 +121,13 @@ def test_set_values_parse_as_toml_else_as_bare_strings():
                            'description="a b = c"',                # quoted string, '=' in the value
                            "params.dhpms.losses.enabled=false",    # boolean
                            "params.boom.circle.centre_m=[1.3, -0.7]",  # array
-                           'faults=[{kind = "k", target = "t", at_s = 1}]'])
+                           'faults=[{kind = "valve_slow", target = "lift.PA.5", at_s = 1, extra_delay_ms = 5}]'])
     d = sc.data
     assert d["load"]["mass_kg"] == 150.0 and isinstance(d["load"]["mass_kg"], float)
     assert d["trajectory"]["period_s"] == 12.5 and d["trajectory"]["direction"] == "ccw"
     assert d["description"] == "a b = c"
     assert sc.params_overrides() == {"dhpms.losses.enabled": False, "boom.circle.centre_m": [1.3, -0.7]}
-    assert d["faults"] == [{"kind": "k", "target": "t", "at_s": 1.0}]
+    assert d["faults"] == [{"kind": "valve_slow", "target": "lift.PA.5", "at_s": 1.0, "extra_delay_ms": 5}]
     spec = sc.run_spec()                                           # P from the scenario's own [params]
     assert spec.trajectory.centre == (1.3, -0.7) and spec.trajectory.period == 12.5
 
@@ -164,12 +164,34 @@ def test_out_of_range_and_wrong_type(tmp_path):
     assert error("circle", ["load.mass_kg=301"]) == "--set load.mass_kg: must be a number in 0..300, got 301"
     assert error("circle", ["load.mass_kg=heavy"]) == "--set load.mass_kg: must be a number in 0..300, got 'heavy'"
     assert "run.seed: must be an integer >= 0, got 1.5" in error("circle", ["run.seed=1.5"])
-    assert "trajectory.period_s: must be a number > 0, got -1" in error("circle", ["trajectory.period_s=-1"])
+    assert "trajectory.period_s: must be a number > 0 and <= 3600, got -1" in error("circle", ["trajectory.period_s=-1"])
     assert "system.supply: must be one of independent, common; got 2" in error("circle", ["system.supply=2"])
     msg = error(write(tmp_path / "t.toml", "system = 3\n"))
     assert "t.toml: system: must be a table [system], got 3" in msg
     msg = error("circle", ["bench.heartbeat_ms=60"])
     assert "bench.heartbeat_ms: must be below bench.watchdog_ms (50), got 60" in msg
+
+
+def test_every_value_has_a_physical_range_checked_before_a_run():
+    assert "plant.tank_gauge_Pa: must be a number in 0..5e+06, got 1e+300" in \
+        error("circle", ["plant.tank_gauge_Pa=1e300"])
+    assert "run.duration_s: must be a number > 0 and <= 3600, got 1e+300" in error("circle", ["run.duration_s=1e300"])
+    assert "bench.frame_timeout_s: must be a number in 0.05..600, got 1e-09" in \
+        error("circle", ["bench.frame_timeout_s=1e-9"])
+    assert "parameter 'mbc.dp.target_Pa' must be a finite number, got nan" in \
+        error("circle", ["params.mbc.dp.target_Pa=nan"])
+    assert "parameter 'fluid.oil.bulk_modulus_Pa' = -1.0 is out of range: a bulk modulus" in \
+        error("circle", ["params.fluid.oil.bulk_modulus_Pa=-1.0"])
+    assert "'dhpms.shaft.speed_rpm' = 5000.0 is out of range: its declared range, 0 .. 2000" in \
+        error("circle", ["params.dhpms.shaft.speed_rpm=5000.0"])
+
+
+def test_a_fault_outside_the_run_is_refused_before_it_starts():
+    sc = S.load("circle", ["run.duration_s=1", 'faults=[{kind = "valve_stuck_closed", target = "lift.PA.5", at_s = 100}]'])
+    with pytest.raises(S.ScenarioError, match=r"faults\[0\]\.at_s: 100 s is not inside the run \(0 .. 1 s\)"):
+        sc.run_spec()
+    S.load("circle", ["run.duration_s=1", 'faults=[{kind = "valve_stuck_closed", target = "lift.PA.5", at_s = 0.5}]']
+           ).run_spec()
 
 
 def test_bad_faults_are_refused_and_the_hook_sees_each_with_its_path(tmp_path):
@@ -236,3 +258,15 @@ def test_to_dict_is_json_and_names_the_source():
     d = json.loads(json.dumps(S.load("circle-fast", ["run.seed=4"]).to_dict()))
     assert (d["name"], d["source"], d["sets"]) == ("circle-fast", "circle-fast", ["run.seed=4"])
     assert d["trajectory"]["speed"] == "fast" and d["run"]["seed"] == 4 and d["run"]["duration_s"] is None
+
+
+def test_unreadable_files_are_one_line_errors(tmp_path):
+    bad = tmp_path / "latin1.toml"
+    bad.write_bytes(b'description = "Kr\xe4ftig"\n')
+    assert "latin1.toml: not UTF-8 text (byte 17: b'\\xe4')" in error(bad)
+    deep = tmp_path / "deep.toml"
+    deep.write_text("x = " + "[" * 100_000 + "]" * 100_000 + "\n")
+    assert "deep.toml: tables or arrays nested too deep to read" in error(deep)
+    nested = tmp_path / "nested.toml"
+    nested.write_text("[params]\na = " + "{b = " * 40 + "1" + "}" * 40 + "\n")
+    assert "tables nested deeper than 16; no parameter is" in error(nested)
