@@ -224,7 +224,7 @@ def text(reader: Reader) -> str:
     start, end = reader.start_ns, reader.end_ns
     duration = (end - start) / 1e9 if start is not None and end is not None else 0.0
     L.append(f"file        {reader.path}")
-    L.append(f"size        {_size(reader.file_bytes)} ({reader.file_bytes} bytes, {len(reader._s.chunks)} chunks"
+    L.append(f"size        {_size(reader.file_bytes)} ({reader.file_bytes} bytes, {len(reader.file.index.chunks)} chunks"
              + ("" if reader.complete else f", {reader.valid_bytes} readable") + ")")
     st = _status(reader)
     L.append(f"status      {st[0]}")

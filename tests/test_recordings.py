@@ -205,7 +205,7 @@ def test_order_by_log_time_ties_in_write_order_matches_mcap(tmp_path):
         written.append(("/events", 150, None))
     expect = sorted(written, key=lambda w: w[1])           # stable: ties keep write order
     with Reader(path) as r:
-        assert len(r._s.chunks) > 20
+        assert len(r.file.index.chunks) > 20
         got = [(m.topic, m.log_time_ns, m.data["i"] if m.topic != "/events" else None) for m in r.messages()]
     assert got == expect
     with open(path, "rb") as f:                            # the mcap library agrees
