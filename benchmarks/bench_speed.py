@@ -6,7 +6,7 @@
    in one process (``hil.lockstep.ClosedLoop``: plant + in-memory drivers + controllers) and through the full
    stack (``hil run``: plant, controller and recorder processes over the Zenoh CAN bus, every signal to MCAP),
    with and without the recorder; the ratio is loop wall time to loop wall time (start-up printed apart).
-   Goal (issue 4): the full stack within 2x of in-process.
+   Goal: the full stack within 2x of in-process.
 2. realtime, a 60 s run: the plant's period jitter (start of each 1 ms cycle against its deadline), the
    command latency (a controller frame's send time to its application at a plant period start), overruns.
    Goals: p99 jitter <= 100 us, 0 overruns, p99 latency <= 1 ms. Side by side, what the machine itself

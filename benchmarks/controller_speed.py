@@ -1,4 +1,4 @@
-"""Compute time of the controllers and wall time of a full lockstep circle (issue 3 section 4).
+"""Compute time of the controllers and wall time of a full lockstep circle.
 
 Prints the MBC's time per motion-control step for both actuators together (median and p99 over a circle
 run, measured inside the closed loop so the states and pressures are realistic), and the wall time of one

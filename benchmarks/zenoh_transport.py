@@ -4,8 +4,8 @@
 
 Two processes play ping-pong (one sample each way per round trip, BLOCK, express, the bench bus's settings);
 printed per configuration: round-trip time (median over the run) and the CPU both processes spend per round
-trip. Receive paths: ``callback`` (a Python callback on Zenoh's thread feeding a ``queue.Queue``: the bench
-bus before session 3) and ``fifo`` (Zenoh's FIFO read by the working thread: ``hil.can.fifo``, the bus now);
+trip. Receive paths: ``callback`` (a Python callback on Zenoh's thread feeding a ``queue.Queue``) and
+``fifo`` (Zenoh's FIFO read by the working thread: ``hil.can.fifo``, the bench bus's receive path);
 transports: Zenoh's default unicast and its low-latency mode (``hil.can.config`` ``lowlatency``).
 No assertions: the figures depend on the machine's load (the load average is printed).
 """

@@ -1,4 +1,4 @@
-"""The production step is accurate: fixed valve events, compared with a 1 us reference run (issue 2 §5)."""
+"""The production step is accurate: fixed valve events, compared with a 1 us reference run."""
 
 import numpy as np
 import pytest

@@ -1,4 +1,4 @@
-"""The closed loop in one process (issue 3 section 3): controllers only through the drivers, deterministic."""
+"""The closed loop in one process: controllers only through the drivers, deterministic."""
 
 import numpy as np
 import pytest

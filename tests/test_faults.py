@@ -23,7 +23,7 @@ from plant_rt.sensors import COUNTER_NAMES, SENSOR_NAMES, SensorBoard, SensorFau
 from recordings import channels
 
 P = params.load()
-ISSUE_KINDS = ("valve_stuck_closed valve_stuck_open valve_slow coil_no_boost coil_hold_lost sensor_bias sensor_gain "
+EXPECTED_KINDS = ("valve_stuck_closed valve_stuck_open valve_slow coil_no_boost coil_hold_lost sensor_bias sensor_gain "
                "sensor_noise sensor_stuck sensor_dropout sensor_spike sensor_drift encoder_missed_counts can_drop "
                "can_burst_loss can_delay can_duplicate can_reorder can_corrupt timing_jitter late_step skipped_step "
                "load_change line_leak tank_pressure").split()
@@ -40,8 +40,8 @@ def error(text_or_table, where="faults[2]"):
 
 
 # ---- registry and parsing ----------------------------------------------------------------------------------
-def test_the_registry_has_the_issues_kinds_and_targets():
-    assert list(F.KINDS) == ISSUE_KINDS
+def test_the_registry_has_the_25_kinds_and_their_targets():
+    assert list(F.KINDS) == EXPECTED_KINDS
     for k in F.KINDS.values():
         assert k.where in F.WHERE and k.target in F.TARGET_KINDS and k.doc
         for group in k.one_of:

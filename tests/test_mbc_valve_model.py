@@ -1,6 +1,6 @@
 """Eq. 3 (section 5.4.1) of the MBC valve model against hand calculations.
 
-Expected values are computed here from the formula as the brief writes it out (absolute pressures,
+Expected values are computed here from eq. 3 written out by hand (absolute pressures,
 laminar join below laminar_dp), with the Appendix B parameters read from the parameter file.
 """
 

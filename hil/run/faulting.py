@@ -1,4 +1,4 @@
-"""Which process injects which fault of a run, and what a fault did (issue 5, 1).
+"""Which process injects which fault of a run, and what a fault did.
 
 Faults act where they happen: the plant process injects plant, board and sensor faults
 (``plant_rt.faults.FaultInjector``) and the bus faults on frames the board sends; the controller process
