@@ -6,6 +6,8 @@ import pytest
 from plant_rt.exercise import Exercise
 from plant_rt.plant import Plant, PlantConfig
 
+BALANCE_TOL = 5e-4          # of E_PM: the energy balance closes to within 0.05 % (README, "The plant in one page")
+
 
 def exercised(valves="dvs", supply="independent", periods=1500, **kw):
     p = Plant(PlantConfig(valves=valves, supply=supply, line_gauge_Pa=8e6, **kw))
@@ -39,7 +41,7 @@ def test_energy_balance_closes_and_oil_is_conserved(valves, supply):
     assert e["E_PM"] > 1e3 and losses > 1e3
     assert e["losses"]["dhpms_valves_A"] > 0 and e["losses"]["lift_friction"] > 0
     assert abs(e["E_OUT"]).sum() > 0
-    assert abs(residual) < 0.01 * e["E_PM"], f"residual {residual:.2f} J of E_PM {e['E_PM']:.0f} J"
+    assert abs(residual) < BALANCE_TOL * e["E_PM"], f"residual {residual:.2f} J of E_PM {e['E_PM']:.0f} J"
     assert p.oil_volume() == pytest.approx(oil0, rel=1e-12, abs=1e-15)
 
 
@@ -59,4 +61,4 @@ def test_load_change_takes_its_energy_away():
         ex.step()
     residual, e, _ = balance(p)
     assert e["E_load_change"] != 0.0
-    assert abs(residual) < 0.01 * e["E_PM"]
+    assert abs(residual) < BALANCE_TOL * e["E_PM"]
