@@ -24,7 +24,7 @@ from machine.catalogue import COUNTER_NAMES, SENSOR_NAMES, VALVE_NAMES
 from plant_rt.sensors import SensorBoard, SensorFault
 
 P = params.load()
-ISSUE_KINDS = ("valve_stuck_closed valve_stuck_open valve_slow coil_no_boost coil_hold_lost sensor_bias sensor_gain "
+EXPECTED_KINDS = ("valve_stuck_closed valve_stuck_open valve_slow coil_no_boost coil_hold_lost sensor_bias sensor_gain "
                "sensor_noise sensor_stuck sensor_dropout sensor_spike sensor_drift encoder_missed_counts can_drop "
                "can_burst_loss can_delay can_duplicate can_reorder can_corrupt timing_jitter late_step skipped_step "
                "load_change line_leak tank_pressure").split()
@@ -52,8 +52,8 @@ def test_faults_that_could_never_act_are_refused():
     F.check_in_run([F.parse_cli("valve_stuck_closed:lift.PA.5@0.5")], 1.0)
 
 
-def test_the_registry_has_the_issues_kinds_and_targets():
-    assert list(F.KINDS) == ISSUE_KINDS
+def test_the_registry_has_the_25_kinds_and_their_targets():
+    assert list(F.KINDS) == EXPECTED_KINDS
     for k in F.KINDS.values():
         assert k.where in F.WHERE and k.target in F.TARGET_KINDS and k.doc
         for group in k.one_of:
