@@ -4,7 +4,7 @@
 
 In one thread, period by period and interleaved (so that the machine's drift hits both alike): the in-process
 loop (``hil.lockstep.ClosedLoop``: stack + board) and the same stack and board with the CAN path between them
-(``drivers.can_backend.CanIO`` <-> ``plant_rt.can_board.CanBoard`` on two ``ZenohBus`` objects whose Zenoh
+(``drivers.can_backend.CanLink`` <-> ``plant_rt.can_board.CanBoard`` on two ``ZenohBus`` objects whose Zenoh
 publisher and FIFO are replaced by a direct hand-over of the sample bytes): everything the processes do per
 period but the transport. Prints thread CPU time per period and where the CAN path's share goes.
 """
@@ -44,7 +44,8 @@ def main(n=6000):
     from plant_rt.board import MockIOBoard
     from plant_rt.can_board import CanBoard
     from plant_rt.sensors import SensorBoard
-    from drivers.can_backend import CanIO
+    from drivers.base import BoardIO
+    from drivers.can_backend import CanLink
     scn = scenario.load("circle", [])
     spec = scn.run_spec()
     # in-process reference
@@ -60,9 +61,9 @@ def main(n=6000):
     pb = fake_bus(lambda: plant.t); cbus = fake_bus(lambda: kk[0] * 1e-3)
     pb._pub.peer = cbus; cbus._pub.peer = pb
     cb = CanBoard(board, pb, heartbeat_every=10, clock=lambda: plant.t); cb.lockstep_ack = True
-    io = CanIO(cbus, batch=True)
+    io = BoardIO(CanLink(cbus, batch=True))
     cb.publish()
-    io.wait_frame(None, 1.0)
+    io.link.wait_frame(None, 1.0)
     stack = ControllerStack(spec, P, io, home=traj(0.0), io_period=plant.io_period)
     T = collections.Counter()
     tot_ns = 0
@@ -72,18 +73,18 @@ def main(n=6000):
         r1 = tt(); ref_ns += r1 - r0; T["ref stack.period"] += rm - r0; T["ref board.step"] += r1 - rm
         kk[0] = k
         a = tt()
-        with io.snapshot(seq=k):
+        with io.link.snapshot(seq=k):
             stack.period(k)
         b = tt()
-        if k % 10 == 0: io.heartbeat(1)
-        io.link.pump(); io.sync(k)
+        if k % 10 == 0: io.link.heartbeat(1)
+        io.link.pump(); io.link.sync(k)
         c = tt()
         if k >= 1:
             cb.wait_sync(1.0)
         d = tt()
         board.step(); e = tt()
         cb.publish(); f = tt()
-        io.wait_frame(k, 1.0); g = tt()
+        io.link.wait_frame(k, 1.0); g = tt()
         T["ctl period"] += b - a; T["ctl send"] += c - b; T["plant wait_sync"] += d - c
         T["plant board.step"] += e - d; T["plant publish"] += f - e; T["ctl wait_frame"] += g - f
         tot_ns += g - a

@@ -1,16 +1,19 @@
-"""Board-style driver interfaces: one interface per kind of I/O, many backends (as python-can's ``BusABC``).
+"""Board-style driver interfaces: one interface per kind of I/O, built once over any backend's link.
 
-Each interface is an abstract base class whose public methods speak physical units and channel names
-(``drivers.channels``). A backend implements only the small protected hooks (``_read_*`` returns raw codes,
-counts and board timestamps; ``_write_*`` takes commands) — the decoding from raw codes (``Calibration``) and
-the estimation (M/T velocity, valve state) live here, so the in-memory backend and the CAN backend give the
-same readings from the same raw data. No plant type appears in an interface.
+As python-can's ``BusABC`` (one abstract class; a backend implements ``_recv_internal`` and ``send``), a
+backend is a ``BoardLink`` and supplies only two things: ``receive()``, the board's latest raw frame (a
+``RawFrame``: codes, counts, edge times, board time), and ``send(commands, parts)``, the new parts of the
+``ActuatorCommands``. The interfaces are concrete classes whose public methods speak physical units and
+channel names (``drivers.channels``); the decoding from raw codes (``Calibration``) and the estimation (M/T
+velocity, valve state) live here, so every link (in memory, CAN, replay) gives the same readings from the
+same raw data.
 
-Reads poll: every getter first takes the backend's latest raw sample if it is newer than the last one seen.
+Reads poll: every getter first takes the link's latest raw frame if it is newer than the last one taken.
 Velocity, speed and flow estimates are best when polled every I/O period, but stay correct at any poll rate
 thanks to the boards' edge-time capture.
 
-``BoardIO`` bundles one of each (in the manner of OpenHTF plugs): ``io.pressures.read('pressure.lift.A')``.
+``BoardIO(link)`` bundles one of each (in the manner of OpenHTF plugs): ``io.pressures.read('pressure.lift.A')``;
+what only one backend has (the CAN link's lockstep ``sync``, heartbeat, snapshots) is on ``io.link``.
 """
 
 from __future__ import annotations
@@ -25,8 +28,38 @@ import numpy as np
 from drivers import channels as ch
 from drivers.calibration import Calibration
 from drivers.estimators import CounterUnwrap, EdgeRate
+from hil import params
+from plant_rt.board import ActuatorCommands
+from plant_rt.sensors import RawFrame
 
 TWO_PI = 2.0 * math.pi
+
+#: the parts of ``ActuatorCommands`` (bits of ``BoardLink.send``'s ``parts``): valves_on; spool; dhpms_mode,
+#: dhpms_on and dhpms_off; speed_ref
+VALVES, SPOOL, DHPMS, SPEED = 1, 2, 4, 8
+ALL_PARTS = VALVES | SPOOL | DHPMS | SPEED
+
+
+class BoardLink(ABC):
+    """What a backend supplies: the board's latest raw frame, and the way to its actuators."""
+
+    @abstractmethod
+    def receive(self) -> RawFrame | None:
+        """The board's latest raw frame (None: none yet). Every getter calls it: it must be cheap."""
+
+    @abstractmethod
+    def send(self, commands: ActuatorCommands, parts: int) -> None:
+        """Pass the ``parts`` of ``commands`` on to the board (the others stay as the board holds them).
+        ``commands`` stays the interfaces' (later writes replace its fields): copy what is kept."""
+
+    @property
+    def datasheet(self) -> Mapping:
+        """The sensors table the board's codes follow (default: hil/data/sensors.toml, the calibration
+        sheet the bench's sensors are built from)."""
+        return params.load()["sensors"]
+
+    def close(self) -> None:
+        """Release the link (default: nothing to release)."""
 
 
 def _calibration(datasheet) -> Calibration:
@@ -40,11 +73,25 @@ def _linear(decode) -> tuple[float, float]:
 
 
 class _Polled(ABC):
-    """Keeps the board time of the last raw sample taken."""
+    """Takes the link's raw frames; keeps the board time of the last one taken."""
 
-    def __init__(self, datasheet: Mapping | Calibration):
+    def __init__(self, link: BoardLink, datasheet: Mapping | Calibration):
+        self._link = link
         self.cal = _calibration(datasheet)
         self.t_us: int | None = None
+
+    def poll(self) -> None:
+        """Take the link's latest frame if it is newer than the last one taken."""
+        self._use(self._link.receive())
+
+    def _use(self, frame: RawFrame | None) -> None:
+        if frame is not None and frame.t_us != self.t_us:
+            self.t_us = frame.t_us
+            self._decode(frame)
+
+    @abstractmethod
+    def _decode(self, frame: RawFrame) -> None:
+        """Take a newer frame's codes of this interface."""
 
     @property
     def timestamp(self) -> float:
@@ -57,12 +104,8 @@ class _Polled(ABC):
         self._rate = [EdgeRate(window.window_s, window.timeout_s) for _ in range(n)]
         self._count = np.zeros(n, dtype=np.int64)
 
-    def _poll_counters(self) -> np.ndarray | None:
-        """Take a newer sample of ``_read_counters``; returns the rates [counts/s], or None if nothing new."""
-        t_us, raw, edge = self._read_counters()
-        if t_us == self.t_us:
-            return None
-        self.t_us = t_us
+    def _rates(self, t_us: int, raw: np.ndarray, edge: np.ndarray) -> np.ndarray:
+        """Unwrap a frame's counter registers (last edge times [us], -1: none yet); returns the rates [counts/s]."""
         rates = np.empty(len(self._rate))
         for i in range(len(self._rate)):
             c = self._unwrap[i].update(int(raw[i]))
@@ -78,20 +121,13 @@ class PressureTransducers(_Polled):
 
     channels = ch.PRESSURE_NAMES
 
-    def __init__(self, datasheet):
-        super().__init__(datasheet)
+    def __init__(self, link, datasheet):
+        super().__init__(link, datasheet)
         self._p = np.full(len(self.channels), np.nan)
         self._k, self._c = _linear(lambda code: self.cal.pressure.value(self.cal.pressure_adc.volts(code)))
 
-    @abstractmethod
-    def _read_codes(self) -> tuple[int, np.ndarray]:
-        """(board time [us], ADC codes in ``channels`` order)."""
-
-    def poll(self) -> None:
-        t_us, codes = self._read_codes()
-        if t_us != self.t_us:
-            self.t_us = t_us
-            self._p = self._k * np.asarray(codes, dtype=float) + self._c
+    def _decode(self, frame) -> None:
+        self._p = self._k * np.asarray(frame.pressure_code, dtype=float) + self._c
 
     def read_array(self) -> np.ndarray:
         self.poll()
@@ -115,8 +151,8 @@ class Encoders(_Polled):
 
     channels = ch.ENCODER_NAMES
 
-    def __init__(self, datasheet):
-        super().__init__(datasheet)
+    def __init__(self, link, datasheet):
+        super().__init__(link, datasheet)
         n = len(self.channels)
         self._init_counters(n, self.cal.encoder_window)
         self._v = np.zeros(n)
@@ -125,14 +161,9 @@ class Encoders(_Polled):
         self._referenced = np.zeros(n, dtype=bool)
         self._dir = np.asarray(self.cal.encoder_direction, dtype=float)
 
-    @abstractmethod
-    def _read_counters(self) -> tuple[int, np.ndarray, np.ndarray]:
-        """(board time [us], counter registers, last edge times [us] (-1: none yet)) in ``channels`` order."""
-
-    def poll(self) -> None:
-        rates = self._poll_counters()
-        if rates is not None:
-            self._v = self._dir * rates * self.cal.encoder_m_per_count
+    def _decode(self, frame) -> None:
+        rates = self._rates(frame.t_us, frame.encoder_count, frame.encoder_edge_us)
+        self._v = self._dir * rates * self.cal.encoder_m_per_count
 
     def _i(self, name) -> int:
         return ch.lookup(name, self.channels, "encoder.")
@@ -174,8 +205,8 @@ class TorqueSpeedSensor(_Polled):
     """The T40B torque flange: torque [N m] (voltage output), speed [rad/s] and shaft angle [rad] from its
     speed pick-up count and reference pulse."""
 
-    def __init__(self, datasheet):
-        super().__init__(datasheet)
+    def __init__(self, link, datasheet):
+        super().__init__(link, datasheet)
         w = self.cal.speed_window
         self._unwrap = CounterUnwrap(self.cal.counter_bits)
         self._rate = EdgeRate(w.window_s, w.timeout_s)
@@ -185,23 +216,17 @@ class TorqueSpeedSensor(_Polled):
         self._count = 0
         self._index = None          # unwrapped count at the last reference pulse
 
-    @abstractmethod
-    def _read_raw(self) -> tuple[int, int, int, int, int, int]:
-        """(board time [us], torque ADC code, pulse counter register, last edge [us], counter register
-        latched at the last reference pulse, time of that pulse [us] (-1: none yet))."""
-
-    def poll(self) -> None:
-        t_us, code, raw, edge, raw_index, index_us = self._read_raw()
-        if t_us == self.t_us:
-            return
-        self.t_us = t_us
-        cal = self.cal
-        self._torque = self._k * code + self._c
+    def _decode(self, frame) -> None:
+        """The torque code, the pulse counter register and its last edge [us], the register latched at the
+        last reference pulse and the time of that pulse [us] (-1: none yet)."""
+        raw, edge = int(frame.shaft_count), int(frame.shaft_edge_us)
+        self._torque = self._k * int(frame.torque_code) + self._c
         c = self._unwrap.update(raw)
         self._count = c
-        rate = self._rate.update(c, edge * 1e-6 if edge >= 0 else None, t_us * 1e-6)
-        self._speed = rate * cal.shaft_rad_per_count
-        self._index = None if index_us < 0 else c - self._unwrap.delta(raw, raw_index)
+        rate = self._rate.update(c, edge * 1e-6 if edge >= 0 else None, frame.t_us * 1e-6)
+        self._speed = rate * self.cal.shaft_rad_per_count
+        self._index = (None if int(frame.shaft_index_us) < 0 else
+                       c - self._unwrap.delta(raw, int(frame.shaft_index_count)))
 
     def torque(self) -> float:
         self.poll()
@@ -237,21 +262,15 @@ class FlowMeters(_Polled):
 
     channels = ch.FLOW_NAMES
 
-    def __init__(self, datasheet):
-        super().__init__(datasheet)
+    def __init__(self, link, datasheet):
+        super().__init__(link, datasheet)
         n = len(self.channels)
         self._init_counters(n, self.cal.flow_window)
         self._origin = np.zeros(n, dtype=np.int64)
         self._q = np.zeros(n)
 
-    @abstractmethod
-    def _read_counters(self) -> tuple[int, np.ndarray, np.ndarray]:
-        """(board time [us], counter registers, last edge times [us] (-1: none yet)) in ``channels`` order."""
-
-    def poll(self) -> None:
-        rates = self._poll_counters()
-        if rates is not None:
-            self._q = rates * self.cal.flow_m3_per_count
+    def _decode(self, frame) -> None:
+        self._q = self._rates(frame.t_us, frame.flow_count, frame.flow_edge_us) * self.cal.flow_m3_per_count
 
     def _i(self, name) -> int:
         return ch.lookup(name, self.channels, "flow.line.")
@@ -295,22 +314,17 @@ class Thermometers(_Polled):
 
     channels = ch.TEMPERATURE_NAMES
 
-    def __init__(self, datasheet):
-        super().__init__(datasheet)
+    def __init__(self, link, datasheet):
+        super().__init__(link, datasheet)
         self._T = np.full(len(self.channels), np.nan)
+        self._key = None
 
-    @abstractmethod
-    def _read_codes(self) -> tuple[int, np.ndarray]:
-        """(board time [us], RTD converter codes in ``channels`` order)."""
-
-    def poll(self) -> None:
-        t_us, codes = self._read_codes()
-        if t_us != self.t_us:
-            self.t_us = t_us
-            key = tuple(int(c) for c in codes)
-            if key != getattr(self, "_key", None):       # a converter result every 20 ms: decode only news
-                self._key = key
-                self._T = self.cal.rtd.celsius(codes)
+    def _decode(self, frame) -> None:
+        codes = frame.temperature_code
+        key = tuple(int(c) for c in codes)
+        if key != self._key:                             # a converter result every 20 ms: decode only news
+            self._key = key
+            self._T = self.cal.rtd.celsius(codes)
 
     def temperatures(self) -> np.ndarray:
         self.poll()
@@ -336,10 +350,10 @@ class ValveDrivers(_Polled):
 
     channels = ch.COIL_NAMES
 
-    def __init__(self, datasheet):
-        super().__init__(datasheet)
+    def __init__(self, link, datasheet, commands: ActuatorCommands):
+        super().__init__(link, datasheet)
+        self._cmd = commands
         n = ch.N_VALVES
-        self._on = np.zeros(n, dtype=bool)
         self._t_on = np.full(n, -(1 << 62), dtype=np.int64)
         self._t_off = np.full(n, -(1 << 62), dtype=np.int64)
         self._peak = np.zeros(n)
@@ -350,32 +364,21 @@ class ValveDrivers(_Polled):
         self._i = np.zeros(n)
         self._ik, self._ic = _linear(self.cal.coil_adc.volts)
 
-    @abstractmethod
-    def _write_on(self, on: np.ndarray) -> None:
-        """Send the on/off command of every valve (bool[48])."""
-
-    @abstractmethod
-    def _read_currents(self) -> tuple[int, np.ndarray]:
-        """(board time [us], coil current ADC codes in valve order)."""
-
-    def poll(self) -> None:
-        t_us, codes = self._read_currents()
-        if t_us == self.t_us:
-            return
-        self.t_us = t_us
-        self._i = self._ik * np.asarray(codes, dtype=float) + self._ic
+    def _decode(self, frame) -> None:
+        t_us = frame.t_us
+        self._i = self._ik * np.asarray(frame.coil_code, dtype=float) + self._ic
         if not self._pending:
             return
-        d = self.cal.coil
+        d, on = self.cal.coil, self._cmd.valves_on
         age = t_us - self._t_on
         boost_us = round(d.boost_s * 1e6)
-        in_boost = self._on & (age > 0) & (age <= boost_us)
+        in_boost = on & (age > 0) & (age <= boost_us)
         self._peak = np.where(in_boost, np.maximum(self._peak, self._i), self._peak)
         self._seen_boost |= in_boost
-        judge = self._on & (age > boost_us) & self._seen_boost & ~self._checked
+        judge = on & (age > boost_us) & self._seen_boost & ~self._checked
         self._no_pull_in |= judge & (self._peak < d.pull_in_min_A)
         self._checked |= judge
-        self._pending = bool(np.any(self._on & ~self._checked & (age <= boost_us)))
+        self._pending = bool(np.any(on & ~self._checked & (age <= boost_us)))
 
     # commands
     def set_all(self, on) -> None:
@@ -385,18 +388,19 @@ class ValveDrivers(_Polled):
             raise ValueError(f"need {ch.N_VALVES} valve commands, got {on.size}")
         self.poll()
         now = self.t_us if self.t_us is not None else 0
-        rising, falling = on & ~self._on, ~on & self._on
+        old = self._cmd.valves_on
+        rising, falling = on & ~old, ~on & old
         self._t_on[rising] = now
         self._t_off[falling] = now
         for a in (self._peak, self._seen_boost, self._checked, self._no_pull_in):
             a[rising] = 0
         self._pending = self._pending or bool(rising.any())
-        self._on = on.copy()
-        self._write_on(on.copy())
+        self._cmd.valves_on = on.copy()
+        self._link.send(self._cmd, VALVES)
 
     def set(self, valve, on: bool) -> None:
         """One valve by name ('coil.lift.PA.3' or 'lift.PA.3') or number; the others keep their command."""
-        cmd = self._on.copy()
+        cmd = self._cmd.valves_on.copy()
         cmd[ch.lookup(valve, self.channels, "coil.")] = bool(on)
         self.set_all(cmd)
 
@@ -405,7 +409,7 @@ class ValveDrivers(_Polled):
 
     @property
     def command(self) -> np.ndarray:
-        return self._on.copy()
+        return self._cmd.valves_on.copy()
 
     # readback
     def currents(self) -> np.ndarray:
@@ -425,33 +429,30 @@ class ValveDrivers(_Polled):
         on_state = np.where(age_on <= boost_us, ValveState.BOOST,
                             np.where(fault_on, ValveState.FAULT, ValveState.HOLD))
         off_state = np.where((age_off > off_us) & (i > d.off_max_A), ValveState.FAULT, ValveState.OFF)
-        return np.where(self._on, on_state, off_state).astype(np.int64)
+        return np.where(self._cmd.valves_on, on_state, off_state).astype(np.int64)
 
     def state(self, valve) -> ValveState:
         return ValveState(int(self.states()[ch.lookup(valve, self.channels, "coil.")]))
 
 
-class PropAmplifiers(ABC):
+class PropAmplifiers:
     """The proportional valves' amplifiers (Rexroth RC module as a V/I stage): command -1..1 per valve."""
 
     channels = ch.ACTUATORS
 
-    def __init__(self):
-        self._cmd = np.zeros(len(self.channels))
-
-    @abstractmethod
-    def _write(self, command: np.ndarray) -> None:
-        """Send the commands (float[2], lift, tilt, within -1..1)."""
+    def __init__(self, link: BoardLink, commands: ActuatorCommands):
+        self._link = link
+        self._cmd = commands
 
     def set_all(self, command) -> None:
         c = np.clip(np.asarray(command, dtype=float).reshape(-1), -1.0, 1.0)
         if c.size != len(self.channels) or not np.all(np.isfinite(c)):
             raise ValueError(f"need {len(self.channels)} finite commands, got {command!r}")
-        self._cmd = c
-        self._write(c.copy())
+        self._cmd.spool = c
+        self._link.send(self._cmd, SPOOL)
 
     def set(self, name, command: float) -> None:
-        c = self._cmd.copy()
+        c = self._cmd.spool.copy()
         c[ch.lookup(name, self.channels)] = command
         self.set_all(c)
 
@@ -460,10 +461,10 @@ class PropAmplifiers(ABC):
 
     @property
     def command(self) -> np.ndarray:
-        return self._cmd.copy()
+        return self._cmd.spool.copy()
 
 
-class DHPMSPortDrive(ABC):
+class DHPMSPortDrive:
     """The DHPMS board's 18 port valves (valve ``piston*3 + port``): per valve a mode (CLOSED, OPEN, or
     WINDOW: open while the shaft angle is inside [on, off), angles in [0, 2 pi)); the board executes the
     windows against the shaft angle itself (50 us, section 4.4)."""
@@ -471,14 +472,9 @@ class DHPMSPortDrive(ABC):
     CLOSED, OPEN, WINDOW = 0, 1, 2
     n = ch.N_PORT_VALVES
 
-    def __init__(self):
-        self._mode = np.zeros(self.n)
-        self._on = np.zeros(self.n)
-        self._off = np.zeros(self.n)
-
-    @abstractmethod
-    def _write(self, mode: np.ndarray, on: np.ndarray, off: np.ndarray) -> None:
-        """Send the 18 modes and window angles [rad]."""
+    def __init__(self, link: BoardLink, commands: ActuatorCommands):
+        self._link = link
+        self._cmd = commands
 
     def set_windows(self, mode, on=None, off=None) -> None:
         mode = np.asarray(mode, dtype=float).reshape(-1)
@@ -490,8 +486,9 @@ class DHPMSPortDrive(ABC):
             raise ValueError(f"modes must be {self.CLOSED} closed, {self.OPEN} open or {self.WINDOW} window; got {mode}")
         if not (np.all(np.isfinite(on)) and np.all(np.isfinite(off))):
             raise ValueError("window angles must be finite")
-        self._mode, self._on, self._off = mode.copy(), on % TWO_PI, off % TWO_PI
-        self._write(self._mode.copy(), self._on.copy(), self._off.copy())
+        cmd = self._cmd
+        cmd.dhpms_mode, cmd.dhpms_on, cmd.dhpms_off = mode.copy(), on % TWO_PI, off % TWO_PI
+        self._link.send(cmd, DHPMS)
 
     def idle(self) -> None:
         """Every piston open to tank, the line valves closed (the safe DHPMS command)."""
@@ -501,24 +498,22 @@ class DHPMSPortDrive(ABC):
 
     @property
     def windows(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        return self._mode.copy(), self._on.copy(), self._off.copy()
+        cmd = self._cmd
+        return cmd.dhpms_mode.copy(), cmd.dhpms_on.copy(), cmd.dhpms_off.copy()
 
 
-class PrimeMover(ABC):
+class PrimeMover:
     """The electric prime mover's speed setpoint."""
 
-    def __init__(self):
-        self._ref = math.nan
-
-    @abstractmethod
-    def _write_speed(self, rad_s: float) -> None:
-        """Send the speed setpoint [rad/s]."""
+    def __init__(self, link: BoardLink, commands: ActuatorCommands):
+        self._link = link
+        self._cmd = commands
 
     def set_speed(self, rad_s: float) -> None:
         if not (math.isfinite(rad_s) and rad_s >= 0.0):
             raise ValueError(f"speed setpoint must be finite and >= 0 rad/s; got {rad_s}")
-        self._ref = float(rad_s)
-        self._write_speed(self._ref)
+        self._cmd.speed_ref = float(rad_s)
+        self._link.send(self._cmd, SPEED)
 
     def set_rpm(self, rpm: float) -> None:
         self.set_speed(rpm * TWO_PI / 60.0)
@@ -526,29 +521,49 @@ class PrimeMover(ABC):
     @property
     def setpoint(self) -> float:
         """Last setpoint sent [rad/s] (nan before the first)."""
-        return self._ref
+        ref = self._cmd.speed_ref
+        return math.nan if ref is None else ref
 
 
-class BoardIO(ABC):
-    """One of each interface: what a controller process is given."""
+class BoardIO:
+    """One of each interface over ``link``: what a controller process is given. ``datasheet``: the sensors
+    table to decode with (default: the link's, ``link.datasheet``).
 
-    pressures: PressureTransducers
-    encoders: Encoders
-    torque_speed: TorqueSpeedSensor
-    flow: FlowMeters
-    thermometers: Thermometers
-    valves: ValveDrivers
-    prop: PropAmplifiers
-    dhpms: DHPMSPortDrive
-    prime_mover: PrimeMover
+    ``commands`` holds the last command of every interface (before the first: the board's power-up command,
+    valves off, spools centred, the DHPMS idle); every write sends the part it changes.
+    """
+
+    def __init__(self, link: BoardLink, datasheet: Mapping | Calibration | None = None):
+        cal = _calibration(link.datasheet if datasheet is None else datasheet)
+        self.link = link
+        self.commands = commands = ActuatorCommands()
+        commands.dhpms_mode[2::3] = DHPMSPortDrive.OPEN
+        self.pressures = PressureTransducers(link, cal)
+        self.encoders = Encoders(link, cal)
+        self.torque_speed = TorqueSpeedSensor(link, cal)
+        self.flow = FlowMeters(link, cal)
+        self.thermometers = Thermometers(link, cal)
+        self.valves = ValveDrivers(link, cal, commands)
+        self.prop = PropAmplifiers(link, commands)
+        self.dhpms = DHPMSPortDrive(link, commands)
+        self.prime_mover = PrimeMover(link, commands)
+        self._sensors = (self.pressures, self.encoders, self.torque_speed, self.flow, self.thermometers,
+                         self.valves)
 
     def poll(self) -> None:
-        """Take the latest sample on every sensor interface (call once per I/O period for the best estimates)."""
-        for dev in (self.pressures, self.encoders, self.torque_speed, self.flow, self.thermometers, self.valves):
-            dev.poll()
+        """Take the link's latest frame on every sensor interface (call once per I/O period for the best
+        estimates)."""
+        frame = self.link.receive()
+        for dev in self._sensors:
+            dev._use(frame)
+
+    def resend_commands(self) -> None:
+        """Send every interface's last command again (a board that restarted has lost them)."""
+        self.link.send(self.commands, ALL_PARTS)
 
     def close(self) -> None:
-        """Release the backend (nothing to do in memory)."""
+        """Release the link."""
+        self.link.close()
 
     def __enter__(self):
         return self

@@ -1,12 +1,13 @@
-"""The CAN backend: every driver interface on the bench bus (a python-can bus, normally ``ZenohBus``).
+"""The CAN link: the driver interfaces on the bench bus (a python-can bus, normally ``ZenohBus``).
 
-Exactly as ``drivers.memory.InMemoryIO``, but the raw frame comes from the bus and commands go to it:
+``BoardIO(CanLink(bus))``: exactly as ``drivers.memory.MemoryLink``, but the raw frame comes from the bus and
+commands go to it:
 
-* reads take the latest complete sensor frame received (the three measurement frames of one I/O period,
-  assembled and decoded into a ``plant_rt.sensors.RawFrame`` by ``hil.can.codec``); every getter first takes
-  the frames waiting on the bus, so "latest" means latest at the call. ``with io.snapshot():`` holds one frame
-  for a whole control step (realtime mode: frames keep coming while a step reads its sensors);
-* writes send the interface's command frame at once (``batch=True``: they are queued and sent with
+* ``receive()`` gives the latest complete sensor frame received (the three measurement frames of one I/O
+  period, assembled and decoded into a ``plant_rt.sensors.RawFrame`` by ``hil.can.codec``); it first takes the
+  frames waiting on the bus, so "latest" means latest at the call. ``with io.link.snapshot():`` holds one
+  frame for a whole control step (realtime mode: frames keep coming while a step reads its sensors);
+* ``send`` sends the command frames of the parts given at once (``batch=True``: they are queued and sent with
   ``flush()`` / ``sync()`` in one transport message).
 
 Decoding and estimation are the interfaces' (drivers/base.py): the same raw frames give the same readings as
@@ -16,9 +17,10 @@ for the board (commands of another controller, a log replayed into the bus) are 
 Lockstep (``lockstep=True``): ``sync(period)`` after the commands of a period, then ``wait_frame(after_seq)``
 for the board's frame of that period (or its ``SyncAck`` when the frame was lost: the last frame then stays);
 frames are read up to that ``SyncAck`` and no further, and getters never read the bus, so what the controllers
-see in a period does not depend on what else has arrived by then. Bus faults:
-``link.tx_filter`` (``hil.can.netem.CanFaultFilter``) acts on every frame sent but ``Sync``. Liveness: ``heartbeat()`` every 10 ms; ``frame_age()`` and ``board_heartbeat`` say
-whether the board is there; ``wait_frame`` raises ``BoardTimeout`` (a ``TimeoutError``) with a clear message.
+see in a period does not depend on what else has arrived by then. Bus faults: ``tx_filter``
+(``hil.can.netem.CanFaultFilter``) acts on every frame sent but ``Sync``. Liveness: ``heartbeat()`` every
+10 ms; ``frame_age()`` and ``board_heartbeat`` say whether the board is there; ``wait_frame`` raises
+``BoardTimeout`` (a ``TimeoutError``) with a clear message.
 """
 
 from __future__ import annotations
@@ -27,9 +29,8 @@ import contextlib
 import time
 from collections import Counter
 
-import numpy as np
-
 from drivers import base
+from drivers.base import DHPMS, SPEED, SPOOL, VALVES
 
 RUNNING, STOPPING, FAULT = 1, 2, 3
 
@@ -44,15 +45,17 @@ def _newer(seq: int, than: int) -> bool:
     return 0 < d < 0x80000000
 
 
-class CanLink:
-    """The bus, the latest decoded sensor frame, and the command sender shared by one CanIO's interfaces."""
+class CanLink(base.BoardLink):
+    """The link over ``bus`` (an open python-can bus, ``can.Bus(interface="zenoh", ...)``): the latest decoded
+    sensor frame, the command frames sent. ``own_bus``: ``close()`` also shuts the bus down."""
 
     def __init__(self, bus, codec=None, *, first_frame_timeout: float = 5.0, batch: bool = False,
-                 lockstep: bool = False):
+                 lockstep: bool = False, own_bus: bool = False):
         from hil.can.codec import (FrameError, Heartbeat, SensorAssembler, batch_reader, default_codec, read_until,
                                    send_frames)
 
         self.bus = bus
+        self.own_bus = own_bus
         self.codec = codec if codec is not None else default_codec()
         self._send_frames = send_frames
         self._read_until = read_until
@@ -65,7 +68,7 @@ class CanLink:
         self.raw = None
         self.raw_time: float | None = None          # time.monotonic() when the latest frame completed
         self.frames_received = 0
-        self.board_heartbeat = None
+        self._board_heartbeat = None
         self.board_heartbeat_time: float | None = None
         self._pending = getattr(bus, "pending", None)
         self._batch = batch_reader(bus)                        # ZenohBus: a transport sample's frames per call
@@ -81,6 +84,7 @@ class CanLink:
         self.acked_seq: int | None = None           # lockstep: the board's last SyncAck
         self.tx_filter = None                       # hil.can.netem.CanFaultFilter on what the controllers send
         self.filter_clock = time.time
+        self._hb = 0
 
     # ------------------------------------------------------------------ receiving
     def _dispatch(self, msg) -> None:
@@ -102,7 +106,7 @@ class CanLink:
         elif name == "SyncAck":
             self.acked_seq = vals[0]
         elif name == "BoardHeartbeat":
-            self.board_heartbeat = self._Heartbeat(*vals)
+            self._board_heartbeat = self._Heartbeat(*vals)
             self.board_heartbeat_time = time.monotonic()
         else:
             self.ignored[name] += 1
@@ -126,7 +130,7 @@ class CanLink:
                 return
             self._dispatch(m)
 
-    def frame(self):
+    def receive(self):
         if self._pinned is not None:
             return self._pinned
         if not self._held:
@@ -174,12 +178,62 @@ class CanLink:
                 self._dispatch(m)
         return self.raw
 
+    @contextlib.contextmanager
+    def snapshot(self, seq: int | None = None):
+        """Take the frames waiting now and give only that sensor frame inside the block. ``seq``: the frame
+        of that I/O period instead of the latest (lockstep, where the board may already have sent the next
+        one), or the newest before it when it was lost."""
+        if not self._held:
+            self.drain()
+        pinned = None
+        if seq is not None and not self._held:
+            pinned = self.recent.get(seq)
+            if pinned is None:
+                older = [s for s in self.recent if _newer(seq, s)]
+                pinned = self.recent[max(older, key=lambda s: (s - seq) & 0xFFFFFFFF)] if older else self.raw
+            self._pinned = pinned
+        self._held += 1
+        try:
+            yield pinned if pinned is not None else self.raw
+        finally:
+            self._held -= 1
+            if pinned is not None:
+                self._pinned = None
+
+    def frame_age(self) -> float:
+        """Seconds since the latest sensor frame completed (inf before the first)."""
+        t = self.raw_time
+        return float("inf") if t is None else time.monotonic() - t
+
+    @property
+    def board_heartbeat(self):
+        """The latest ``BoardHeartbeat`` (counter, state 0 running / 1 safe state, watchdog trips, rx errors)."""
+        self.drain()
+        return self._board_heartbeat
+
     # ------------------------------------------------------------------ sending
-    def send(self, msgs) -> None:
+    def send(self, commands, parts: int) -> None:
+        """The command frames of ``parts``: ValveCommand, PropCommand, the DhpmsWindows frames (with a new
+        update counter), SpeedSetpoint (if a setpoint is set)."""
+        codec = self.codec
+        out = self._out if self.batch else []
+        if parts & VALVES:
+            out.append(codec.encode_valves(commands.valves_on))
+        if parts & SPOOL:
+            out.append(codec.encode_prop(commands.spool))
+        if parts & DHPMS:
+            self.dh_update = (self.dh_update + 1) & 0xFF
+            out += codec.encode_dhpms(commands.dhpms_mode, commands.dhpms_on, commands.dhpms_off, self.dh_update)
+        if parts & SPEED and commands.speed_ref is not None:
+            out.append(codec.encode_speed(commands.speed_ref))
+        if not self.batch:
+            self._send(out)
+
+    def _put(self, msg) -> None:
         if self.batch:
-            self._out.extend(msgs)
+            self._out.append(msg)
         else:
-            self._send(msgs)
+            self._send([msg])
 
     def _send(self, msgs) -> None:
         if self.tx_filter is not None:
@@ -197,199 +251,29 @@ class CanLink:
                 self._send_frames(self.bus, due)
 
     def flush(self) -> None:
+        """Send the frames queued with ``batch=True``."""
         if self._out:
             out, self._out = self._out, []
             self._send(out)
 
-
-class _Reader:
-    def __init__(self, link: CanLink, datasheet):
-        super().__init__(datasheet)
-        self._link = link
-
-
-class CanPressureTransducers(_Reader, base.PressureTransducers):
-    def _read_codes(self):
-        f = self._link.frame()
-        return f.t_us, f.pressure_code
-
-
-class CanEncoders(_Reader, base.Encoders):
-    def _read_counters(self):
-        f = self._link.frame()
-        return f.t_us, f.encoder_count, f.encoder_edge_us
-
-
-class CanTorqueSpeedSensor(_Reader, base.TorqueSpeedSensor):
-    def _read_raw(self):
-        f = self._link.frame()
-        return (f.t_us, int(f.torque_code), int(f.shaft_count), int(f.shaft_edge_us), int(f.shaft_index_count),
-                int(f.shaft_index_us))
-
-
-class CanFlowMeters(_Reader, base.FlowMeters):
-    def _read_counters(self):
-        f = self._link.frame()
-        return f.t_us, f.flow_count, f.flow_edge_us
-
-
-class CanThermometers(_Reader, base.Thermometers):
-    def _read_codes(self):
-        f = self._link.frame()
-        return f.t_us, f.temperature_code
-
-
-class CanValveDrivers(_Reader, base.ValveDrivers):
-    def _write_on(self, on):
-        self._link.send([self._link.codec.encode_valves(on)])
-
-    def _read_currents(self):
-        f = self._link.frame()
-        return f.t_us, f.coil_code
-
-
-class CanPropAmplifiers(base.PropAmplifiers):
-    def __init__(self, link: CanLink):
-        super().__init__()
-        self._link = link
-
-    def _write(self, command):
-        self._link.send([self._link.codec.encode_prop(command)])
-
-
-class CanDHPMSPortDrive(base.DHPMSPortDrive):
-    def __init__(self, link: CanLink):
-        super().__init__()
-        self._link = link
-        self._mode[2::3] = self.OPEN            # what the board holds after power-up: pistons open to tank
-
-    def _write(self, mode, on, off):
-        link = self._link
-        link.dh_update = (link.dh_update + 1) & 0xFF
-        link.send(link.codec.encode_dhpms(mode, on, off, link.dh_update))
-
-
-class CanPrimeMover(base.PrimeMover):
-    def __init__(self, link: CanLink):
-        super().__init__()
-        self._link = link
-
-    def _write_speed(self, rad_s):
-        self._link.send([self._link.codec.encode_speed(rad_s)])
-
-
-class CanIO(base.BoardIO):
-    """All interfaces on the bench bus. ``bus``: an open python-can bus (``can.Bus(interface="zenoh", ...)``);
-    ``datasheet``: the sensors table to decode with (default: hil/data/sensors.toml, the calibration sheet the
-    board's sensors are built from). ``own_bus``: ``close()`` also shuts the bus down."""
-
-    def __init__(self, bus, datasheet=None, *, codec=None, first_frame_timeout: float = 5.0, batch: bool = False,
-                 own_bus: bool = False, lockstep: bool = False):
-        if datasheet is None:
-            from hil import params
-
-            datasheet = params.load()["sensors"]
-        cal = base._calibration(datasheet)
-        self.bus = bus
-        self.own_bus = own_bus
-        self.link = link = CanLink(bus, codec, first_frame_timeout=first_frame_timeout, batch=batch,
-                                   lockstep=lockstep)
-        self.pressures = CanPressureTransducers(link, cal)
-        self.encoders = CanEncoders(link, cal)
-        self.torque_speed = CanTorqueSpeedSensor(link, cal)
-        self.flow = CanFlowMeters(link, cal)
-        self.thermometers = CanThermometers(link, cal)
-        self.valves = CanValveDrivers(link, cal)
-        self.prop = CanPropAmplifiers(link)
-        self.dhpms = CanDHPMSPortDrive(link)
-        self.prime_mover = CanPrimeMover(link)
-        self._hb = 0
-
-    # ------------------------------------------------------------------ reading
-    def poll(self) -> None:
-        with self.snapshot():
-            super().poll()
-
-    @contextlib.contextmanager
-    def snapshot(self, seq: int | None = None):
-        """Take the frames waiting now and read only that sensor frame inside the block. ``seq``: read the
-        frame of that I/O period instead of the latest (lockstep, where the board may already have sent the
-        next one), or the newest before it when it was lost."""
-        link = self.link
-        if not link._held:
-            link.drain()
-        pinned = None
-        if seq is not None and not link._held:
-            pinned = link.recent.get(seq)
-            if pinned is None:
-                older = [s for s in link.recent if _newer(seq, s)]
-                pinned = link.recent[max(older, key=lambda s: (s - seq) & 0xFFFFFFFF)] if older else link.raw
-            link._pinned = pinned
-        link._held += 1
-        try:
-            yield pinned if pinned is not None else link.raw
-        finally:
-            link._held -= 1
-            if pinned is not None:
-                link._pinned = None
-
-    @property
-    def raw(self):
-        """The latest complete sensor frame received (None before the first)."""
-        return self.link.raw
-
-    def wait_frame(self, after_seq: int | None = None, timeout: float = 1.0):
-        """Block until the board's frame after period ``after_seq`` (default: a newer one) is here."""
-        return self.link.wait_frame(after_seq, timeout)
-
-    def frame_age(self) -> float:
-        """Seconds since the latest sensor frame completed (inf before the first)."""
-        t = self.link.raw_time
-        return float("inf") if t is None else time.monotonic() - t
-
-    @property
-    def board_heartbeat(self):
-        """The latest ``BoardHeartbeat`` (counter, state 0 running / 1 safe state, watchdog trips, rx errors)."""
-        self.link.drain()
-        return self.link.board_heartbeat
-
-    @property
-    def errors(self) -> Counter:
-        """Frames received and ignored, by kind (unknown_id, bad_length, bad_value, not_data, incomplete)."""
-        return self.link.errors
-
-    # ------------------------------------------------------------------ sending
     def sync(self, period: int) -> None:
         """Lockstep: the commands of ``period`` are all sent; the board may advance through it."""
-        self.link.send([self.link.codec.encode_sync(period)])
-        self.link.flush()
+        self._put(self.codec.encode_sync(period))
+        self.flush()
 
     def heartbeat(self, state: int = RUNNING) -> None:
         """Send the controller heartbeat (every 10 ms: the board's watchdog trips after 50 ms without)."""
         self._hb = (self._hb + 1) & 0xFFFFFFFF
-        self.link.send([self.link.codec.encode_controller_heartbeat(self._hb, state)])
-
-    def flush(self) -> None:
-        """Send the commands queued with ``batch=True``."""
-        self.link.flush()
-
-    def resend_commands(self) -> None:
-        """Send every interface's last command again (a board that restarted has lost them)."""
-        link = self.link
-        msgs = [link.codec.encode_valves(self.valves.command), link.codec.encode_prop(self.prop.command)]
-        mode, on, off = self.dhpms.windows
-        link.dh_update = (link.dh_update + 1) & 0xFF
-        msgs += link.codec.encode_dhpms(mode, on, off, link.dh_update)
-        if not np.isnan(self.prime_mover.setpoint):
-            msgs.append(link.codec.encode_speed(self.prime_mover.setpoint))
-        link.send(msgs)
+        self._put(self.codec.encode_controller_heartbeat(self._hb, state))
 
     def close(self) -> None:
         try:
-            self.link.flush()
+            self.flush()
         finally:
             if self.own_bus:
                 self.bus.shutdown()
 
 
-__all__ = ["CanIO", "CanLink", "BoardTimeout", "RUNNING", "STOPPING", "FAULT"]
+__all__ = ["CanLink", "BoardTimeout", "RUNNING", "STOPPING", "FAULT"]
+
+

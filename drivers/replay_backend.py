@@ -1,10 +1,10 @@
-"""The replay backend: the CAN backend of the drivers fed from recorded frames, in one process.
+"""The replay link: the CAN link of the drivers fed from recorded frames, in one process.
 
-``ReplayIO`` is a ``drivers.can_backend.CanIO`` on a ``ReplayBus``: the same ``CanLink`` decodes the frames
-with the same ``hil.can.codec``, so the controllers read exactly what the controller process read from the
-bench bus. ``feed(frames)`` puts frames on the bus (the board's frames of a recording: ``message_of``
-rebuilds a ``can.Message`` from a '/can/raw' record); what the controllers send is captured, stamped with
-``clock``, and taken with ``take_sent()``.
+``ReplayLink`` is a ``drivers.can_backend.CanLink`` on a ``ReplayBus`` (``BoardIO(ReplayLink())``): the
+same link decodes the frames with the same ``hil.can.codec``, so the controllers read exactly what the
+controller process read from the bench bus. ``feed(frames)`` puts frames on the bus (the board's frames of a
+recording: ``message_of`` rebuilds a ``can.Message`` from a '/can/raw' record); what the controllers send is
+captured, stamped with ``clock``, and taken with ``take_sent()``.
 
 Nothing else feeds the bus: a receive that would block with no frame waiting raises ``ReplayExhausted``
 (a ``BoardTimeout``) at once instead of waiting.
@@ -17,7 +17,7 @@ import copy
 
 import can
 
-from drivers.can_backend import BoardTimeout, CanIO
+from drivers.can_backend import BoardTimeout, CanLink
 
 # '/can/raw' flag bits (recordings.channels CAN_FLAG_*)
 _EXTENDED, _FD, _BRS, _ESI, _ERROR, _REMOTE = (1 << i for i in range(6))
@@ -82,12 +82,11 @@ class ReplayBus(can.BusABC):
         return out
 
 
-class ReplayIO(CanIO):
-    """Every driver interface on a ``ReplayBus`` (``CanIO`` arguments; ``batch=True``: lockstep sending)."""
+class ReplayLink(CanLink):
+    """A ``CanLink`` on its own ``ReplayBus`` (``clock``: the bus's; ``batch=True``: lockstep sending)."""
 
-    def __init__(self, datasheet=None, *, clock=None, codec=None, batch: bool = True):
-        super().__init__(ReplayBus(clock=clock), datasheet, codec=codec, batch=batch, own_bus=True,
-                         first_frame_timeout=0.0)
+    def __init__(self, *, clock=None, codec=None, batch: bool = True):
+        super().__init__(ReplayBus(clock=clock), codec, batch=batch, own_bus=True, first_frame_timeout=0.0)
 
     def feed(self, msgs) -> None:
         """Frames the board sent, in order (received by the next read)."""
@@ -98,4 +97,4 @@ class ReplayIO(CanIO):
         return self.bus.take_sent()
 
 
-__all__ = ["ReplayBus", "ReplayIO", "ReplayExhausted", "message_of"]
+__all__ = ["ReplayBus", "ReplayLink", "ReplayExhausted", "message_of"]

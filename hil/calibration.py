@@ -34,7 +34,8 @@ import numpy as np
 
 from controllers.dhpms import DHPMSController
 from controllers.prop_valve import VelocityMap
-from drivers.memory import InMemoryIO
+from drivers.base import BoardIO
+from drivers.memory import MemoryLink
 from hil import params
 from plant_rt import boom
 from plant_rt.board import MockIOBoard
@@ -78,7 +79,7 @@ def measure_velocity(P: dict, actuator: int, command: float, load_kg: float = 10
                                                              else P["cylinders"]["tilt"]["stroke_m"])
     plant.set_pose(*boom.joints_from_cylinders(g, start[0], start[1]))
     board = MockIOBoard(plant, SensorBoard(P, seed))
-    io = InMemoryIO(board)
+    io = BoardIO(MemoryLink(board))
     for name, x in zip(("encoder.lift", "encoder.tilt"), plant.cylinders()["x"]):
         io.encoders.set_reference(name, float(x))
     dh = DHPMSController(P, common_supply=False)

@@ -14,7 +14,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from drivers.memory import InMemoryIO
+from drivers.base import BoardIO
+from drivers.memory import MemoryLink
 from hil import params
 from hil.stack import CONTROLLERS, VALVES_OF, ControllerStack, lowest_natural_frequency, trajectory_of
 from hil import stack as _stack
@@ -92,7 +93,7 @@ class ClosedLoop:
         self.plant = build_plant(spec, P, x0)
         self.board = MockIOBoard(self.plant, SensorBoard(P, spec.seed))
         self.board.latch_outputs = spec.command_delay_periods == 1
-        self.io = InMemoryIO(self.board)
+        self.io = BoardIO(MemoryLink(self.board))
         self.faults = list(faults)
         self.injector = self.timing = None
         self.fault_events: list = []

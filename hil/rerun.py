@@ -3,10 +3,10 @@
 The regression check for a changed controller. The recording's attached scenario (with ``--set`` on top)
 gives the parameters, the ``RunSpec``, the seed and the faults; the controller stack is built as the
 controller process of ``hil run`` builds it (hil/run/controller.py: same home, I/O period, controller-side
-bus fault filter and timing faults, seeded) on ``drivers.replay_backend.ReplayIO``, so the recorded frames
-are decoded by the same ``CanLink``. Per I/O period k it is fed the board's frames the controller process
-received before period k, runs the period (``stack.period(k)``, heartbeat, ``Sync(k)``) and its frames are
-compared with the recorded controller frames of period k, and its record with the recorded '/loop'.
+bus fault filter and timing faults, seeded) on ``drivers.replay_backend.ReplayLink``, so the recorded
+frames are decoded by the same ``CanLink``. Per I/O period k it is fed the board's frames the controller
+process received before period k, runs the period (``stack.period(k)``, heartbeat, ``Sync(k)``) and its
+frames are compared with the recorded controller frames of period k, and its record with the recorded '/loop'.
 
 Matching, from the lockstep protocol: the board's frames are grouped in their recorded order, each group
 ending with the board's ``SyncAck(k)`` (the measurement frames of Seq k, the heartbeat sent with them,
@@ -311,7 +311,8 @@ def rerun(path, sets=(), *, counters: bool = False) -> Report:
     """Rerun the controllers on the recording ``path`` (``--set`` strings ``sets`` over its scenario) and
     compare; raises RerunError (bad file, realtime recording) or ParameterError (bad ``--set``)."""
     from drivers.can_backend import STOPPING, BoardTimeout
-    from drivers.replay_backend import ReplayIO
+    from drivers.base import BoardIO
+    from drivers.replay_backend import ReplayLink
     from hil import params
     from hil.can.codec import default_codec
     from hil.can.netem import CanFaultFilter
@@ -336,7 +337,7 @@ def rerun(path, sets=(), *, counters: bool = False) -> Report:
     def clock():
         return now[0] * dt
 
-    io = ReplayIO(clock=clock, codec=codec)
+    io = BoardIO(ReplayLink(clock=clock, codec=codec))
     faults = faulting.scenario_faults(scn)
     ctl_faults = faulting.bus_faults(faults, "Controller")
     if ctl_faults:
@@ -348,9 +349,9 @@ def rerun(path, sets=(), *, counters: bool = False) -> Report:
     def motion_hook(t: float) -> bool:
         return True if not timing_faults.faults else not timing_faults.skip_step(t)
 
-    io.feed(rec.board.get(0, ()))
+    io.link.feed(rec.board.get(0, ()))
     try:
-        io.wait_frame(None, 0.0)
+        io.link.wait_frame(None, 0.0)
     except BoardTimeout:
         raise RerunError(f"{path}: no sensor frame of period 0 from the board in the recording") from None
     stack = ControllerStack(spec, P, io, home=trajectory_of(spec, P)(0.0), io_period=dt, step_hook=motion_hook)
@@ -367,14 +368,14 @@ def rerun(path, sets=(), *, counters: bool = False) -> Report:
     for k in range(n):
         now[0] = k
         if k:
-            io.feed(rec.board.get(k, ()))
+            io.link.feed(rec.board.get(k, ()))
         lockstep_period(io, stack, k, rows, io_faults, hb_every)
-        cmp.frames_of(k, rec.controller.get(k, ()), io.take_sent())
+        cmp.frames_of(k, rec.controller.get(k, ()), io.link.take_sent())
     if n == stack.n_periods == rec.periods:
         now[0] = n
-        io.heartbeat(STOPPING)
-        io.sync(n)
-        cmp.frames_of(n, rec.controller.get(n, ()), io.take_sent())
+        io.link.heartbeat(STOPPING)
+        io.link.sync(n)
+        cmp.frames_of(n, rec.controller.get(n, ()), io.link.take_sent())
     loop_fields = cmp.loop(rec.loop_rows(dt), rows)
     io.close()
     return Report(recording=os.fspath(path), sets=list(sets), dt_s=dt, periods=n, frames=cmp.frames,

@@ -1,7 +1,7 @@
 """The controller stack: the thesis's controllers composed per I/O period behind the driver interfaces.
 
 One object, the same in every runner (in-process lockstep, the controller process of ``hil run``): it sees
-a ``drivers.base.BoardIO`` and nothing else (InMemoryIO bound to a board in this process, CanIO on the
+a ``drivers.base.BoardIO`` and nothing else (on a MemoryLink to a board in this process, a CanLink on the
 bench bus). Per 1 ms I/O period (``period(k)``): poll the drivers; valve controller signal processing
 (5.3.1); DHPMS controller (5.5) on the measured shaft angle and line pressures with the valve controller's
 references and flow estimates; every motion-control step (20 ms, or 40 ms): trajectory -> inverse

@@ -1,8 +1,8 @@
 """The CAN backend (drivers/can_backend.py) and the board side (plant_rt/can_board.py) over a real Zenoh bus.
 
 One process, two buses (the controller's and the board's sessions) on loopback. The same MockIOBoard is read
-through InMemoryIO and through CanIO + CanBoard: every reading must be identical, period by period, because
-the frames carry the raw data exactly and the interfaces do the decoding.
+through a MemoryLink and through a CanLink + CanBoard: every reading must be identical, period by period,
+because the frames carry the raw data exactly and the interfaces do the decoding.
 """
 
 import math
@@ -12,8 +12,9 @@ import can
 import numpy as np
 import pytest
 
-from drivers.can_backend import BoardTimeout, CanIO
-from drivers.memory import InMemoryIO
+from drivers.base import BoardIO
+from drivers.can_backend import BoardTimeout, CanLink
+from drivers.memory import MemoryLink
 from hil import params
 from hil.can.codec import Codec
 from plant_rt import boom
@@ -43,9 +44,9 @@ def bench():
         plant.set_pose(*boom.joints_from_cylinders(plant.geometry, 0.40, 0.35))
         board = MockIOBoard(plant, SensorBoard(P, 2))
         cb = CanBoard(board, board_bus)
-        io = CanIO(ctrl_bus, board.sensors.datasheet)
+        io = BoardIO(CanLink(ctrl_bus), board.sensors.datasheet)
         cb.publish()                                        # the power-up frame the controller side waits for
-        assert io.wait_frame(timeout=2.0).seq == 0
+        assert io.link.wait_frame(timeout=2.0).seq == 0
         yield plant, board, cb, io, ctrl_bus, e
 
 
@@ -59,7 +60,7 @@ def readings(io):
 
 def test_can_io_reproduces_in_memory_readings_over_a_real_bus(bench):
     plant, board, cb, io, _, _ = bench
-    mem = InMemoryIO(board)
+    mem = BoardIO(MemoryLink(board))
     for name, x in zip(("encoder.lift", "encoder.tilt"), plant.cylinders()["x"]):
         io.encoders.set_reference(name, float(x))
         mem.encoders.set_reference(name, float(x))
@@ -70,11 +71,11 @@ def test_can_io_reproduces_in_memory_readings_over_a_real_bus(bench):
                 drv.valves.set("lift.BT.4", True)
             if k == 200:
                 drv.valves.close_all()
-        io.sync(k)
+        io.link.sync(k)
         assert cb.wait_sync(2.0) == k
         cb.step()
         hold_lines(plant)
-        f = io.wait_frame(after_seq=k, timeout=2.0)
+        f = io.link.wait_frame(after_seq=k, timeout=2.0)
         assert f.seq == board.raw.seq == k + 1
         mem.poll()
         io.poll()
@@ -83,7 +84,7 @@ def test_can_io_reproduces_in_memory_readings_over_a_real_bus(bench):
     assert board.commands.valves_on.sum() == 0 and cb.commands_applied == 2     # two syncs with commands
     x = plant.cylinders()["x"][0]
     assert io.encoders.position("lift") == pytest.approx(x, abs=2e-5) and x > 0.40 + 1e-3     # it moved
-    assert not io.errors and not cb.errors
+    assert not io.link.errors and not cb.errors
 
 
 def test_commands_reach_the_board_as_sent(bench):
@@ -96,7 +97,7 @@ def test_commands_reach_the_board_as_sent(bench):
     a_on, a_off = rng.uniform(0, 2 * math.pi, 18), rng.uniform(0, 2 * math.pi, 18)
     io.dhpms.set_windows(mode, a_on, a_off)
     io.prime_mover.set_rpm(1200.0)
-    io.sync(0)
+    io.link.sync(0)
     assert cb.wait_sync(2.0) == 0
     cmd = board.commands
     assert np.array_equal(cmd.valves_on, on)
@@ -110,9 +111,9 @@ def test_commands_reach_the_board_as_sent(bench):
     assert np.array_equal(u.dhpms_mode, mode) and u.shaft_speed_ref == pytest.approx(cmd.speed_ref)
     assert np.array_equal(board.coils.on, on)
     # commands sent after a sync are applied with the next one
-    io.sync(1)
+    io.link.sync(1)
     io.valves.close_all()
-    io.sync(2)
+    io.link.sync(2)
     assert cb.wait_sync(2.0) == 1 and np.array_equal(board.commands.valves_on, on)
     assert cb.wait_sync(2.0) == 2 and board.commands.valves_on.sum() == 0
     # batch mode: commands are queued and sent with the sync
@@ -120,7 +121,7 @@ def test_commands_reach_the_board_as_sent(bench):
     io.valves.set("tilt.PB.5", True)
     time.sleep(0.1)                                          # time enough for a frame, had one been sent
     assert cb.poll() == [] and board.commands.valves_on.sum() == 0       # nothing was sent
-    io.sync(3)
+    io.link.sync(3)
     assert cb.wait_sync(2.0) == 3 and board.commands.valves_on[1 * 24 + 2 * 6 + 5]
 
 
@@ -147,15 +148,15 @@ def test_malformed_and_foreign_frames_are_counted_and_ignored(bench):
         assert board.commands is before                     # nothing applied
         assert cb.errors == {"bad_length": 2, "bad_crc": 1, "unknown_id": 2, "bad_value": 1, "not_data": 1}
         cb.step()
-        f = io.wait_frame(timeout=2.0)                      # the board's frames still come through
+        f = io.link.wait_frame(timeout=2.0)                 # the board's frames still come through
         assert f.seq == board.raw.seq
         # frames of two senders have no order between them (the rogue's are routed through the board's
         # session): wait for the rogue's to reach the driver side too
         deadline = time.monotonic() + 3.0
-        while sum(io.errors.values()) < 6 and time.monotonic() < deadline:
+        while sum(io.link.errors.values()) < 6 and time.monotonic() < deadline:
             time.sleep(0.01)
             io.link.drain()
-        assert io.errors == {"bad_length": 2, "bad_crc": 1, "unknown_id": 2, "not_data": 1}
+        assert io.link.errors == {"bad_length": 2, "bad_crc": 1, "unknown_id": 2, "not_data": 1}
         assert io.link.ignored == {"DhpmsWindows0": 1, "Sync": 1}      # the board's frames: not for us
         assert np.all(np.isfinite(io.pressures.read_array()))
 
@@ -166,8 +167,8 @@ def test_watchdog_safe_state_and_board_timeout(bench):
     cb.clock = lambda: t[0]                                  # simulated time, as in lockstep
     assert not cb.watchdog(0.05)                             # not armed before the first heartbeat
     io.valves.set("lift.PA.0", True)
-    io.heartbeat()
-    io.sync(0)
+    io.link.heartbeat()
+    io.link.sync(0)
     cb.wait_sync(2.0)
     assert board.commands.valves_on[0] and cb.heartbeat_age() == 0.0
     t[0] = 0.04
@@ -176,13 +177,13 @@ def test_watchdog_safe_state_and_board_timeout(bench):
     assert cb.watchdog(0.05) and cb.state == SAFE_STATE and cb.watchdog_trips == 1
     assert not board.commands.valves_on.any()
     io.valves.set("lift.PA.1", True)                         # ignored while in the safe state
-    io.sync(1)
+    io.link.sync(1)
     cb.wait_sync(2.0)
     assert not board.commands.valves_on.any() and cb.ignored["safe_state"] == 1
     cb.step()
-    io.wait_frame(timeout=2.0)                               # the heartbeat sent by safe_state() came before it
-    assert io.board_heartbeat.state == SAFE_STATE and io.board_heartbeat.watchdog_trips == 1
+    io.link.wait_frame(timeout=2.0)                          # the heartbeat sent by safe_state() came before it
+    assert io.link.board_heartbeat.state == SAFE_STATE and io.link.board_heartbeat.watchdog_trips == 1
     cb.resume()
     assert cb.state == 0
     with pytest.raises(BoardTimeout, match=r"no sensor frame after period 1 from the I/O board within 0.2 s"):
-        io.wait_frame(timeout=0.2)
+        io.link.wait_frame(timeout=0.2)

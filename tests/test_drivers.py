@@ -1,10 +1,12 @@
 """The drivers (drivers/): decoding and estimation checked against the plant's truth and hand calculations.
 
-A real Plant + MockIOBoard + SensorBoard + InMemoryIO where motion is needed; the plant's truth is read only
+A real Plant + MockIOBoard + SensorBoard + MemoryLink where motion is needed, links with frames set by hand
+elsewhere; the plant's truth is read only
 by the tests, never by the drivers. Supply lines are held at a pressure by refilling their oil after each
 period (an ideal source, as in tests/test_cylinder.py) where a test needs a steady supply.
 """
 
+import copy
 import math
 import types
 
@@ -15,7 +17,7 @@ from drivers import base
 from drivers import channels as ch
 from drivers.calibration import Calibration
 from drivers.estimators import CounterUnwrap, EdgeRate
-from drivers.memory import InMemoryIO
+from drivers.memory import MemoryLink
 from hil import params
 from plant_rt import boom
 from plant_rt import layout as L
@@ -46,7 +48,7 @@ def rig(seed=1, Pz=P, pose=(0.40, 0.35), **cfg):
     if pose is not None:
         plant.set_pose(*boom.joints_from_cylinders(plant.geometry, *pose))
     board = MockIOBoard(plant, SensorBoard(Pz, seed))
-    return plant, board, InMemoryIO(board)
+    return plant, board, base.BoardIO(MemoryLink(board))
 
 
 def run(plant, board, io, n, ps=10e6, each=None):
@@ -74,17 +76,46 @@ def test_the_driver_catalogue_matches_the_board():
     assert ch.valve_index("tilt", "PB", 5) == 1 * 24 + 2 * 6 + 5 and ch.port_index(4, "T") == 4 * 3 + 2
 
 
-class CodePressures(base.PressureTransducers):
-    """A second backend: codes handed in directly (what a CAN backend would unpack from a frame)."""
+class FrameLink(base.BoardLink):
+    """A link without a board: ``frame`` is what it receives (None: no frame yet); what is sent is kept."""
+
+    def __init__(self, frame=None):
+        self.frame = frame
+        self.sent = []
+
+    def receive(self):
+        return self.frame
+
+    def send(self, commands, parts):
+        self.sent.append((parts, copy.deepcopy(commands)))
+
+
+class CodeLink(base.BoardLink):
+    """Pressure codes handed in directly (what the CAN link unpacks from a frame), a new frame on every receive."""
 
     def __init__(self, codes):
-        super().__init__(S)
         self.codes = codes
         self.t = 0
 
-    def _read_codes(self):
-        self.t += 1000                                   # a new sample on every read
-        return self.t, np.asarray(self.codes)
+    def receive(self):
+        self.t += 1000
+        return types.SimpleNamespace(t_us=self.t, pressure_code=np.asarray(self.codes))
+
+    def send(self, commands, parts):
+        raise AssertionError("nothing is sent")
+
+
+def test_before_the_first_frame_readings_are_unknown_then_taken_once_per_frame():
+    link = FrameLink()
+    io = base.BoardIO(link, S)
+    io.poll()
+    assert np.all(np.isnan(io.pressures.read_array())) and math.isnan(io.pressures.timestamp)
+    assert np.all(np.isnan(io.thermometers.temperatures())) and math.isnan(io.torque_speed.torque())
+    link.frame = SensorBoard(QUIET, seed=1).sample(Mover([0.0, 0.0]))
+    io.poll()
+    assert np.all(np.isfinite(io.pressures.read_array())) and io.pressures.timestamp == link.frame.t_us * 1e-6
+    assert all(dev.t_us == link.frame.t_us for dev in (io.pressures, io.encoders, io.torque_speed, io.flow,
+                                                       io.thermometers, io.valves))
 
 
 def by_hand_code(p):
@@ -96,9 +127,10 @@ def test_pressure_adc_round_trip_and_step():
     q = 25e6 / 2 ** 15                                   # 10 V of the +-10 V 16-bit ADC span 250 bar
     assert Calibration.from_datasheet(S).pressure_step_Pa == pytest.approx(q)
     ps = np.linspace(0.0, 24.99e6, 7)
-    drv = CodePressures([by_hand_code(p) for p in ps])
+    link = CodeLink([by_hand_code(p) for p in ps])
+    drv = base.PressureTransducers(link, S)
     assert np.all(np.abs(drv.read_array() - ps) <= q / 2 + 1e-6)
-    drv.codes = [0, 1, 2, 13107, 13108, 32766, 32767]
+    link.codes = [0, 1, 2, 13107, 13108, 32766, 32767]
     got = drv.read_array()
     assert got[:3] == pytest.approx([0.0, q, 2 * q])
     assert got[4] - got[3] == pytest.approx(q) and got[6] - got[5] == pytest.approx(q)
@@ -151,17 +183,6 @@ def test_encoder_velocity_at_constant_speed_within_1_percent():
     assert np.max(np.abs(errors)) < 0.01
 
 
-class FrameEncoders(base.Encoders):
-    """Encoders read from a SensorBoard frame directly (no MockIOBoard): a stub plant moves exactly."""
-
-    def __init__(self):
-        super().__init__(S)
-        self.frame = None
-
-    def _read_counters(self):
-        return self.frame.t_us, self.frame.encoder_count, self.frame.encoder_edge_us
-
-
 class Mover:
     def __init__(self, v):
         self.s = np.zeros(L.N_STATE)
@@ -178,11 +199,13 @@ class Mover:
 
 @pytest.mark.parametrize("v", [0.5e-3, 3e-3, 0.02, 0.4])
 def test_encoder_velocity_window_widens_at_low_speed(v):
-    """From 0.5 mm/s (a count every 40 ms, 8 windows) to 0.4 m/s (20 counts per period): within 1 %."""
-    mover, board, enc = Mover([v, -v]), SensorBoard(P, seed=5), FrameEncoders()
+    """From 0.5 mm/s (a count every 40 ms, 8 windows) to 0.4 m/s (20 counts per period): within 1 %.
+    The encoders read a SensorBoard's frames directly (no MockIOBoard): a stub plant moves exactly."""
+    mover, board, link = Mover([v, -v]), SensorBoard(P, seed=5), FrameLink()
+    enc = base.Encoders(link, S)
     got = []
     for k in range(600):
-        enc.frame = board.sample(mover)
+        link.frame = board.sample(mover)
         enc.poll()
         if k >= 300:
             got.append(enc.velocities())
@@ -280,11 +303,9 @@ def test_torque_speed_and_shaft_angle_decode():
 
 
 def test_torque_code_decodes_by_hand():
-    class Codes(base.TorqueSpeedSensor):
-        def _read_raw(self):
-            return 1, 16384, 0, -1, 0, -1           # a quarter of the ADC span: 5 V = 100 N m
-
-    assert Codes(S).torque() == pytest.approx(5.0 / 10.0 * 200.0)
+    frame = types.SimpleNamespace(t_us=1, torque_code=16384, shaft_count=0, shaft_edge_us=-1, shaft_index_count=0,
+                                  shaft_index_us=-1)            # a quarter of the ADC span: 5 V = 100 N m
+    assert base.TorqueSpeedSensor(FrameLink(frame), S).torque() == pytest.approx(5.0 / 10.0 * 200.0)
 
 
 # ---- thermometers ------------------------------------------------------------------------------------------
@@ -384,6 +405,36 @@ def test_actuator_commands_reach_the_board():
         io.valves.set_all(np.zeros(47, dtype=bool))
     with pytest.raises(ValueError):
         io.prime_mover.set_speed(-1.0)
+
+
+def test_every_write_sends_its_part_of_the_commands_and_resend_sends_all():
+    link = FrameLink()
+    io = base.BoardIO(link, S)
+    assert io.dhpms.windows[0].tolist() == [0.0, 0.0, 1.0] * 6        # the board's power-up command
+    assert math.isnan(io.prime_mover.setpoint)
+    io.valves.set("lift.PA.3", True)
+    io.prop.set("tilt", -0.4)
+    io.dhpms.idle()
+    io.prime_mover.set_speed(50.0)
+    io.resend_commands()
+    assert [parts for parts, _ in link.sent] == [base.VALVES, base.SPOOL, base.DHPMS, base.SPEED, base.ALL_PARTS]
+    assert link.sent[0][1].valves_on.nonzero()[0].tolist() == [3]
+    assert link.sent[1][1].spool.tolist() == [0.0, -0.4]
+    last = link.sent[-1][1]
+    assert (last.valves_on.nonzero()[0].tolist(), last.spool.tolist(), last.speed_ref) == ([3], [0.0, -0.4], 50.0)
+    assert last.dhpms_mode.tolist() == [0.0, 0.0, 1.0] * 6
+
+
+def test_memory_resend_restores_the_interfaces_commands_and_keeps_what_others_set():
+    plant, board, io = rig(seed=13, pose=None)
+    io.valves.set("lift.PA.3", True)
+    io.prop.set_all([0.5, 0.25])
+    board.safe_state()                                   # the board lost them
+    base.BoardIO(MemoryLink(board)).prime_mover.set_speed(40.0)      # another writer's setpoint
+    io.resend_commands()
+    cmd = board.commands
+    assert (cmd.valves_on.nonzero()[0].tolist(), cmd.spool.tolist(), cmd.speed_ref) == ([3], [0.5, 0.25], 40.0)
+    assert plant.u[L.U_SPOOL:L.U_SPOOL + 2].tolist() == [0.5, 0.25]
 
 
 # ---- counter processing ------------------------------------------------------------------------------------

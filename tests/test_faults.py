@@ -10,7 +10,8 @@ import math
 import numpy as np
 import pytest
 
-from drivers.memory import InMemoryIO
+from drivers.base import BoardIO
+from drivers.memory import MemoryLink
 from hil import faults as F
 from hil import params
 from hil.can import catalogue
@@ -204,7 +205,7 @@ def test_coil_driver_faults():
     b = board_of()
     inj = FaultInjector(F.parse_all(cli=["coil_no_boost:lift.AT.1@0", "coil_hold_lost:lift.AT.2@0.03"]), b.plant, b)
     command(b, on=["lift.AT.1", "lift.AT.2"])
-    io = InMemoryIO(b)
+    io = BoardIO(MemoryLink(b))
     i1, i2 = F.VALVE_NAMES.index("lift.AT.1"), F.VALVE_NAMES.index("lift.AT.2")
     _, rec = run(b, inj, 60, lambda k: [opening(b, "lift.AT.1"), opening(b, "lift.AT.2"),
                                         io.valves.currents()[i1], b.plant.s[L.S_LATCH + i2]])
@@ -271,7 +272,7 @@ def test_a_line_leak_loses_conductance_times_pressure():
 
 def test_tank_pressure_change_is_read_by_the_tank_transducer():
     b = board_of()
-    io = InMemoryIO(b)
+    io = BoardIO(MemoryLink(b))
     inj = FaultInjector([F.parse_cli("tank_pressure@0.01-0.03,gauge_Pa=1.5e6")], b.plant, b)
     _, p = run(b, inj, 40, lambda k: io.pressures.read("pressure.tank"))
     tank = P["supply"]["tank"]["gauge_Pa"]
@@ -286,7 +287,7 @@ class Twin:
         """``moving``: lift B opened to tank, so that the load pulls the lift cylinder out slowly."""
         self.board = board_of(load_kg=load_kg, seed=seed, **board_kw)
         self.healthy = MockIOBoard(self.board.plant, SensorBoard(P, seed))
-        self.io, self.io_h = InMemoryIO(self.board), InMemoryIO(self.healthy)
+        self.io, self.io_h = BoardIO(MemoryLink(self.board)), BoardIO(MemoryLink(self.healthy))
         self.inj = FaultInjector(faults, self.board.plant, self.board, seed=5)
         if moving:
             command(self.board, on=["lift.BT.1"])

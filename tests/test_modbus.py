@@ -13,8 +13,9 @@ import numpy as np
 import pytest
 from pymodbus.client import ModbusTcpClient
 
+from drivers.base import BoardIO
 from drivers.calibration import Calibration
-from drivers.memory import InMemoryIO
+from drivers.memory import MemoryLink
 from drivers.modbus_backend import ModbusSlowIO, SlowIOUnavailable
 from drivers.slow_io import ILLEGAL_ADDRESS, ILLEGAL_VALUE, MemorySlowIO, RegisterMap, SlowIORefused
 from hil import params
@@ -148,7 +149,7 @@ def test_setpoint_and_enable_reach_the_board_at_update(bench):
 
 def test_can_setpoint_wins_while_enabled_and_not_while_disabled(bench):
     board, srv, io, port = bench
-    can_side = InMemoryIO(board).prime_mover                                # writes speed_ref as CAN SpeedSetpoint does
+    can_side = BoardIO(MemoryLink(board)).prime_mover                       # writes speed_ref as CAN SpeedSetpoint does
     can_side.set_speed(80.0)
     srv.update(board.plant.t)
     st = io.drive_status()

@@ -1,9 +1,9 @@
 """What the bench bus costs a lockstep I/O period: ``python -m hil.can.bench [--periods N] [--batch]``.
 
-Runs the mock I/O board (plant + sensors) in a child process on a ZenohBus and the driver side (CanIO) here;
+Runs the mock I/O board (plant + sensors) in a child process on a ZenohBus and the driver side (a CanLink) here;
 each period: commands + ``Sync`` -> the board applies them, steps, publishes its three measurement frames ->
 the driver waits for them and polls every interface. Compared with the same board stepped and read in one
-process through InMemoryIO. Prints microseconds per period and the bus statistics.
+process through a MemoryLink. Prints microseconds per period and the bus statistics.
 """
 
 from __future__ import annotations
@@ -37,7 +37,8 @@ def _board_process(endpoint: str, channel: str, periods: int, seed: int) -> None
 
 
 def _in_process(periods: int, seed: int) -> float:
-    from drivers.memory import InMemoryIO
+    from drivers.base import BoardIO
+    from drivers.memory import MemoryLink
     from hil import params
     from plant_rt.board import MockIOBoard
     from plant_rt.plant import Plant, PlantConfig
@@ -45,7 +46,7 @@ def _in_process(periods: int, seed: int) -> float:
 
     P = params.load()
     board = MockIOBoard(Plant(PlantConfig(load_kg=100.0), P), SensorBoard(P, seed))
-    io = InMemoryIO(board)
+    io = BoardIO(MemoryLink(board))
     on = np.zeros(48, dtype=bool)
     t = time.perf_counter()
     for k in range(periods):
@@ -63,7 +64,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     import can
 
-    from drivers.can_backend import CanIO
+    from drivers.base import BoardIO
+    from drivers.can_backend import CanLink
     from hil.can import config
 
     n, seed = args.periods, 1
@@ -73,8 +75,8 @@ def main(argv=None) -> int:
     child.start()
     try:
         with can.Bus(interface="zenoh", channel=channel, connect=ep) as bus:
-            io = CanIO(bus, batch=args.batch, first_frame_timeout=60.0)
-            io.wait_frame(None, 60.0)
+            io = BoardIO(CanLink(bus, batch=args.batch, first_frame_timeout=60.0))
+            io.link.wait_frame(None, 60.0)
             on = np.zeros(48, dtype=bool)
             lat = np.empty(n)
             t0 = time.perf_counter()
@@ -82,19 +84,19 @@ def main(argv=None) -> int:
                 t = time.perf_counter()
                 on[k % 48] = not on[k % 48]
                 io.valves.set_all(on)
-                io.sync(k)
-                io.wait_frame(k, 10.0)
+                io.link.sync(k)
+                io.link.wait_frame(k, 10.0)
                 io.poll()
                 lat[k] = time.perf_counter() - t
             t_can = (time.perf_counter() - t0) / n
             st = bus.statistics(1.0)
-            io.sync(n)
+            io.link.sync(n)
         child.join(30.0)
     finally:
         if child.is_alive():
             child.terminate()
     us = lat * 1e6
-    print(f"in-process (InMemoryIO):            {t_mem * 1e6:8.1f} us / period")
+    print(f"in-process (MemoryLink):            {t_mem * 1e6:8.1f} us / period")
     print(f"lockstep over ZenohBus (2 procs):   {t_can * 1e6:8.1f} us / period  (x{t_can / t_mem:.2f}); "
           f"p50 {np.percentile(us, 50):.0f}, p99 {np.percentile(us, 99):.0f}, max {us.max():.0f} us")
     print(f"bus seen by the driver: {st.frames_per_s:.0f} frames/s, {st.bytes_per_s / 1e3:.0f} kB/s, "

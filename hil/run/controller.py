@@ -1,7 +1,7 @@
 """The controller process of ``hil run``: the controller stack behind the CAN backend of the drivers.
 
 ``python -m hil.run.controller DIR/run.json``. The same ``hil.stack.ControllerStack`` as the in-process loop,
-on ``drivers.can_backend.CanIO`` (nothing of the controllers changes; only the drivers' backend):
+on ``drivers.can_backend.CanLink`` (nothing of the controllers changes; only the drivers' link):
 
 * lockstep: per I/O period, run the stack on the board's frame of the period, send the commands, the
   heartbeat (every ``heartbeat_s`` of simulated time) and ``Sync(k)`` in one transport message, wait for
@@ -71,19 +71,20 @@ def _dhpms_vector(stack, p_line, speed, angle) -> list:
 
 
 def lockstep_period(io, stack, k: int, rows, io_faults, hb_every: int, seq: int | None = None):
-    """One lockstep I/O period of the controllers on ``io`` (a CanIO or the rerun's ReplayIO): the stack on
-    the board's frame (``seq``: of that period; None: the latest), the heartbeat when due, the frames a bus
+    """One lockstep I/O period of the controllers on ``io`` (on a CanLink or the rerun's ReplayLink): the stack
+    on the board's frame (``seq``: of that period; None: the latest), the heartbeat when due, the frames a bus
     fault held back, ``Sync(k)``. An I/O timing fault may skip the step (the row of period k-1 stays).
     The one loop body of the controller process and of ``hil rerun``."""
+    link = io.link
     if io_faults.faults and io_faults.skip_step(k * stack.dt):
         row = rows[k] = rows[k - 1] if k else stack.row
     else:
-        with io.snapshot(seq=seq):                      # frame k, even if frame k+1 is already here
+        with link.snapshot(seq=seq):                    # frame k, even if frame k+1 is already here
             rows[k] = row = stack.period(k)
     if k % hb_every == 0:
-        io.heartbeat(RUNNING)
-    io.link.pump()
-    io.sync(k)
+        link.heartbeat(RUNNING)
+    link.pump()
+    link.sync(k)
     return row
 
 
@@ -91,7 +92,8 @@ class ControllerNode(Node):
     role = "controller"
 
     def __init__(self, cfg: RunConfig):
-        from drivers.can_backend import CanIO
+        from drivers.base import BoardIO
+        from drivers.can_backend import CanLink
         from hil import stack as S
         from hil.stack import ControllerStack, trajectory_of
         from recordings import channels as C
@@ -101,11 +103,12 @@ class ControllerNode(Node):
         self._join(cfg, clock)
         P, spec = self.P, self.spec
         self.dt = float(P["simulation"]["integration"]["io_period_s"])
-        self.io = CanIO(self.bus, batch=self.lockstep, lockstep=self.lockstep, first_frame_timeout=cfg.frame_timeout_s)
+        self.io = BoardIO(CanLink(self.bus, batch=self.lockstep, lockstep=self.lockstep,
+                                  first_frame_timeout=cfg.frame_timeout_s))
         self.token = topics.declare_alive(self.session, "controller")
         want = {"plant"} | ({"recorder"} if cfg.record else set())
         topics.wait_for(self.session, want, cfg.startup_timeout_s, "controller")
-        self.io.wait_frame(None, cfg.startup_timeout_s)          # the board's frame at power-up
+        self.io.link.wait_frame(None, cfg.startup_timeout_s)     # the board's frame at power-up
         from hil.can.netem import CanFaultFilter
         from hil.faults import TimingFaults
         from hil.run import faulting
@@ -244,12 +247,13 @@ class ControllerNode(Node):
             t1 = clock()
             # the board's frame after period k (or its SyncAck); the plant may be slow (first steps on a cold
             # numba cache), not lost, while its process is alive
-            while_alive(lambda t: io.wait_frame(k, t), cfg.frame_timeout_s, self.session, "plant", cfg.stall_limit_s)
+            while_alive(lambda t: io.link.wait_frame(k, t), cfg.frame_timeout_s, self.session, "plant",
+                        cfg.stall_limit_s)
             tm["compute_us"].append((t1 - t0) * 1e6)
             tm["wait_us"].append((clock() - t1) * 1e6)
         self.k = self.n
-        io.heartbeat(STOPPING)
-        io.sync(self.n)
+        io.link.heartbeat(STOPPING)
+        io.link.sync(self.n)
 
     def _realtime(self) -> None:
         io, stack, cfg, dt = self.io, self.stack, self.cfg, self.dt
@@ -260,10 +264,10 @@ class ControllerNode(Node):
             deadline = t0 + k * dt
             wait_until(deadline)
             start = time.monotonic()
-            if io.frame_age() > cfg.frame_timeout_s:
+            if io.link.frame_age() > cfg.frame_timeout_s:
                 from drivers.can_backend import BoardTimeout
 
-                raise BoardTimeout(f"no sensor frame from the I/O board for {io.frame_age():.2f} s "
+                raise BoardTimeout(f"no sensor frame from the I/O board for {io.link.frame_age():.2f} s "
                                    f"(limit {cfg.frame_timeout_s:g} s) on {self.bus.channel_info}")
             if self.io_faults.faults:
                 delay = self.io_faults.delay_s(k * dt)
@@ -272,10 +276,10 @@ class ControllerNode(Node):
             if self.io_faults.faults and self.io_faults.skip_step(k * dt):
                 row = self.rows[k] = self.rows[k - 1] if k else stack.row
             else:
-                with io.snapshot():
+                with io.link.snapshot():
                     self.rows[k] = row = stack.period(k)
             if k % self.hb_every == 0:
-                io.heartbeat(RUNNING)
+                io.link.heartbeat(RUNNING)
             io.link.pump()
             end = time.monotonic()
             tm["jitter_us"].append((start - deadline) * 1e6)
@@ -285,7 +289,7 @@ class ControllerNode(Node):
             self._publish(k, row)
             self._progress(k)
         self.k = self.n
-        io.heartbeat(STOPPING)
+        io.link.heartbeat(STOPPING)
 
     def result(self) -> dict:
         from hil import stack as S
@@ -306,7 +310,7 @@ class ControllerNode(Node):
             "energy_measured_kJ": {k: v / 1e3 for k, v in self.stack.energy_measured().items()},
             "motion_steps": self.stack.motion_steps, "mode_switches": self.mode_switches,
             "skipped_steps": self.stack.skipped_steps,
-            "bus": {"errors": dict(self.io.errors), "frames_received": self.io.link.frames_received},
+            "bus": {"errors": dict(self.io.link.errors), "frames_received": self.io.link.frames_received},
             "timing": {"period_jitter_us_p99": p99(tm["jitter_us"]), "compute_us_p99": p99(tm["compute_us"]),
                        "compute_us_mean": float(np.mean(tm["compute_us"])) if tm["compute_us"] else None,
                        "wait_us_mean": float(np.mean(tm["wait_us"])) if tm["wait_us"] else None,
