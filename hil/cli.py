@@ -1,47 +1,81 @@
 """The ``hil`` command: the bench's front door.
 
-    hil run         run a scenario on the bench: plant, controllers, recorder as processes over Zenoh CAN
-    hil scenarios   the built-in scenarios
-    hil faults      the fault kinds a scenario can inject, with their parameters
-    hil rerun       the controllers open loop on a lockstep recording's sensor frames: where their outputs differ
-    hil replay      a recording back on Zenoh and the CAN bus, paced, with pause/step/seek
-    hil campaign    a matrix of runs in parallel (local or Dask): results.csv and report.md
-    hil plot        figures of a recording (thesis Fig. 52-53: tracking, modes, DFCUs, pressures, flows, powers)
-    hil inspect     what a recording holds: channels, counts, events, faults, summary
-    hil loop        closed loop in one process: a circle with the thesis's controllers, energy and tracking
-    hil demo        plant demonstration: DHPMS pumping, a fixed DVS valve schedule, energy accounts
-    hil experiment  the thesis's Table 7 matrix on the bench, with Tables 7-10 next to the thesis
-    hil params      the parameter files
+Every subcommand is registered once in ``COMMANDS``: its name, one line of help, a function that adds its
+arguments to its parser and a function that runs it and returns the exit status. The command list, the
+dispatch and each command's usage (``hil COMMAND -h``) come from there; a command's module is imported only
+when it runs. A bad option or value, and a ``ParameterError`` a command raises, is one line
+``hil COMMAND: error: ...`` and exit status 2 (``hil.params.ArgumentParser``).
 """
 
 from __future__ import annotations
 
-import argparse
+import importlib
+import json
+import pathlib
 import sys
 import time
+from dataclasses import dataclass
+from typing import Callable
 
-from hil.params import ParameterError
-
-COMMANDS = {"run": "run a scenario on the bench (separate processes over the virtual CAN bus)",
-            "scenarios": "list the built-in scenarios",
-            "faults": "list the fault kinds and their parameters",
-            "rerun": "rerun the controllers on a lockstep recording (open loop); report where outputs differ",
-            "replay": "republish a recording on Zenoh and the CAN bus",
-            "campaign": "run a matrix of scenarios; results.csv and report.md",
-            "plot": "PNG figures of a recording",
-            "inspect": "channels, counts, events and summary of a recording",
-            "loop": "closed-loop circle with the thesis's controllers (in one process)",
-            "demo": "plant demonstration: DHPMS pumping, fixed DVS valve schedule, energies",
-            "experiment": "the thesis's Table 7 matrix; Tables 7-10 next to the thesis's numbers",
-            "params": "list the parameter files"}
+from hil.params import ArgumentParser, ParameterError, did_you_mean
+from hil.progress import Progress
 
 
-def loop_main(argv) -> int:
+@dataclass(frozen=True)
+class Command:
+    """One ``hil`` subcommand."""
+
+    name: str
+    help: str
+    arguments: Callable[[ArgumentParser], None]
+    run: Callable[[object], int]
+
+
+def _in(module: str) -> tuple[Callable, Callable]:
+    """The ``arguments(ap)`` and ``command(args)`` of ``module``, imported when the command is used."""
+    def arguments(ap):
+        importlib.import_module(module).arguments(ap)
+
+    def run(a):
+        return importlib.import_module(module).command(a)
+    return arguments, run
+
+
+def _none(ap) -> None:
+    """A command without options."""
+
+
+def _scenarios(a) -> int:
+    from hil import scenario
+
+    rows = scenario.list_builtin()
+    w = max(len(n) for n, _ in rows)
+    for name, text in rows:
+        print(f"{name:<{w}}  {text}")
+    return 0
+
+
+def _faults(a) -> int:
+    from hil import faults
+
+    print(faults.describe_kinds())
+    return 0
+
+
+def _params(a) -> int:
+    from hil import params
+
+    for name in params.files():
+        print(name)
+    return 0
+
+
+def _loop_arguments(ap) -> None:
     from controllers.trajectory import DIRECTIONS, SPEEDS
-    from hil.lockstep import CONTROLLERS, ClosedLoop, RunSpec
+    from hil.lockstep import CONTROLLERS
 
-    ap = argparse.ArgumentParser(prog="hil loop", description="Closed-loop circle (thesis 7.3) in one process: "
-                                 "plant + board + in-memory drivers + controllers, lockstep.")
+    ap.description = ("Closed-loop circle (thesis 7.3) in one process: plant + board + in-memory drivers + "
+                      "controllers, lockstep.")
     ap.add_argument("--controller", choices=tuple(CONTROLLERS), default="mbc_orig")
     ap.add_argument("--supply", choices=("independent", "common"), default="independent")
     ap.add_argument("--load", type=float, default=100.0, help="tip load [kg], 0-300 (default 100)")
@@ -49,20 +83,21 @@ def loop_main(argv) -> int:
     ap.add_argument("--direction", choices=DIRECTIONS, default="cw")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", help="directory for run.mcap (all loop signals) and summary.json")
-    a = ap.parse_args(argv)
+
+
+def _loop(a) -> int:
+    from hil.lockstep import ClosedLoop, RunSpec, summary, write_recording
+
     spec = RunSpec(controller=a.controller, supply=a.supply, load_kg=a.load, speed=a.speed,
                    direction=a.direction, seed=a.seed)
     t0 = time.perf_counter()
     loop = ClosedLoop(spec)
     print(f"closed loop: {a.controller}, {a.supply} supply, {a.load:.0f} kg, {a.speed} {a.direction.upper()} "
           f"circle ({loop.duration:.1f} s)", flush=True)
-
-    def progress(t, total):
-        bar = int(30 * t / total)
-        print(f"\r  [{'#' * bar}{'.' * (30 - bar)}] {t:5.1f}/{total:.1f} s", end="", flush=True)
-
-    r = loop.run(progress=progress)
-    print(f"\r  done: {r.t[-1] + 1e-3:.1f} s simulated in {r.wall_s:.1f} s wall "
+    display = Progress(sys.stdout)
+    r = loop.run(progress=lambda t, total: display.show(t / total, f"{t:5.1f}/{total:.1f} s"))
+    display.finish()
+    print(f"  done: {r.t[-1] + 1e-3:.1f} s simulated in {r.wall_s:.1f} s wall "
           f"({(r.t[-1] + 1e-3) / r.wall_s:.1f}x real time; set-up {time.perf_counter() - t0 - r.wall_s:.1f} s)")
     e, m, tr = r.energy, r.energy_measured, r.tracking()
     print(f"energy [kJ]     plant truth: E_PM {e['E_PM'] / 1e3:6.2f}  E_IN {e['E_IN'] / 1e3:6.2f}  "
@@ -74,10 +109,6 @@ def loop_main(argv) -> int:
     print(f"tracking [mm]: lift RMS {tr['lift_rms_mm']:.2f} max {tr['lift_max_mm']:.2f}, "
           f"tilt RMS {tr['tilt_rms_mm']:.2f} max {tr['tilt_max_mm']:.2f}")
     if a.out:
-        import json
-        import pathlib
-
-        from hil.lockstep import summary, write_recording
         out = pathlib.Path(a.out)
         out.mkdir(parents=True, exist_ok=True)
         write_recording(r, out / "run.mcap")
@@ -86,62 +117,56 @@ def loop_main(argv) -> int:
     return 0
 
 
+COMMANDS = {c.name: c for c in (
+    Command("run", "run a scenario on the bench: plant, controllers, recorder as processes over Zenoh CAN",
+            *_in("hil.run.supervisor")),
+    Command("scenarios", "the built-in scenarios", _none, _scenarios),
+    Command("faults", "the fault kinds a scenario can inject, with their parameters", _none, _faults),
+    Command("rerun", "the controllers open loop on a lockstep recording's sensor frames: where their outputs "
+            "differ", *_in("hil.rerun")),
+    Command("replay", "a recording back on Zenoh and the CAN bus, paced, with pause/step/seek",
+            *_in("recordings.replay")),
+    Command("campaign", "a matrix of runs in parallel (local or Dask), e.g. the thesis's Table 7: results.csv "
+            "and report.md", *_in("hil.campaign.cli")),
+    Command("plot", "figures of a recording (thesis Fig. 52-53: tracking, modes, DFCUs, pressures, flows, "
+            "powers)", *_in("recordings.plot")),
+    Command("inspect", "what a recording holds: channels, counts, events, faults, summary",
+            *_in("recordings.inspect")),
+    Command("loop", "closed loop in one process: a circle with the thesis's controllers, energy and tracking",
+            _loop_arguments, _loop),
+    Command("demo", "plant demonstration: DHPMS pumping, a fixed DVS valve schedule, energy accounts",
+            *_in("hil.demo")),
+    Command("params", "the parameter files", _none, _params),
+)}
+
+
+def usage() -> str:
+    """The command list of ``hil`` and ``hil -h``."""
+    w = max(len(n) for n in COMMANDS)
+    return "\n".join(["usage: hil COMMAND [OPTIONS]   (hil COMMAND -h: its options)", ""]
+                     + [f"    hil {c.name:<{w}}  {c.help}" for c in COMMANDS.values()])
+
+
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    if not argv or argv[0] in ("-h", "--help") or argv[0] not in COMMANDS:
-        print(__doc__.strip())
-        if argv and argv[0] not in ("-h", "--help"):
-            print(f"\nhil: unknown command {argv[0]!r}; commands: {', '.join(COMMANDS)}", file=sys.stderr)
-            return 2
+    if not argv or argv[0] in ("-h", "--help"):
+        print(usage())
         return 0 if argv else 2
-    cmd, rest = argv[0], argv[1:]
+    name, rest = argv[0], argv[1:]
     try:
-        if cmd == "run":
-            from hil.run import supervisor
-            return supervisor.main(rest)
-        if cmd == "scenarios":
-            from hil import scenario
-            rows = scenario.list_builtin()
-            w = max(len(n) for n, _ in rows)
-            for name, text in rows:
-                print(f"{name:<{w}}  {text}")
-            return 0
-        if cmd == "faults":
-            from hil import faults
-            print(faults.describe_kinds())
-            return 0
-        if cmd == "rerun":
-            from hil import rerun
-            return rerun.main(rest)
-        if cmd == "replay":
-            from recordings import replay
-            return replay.main(rest)
-        if cmd == "campaign":
-            from hil import campaign
-            return campaign.main(rest)
-        if cmd == "plot":
-            from recordings import plot
-            return plot.main(rest)
-        if cmd == "inspect":
-            from recordings import inspect
-            return inspect.main(rest)
-        if cmd == "loop":
-            return loop_main(rest)
-        if cmd == "demo":
-            from hil import demo
-            return demo.main(rest)
-        if cmd == "experiment":
-            from hil import experiment
-            return experiment.main(rest)
-        if cmd == "params":
-            from hil import params
-            for name in params.files():
-                print(name)
-            return 0
-    except ParameterError as exc:
-        print(f"hil: {exc}", file=sys.stderr)
-        return 2
-    return 2
+        if name not in COMMANDS:
+            ArgumentParser(prog="hil").error(f"unknown command {name!r}{did_you_mean(name, COMMANDS)}; commands: "
+                                             f"{', '.join(COMMANDS)}")
+        cmd = COMMANDS[name]
+        ap = ArgumentParser(prog=f"hil {name}", description=cmd.help)
+        cmd.arguments(ap)
+        a = ap.parse_args(rest)
+        try:
+            return cmd.run(a)
+        except ParameterError as exc:
+            ap.error(str(exc))
+    except SystemExit as exc:       # -h (0), or the one line of a bad option or value (2)
+        return 0 if exc.code is None else exc.code
 
 
 if __name__ == "__main__":

@@ -6,7 +6,6 @@ This is the main job until the full bench (controllers behind drivers, separate 
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 
@@ -95,11 +94,13 @@ def run(seconds: float = 6.0, supply: str = "independent", load_kg: float = 100.
     return plant
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="hil demo", description=__doc__)
+def arguments(ap) -> None:
+    ap.description = __doc__
     ap.add_argument("--seconds", type=float, default=6.0)
     ap.add_argument("--supply", choices=("independent", "common"), default="independent")
     ap.add_argument("--load", type=float, default=100.0, help="tip load [kg], 0-300")
-    a = ap.parse_args(argv)
+
+
+def command(a) -> int:
     run(a.seconds, a.supply, a.load)
     return 0

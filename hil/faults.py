@@ -35,7 +35,6 @@ Errors are ``FaultError`` (a ``hil.params.ParameterError``, exit 2 in the CLI) n
 
 from __future__ import annotations
 
-import difflib
 import functools
 import math
 import re
@@ -44,7 +43,7 @@ from typing import Any, Callable, Iterable, Mapping
 
 import numpy as np
 
-from hil.params import ParameterError
+from hil.params import ParameterError, did_you_mean
 from plant_rt import layout as L
 from plant_rt import sensors as _sensors
 
@@ -124,11 +123,6 @@ def targets() -> dict[str, tuple[str, ...]]:
     return {k: tk.names() for k, tk in TARGET_KINDS.items()}
 
 
-def _did_you_mean(word: str, names: Iterable[str]) -> str:
-    close = difflib.get_close_matches(word, list(names), n=1, cutoff=0.6)
-    return f" (did you mean '{close[0]}'?)" if close else ""
-
-
 def resolve_target(target_kind: str, raw: Any, where: str) -> str:
     """The canonical name of ``raw`` for ``target_kind``; CAN messages also by id (``256``, ``0x100``)."""
     tk = TARGET_KINDS[target_kind]
@@ -146,7 +140,7 @@ def resolve_target(target_kind: str, raw: Any, where: str) -> str:
                 return n
     if target_kind == "line" and text.lower() in _LINE_ALIASES:
         return _LINE_ALIASES[text.lower()]
-    raise FaultError(f"{where}: unknown {tk.noun} {text!r}; {tk.noun}s: {_form(tk)}{_did_you_mean(text, names)}")
+    raise FaultError(f"{where}: unknown {tk.noun} {text!r}; {tk.noun}s: {_form(tk)}{did_you_mean(text, names)}")
 
 
 def can_id(target: str) -> int | None:
@@ -409,7 +403,7 @@ def parse(table: Mapping[str, Any], where: str = "faults[0]", index: int | None 
     if kind is None:
         raise FaultError(f"{where}{sep}kind: missing; kinds: {', '.join(KINDS)}")
     if not isinstance(kind, str) or kind not in KINDS:
-        raise FaultError(f"{where}{sep}kind: unknown fault kind {kind!r}{_did_you_mean(str(kind), KINDS)}; "
+        raise FaultError(f"{where}{sep}kind: unknown fault kind {kind!r}{did_you_mean(kind, KINDS)}; "
                          f"kinds: {', '.join(KINDS)}")
     spec = KINDS[kind]
     tk = TARGET_KINDS[spec.target]
@@ -437,7 +431,7 @@ def parse(table: Mapping[str, Any], where: str = "faults[0]", index: int | None 
             continue
         if key not in names:
             have = f"parameters: {', '.join(names)}" if names else "it has no parameters"
-            raise FaultError(f"{where}{sep}{key}: not a parameter of {kind}; {have}{_did_you_mean(key, names)}")
+            raise FaultError(f"{where}{sep}{key}: not a parameter of {kind}; {have}{did_you_mean(key, names)}")
     grouped = {n for g in spec.one_of for n in g}
     for p in spec.params:
         path = f"{where}{sep}{p.name}"

@@ -119,7 +119,9 @@ class ClosedLoop:
         return self.stack.dhpms
 
     # ------------------------------------------------------------------ one run
-    def run(self, progress=None) -> Result:
+    def run(self, progress=None, after_step=None) -> Result:
+        """The whole run; ``progress(t, total)`` every 0.5 s simulated; ``after_step()`` after every period's
+        plant step, before the board latches the controllers' outputs (measurements on the plant's state)."""
         stack, plant, board = self.stack, self.plant, self.board
         n = stack.n_periods
         rows = np.zeros((n, _stack.LOOP_WIDTH))
@@ -131,6 +133,8 @@ class ClosedLoop:
                 events += inj.before_period()
                 events += timing.take_events()
             board.step()
+            if after_step is not None:
+                after_step()
             board.commit()
             if progress is not None and k % 500 == 0:
                 progress(k * plant.io_period, self.duration)

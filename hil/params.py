@@ -7,9 +7,12 @@ are checked against the files, so a typo names the key and what exists instead o
 
 from __future__ import annotations
 
+import argparse
 import copy
+import difflib
+import sys
 from importlib import resources
-from typing import Any, Mapping
+from typing import Any, Iterable, Mapping
 
 try:  # Python >= 3.11
     import tomllib
@@ -21,6 +24,21 @@ VALVE_FILE = "appendix_b_valves"
 
 class ParameterError(ValueError):
     """A parameter key or value that does not exist or is not allowed."""
+
+
+def did_you_mean(word: Any, names: Iterable[Any]) -> str:
+    """`` (did you mean 'x'?)`` for the name closest to a mistyped ``word``, or "" when none is close."""
+    close = difflib.get_close_matches(str(word), [str(n) for n in names], n=1, cutoff=0.6)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """The command-line parser of every command: a bad option or value is one line ``PROG: error: MESSAGE``
+    on stderr and exit status 2 (argparse's usage block is left to ``-h``)."""
+
+    def error(self, message: str):
+        print(f"{self.prog}: error: {message}", file=sys.stderr)
+        raise SystemExit(2)
 
 
 def _read(name: str) -> dict:

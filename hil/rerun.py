@@ -27,7 +27,6 @@ recording (its frames carry the wall clock: periods cannot be matched).
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
@@ -381,12 +380,10 @@ def rerun(path, sets=(), *, counters: bool = False) -> Report:
                   signals=len(cmp.signals), loop_fields=loop_fields, differences=cmp.result(), notes=notes)
 
 
-def main(argv=None) -> int:
-    from hil.params import ParameterError
-
-    ap = argparse.ArgumentParser(prog="hil rerun", description="Feed a lockstep recording's sensor frames to the "
-                                 "controllers (open loop) and report, signal by signal, where their outputs differ "
-                                 "from the recorded ones. Exit 0 identical, 3 different, 2 error.")
+def arguments(ap) -> None:
+    ap.description = ("Feed a lockstep recording's sensor frames to the controllers (open loop) and report, signal "
+                      "by signal, where their outputs differ from the recorded ones. Exit 0 identical, 3 different, "
+                      "2 error.")
     ap.add_argument("recording", metavar="RUN.mcap")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a field of the recorded scenario, e.g. "
@@ -395,13 +392,13 @@ def main(argv=None) -> int:
     ap.add_argument("--counters", action="store_true",
                     help="also compare the rolling counters (Sync.Period, ControllerHeartbeat.Counter, "
                          "DhpmsWindows*.Update)")
-    try:
-        a = ap.parse_args(argv)
-    except SystemExit as exc:
-        return EXIT_ERROR if exc.code else 0
+
+
+def command(a) -> int:
+    """``hil rerun``; a bad ``--set`` is a ``ParameterError`` (exit 2 at the front door)."""
     try:
         report = rerun(a.recording, a.set, counters=a.counters)
-    except (RerunError, ParameterError) as exc:
+    except RerunError as exc:
         print(f"hil rerun: {exc}", file=sys.stderr)
         return EXIT_ERROR
     print(report.text())
@@ -413,7 +410,3 @@ def main(argv=None) -> int:
             print(f"hil rerun: cannot write {a.report}: {exc}", file=sys.stderr)
             return EXIT_ERROR
     return report.exit_code
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

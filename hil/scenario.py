@@ -21,7 +21,6 @@ the ``--set`` it comes from, the field path and what is allowed.
 from __future__ import annotations
 
 import copy
-import difflib
 import functools
 import json
 import math
@@ -33,6 +32,7 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from hil import params as hil_params
+from hil.params import did_you_mean
 
 try:  # Python >= 3.11
     import tomllib
@@ -60,11 +60,6 @@ class _Invalid(Exception):
 
 
 # ---------------------------------------------------------------------------------------------- schema
-def _did_you_mean(word: Any, options: Sequence[str]) -> str:
-    close = difflib.get_close_matches(str(word), [str(o) for o in options], n=1, cutoff=0.6)
-    return f" (did you mean {close[0]!r}?)" if close else ""
-
-
 def _choice(options: Sequence[Any]) -> Callable[[Any], Any]:
     numeric = all(isinstance(o, (int, float)) and not isinstance(o, bool) for o in options)
 
@@ -75,7 +70,7 @@ def _choice(options: Sequence[Any]) -> Callable[[Any], Any]:
                     return o
         elif not numeric and isinstance(v, str) and v in options:
             return v
-        raise _Invalid(f"must be one of {', '.join(map(str, options))}; got {v!r}{_did_you_mean(v, options)}")
+        raise _Invalid(f"must be one of {', '.join(map(str, options))}; got {v!r}{did_you_mean(v, options)}")
     return check
 
 
@@ -208,7 +203,7 @@ class _Source:
         names = builtin_names()
         if ref not in names:
             raise ScenarioError(f"{self.prefix}extends: no built-in scenario {ref!r}; built-ins: "
-                                f"{', '.join(names)}{_did_you_mean(ref, names)}")
+                                f"{', '.join(names)}{did_you_mean(ref, names)}")
         return _Source(builtin=ref)
 
 
@@ -228,7 +223,7 @@ def _source_of(source: str | os.PathLike) -> _Source:
         return _Source(path=path)
     names = builtin_names()
     raise ScenarioError(f"unknown scenario {source!r}: not a built-in and not a .toml file; built-ins: "
-                        f"{', '.join(names)}{_did_you_mean(source, names)}")
+                        f"{', '.join(names)}{did_you_mean(source, names)}")
 
 
 # ---------------------------------------------------------------------------------------------- layers
@@ -290,7 +285,7 @@ def _check_layer(raw: dict, prefix: str) -> _Layer:
                 for name, v in value.items():
                     if name not in fields:
                         raise _Invalid(f"{key}.{name}: unknown field; fields of [{key}]: {', '.join(fields)}"
-                                       f"{_did_you_mean(name, list(fields))}")
+                                       f"{did_you_mean(name, list(fields))}")
                     sec[name] = _check_field(f"{key}.{name}", v, fields[name].check)
             elif key == "params":
                 if not isinstance(value, dict):
@@ -302,10 +297,10 @@ def _check_layer(raw: dict, prefix: str) -> _Layer:
                 out[key] = [_check_fault(f, f"faults[{i}]") for i, f in enumerate(value)]
             elif isinstance(value, dict):
                 raise _Invalid(f"[{key}]: unknown section; sections: {', '.join(sections)}"
-                               f"{_did_you_mean(key, sections)}")
+                               f"{did_you_mean(key, sections)}")
             else:
                 raise _Invalid(f"{key}: unknown field; top-level fields: {', '.join(TOP_FIELDS)}; sections: "
-                               f"{', '.join(sections)}{_did_you_mean(key, TOP_FIELDS + sections)}")
+                               f"{', '.join(sections)}{did_you_mean(key, TOP_FIELDS + sections)}")
     except _Invalid as e:
         raise ScenarioError(f"{prefix}{e}") from None
     return _Layer(prefix, out)

@@ -30,7 +30,6 @@ from the previous result, rounded to 1 mm.
 
 from __future__ import annotations
 
-import argparse
 import copy
 import math
 import textwrap
@@ -40,6 +39,7 @@ import numpy as np
 import scipy.optimize
 
 from hil import params
+from hil.params import ArgumentParser
 from plant_rt import boom
 
 LPM = 6e4  # (l/min) per (m^3/s)
@@ -437,7 +437,7 @@ def report(P: dict) -> str:
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--optimise", action="store_true", help="search a geometry from scratch")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--maxiter", type=int, default=400)

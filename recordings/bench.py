@@ -20,6 +20,8 @@ import time
 
 import numpy as np
 
+from hil.params import ArgumentParser
+
 from . import channels as C
 from .reader import Reader
 from .schemas import json_encode
@@ -56,7 +58,7 @@ def _timed_write(path, compression, topic_fields, make_values, seconds, json_sch
 
 
 def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seconds", type=float, default=1.5, help="time per case")
     ap.add_argument("--out", default=None, help="directory for the files (default: a temporary one)")
     args = ap.parse_args(argv)

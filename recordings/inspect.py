@@ -10,7 +10,6 @@ windows.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
@@ -277,13 +276,15 @@ def text(reader: Reader) -> str:
     return "\n".join(L)
 
 
-def main(argv=None) -> int:
-    """``hil inspect RUN.mcap [--json]``."""
-    ap = argparse.ArgumentParser(prog="hil inspect", description="What a bench recording holds: file, status, "
-                                 "epoch, channels (schema, count, rate), events and faults, summary figures.")
+def arguments(ap) -> None:
+    ap.description = ("What a bench recording holds: file, status, epoch, channels (schema, count, rate), events "
+                      "and faults, summary figures.")
     ap.add_argument("path", help="the recording (run.mcap; a killed run's file is read up to its last chunk)")
     ap.add_argument("--json", action="store_true", help="the Reader's summary as JSON instead of the text")
-    a = ap.parse_args(argv)
+
+
+def command(a) -> int:
+    """``hil inspect RUN.mcap [--json]``."""
     try:
         reader = open_reader(a.path)
     except UnreadableRecording as e:
@@ -295,7 +296,3 @@ def main(argv=None) -> int:
         else:
             print(text(reader))
     return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

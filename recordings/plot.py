@@ -23,7 +23,6 @@ run's file is plotted up to its last complete chunk. matplotlib (Agg, no pyplot)
 
 from __future__ import annotations
 
-import argparse
 import math
 import os
 import pathlib
@@ -599,17 +598,18 @@ def plot(path: str | os.PathLike, out_dir: str | os.PathLike | None = None, *, d
     return report
 
 
-def main(argv=None) -> int:
-    """``hil plot RUN.mcap [--out DIR] [--dpi N] [--width IN] [--only NAMES]``."""
-    ap = argparse.ArgumentParser(prog="hil plot", description="A recording as PNG figures in the manner of the "
-                                 "thesis's Fig. 52-53: tracking, modes, DFCU states, pressures, flows, powers, "
-                                 "fault timeline.")
+def arguments(ap) -> None:
+    ap.description = ("A recording as PNG figures in the manner of the thesis's Fig. 52-53: tracking, modes, DFCU "
+                      "states, pressures, flows, powers, fault timeline.")
     ap.add_argument("path", help="the recording (run.mcap; a killed run's file is plotted up to its last chunk)")
     ap.add_argument("--out", help="directory for the PNG files (default: RUN_plots next to the recording)")
     ap.add_argument("--dpi", type=int, default=DPI, help=f"resolution (default {DPI})")
     ap.add_argument("--width", type=float, default=WIDTH_IN, help=f"figure width [in] (default {WIDTH_IN:g})")
     ap.add_argument("--only", help="comma-separated figures: " + ", ".join(FIGURES))
-    a = ap.parse_args(argv)
+
+
+def command(a) -> int:
+    """``hil plot RUN.mcap [--out DIR] [--dpi N] [--width IN] [--only NAMES]``."""
     only = [s.strip() for s in a.only.split(",")] if a.only else None
     try:
         report = plot(a.path, a.out, dpi=a.dpi, width_in=a.width, only=only)
@@ -630,7 +630,3 @@ def main(argv=None) -> int:
         print("hil plot: nothing to plot in this recording", file=sys.stderr)
         return 1
     return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -794,8 +794,9 @@ def recover(src: str | os.PathLike, dst: str | os.PathLike, compression: str | N
 
 def main(argv=None) -> int:
     """``python -m recordings.reader RUN.mcap [--recover OUT.mcap]``: print the summary (JSON)."""
-    import argparse
-    ap = argparse.ArgumentParser(prog="python -m recordings.reader", description=main.__doc__)
+    from hil.params import ArgumentParser
+
+    ap = ArgumentParser(prog="python -m recordings.reader", description=main.__doc__)
     ap.add_argument("path")
     ap.add_argument("--recover", metavar="OUT", help="rewrite the (truncated) file as a complete MCAP")
     ap.add_argument("--events", action="store_true", help="include the events in the output")

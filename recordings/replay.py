@@ -28,7 +28,6 @@ its recorded ``bus`` index.
 
 from __future__ import annotations
 
-import argparse
 import bisect
 import collections
 import math
@@ -43,6 +42,8 @@ import time
 from collections import Counter
 from dataclasses import dataclass
 from typing import Callable, Iterable, Iterator
+
+from hil.params import ParameterError
 
 from .reader import Message, Reader, RecordingError
 
@@ -541,24 +542,11 @@ def select_topics(reader: Reader, topics: str | None = None, exclude: str | None
 
 
 # ---------------------------------------------------------------------- the command
-class _Usage(Exception):
-    pass
-
-
-class _ArgParser(argparse.ArgumentParser):
-    """argparse whose errors are one line (``main`` prints it and returns 2)."""
-
-    def error(self, message):
-        raise _Usage(message)
-
-
-def _parser():
-    ap = _ArgParser(
-        prog="hil replay",
-        description="Republish a recorded session on Zenoh (hil/rec/<topic>) and the virtual CAN bus, paced "
-                    "by the clock. Keys on a terminal: space pause/resume, s step, left/right or -/+ seek 5 s, "
-                    "q quit; otherwise commands by lines on stdin: pause, resume, step, seek T, seek +D, "
-                    "rate R, status, quit.")
+def arguments(ap) -> None:
+    ap.description = ("Republish a recorded session on Zenoh (hil/rec/<topic>) and the virtual CAN bus, paced "
+                      "by the clock. Keys on a terminal: space pause/resume, s step, left/right or -/+ seek 5 s, "
+                      "q quit; otherwise commands by lines on stdin: pause, resume, step, seek T, seek +D, "
+                      "rate R, status, quit.")
     ap.add_argument("path", metavar="RUN.mcap")
     ap.add_argument("--rate", type=float, default=1.0, help="playback speed (default 1)")
     ap.add_argument("--start", type=float, metavar="S", help="start S s after the recording's first message")
@@ -575,42 +563,32 @@ def _parser():
     ap.add_argument("--listen", metavar="ENDPOINTS", help="Zenoh endpoints to listen on")
     ap.add_argument("--connect", metavar="ENDPOINTS", help="Zenoh endpoints to connect to")
     ap.add_argument("-q", "--quiet", action="store_true", help="no status line")
-    return ap
 
 
-def _err(msg: str) -> int:
-    print(f"hil replay: {msg}", file=sys.stderr)
-    return 2
-
-
-def main(argv=None) -> int:
-    """``hil replay RUN.mcap [options]``; 0 done, 1 a failure while replaying, 2 a bad argument or file."""
-    ap = _parser()
-    try:
-        a = ap.parse_args(argv)
-    except _Usage as exc:
-        return _err(f"{exc} (hil replay -h)")
+def command(a) -> int:
+    """``hil replay RUN.mcap [options]``: 0 done, 1 a failure while replaying; a bad argument or file is a
+    ``ParameterError`` (exit 2 at the front door)."""
     for name in ("start", "end", "wait"):
         v = getattr(a, name)
         if v is not None and not (math.isfinite(v) and v >= 0):
-            return _err(f"--{name} must be >= 0 s, got {v:g}")
+            raise ParameterError(f"--{name} must be >= 0 s, got {v:g}")
     if not (math.isfinite(a.rate) and a.rate > 0):
-        return _err(f"--rate must be > 0, got {a.rate:g}")
+        raise ParameterError(f"--rate must be > 0, got {a.rate:g}")
     if a.start is not None and a.end is not None and a.start > a.end:
-        return _err(f"--start {a.start:g} s is after --end {a.end:g} s")
+        raise ParameterError(f"--start {a.start:g} s is after --end {a.end:g} s")
     for name in ("topics", "exclude"):
         pat = getattr(a, name)
         if pat is not None:
             try:
                 re.compile(pat)
             except re.error as exc:
-                return _err(f"bad --{name} regex {pat!r}: {exc}")
+                raise ParameterError(f"bad --{name} regex {pat!r}: {exc}") from None
     if not os.path.exists(a.path):
-        return _err(f"no such file: {a.path}")
+        raise ParameterError(f"no such file: {a.path}")
     try:
         reader = Reader(a.path, warn=False)
     except (OSError, RecordingError) as exc:
-        return _err(f"cannot read {a.path}: {exc}")
+        raise ParameterError(f"cannot read {a.path}: {exc}") from None
     try:
         return _replay(a, reader)
     finally:
@@ -624,21 +602,21 @@ def _replay(a, reader: Reader) -> int:
     counts = {t: reader.channels[t].message_count for t in sel}
     if not sel or not sum(counts.values()):
         given = "".join(f" --{k} {v!r}" for k, v in (("topics", a.topics), ("exclude", a.exclude)) if v)
-        return _err(f"no messages to replay{' with' + given if given else ''}; the recording's topics: "
-                    f"{', '.join(sorted(reader.channels)) or '(none)'}")
+        raise ParameterError(f"no messages to replay{' with' + given if given else ''}; the recording's topics: "
+                             f"{', '.join(sorted(reader.channels)) or '(none)'}")
     origin, last = reader.start_ns, reader.end_ns
     duration = (last - origin) / 1e9
     if a.start is not None and a.start > duration:
-        return _err(f"--start {a.start:g} s is past the end of the recording ({duration:.3f} s)")
+        raise ParameterError(f"--start {a.start:g} s is past the end of the recording ({duration:.3f} s)")
     can_layout = None
     if CAN_RAW in sel:
         can_layout = reader.channels[CAN_RAW].layout
         if can_layout is None:
-            return _err(f"{a.path}: '/can/raw' has no packed schema")
+            raise ParameterError(f"{a.path}: '/can/raw' has no packed schema")
         try:
             CanFrames(can_layout)
         except ValueError as exc:
-            return _err(f"{a.path}: {exc}")
+            raise ParameterError(f"{a.path}: {exc}") from None
     start_ns = origin + int(round(a.start * 1e9)) if a.start is not None else None
     end_ns = min(origin + int(round(a.end * 1e9)), last + 1) if a.end is not None else last + 1
     total_s = min(duration, a.end) if a.end is not None else duration
@@ -689,7 +667,3 @@ def _replay(a, reader: Reader) -> int:
         print(f"replayed {st.published} messages ({pub.frames} CAN frames) in {wall:.2f} s"
               + (f", {st.loops} loops" if st.loops else ""), file=out)
     return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -8,11 +8,12 @@ process through InMemoryIO. Prints microseconds per period and the bus statistic
 
 from __future__ import annotations
 
-import argparse
 import multiprocessing as mp
 import time
 
 import numpy as np
+
+from hil.params import ArgumentParser
 
 
 def _board_process(endpoint: str, channel: str, periods: int, seed: int) -> None:
@@ -57,7 +58,7 @@ def _in_process(periods: int, seed: int) -> float:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m hil.can.bench", description=__doc__.splitlines()[0])
+    ap = ArgumentParser(prog="python -m hil.can.bench", description=__doc__.splitlines()[0])
     ap.add_argument("--periods", type=int, default=3000)
     ap.add_argument("--batch", action="store_true", help="send each period's commands with its Sync")
     args = ap.parse_args(argv)

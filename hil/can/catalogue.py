@@ -19,12 +19,13 @@ Identifier order is priority order on a real bus: lockstep sync, heartbeats, com
 
 from __future__ import annotations
 
-import argparse
 import functools
 import math
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from hil.params import ArgumentParser
 
 CATALOGUE_PATH = Path(__file__).with_name("catalogue.dbc")
 
@@ -344,7 +345,7 @@ def _markdown_table() -> str:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m hil.can.catalogue", description=__doc__.splitlines()[0])
+    ap = ArgumentParser(prog="python -m hil.can.catalogue", description=__doc__.splitlines()[0])
     ap.add_argument("--check", action="store_true", help="exit 1 if catalogue.dbc differs from the table")
     ap.add_argument("--table", action="store_true", help="print the frame table (markdown)")
     args = ap.parse_args(argv)

@@ -24,6 +24,10 @@ import sys
 import threading
 import time
 
+from hil import params
+from hil import scenario as scn_mod
+from hil.faults import parse_cli, validate
+from hil.progress import Progress
 from hil.run.config import RunConfig, read_result
 
 ROLES = ("recorder", "plant", "controller")
@@ -307,14 +311,9 @@ def print_summary(s: dict, stream=sys.stdout) -> None:
           f"faults {len(s.get('faults') or [])}", file=stream)
 
 
-def main(argv=None) -> int:
-    import argparse
-
-    from hil import scenario as scn_mod
-    from hil.params import ParameterError
-
-    ap = argparse.ArgumentParser(prog="hil run", description="Run a scenario on the bench: plant, controllers "
-                                 "and recorder as separate processes over the virtual CAN bus (Zenoh).")
+def arguments(ap) -> None:
+    ap.description = ("Run a scenario on the bench: plant, controllers and recorder as separate processes over "
+                      "the virtual CAN bus (Zenoh).")
     ap.add_argument("scenario", nargs="?", default="circle", help="a built-in name (hil scenarios) or a TOML file")
     ap.add_argument("--out", help="run directory (default runs/<scenario>-<time>)")
     ap.add_argument("--realtime", action="store_true", help="pace the plant by the clock (default: lockstep)")
@@ -329,40 +328,19 @@ def main(argv=None) -> int:
     ap.add_argument("--external", action="append", default=[], choices=ROLES,
                     help="do not start this process: it is started elsewhere with the run's run.json")
     ap.add_argument("-q", "--quiet", action="store_true")
-    try:
-        a = ap.parse_args(argv)
-    except SystemExit as exc:
-        return 2 if exc.code else 0
-    try:
-        from hil.faults import validate
 
-        scn = scn_mod.load(a.scenario, a.set, validate_fault=validate)
-        if a.fault:
-            scn = _with_cli_faults(scn, a.fault)
-        from hil import params
 
-        P = params.load(scn.params_overrides())
-        scn.run_spec(P)
-    except ParameterError as exc:
-        print(f"hil run: {exc}", file=sys.stderr)
-        return 2
+def command(a) -> int:
+    """``hil run``: 0 success, 1 a run failure, 2 a bad scenario or option (``ParameterError``, one line)."""
+    scn = scn_mod.load(a.scenario, a.set, validate_fault=validate)
+    if a.fault:
+        scn = _with_cli_faults(scn, a.fault)
+    scn.run_spec(params.load(scn.params_overrides()))
     out = pathlib.Path(a.out) if a.out else default_out_dir(scn.name)
-    tty = sys.stdout.isatty()
-    last = [-1]
-
-    def progress(t, total):
-        if a.quiet:
-            return
-        frac = t / total if total else 0.0
-        if tty:
-            bar = int(30 * frac)
-            print(f"\r  [{'#' * bar}{'.' * (30 - bar)}] {t:5.1f}/{total:.1f} s", end="", flush=True)
-        elif int(frac * 10) > last[0]:
-            last[0] = int(frac * 10)
-            print(f"  {t:5.1f}/{total:.1f} s", flush=True)
-
+    display = Progress(sys.stdout, quiet=a.quiet)
     sup = Supervisor(scn, out, realtime=a.realtime, record=not a.no_record, modbus=not a.no_modbus,
-                     progress=progress, hub=a.hub, connect=a.connect, external=a.external)
+                     progress=lambda t, total: display.show(t / total if total else 0.0, f"{t:5.1f}/{total:.1f} s"),
+                     hub=a.hub, connect=a.connect, external=a.external)
     d = scn.data
     if not a.quiet:
         print(f"hil run {scn.name}: {d['system']['controller']}, {d['system']['supply']} supply, "
@@ -370,25 +348,21 @@ def main(argv=None) -> int:
     try:
         s = sup.run()
     except RunFailure as exc:
-        print(f"\nhil run: {exc}", file=sys.stderr)
+        display.finish()
+        print(f"hil run: {exc}", file=sys.stderr)
         print(f"hil run: logs in {out}/*.log; what was recorded is in {out}/run.mcap", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
-        print("\nhil run: interrupted; processes stopped", file=sys.stderr)
+        display.finish()
+        print("hil run: interrupted; processes stopped", file=sys.stderr)
         return 130
+    display.finish()
     if not a.quiet:
-        print()
         print_summary(s)
         print(f"wrote {out / 'run.mcap'} and {out / 'summary.json'}")
     return 0
 
 
 def _with_cli_faults(scn, specs):
-    from hil import faults
-
-    scn.data["faults"] = list(scn.data.get("faults") or []) + [faults.parse_cli(s).to_table() for s in specs]
+    scn.data["faults"] = list(scn.data.get("faults") or []) + [parse_cli(s).to_table() for s in specs]
     return scn
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -1,0 +1,57 @@
+"""``hil campaign CAMPAIGN``: a matrix of scenario runs, in parallel, resumable, with results and a report."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from hil.campaign import executors, spec
+from hil.campaign.results import fault_text
+
+
+def arguments(ap) -> None:
+    ap.description = ("Run a campaign: a matrix of scenario runs in parallel, resumable, each with its recording; "
+                      "DIR/results.csv and DIR/report.md. Built-ins: the thesis's Table 7 (thesis-table7, "
+                      "thesis-table7-two-act) and 6.1.9 simulation study (thesis-simulation), the fault sweep.")
+    ap.add_argument("campaign", nargs="?", help="a built-in name (--list) or a campaign TOML file")
+    ap.add_argument("--out", help="campaign directory (default runs/campaign-<name>); rerunning resumes it")
+    ap.add_argument("-j", "--jobs", type=int, default=1, help="local worker processes (default 1)")
+    ap.add_argument("--executor", default="local", help="local (default) or dask://HOST:PORT")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a scenario field in every run, after the campaign's own overrides")
+    ap.add_argument("--only", action="append", default=[], metavar="AXIS=VALUE,...",
+                    help="run only these values of an axis, e.g. load.mass_kg=0,150,300 or system=prop_1pS "
+                         "(repeat for other axes; --dry-run shows the runs)")
+    ap.add_argument("--retry-failed", action="store_true", help="run failed runs again (default: keep them)")
+    ap.add_argument("--list", action="store_true", help="list the built-in campaigns")
+    ap.add_argument("--dry-run", action="store_true", help="print the runs (id, overrides, faults), run nothing")
+    ap.add_argument("-q", "--quiet", action="store_true")
+
+
+def command(a) -> int:
+    if a.list:
+        rows = spec.list_builtin()
+        w = max(len(n) for n, *_ in rows)
+        for name, text, n, runner in rows:
+            print(f"{name:<{w}}  {n:3d} runs ({runner})  {text}")
+        return 0
+    if not a.campaign:
+        raise spec.CampaignError("name a campaign (hil campaign --list) or a campaign file")
+    c = spec.load(a.campaign, a.set, a.only)
+    if a.dry_run:
+        for p in c.runs:
+            faults = " ".join(fault_text(f) for f in p.faults)
+            print(f"{p.id}  {' '.join(p.sets)}{'  faults: ' + faults if faults else ''}")
+        print(f"{len(c.runs)} runs ({c.runner})")
+        return 0
+    out = Path(a.out) if a.out else Path("runs") / f"campaign-{c.name}"
+    try:
+        rows = executors.run(c, out, a.jobs, a.executor, a.retry_failed, quiet=a.quiet)
+    except KeyboardInterrupt:
+        print("\nhil campaign: interrupted; finished runs are kept, run the same command to resume", file=sys.stderr)
+        return 130
+    failed = [r for r in rows if r["status"] != "ok"]
+    if not a.quiet:
+        print(f"wrote {out / 'results.csv'} and {out / 'report.md'}; {len(rows) - len(failed)} ok, "
+              f"{len(failed)} failed", file=sys.stderr)
+    return 1 if failed else 0
