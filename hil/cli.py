@@ -4,13 +4,15 @@ Every subcommand is registered once in ``COMMANDS``: its name, one line of help,
 arguments to its parser and a function that runs it and returns the exit status. The command list, the
 dispatch and each command's usage (``hil COMMAND -h``) come from there; a command's module is imported only
 when it runs. A bad option or value, and a ``ParameterError`` a command raises, is one line
-``hil COMMAND: error: ...`` and exit status 2 (``hil.params.ArgumentParser``).
+``hil COMMAND: error: ...`` and exit status 2 (``hil.params.ArgumentParser``); a closed stdout (``| head``)
+ends the command with status 1 and no traceback.
 """
 
 from __future__ import annotations
 
 import importlib
 import json
+import os
 import pathlib
 import sys
 import time
@@ -165,6 +167,9 @@ def main(argv=None) -> int:
             return cmd.run(a)
         except ParameterError as exc:
             ap.error(str(exc))
+        except BrokenPipeError:     # the reader of stdout went away (hil ... | head): end without a traceback
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+            return 1
     except SystemExit as exc:       # -h (0), or the one line of a bad option or value (2)
         return 0 if exc.code is None else exc.code
 

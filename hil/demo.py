@@ -102,5 +102,5 @@ def arguments(ap) -> None:
 
 
 def command(a) -> int:
-    run(a.seconds, a.supply, a.load)
+    run(a.seconds, a.supply, a.load, out=sys.stdout)
     return 0

@@ -1,6 +1,7 @@
 """``hil campaign``: a tiny campaign end to end (results.csv, report.md, a recording and a summary per run),
-resuming, --retry-failed, bad campaign files (exit 2, one line), the Dask executor on a local cluster giving
-the local executor's results, one run on the full process stack, and the built-in campaigns' matrices."""
+resuming, --retry-failed, bad campaign files and options (exit 2, one line), the Dask executor on a local
+cluster giving the local executor's results, one run on the full process stack, the built-in campaigns'
+matrices, --only subsets and --set, and the thesis's simulation study on a part of its matrix."""
 
 from __future__ import annotations
 
@@ -8,9 +9,11 @@ import json
 
 import pytest
 
-from hil import campaign as C
+from hil import cli
 from hil import faults as F
 from hil import scenario as S
+from hil.campaign import spec
+from hil.campaign.results import COLUMNS, read_csv
 from recordings.reader import Reader
 
 TINY = """
@@ -34,6 +37,10 @@ mass_kg = 250.0
 """
 
 
+def campaign(args):
+    return cli.main(["campaign", *args])
+
+
 def write(tmp_path, text, name="tiny.toml"):
     path = tmp_path / name
     path.write_text(text)
@@ -45,7 +52,7 @@ def tiny(tmp_path_factory):
     d = tmp_path_factory.mktemp("campaign")
     src = write(d, TINY.format(runner="inprocess"))
     out = d / "out"
-    assert C.main([src, "--out", str(out), "-q"]) == 0
+    assert campaign([src, "--out", str(out), "-q"]) == 0
     return src, out
 
 
@@ -55,7 +62,7 @@ def summaries(out):
 
 def test_a_campaign_writes_a_row_a_recording_and_a_summary_per_run_and_the_report(tiny):
     _, out = tiny
-    rows = C.read_csv(out / "results.csv")
+    rows = read_csv(out / "results.csv")
     assert [r["name"] for r in rows] == ["healthy", "valve_stuck_open-lift.BT.5", "load_change-load"]
     assert all(r["status"] == "ok" and float(r["sim_s"]) == pytest.approx(1.5) for r in rows)
     assert rows[1]["faults"] == "valve_stuck_open:lift.BT.5@0.8" and rows[1]["fault_kind"] == "valve_stuck_open"
@@ -75,27 +82,27 @@ def test_a_campaign_writes_a_row_a_recording_and_a_summary_per_run_and_the_repor
 def test_a_finished_run_is_not_run_again_and_a_missing_one_is(tiny):
     src, out = tiny
     before = {k: (out / "runs" / k / "summary.json").stat().st_mtime_ns for k in summaries(out)}
-    assert C.main([src, "--out", str(out), "-q"]) == 0
+    assert campaign([src, "--out", str(out), "-q"]) == 0
     assert {k: (out / "runs" / k / "summary.json").stat().st_mtime_ns for k in before} == before
     lost = sorted(before)[0]
     (out / "runs" / lost / "summary.json").unlink()
-    assert C.main([src, "--out", str(out), "-q"]) == 0
+    assert campaign([src, "--out", str(out), "-q"]) == 0
     after = {k: (out / "runs" / k / "summary.json").stat().st_mtime_ns for k in before}
     assert [k for k in before if after[k] != before[k]] == [lost]
-    assert len(C.read_csv(out / "results.csv")) == 3
+    assert len(read_csv(out / "results.csv")) == 3
 
 
 def test_a_failed_run_is_kept_unless_retried(tiny):
     src, out = tiny
-    rid = C.read_csv(out / "results.csv")[2]["id"]
+    rid = read_csv(out / "results.csv")[2]["id"]
     path = out / "runs" / rid / "summary.json"
     s = json.loads(path.read_text())
     path.write_text(json.dumps({**s, "status": "failed", "failure": "made up"}))
-    assert C.main([src, "--out", str(out), "-q"]) == 1
-    assert C.read_csv(out / "results.csv")[2]["failure"] == "made up"
+    assert campaign([src, "--out", str(out), "-q"]) == 1
+    assert read_csv(out / "results.csv")[2]["failure"] == "made up"
     assert "## Failed runs" in (out / "report.md").read_text()
-    assert C.main([src, "--out", str(out), "-q", "--retry-failed"]) == 0
-    assert C.read_csv(out / "results.csv")[2]["status"] == "ok"
+    assert campaign([src, "--out", str(out), "-q", "--retry-failed"]) == 0
+    assert read_csv(out / "results.csv")[2]["status"] == "ok"
 
 
 @pytest.mark.parametrize("text, where", [
@@ -107,9 +114,9 @@ def test_a_failed_run_is_kept_unless_retried(tiny):
     ('[[faults]]\nkind = "valve_stuck_closed"\ntargets = ["lift.PA.9"]\nat_s = 1\n', "faults[0].targets[0].target"),
 ])
 def test_a_bad_campaign_is_exit_2_with_one_line(tmp_path, capsys, text, where):
-    assert C.main([write(tmp_path, text), "--out", str(tmp_path / "out")]) == 2
+    assert campaign([write(tmp_path, text), "--out", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err.strip()
-    assert "\n" not in err and err.startswith("hil campaign: campaign ") and where in err
+    assert "\n" not in err and err.startswith("hil campaign: error: campaign ") and where in err
     assert not (tmp_path / "out").exists()
 
 
@@ -119,30 +126,30 @@ def test_the_dask_executor_gives_the_local_results(tiny, tmp_path):
     with distributed.LocalCluster(n_workers=2, processes=True, threads_per_worker=1,
                                   dashboard_address=None) as cluster:
         address = cluster.scheduler_address.replace("tcp://", "dask://")
-        assert C.main([src, "--out", str(tmp_path / "dask"), "--executor", address, "-q"]) == 0
-    local, remote = C.read_csv(out / "results.csv"), C.read_csv(tmp_path / "dask" / "results.csv")
-    figures = [k for k in C.COLUMNS if k not in ("wall_s", "rtf")]
+        assert campaign([src, "--out", str(tmp_path / "dask"), "--executor", address, "-q"]) == 0
+    local, remote = read_csv(out / "results.csv"), read_csv(tmp_path / "dask" / "results.csv")
+    figures = [k for k in COLUMNS if k not in ("wall_s", "rtf")]
     assert [{k: r[k] for k in figures} for r in remote] == [{k: r[k] for k in figures} for r in local]
-    assert C.main([src, "--out", str(tmp_path / "x"), "--executor", "dask://nowhere"]) == 2
+    assert campaign([src, "--out", str(tmp_path / "x"), "--executor", "dask://nowhere"]) == 2
 
 
 def test_a_bench_run_goes_through_the_process_stack(tmp_path):
     src = write(tmp_path, TINY.format(runner="bench").split("[[faults]]")[0] + '[[runs]]\nname = "one"\n')
-    assert C.main([src, "--out", str(tmp_path / "out"), "-q"]) == 0
-    (row,) = C.read_csv(tmp_path / "out" / "results.csv")
+    assert campaign([src, "--out", str(tmp_path / "out"), "-q"]) == 0
+    (row,) = read_csv(tmp_path / "out" / "results.csv")
     s = json.loads((tmp_path / "out" / "runs" / row["id"] / "summary.json").read_text())
     assert s["status"] == "ok" and s["timing"]["mode"] == "lockstep" and s["processes"]["plant_pid"]
     assert Reader(tmp_path / "out" / "runs" / row["id"] / "run.mcap").channels["/can/raw"].message_count > 0
 
 
 def test_the_built_in_campaigns(capsys):
-    assert C.main(["--list"]) == 0
+    assert campaign(["--list"]) == 0
     listed = capsys.readouterr().out
     assert all(n in listed for n in ("thesis-table7", "thesis-simulation", "fault-sweep"))
-    t7 = C.load("thesis-table7")
+    t7 = spec.load("thesis-table7")
     assert len(t7.runs) == 72 and t7.runner == "inprocess" and t7.report == "table7"
-    assert len(C.load("thesis-simulation").runs) == 7 * 25
-    sweep = C.load("fault-sweep")
+    assert len(spec.load("thesis-simulation").runs) == 7 * 25
+    sweep = spec.load("fault-sweep")
     assert sweep.runner == "bench" and sum(not r.faults for r in sweep.runs) == 1
     done = {(f["kind"], f["target"]) for r in sweep.runs for f in r.faults}
     assert {k for k, _ in done} == set(F.KINDS)
@@ -160,3 +167,58 @@ def test_every_fault_kind_has_a_built_in_scenario():
         (fault,) = F.parse_all(scn.data["faults"])
         assert fault.kind == kind
         scn.run_spec()
+
+
+def test_the_table7_variant_with_two_act_shares_the_other_runs():
+    t7 = {p.id for p in spec.load("thesis-table7").runs}
+    two_act = spec.load("thesis-table7-two-act")
+    assert len(two_act.runs) == 72 and two_act.report == "table7"
+    new = [p for p in two_act.runs if p.id not in t7]
+    assert len(new) == 18 and all('system.controller="mbc_two_act"' in p.sets and 'system.supply="common"' in p.sets
+                                  for p in new)
+
+
+def test_only_runs_a_subset_with_the_ids_of_the_whole_campaign():
+    whole = {p.id for p in spec.load("thesis-simulation").runs}
+    part = spec.load("thesis-simulation", only=["load.mass_kg=0,150,300", "trajectory.period_s=10,20,30"])
+    assert len(part.runs) == 7 * 9 and {p.id for p in part.runs} <= whole
+    assert part.options == ("--only load.mass_kg=0,150,300", "--only trajectory.period_s=10,20,30")
+    named = spec.load("thesis-simulation", only=["system=mbc_orig_2pS,mbc_orig_1pS", "load.mass_kg=300"])
+    assert [p.name for p in named.runs[:2]] == ["300kg-10s-mbc_orig_1pS", "300kg-10s-mbc_orig_2pS"]
+    assert len(named.runs) == 2 * 5
+
+
+def test_set_overrides_every_run_and_changes_its_id():
+    whole = {p.id for p in spec.load("thesis-table7").runs}
+    zero = spec.load("thesis-table7", sets=["run.command_delay_periods=0"])
+    assert len(zero.runs) == 72 and not {p.id for p in zero.runs} & whole
+    assert all("command_delay_periods = 0" in p.scenario_toml for p in zero.runs)
+
+
+@pytest.mark.parametrize("args, where", [
+    (["--only", "load.mass=0"], "--only load.mass: not an axis of this campaign; axes: load.mass_kg, "
+                                "trajectory.period_s, system (did you mean 'load.mass_kg'?)"),
+    (["--only", "load.mass_kg=50"], "--only load.mass_kg: '50' is not on the axis; values: 0, 75, 150, 225, 300"),
+    (["--only", "system"], "--only 'system': expected AXIS=VALUE[,VALUE...]"),
+    (["--set", "system.supply=common"], "are the same run"),
+    (["--set", "load.mas_kg=50"], "load.mas_kg"),
+])
+def test_a_bad_option_is_exit_2_with_one_line(tmp_path, capsys, args, where):
+    assert campaign(["thesis-simulation", *args, "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and err.startswith("hil campaign: error: ") and where in err
+    assert not (tmp_path / "out").exists()
+
+
+def test_the_simulation_study_on_part_of_its_matrix(tmp_path):
+    out = tmp_path / "sim"
+    assert campaign(["thesis-simulation", "--only", "load.mass_kg=0", "--only", "trajectory.period_s=10",
+                     "--only", "system=emulated_prop_1pS,mbc_orig_2pS", "--out", str(out), "-q"]) == 0
+    rows = read_csv(out / "results.csv")
+    assert [r["name"] for r in rows] == ["0kg-10s-emulated_prop_1pS", "0kg-10s-mbc_orig_2pS"]
+    for r in rows:
+        assert "params.dhpms.losses.enabled=false" in r["overrides"]          # 6.2: throttling-only DHPMS
+        assert float(r["E_PM_kJ"]) > float(r["E_IN_kJ"]) > 0.0
+    report = (out / "report.md").read_text()
+    assert "options `--only load.mass_kg=0 --only trajectory.period_s=10" in report
+    assert "| emulated_prop_1pS | 1 |" in report and "| 0.0 % |" in report

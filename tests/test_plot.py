@@ -11,6 +11,7 @@ import struct
 import numpy as np
 import pytest
 
+from hil import cli
 from recordings import Recorder
 from recordings import channels as C
 from recordings import inspect as I
@@ -189,7 +190,7 @@ def test_pngs_are_written_with_the_stated_size(synthetic, tmp_path):
 
 
 def test_inspect_prints_the_channels_events_and_summary(synthetic, capsys):
-    assert I.main([str(synthetic)]) == 0
+    assert cli.main(["inspect", str(synthetic)]) == 0
     out = capsys.readouterr().out
     rows = {line.split()[0]: line.split() for line in out.splitlines() if line.startswith("  /")}
     assert rows["/loop"][1:4] == ["hil::Loop", "packed", str(N)]
@@ -211,11 +212,11 @@ def test_a_recording_cut_at_half_its_size_still_plots_and_inspects(synthetic, tm
     cut = tmp_path / "killed.mcap"
     data = synthetic.read_bytes()
     cut.write_bytes(data[:len(data) // 2])
-    assert I.main([str(cut)]) == 0
+    assert cli.main(["inspect", str(cut)]) == 0
     out = capsys.readouterr().out
     assert "TRUNCATED" in out and "summary     none recorded" in out
     assert f"fault {FAULT[0]} {FAULT[1]}: 0.100 s" in out
-    assert P.main([str(cut), "--out", str(tmp_path / "figs"), "--only", "tracking,timeline,power"]) == 0
+    assert cli.main(["plot", str(cut), "--out", str(tmp_path / "figs"), "--only", "tracking,timeline,power"]) == 0
     out = capsys.readouterr().out
     assert "note: plotting what is there: truncated recording" in out
     for name in ("1_tracking", "6_power", "7_timeline"):
@@ -236,15 +237,15 @@ def test_missing_data_is_skipped_with_a_note(tmp_path):
     assert not isinstance(figs["1_tracking"], str) and not isinstance(figs["7_timeline"], str)
 
 
-@pytest.mark.parametrize("mod", [P, I])
-def test_a_missing_or_unreadable_file_exits_2_naming_it(mod, tmp_path, capsys):
+@pytest.mark.parametrize("cmd", ["plot", "inspect"])
+def test_a_missing_or_unreadable_file_exits_2_naming_it(cmd, tmp_path, capsys):
     missing = tmp_path / "nowhere.mcap"
-    assert mod.main([str(missing)]) == 2
+    assert cli.main([cmd, str(missing)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and str(missing) in err[0]
     junk = tmp_path / "junk.mcap"
     junk.write_text("not a recording")
-    assert mod.main([str(junk)]) == 2
+    assert cli.main([cmd, str(junk)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and str(junk) in err[0] and "not an MCAP file" in err[0]
 
@@ -255,7 +256,7 @@ def test_a_lockstep_run_plots_and_inspects(lockstep_run, tmp_path, capsys):
     assert "/controller/mbc" in rep.skipped["3_dfcu"]
     for name, path in rep.written.items():
         assert png_size(path) == rep.sizes[name]
-    assert I.main([str(lockstep_run)]) == 0
+    assert cli.main(["inspect", str(lockstep_run)]) == 0
     out = capsys.readouterr().out
     rows = {line.split()[0]: line.split() for line in out.splitlines() if line.startswith("  /")}
     assert rows["/loop"][3] == "1000" and rows["/summary"][3] == "1"

@@ -8,6 +8,7 @@ import time
 import pytest
 import zenoh
 
+from hil import cli
 from hil.can import config
 from hil.can.zenoh_bus import ZenohBus
 from hil.run import topics
@@ -363,7 +364,7 @@ def test_terminal_keys_in_cbreak_mode_and_the_terminal_restored():
 def test_errors_exit_2_with_one_line(tmp_path, capsys, args, what):
     path = tmp_path / "r.mcap"
     _record(path)
-    assert R.main([a.format(path=path) for a in args]) == 2
+    assert cli.main(["replay", *(a.format(path=path) for a in args)]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("hil replay: ") and what in err
 

@@ -1,8 +1,10 @@
-"""Tables 7-10 (section 7.3): the report's derivation reproduces the thesis's own printed averages."""
+"""Tables 7-10 (section 7.3): the report's derivation reproduces the thesis's own printed averages, and a
+campaign's Table 7 report puts the bench next to the thesis."""
 
 import pytest
 
-from hil import params, report
+from hil import params
+from hil.campaign import report, spec
 
 T = params.load()["thesis_results"]
 
@@ -24,20 +26,23 @@ def test_thesis_ordering_holds_in_every_measured_case():
                 assert report.ordering_ok(T[sp][d][ld]), (sp, d, ld)
 
 
-def test_markdown_puts_bench_next_to_thesis():
+def test_tables_put_bench_next_to_thesis():
     bench = {"fast": {"cw": {"0": {s: [10.0, 5.0, 1.0] for s in report.SYSTEMS}}}}
-    text = report.markdown(bench, T)
+    text = report.tables_7_to_10(bench, T)
     assert "| fast CW | 0 kg | 10.00 / 21.21 |" in text
     assert "Table 10" in text
 
 
-def test_simulation_study_runs_its_systems_and_reports_totals():
-    from hil.experiment import simulation_markdown, simulation_study
-
-    table, results = simulation_study(loads=(0,), periods=(10,), systems=("emulated_prop_1pS", "mbc_orig_2pS"), jobs=1)
-    assert set(table) == {"emulated_prop_1pS", "mbc_orig_2pS"} and len(results) == 2
-    for r in results:
-        assert r["case"]["dhpms_losses"] is False                     # 6.2: throttling-only DHPMS model
-        assert r["energy"]["E_PM"] > r["energy"]["E_IN"] > 0.0
-    text = simulation_markdown(table)
-    assert "| emulated_prop_1pS | 1 |" in text and "0.0 %" in text
+def test_a_table7_campaign_report_groups_its_runs_into_the_thesis_systems():
+    c = spec.load("thesis-table7", only=["trajectory.speed=fast", "trajectory.direction=cw", "load.mass_kg=0"])
+    e_pm = {("proportional", "common"): 20.0, ("proportional", "independent"): 16.0,
+            ("mbc_orig", "common"): 15.0, ("mbc_orig", "independent"): 12.0}
+    rows = [{"name": name, "status": "ok", "failure": "", "speed": "fast", "direction": "cw", "load_kg": 0.0,
+             "controller": ctl, "supply": sup, "E_PM_measured_kJ": pm, "E_IN_measured_kJ": pm / 2,
+             "E_OUT_measured_kJ": 1.0}
+            for name, ((ctl, sup), pm) in zip("abcd", e_pm.items())]
+    text = report.report_markdown(c, rows)
+    assert "holds in 1 of 1 cases" in text
+    assert "| fast CW | 0 kg | 20.00 / 21.21 | 16.00 / " in text and "| yes |" in text
+    # Table 8, independent metering: (20 - 15) / 20 on the common line, (16 - 12) / 16 on two
+    assert "| fast CW | 0 kg | 25.0 / 33.9, 25.0 / 26.0 |" in text

@@ -16,7 +16,7 @@ import can
 import pytest
 
 from drivers.replay_backend import ReplayBus, ReplayExhausted
-from hil import rerun
+from hil import cli
 
 HIL = [sys.executable, "-m", "hil.cli", "run", "circle", "-q"]
 HOLD_S = 1.0                                   # the circle scenario's hold before the motion starts
@@ -35,7 +35,7 @@ def lockstep_mcap(tmp_path_factory):
 
 def test_unchanged_rerun_is_identical(lockstep_mcap, tmp_path, capsys):
     out = tmp_path / "report.json"
-    assert rerun.main([str(lockstep_mcap), "--report", str(out)]) == 0
+    assert cli.main(["rerun", str(lockstep_mcap), "--report", str(out)]) == 0
     assert "identical: 1500 periods" in capsys.readouterr().out
     rep = json.loads(out.read_text())
     assert rep["identical"] and rep["exit_code"] == 0 and rep["differences"] == []
@@ -44,7 +44,7 @@ def test_unchanged_rerun_is_identical(lockstep_mcap, tmp_path, capsys):
 
 def test_changed_gain_reports_where_outputs_differ(lockstep_mcap, tmp_path, capsys):
     out = tmp_path / "report.json"
-    code = rerun.main([str(lockstep_mcap), "--set", "params.control.position.feedforward_gain=0.8",
+    code = cli.main(["rerun", str(lockstep_mcap), "--set", "params.control.position.feedforward_gain=0.8",
                        "--report", str(out)])
     assert code == 3
     text = capsys.readouterr().out
@@ -59,16 +59,16 @@ def test_changed_gain_reports_where_outputs_differ(lockstep_mcap, tmp_path, caps
 
 def test_realtime_recording_is_refused(tmp_path, capsys):
     mcap = _record(tmp_path / "rt", "--realtime", "--set", "run.duration_s=0.3")
-    assert rerun.main([str(mcap)]) == 2
+    assert cli.main(["rerun", str(mcap)]) == 2
     assert "needs a lockstep recording" in capsys.readouterr().err
 
 
 def test_bad_set_and_bad_file_are_exit_2(lockstep_mcap, tmp_path, capsys):
-    assert rerun.main([str(lockstep_mcap), "--set", "params.control.position.no_such_gain=1"]) == 2
+    assert cli.main(["rerun", str(lockstep_mcap), "--set", "params.control.position.no_such_gain=1"]) == 2
     assert "no_such_gain" in capsys.readouterr().err
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(b"not an mcap file")
-    assert rerun.main([str(bad)]) == 2
+    assert cli.main(["rerun", str(bad)]) == 2
     assert "cannot read" in capsys.readouterr().err
 
 

@@ -42,7 +42,7 @@ import os
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 from hil import faults as F
 from hil import scenario as scn_mod
@@ -305,7 +305,7 @@ def _read(source: str | os.PathLike) -> tuple[str, str, Path | None]:
         raise CampaignError(f"campaign {path}: cannot read: {e.strerror or e}") from None
 
 
-def load(source: str | os.PathLike, sets: list[str] = (), only: list[str] = ()) -> Campaign:
+def load(source: str | os.PathLike, sets: Sequence[str] = (), only: Sequence[str] = ()) -> Campaign:
     """Read a campaign (built-in name or .toml path), expand it into runs and check every run's scenario;
     ``sets`` are overrides of every run (``--set``), ``only`` subsets of axes (``--only``)."""
     name, text, folder = _read(source)
@@ -373,8 +373,8 @@ def _load(name: str, text: str, folder: Path | None, label: str, cli_sets: tuple
         if key in seen:
             raise CampaignError(f"runs {seen[key]} and {run_name} are the same run (same resolved scenario)")
         seen[key] = run_name
-        runs.append(RunPlan(run_id(run_name, key), run_name, sets, faults, repeat, group, scn.data["run"]["time"] == "realtime",
-                            scn.dumps()))
+        realtime = scn.data["run"]["time"] == "realtime"
+        runs.append(RunPlan(run_id(run_name, key), run_name, sets, faults, repeat, group, realtime, scn.dumps()))
     options = tuple(f"--set {s}" for s in cli_sets) + tuple(f"--only {o}" for o in only)
     return Campaign(name, label, description, base, runner, report, runs, text, options)
 
