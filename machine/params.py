@@ -12,10 +12,11 @@ a value whose file declares none is held to the range of its unit (``UNIT_RANGES
 from __future__ import annotations
 
 import copy
+import difflib
 import functools
 import math
 from importlib import resources
-from typing import Any, Mapping
+from typing import Any, Iterable, Mapping
 
 try:  # Python >= 3.11
     import tomllib
@@ -27,6 +28,12 @@ VALVE_FILE = "appendix_b_valves"
 
 class ParameterError(ValueError):
     """A parameter key or value that does not exist or is not allowed."""
+
+
+def did_you_mean(word: Any, names: Iterable[Any]) -> str:
+    """`` (did you mean 'x'?)`` for the name closest to a mistyped ``word``, or "" when none is close."""
+    close = difflib.get_close_matches(str(word), [str(n) for n in names], n=1, cutoff=0.6)
+    return f" (did you mean {close[0]!r}?)" if close else ""
 
 
 RANGE_SUFFIX = "_range"

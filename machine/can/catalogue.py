@@ -19,7 +19,6 @@ Identifier order is priority order on a real bus: lockstep sync, heartbeats, com
 
 from __future__ import annotations
 
-import argparse
 import functools
 import math
 import sys
@@ -28,6 +27,7 @@ from pathlib import Path
 
 from machine.can.timing import frame_bits
 from machine.catalogue import ACTUATORS, BITS, DFCUS, PORTS
+from machine.usage import ArgumentParser
 
 CATALOGUE_PATH = Path(__file__).with_name("catalogue.dbc")
 
@@ -340,7 +340,7 @@ def _markdown_table() -> str:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m machine.can.catalogue", description=__doc__.splitlines()[0])
+    ap = ArgumentParser(prog="python -m machine.can.catalogue", description=__doc__.splitlines()[0])
     ap.add_argument("--check", action="store_true", help="exit 1 if catalogue.dbc differs from the table")
     ap.add_argument("--table", action="store_true", help="print the frame table (markdown)")
     args = ap.parse_args(argv)
