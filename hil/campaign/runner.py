@@ -92,10 +92,12 @@ def _run_inprocess(scn, out: Path) -> dict:
 
 
 def _run_bench(scn, out: Path) -> dict:
-    from hil.run.supervisor import RunFailure, Supervisor
+    from hil.run.supervisor import RunFailure, Stopped, Supervisor
 
-    try:
-        return Supervisor(scn, out, progress=None, stream=io.StringIO()).run()
+    try:                                        # force: the campaign owns its run directories (a rerun replaces)
+        return Supervisor(scn, out, progress=None, stream=io.StringIO(), force=True).run()
+    except Stopped:
+        raise KeyboardInterrupt from None
     except RunFailure as e:
         try:
             return json.loads((out / "summary.json").read_text())

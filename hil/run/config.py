@@ -94,7 +94,7 @@ def cpu_seconds() -> float:
     return t.user + t.system
 
 
-def write_result(cfg: RunConfig, role: str, result: dict, session=None) -> None:
+def write_result(cfg: RunConfig, role: str, result: dict, session=None, deliver_s: float = 2.0) -> None:
     """A process's result: to the run directory (written atomically: a reader never sees half of it) and,
     with ``session``, to the supervisor over Zenoh (``hil/result/<role>``, acknowledged), which is how a
     process started on another machine reports."""
@@ -107,7 +107,7 @@ def write_result(cfg: RunConfig, role: str, result: dict, session=None) -> None:
     tmp.write_text(body)
     os.replace(tmp, path)
     if session is not None:
-        topics.deliver(session, f"{topics.RESULT}/{role}", body.encode(), f"{topics.RESULT}/ack/{role}", 2.0)
+        topics.deliver(session, f"{topics.RESULT}/{role}", body.encode(), f"{topics.RESULT}/ack/{role}", deliver_s)
 
 
 def read_result(cfg: RunConfig, role: str) -> dict | None:

@@ -26,7 +26,7 @@ import numpy as np
 from hil.run import topics
 from hil.stack import LOOP_SLICES
 from hil.run.config import RunConfig, realtime_priority, write_result
-from hil.run.process import Node, node_main, realtime_loop, wait_until, while_alive
+from hil.run.process import Node, Stop, node_main, wrap_up_s, realtime_loop, wait_until, while_alive
 
 RUNNING, STOPPING = 1, 2
 
@@ -134,6 +134,7 @@ class ControllerNode(Node):
         self.rows = np.zeros((self.n, S.LOOP_WIDTH))
         self.timing = {"jitter_us": [], "compute_us": [], "wait_us": [], "overruns": 0}
         self.status = "ok"
+        self._progress_out = True
         self.slow_io = None
 
     def _motion_hook(self, t: float) -> bool:
@@ -210,7 +211,7 @@ class ControllerNode(Node):
             finally:
                 self.loop_wall_s = time.perf_counter() - wall
         except BaseException as exc:
-            self.status = f"{type(exc).__name__}: {exc}"
+            self.status = f"stopped by {exc}" if isinstance(exc, Stop) else f"{type(exc).__name__}: {exc}"
             raise
         finally:
             self.finish()
@@ -231,8 +232,11 @@ class ControllerNode(Node):
         self.temperatures = self.slow_io.temperatures()
 
     def _progress(self, k: int) -> None:
-        if k % 500 == 0:
-            print(f"progress {k * self.dt:.3f} {self.n * self.dt:.3f}", flush=True)
+        if k % 500 == 0 and self._progress_out:
+            try:
+                print(f"progress {k * self.dt:.3f} {self.n * self.dt:.3f}", flush=True)
+            except OSError:                 # the supervisor (the pipe's reader) is gone: its death stops us
+                self._progress_out = False
 
     def _lockstep(self) -> None:
         io, stack, cfg = self.io, self.stack, self.cfg
@@ -325,8 +329,9 @@ class ControllerNode(Node):
 
     def finish(self) -> None:
         try:
-            write_result(self.cfg, "controller", self.result(), self.session)
-            if not self.rec.finish(10.0 if self.lockstep else 2.0):
+            write_result(self.cfg, "controller", self.result(), self.session, wrap_up_s(2.0))
+            ran_to_end = self.k >= self.n and self.status == "ok"
+            if not self.rec.finish(wrap_up_s(10.0 if self.lockstep else 2.0), ran_to_end):
                 print("controller: the recorder did not acknowledge the end of the recording", file=sys.stderr)
         finally:
             if self.slow_io is not None:

@@ -28,7 +28,7 @@ import numpy as np
 from hil.run import topics
 from machine import layout as L
 from hil.run.config import RunConfig, realtime_priority, write_result
-from hil.run.process import Node, node_main, realtime_loop, wait_until, while_alive
+from hil.run.process import Node, node_main, realtime_loop, stopped_by, wait_until, while_alive, wrap_up_s
 from hil.lockstep import build_plant
 from hil.stack import trajectory_of
 from plant_rt.board import MockIOBoard
@@ -279,9 +279,12 @@ class PlantNode(Node):
 
     def finish(self, token) -> None:
         try:
+            if stopped_by() is not None:
+                self.status = f"stopped by {stopped_by()}"
             self.event("run_end", message=f"plant: {self.status}, {self.periods_run} periods")
-            write_result(self.cfg, "plant", self.result(), self.session)
-            if not self.rec.finish(10.0 if self.lockstep else 2.0):
+            write_result(self.cfg, "plant", self.result(), self.session, wrap_up_s(2.0))
+            ran_to_end = self.periods_run >= self.n and self.status == "ok"
+            if not self.rec.finish(wrap_up_s(10.0 if self.lockstep else 2.0), ran_to_end):
                 print("plant: the recorder did not acknowledge the end of the recording", file=sys.stderr)
         finally:
             if self.modbus is not None:

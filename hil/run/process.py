@@ -20,12 +20,47 @@ from hil import scenario as scn_mod
 import cProfile
 
 
+SUPERVISOR_PID_ENV = "HIL_SUPERVISOR_PID"
+_PR_SET_PDEATHSIG = 1
+_stopped_by: str | None = None
+
+
 class Stop(Exception):
-    """SIGINT / SIGTERM from the supervisor."""
+    """SIGINT / SIGTERM / SIGHUP: from the supervisor, or this process's own when the supervisor died."""
 
 
 def _on_signal(signum, frame):
-    raise Stop(signal.Signals(signum).name)
+    global _stopped_by
+    if _stopped_by is not None:         # a stop is under way (the supervisor's SIGTERM and its death both come):
+        return                          # it runs to its end
+    _stopped_by = signal.Signals(signum).name
+    raise Stop(_stopped_by)
+
+
+def stopped_by() -> str | None:
+    """The signal that stopped this process, None while it runs on."""
+    return _stopped_by
+
+
+def wrap_up_s(normal_s: float) -> float:
+    """How long a node waits for an acknowledgement while it finishes: ``normal_s``, or 0.5 s when a signal stops
+    it (the supervisor or the recorder may be gone: a stopped node ends within a second)."""
+    return 0.5 if _stopped_by is not None else normal_s
+
+
+def die_with_supervisor() -> None:
+    """SIGTERM to this process when the supervisor that started it dies, even by SIGKILL (Linux:
+    prctl(PR_SET_PDEATHSIG)); the supervisor names itself in ``HIL_SUPERVISOR_PID``. A node started by hand
+    (``--external``) has none: it watches the supervisor's liveliness token instead (``Node._join``)."""
+    pid = int(os.environ.get(SUPERVISOR_PID_ENV) or 0)
+    if not pid:
+        return
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+    except (OSError, AttributeError):
+        pass
+    if os.getppid() != pid:                              # it died before the prctl took
+        os.kill(os.getpid(), signal.SIGTERM)
 
 
 def wait_until(deadline: float) -> None:
@@ -98,6 +133,7 @@ class Node:
         self.bus = can.Bus(interface="zenoh", channel=cfg.channel, connect=cfg.endpoint, **cfg.zenoh_kwargs(),
                            congestion=congestion, clock=clock, connect_timeout=30.0)
         self.session = self.bus.session
+        self._supervisor_watch = topics.watch_supervisor(self.session, lambda: os.kill(os.getpid(), signal.SIGTERM))
         self.rec = topics.RecordingLink(self.session, self.role, cfg.record, drop=not self.lockstep)
         if cfg.record and taps_can(cfg):
             rec = self.rec
@@ -114,14 +150,15 @@ def taps_can(cfg: RunConfig) -> bool:
 
 def node_main(role: str, make, argv=None) -> int:
     """``python -m hil.run.<role> DIR/run.json``: 0 done, 1 failed (the reason on the last stderr line),
-    2 bad usage, 130 stopped by a signal. ``HIL_PROFILE_DIR=DIR`` writes a cProfile of the run to
+    2 bad usage, 130 stopped by a signal (the supervisor's SIGTERM, or its death). ``HIL_PROFILE_DIR=DIR`` writes a cProfile of the run to
     DIR/<role>.prof."""
     argv = sys.argv[1:] if argv is None else argv
     if len(argv) != 1:
         print(f"usage: python -m hil.run.{role} DIR/run.json", file=sys.stderr)
         return 2
-    signal.signal(signal.SIGTERM, _on_signal)
-    signal.signal(signal.SIGINT, _on_signal)
+    for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+        signal.signal(sig, _on_signal)
+    die_with_supervisor()
     cfg = RunConfig.load(argv[0])
     try:
         node = make(cfg)

@@ -40,7 +40,7 @@ from machine.can.catalogue import CATALOGUE_PATH, load
 from recordings import channels as C
 from recordings.writer import Recorder
 from machine.can.catalogue import FRAMES
-from hil.run.process import taps_can
+from hil.run.process import die_with_supervisor, taps_can
 
 # ZenohBus flag bits -> recordings.channels CAN_FLAG_* bits
 _FLAG_MAP = ((1, 1 << 0), (2, 1 << 1), (4, 1 << 2), (8, 1 << 3), (32, 1 << 4), (16, 1 << 5))
@@ -77,10 +77,12 @@ class RecorderNode:
         self._id_source = {f.frame_id: ("plant" if f.sender == "Board" else "controller") for f in FRAMES}
         self.streams = {src: collections.deque() for src in SOURCES}
         self.ended: set[str] = set()
+        self.ran_to_end: dict[str, bool] = {}
         self.received: Counter = Counter()
         self.expected: dict[str, dict] = {}
         self.acked: set[str] = set()
         self.stop = threading.Event()
+        self._supervisor_watch = topics.watch_supervisor(self.session, self.stop.set)
         self.frames = 0
         self.unknown_topics: Counter = Counter()
         self.decode_errors = 0
@@ -128,7 +130,9 @@ class RecorderNode:
                 self._take(src, "can" if topic == topics.CAN_SAMPLE else topic, t, payload, now)
         elif rest.startswith("end/"):
             role = rest[4:]
-            self.expected[role] = json.loads(data)["counts"]
+            end = json.loads(data)
+            self.expected[role] = end["counts"]
+            self.ran_to_end[role] = bool(end.get("ran_to_end", True))
             self.ended.add(role)
         elif rest.startswith("ack/") or rest.startswith("_"):
             return
@@ -277,9 +281,12 @@ class RecorderNode:
                     else time.time_ns()
                 self.rec.write(self.handles["/summary"], end_ns, s, log_time_ns=end_ns)
             complete = {r: r in self.acked for r in ("plant", "controller")}
+            ran_to_end = {r: self.ran_to_end.get(r, False) for r in ("plant", "controller")}
             lost = {t: n - self.received[t] for counts in self.expected.values() for t, n in counts.items()
                     if n > self.received[t]}
-            self.rec.metadata("recording_status", {"complete": all(complete.values()), **complete,
+            # complete: both producers' records all in, and the run went to its end (not cut short by a stop)
+            self.rec.metadata("recording_status", {"complete": all(complete.values()) and all(ran_to_end.values()),
+                                                   **complete, "ran_to_end": ran_to_end,
                                                    "lost_samples": lost,
                                                    "can_frames": self.frames, "decode_errors": self.decode_errors,
                                                    "unknown_topics": dict(self.unknown_topics)})
@@ -298,6 +305,7 @@ def main(argv=None) -> int:
     if len(argv) != 1:
         print("usage: python -m hil.run.recorder DIR/run.json", file=sys.stderr)
         return 2
+    die_with_supervisor()
     cfg = RunConfig.load(argv[0])
     try:
         node = RecorderNode(cfg)
@@ -309,8 +317,8 @@ def main(argv=None) -> int:
     def stop(signum, frame):
         node.stop.set()
 
-    signal.signal(signal.SIGTERM, stop)
-    signal.signal(signal.SIGINT, stop)
+    for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+        signal.signal(sig, stop)
     try:
         node.run()
     except Exception as exc:

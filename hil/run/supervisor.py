@@ -14,7 +14,9 @@ Exit status: 0 success, 1 a run failure (which process and why), 2 a bad scenari
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
+import fcntl
 import json
 import os
 import pathlib
@@ -25,6 +27,7 @@ import threading
 import time
 
 from machine import params
+from machine.params import ParameterError
 from hil import scenario as scn_mod
 from machine.faults import parse_cli, validate
 from hil.progress import Progress
@@ -32,12 +35,57 @@ from hil.run.config import RunConfig, read_result
 from hil.can import config as zcfg
 from hil.run import topics
 from hil.run import faulting
+from hil.run.process import SUPERVISOR_PID_ENV
 
 ROLES = ("recorder", "plant", "controller")
 
 
+EXIT_STOPPED = 5                 # hil run's exit status when a signal (Ctrl-C, SIGTERM, SIGHUP) stopped the run
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+LOCK_FILE = ".run.lock"
+#: what a run writes into its directory: an earlier run's files are replaced only with ``force``
+RUN_FILES = ("run.mcap", "summary.json", "run.json", *(f"{r}.{x}" for r in ("recorder", "plant", "controller")
+                                                     for x in ("json", "log", "prof")))
+
+
 class RunFailure(RuntimeError):
     """A process of the run failed; the message says which and why."""
+
+
+class Stopped(Exception):
+    """A signal stopped the run (its name is the message); the processes were stopped in order."""
+
+
+class RunDirError(ParameterError):
+    """The run directory is another live run's, or holds an earlier run and ``force`` was not given."""
+
+
+def claim_run_dir(out: pathlib.Path, force: bool = False):
+    """Take the run directory for this process: an exclusive lock (``flock`` on ``DIR/.run.lock``, held until the
+    returned file is closed or the process dies, even by SIGKILL) holding its pid. Refused, naming the holder's
+    pid, while another live run holds it; an earlier run's files are refused without ``force`` and removed
+    with it, so nothing of an earlier run mixes into this one."""
+    out.mkdir(parents=True, exist_ok=True)
+    fh = open(out / LOCK_FILE, "a+")
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        fh.seek(0)
+        holder = fh.read().strip() or "?"
+        fh.close()
+        raise RunDirError(f"--out {out}: another run (pid {holder}) is using it; give another --out") from None
+    earlier = [n for n in RUN_FILES if (out / n).exists()]
+    if earlier and not force:
+        fh.close()
+        raise RunDirError(f"--out {out}: holds an earlier run ({', '.join(earlier)}); --force replaces it, or give "
+                          f"another --out")
+    for name in earlier:
+        (out / name).unlink()
+    fh.seek(0)
+    fh.truncate()
+    fh.write(f"{os.getpid()}\n")
+    fh.flush()
+    return fh
 
 
 def _last_line(path: pathlib.Path) -> str:
@@ -60,18 +108,16 @@ def _describe_exit(rc: int) -> str:
 class Supervisor:
     def __init__(self, scn, out_dir: pathlib.Path, *, realtime: bool = False, record: bool = True,
                  modbus: bool = True, progress=None, stream=sys.stdout, hub: str | None = None,
-                 connect: str | None = None, external=()):
+                 connect: str | None = None, external=(), force: bool = False):
         self.scn = scn
         self.out = out_dir
         self.stream = stream
         self.progress = progress
-        self.out.mkdir(parents=True, exist_ok=True)
+        self._lock = claim_run_dir(self.out, force)
         bench = scn.data["bench"]
         time_mode = "realtime" if realtime else scn.data["run"]["time"]
         scn.data["run"]["time"] = time_mode
         (self.out / "scenario.toml").write_text(scn.dumps())
-        for stale in ("summary.json", *(f"{r}.json" for r in ROLES)):
-            (self.out / stale).unlink(missing_ok=True)
         self.external = tuple(external)
         unknown = set(self.external) - set(ROLES)
         if unknown:
@@ -98,7 +144,7 @@ class Supervisor:
     def _start(self, role: str) -> subprocess.Popen:
         log = open(self.out / f"{role}.log", "w")
         self.logs[role] = log
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        env = dict(os.environ, PYTHONUNBUFFERED="1", **{SUPERVISOR_PID_ENV: str(os.getpid())})
         p = subprocess.Popen([sys.executable, "-m", f"hil.run.{role}", str(self.out / "run.json")],
                              stdout=subprocess.PIPE, stderr=log, text=True, env=env, start_new_session=True)
         self.procs[role] = p
@@ -128,6 +174,7 @@ class Supervisor:
                 self.cfg.endpoint = self.hub_listen
                 self.cfg.dump(self.out / "run.json")
         self._result_sub = self.hub.declare_subscriber(f"{topics.RESULT}/*", topics.callback(self._on_result))
+        self._token = topics.declare_alive(self.hub, "supervisor")   # the run's processes stop when it goes
 
     def _on_result(self, sample) -> None:
         role = str(sample.key_expr).rsplit("/", 1)[-1]
@@ -152,13 +199,14 @@ class Supervisor:
             p.wait(5.0)
 
     def run(self) -> dict:
-        """Run to the end; returns the summary. Raises RunFailure (after writing what there is)."""
+        """Run to the end; returns the summary. Raises RunFailure, or Stopped when a signal (KeyboardInterrupt,
+        or ``Stopped`` raised by the caller's handler of SIGTERM / SIGHUP) stopped it; the summary is written
+        first either way."""
         cfg = self.cfg
-        self._open_hub()
         wall0 = time.perf_counter()
-        failure = None
-        interrupted = False
+        failure = stopped = None
         try:
+            self._open_hub()
             for role in ROLES:
                 if role == "recorder" and not cfg.record:
                     continue
@@ -169,16 +217,15 @@ class Supervisor:
                 else:
                     self._start(role)
             failure = self._supervise()
-        except KeyboardInterrupt:
-            interrupted = True
-            failure = "interrupted (Ctrl-C)"
-            for role in ("controller", "plant"):
-                self._stop(role)
+        except (KeyboardInterrupt, Stopped) as exc:
+            stopped = str(exc) if isinstance(exc, Stopped) else "SIGINT"
+            failure = f"stopped by {stopped}"
+            _hold_signals()                                   # the stop itself runs to its end
         finally:
             for role in ("controller", "plant"):
                 self._stop(role)
             wall = time.perf_counter() - wall0
-            summary = self.summary(wall, failure)
+            summary = self.summary(wall, failure, stopped)
             (self.out / "summary.json").write_text(json.dumps(summary, indent=1, default=float))
             if cfg.record:
                 self._stop("recorder", grace=60.0)
@@ -186,8 +233,9 @@ class Supervisor:
                 log.close()
             if self.hub is not None:
                 self.hub.close()
-        if interrupted:
-            raise KeyboardInterrupt
+            self._lock.close()
+        if stopped:
+            raise Stopped(stopped)
         if failure:
             raise RunFailure(failure)
         return summary
@@ -226,7 +274,7 @@ class Supervisor:
             time.sleep(0.05)
 
     # ------------------------------------------------------------------ the summary
-    def summary(self, wall_s: float, failure: str | None) -> dict:
+    def summary(self, wall_s: float, failure: str | None, stopped: str | None = None) -> dict:
         cfg = self.cfg
         plant = self._result("plant")
         ctl = self._result("controller")
@@ -237,8 +285,9 @@ class Supervisor:
         faults = faulting.merge(faulting.scenario_faults(self.scn), plant.get("fault_windows"),
                                 ctl.get("fault_effects"), (plant.get("netem") or []) + (ctl.get("netem") or []))
         return {
-            "status": "ok" if failure is None else "failed",
+            "status": "stopped" if stopped else ("ok" if failure is None else "failed"),
             "failure": failure,
+            "stopped_by": stopped,
             "energy_kJ": {k: plant.get("energy_kJ", {}).get(k) for k in ("E_PM", "E_IN", "E_OUT")},
             "energy_kJ_detail": plant.get("energy_kJ", {}),
             "energy_measured_kJ": ctl.get("energy_measured_kJ", {}),
@@ -272,8 +321,14 @@ class Supervisor:
 
 # ---------------------------------------------------------------------- the command
 def default_out_dir(name: str) -> pathlib.Path:
+    """``runs/<name>-<time>``, with ``-2``, ``-3``, ... when a run of the same second has it."""
     stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-    return pathlib.Path("runs") / f"{pathlib.Path(name).stem}-{stamp}"
+    base = pathlib.Path("runs") / f"{pathlib.Path(name).stem}-{stamp}"
+    out, n = base, 1
+    while out.exists():
+        n += 1
+        out = base.with_name(f"{base.name}-{n}")
+    return out
 
 
 def print_summary(s: dict, stream=sys.stdout) -> None:
@@ -321,35 +376,63 @@ def arguments(ap) -> None:
                     "hub's; give the hub machine's address when a process runs elsewhere)")
     ap.add_argument("--external", action="append", default=[], choices=ROLES,
                     help="do not start this process: it is started elsewhere with the run's run.json")
+    ap.add_argument("--force", action="store_true", help="replace an earlier run in --out (default: refuse it)")
     ap.add_argument("-q", "--quiet", action="store_true")
 
 
+def _raise_stopped(signum, frame):
+    raise Stopped(signal.Signals(signum).name)
+
+
+def _hold_signals() -> None:
+    """Once a stop has begun, further stop signals wait: the processes are stopped in order and the summary and
+    the recording are written (SIGKILL still ends everything; the run's processes then stop on their own)."""
+    for sig in STOP_SIGNALS:
+        signal.signal(sig, signal.SIG_IGN)
+
+
+@contextlib.contextmanager
+def stop_on_signals():
+    """SIGINT, SIGTERM and SIGHUP (Ctrl-C, ``timeout``, CI runners, systemd, a closed terminal) stop the run the
+    same way: ``Stopped`` in the main thread, where ``Supervisor.run`` stops the processes in order."""
+    old = {sig: signal.signal(sig, _raise_stopped) for sig in STOP_SIGNALS}
+    try:
+        yield
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+
+
 def command(a) -> int:
-    """``hil run``: 0 success, 1 a run failure, 2 a bad scenario or option (``ParameterError``, one line)."""
+    """``hil run``: 0 success, 1 a run failure, 2 a bad scenario or option (``ParameterError``, one line),
+    5 (EXIT_STOPPED) stopped by a signal."""
     scn = scn_mod.load(a.scenario, a.set, validate_fault=validate)
     if a.fault:
         scn = _with_cli_faults(scn, a.fault)
     scn.run_spec(params.load(scn.params_overrides()))
     out = pathlib.Path(a.out) if a.out else default_out_dir(scn.name)
     display = Progress(sys.stdout, quiet=a.quiet)
-    sup = Supervisor(scn, out, realtime=a.realtime, record=not a.no_record, modbus=not a.no_modbus,
-                     progress=lambda t, total: display.show(t / total if total else 0.0, f"{t:5.1f}/{total:.1f} s"),
-                     hub=a.hub, connect=a.connect, external=a.external)
-    d = scn.data
-    if not a.quiet:
-        print(f"hil run {scn.name}: {d['system']['controller']}, {d['system']['supply']} supply, "
-              f"{d['load']['mass_kg']:g} kg, {d['trajectory']['kind']}; {sup.cfg.time}; out {out}", flush=True)
-    try:
-        s = sup.run()
-    except RunFailure as exc:
-        display.finish()
-        print(f"hil run: {exc}", file=sys.stderr)
-        print(f"hil run: logs in {out}/*.log; what was recorded is in {out}/run.mcap", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        display.finish()
-        print("hil run: interrupted; processes stopped", file=sys.stderr)
-        return 130
+    with stop_on_signals():
+        sup = Supervisor(scn, out, realtime=a.realtime, record=not a.no_record, modbus=not a.no_modbus,
+                         progress=lambda t, total: display.show(t / total if total else 0.0,
+                                                                f"{t:5.1f}/{total:.1f} s"),
+                         hub=a.hub, connect=a.connect, external=a.external, force=a.force)
+        d = scn.data
+        if not a.quiet:
+            print(f"hil run {scn.name}: {d['system']['controller']}, {d['system']['supply']} supply, "
+                  f"{d['load']['mass_kg']:g} kg, {d['trajectory']['kind']}; {sup.cfg.time}; out {out}", flush=True)
+        try:
+            s = sup.run()
+        except RunFailure as exc:
+            display.finish()
+            print(f"hil run: {exc}", file=sys.stderr)
+            print(f"hil run: logs in {out}/*.log; what was recorded is in {out}/run.mcap", file=sys.stderr)
+            return 1
+        except Stopped as exc:
+            display.finish()
+            print(f"hil run: stopped by {exc}; processes stopped, summary in {out}/summary.json, what was recorded "
+                  f"in {out}/run.mcap", file=sys.stderr)
+            return EXIT_STOPPED
     display.finish()
     if not a.quiet:
         print_summary(s)

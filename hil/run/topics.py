@@ -135,8 +135,9 @@ class RecordingLink:
     def publish_json(self, topic: str, t_ns: int, obj) -> None:
         self.publish(topic, t_ns, json_encode(obj))
 
-    def finish(self, timeout: float = 10.0) -> bool:
-        """Send the end marker and wait for the recorder's acknowledgement (True when it came)."""
+    def finish(self, timeout: float = 10.0, ran_to_end: bool = True) -> bool:
+        """Send the end marker (with whether this node's run went to its end) and wait for the recorder's
+        acknowledgement (True when it came)."""
         if not self.enabled:
             return True
         self.flush()
@@ -144,7 +145,7 @@ class RecordingLink:
         pub = self.session.declare_publisher(f"{REC}/end/{self.role}", congestion_control=z.CongestionControl.BLOCK,
                                              reliability=z.Reliability.RELIABLE, priority=z.Priority.REAL_TIME)
         end = time.monotonic() + timeout
-        body = json.dumps({"counts": dict(self.counts)}).encode()
+        body = json.dumps({"counts": dict(self.counts), "ran_to_end": bool(ran_to_end)}).encode()
         while time.monotonic() < end:
             pub.put(body)
             if self._ack.wait(0.2):
@@ -176,6 +177,15 @@ def callback(fn):
     zenoh-python's own: that one is not a daemon and would keep a failed process from exiting)."""
 
     return zenoh.handlers.Callback(fn, indirect=False)
+
+
+def watch_supervisor(session, on_gone):
+    """Call ``on_gone()`` (on a Zenoh thread) when the run's supervisor's liveliness token goes: how a node
+    started elsewhere (``--external``), with no parent process to die with, learns that the run is over."""
+    def seen(sample):
+        if sample.kind == zenoh.SampleKind.DELETE:
+            on_gone()
+    return session.liveliness().declare_subscriber(f"{ALIVE}/supervisor", seen)
 
 
 def declare_alive(session, role: str):
