@@ -45,7 +45,8 @@ CAN_MAX_DATA = 64
 
 # event kinds the bench uses on '/events' (free text is allowed; these are the stable names)
 EVENT_KINDS = ("run_start", "run_end", "fault_start", "fault_end", "watchdog_trip", "safe_state", "mode_switch",
-               "relief_open", "relief_close", "cavitation", "overrun", "frame_timeout", "process_exit", "note")
+               "relief_open", "relief_close", "cavitation", "overrun", "frame_timeout", "process_exit", "foreign_command",
+               "note")
 
 
 @dataclass(frozen=True)

@@ -225,7 +225,8 @@ def test_malformed_frames_are_counted_and_ignored(tmp_path):
     assert sup.returncode == 0, err
     s = json.loads((out / "summary.json").read_text())
     errors = s["bus"]["plant"]["errors"]
-    assert errors.get("bad_length", 0) == 50 and errors.get("unknown_id", 0) == 50
+    assert errors.get("unknown_id", 0) == 50                  # the short command frames: not the controller's
+    assert list(s["safety"]["foreign_command_frames"].values()) == [50]
     assert s["safety"]["watchdog_trips"] == 0
 
 

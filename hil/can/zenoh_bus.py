@@ -22,7 +22,11 @@ or more frames (``send_batch`` puts a whole I/O period's frames in one sample). 
     u8 version (1), then per frame: u8 flags, u8 length, u32 arbitration id, f64 timestamp [s], length bytes
     flags: 1 extended id, 2 FD, 4 bit rate switch, 8 error state indicator, 16 remote, 32 error frame
 
-Samples that do not parse are counted (``statistics().malformed``) and dropped. ``statistics()`` gives frames
+Samples that do not parse are counted (``statistics().malformed``) and dropped. Every sample carries its
+publisher's Zenoh source information (the publisher's global id, whose ``zid`` is the sending session, and a
+sequence number counting the samples it sent); ``admit_only(ids, zid)`` makes the bus take the frames of those
+arbitration ids from that session only, in sequence: the others (another session's, a sample without source
+information, a replayed or duplicated one) are set aside on ``take_foreign()`` with their sender. ``statistics()`` gives frames
 and bytes per second and the load the frames would make on a real CAN FD bus (``hil.can.stats``).
 
 Close buses (``shutdown()``, a ``with`` block, python-can's tools do it): the session is closed there; any
@@ -195,6 +199,11 @@ class ZenohBus(can.BusABC):
         self._stats = StatisticsCounter(float(bitrate or NOMINAL_BITRATE), float(data_bitrate or DATA_BITRATE))
         self._send_lock = threading.Lock()
         self._closed = False
+        self._sn = 0
+        self._guard_ids: frozenset | None = None
+        self._guard_zid = ""
+        self._guard_sn = -1
+        self.foreign: collections.deque = collections.deque(maxlen=100_000)
         where = zenoh.Locality.ANY if self._own else zenoh.Locality.REMOTE
         try:
             self._pub = self._session.declare_publisher(
@@ -208,6 +217,8 @@ class ZenohBus(can.BusABC):
         except Exception:
             self._session.close()
             raise
+        self._pub_id = self._pub.id
+        self.zid = str(self._session.zid())
         _open_buses.add(self)
         super().__init__(channel=key, can_filters=can_filters, **kwargs)
 
@@ -222,9 +233,17 @@ class ZenohBus(can.BusABC):
             self._stats.count_malformed()
             return
         out, stats, ch, rx_time = self._frames, self._stats, self.channel, self._receiver_time
+        guard = self._guard_ids
+        if guard is not None:
+            sender, why = self._admitted(sample.source_info)
         counted, lat = [], []
         for flags, n, aid, ts, payload in records:
             ext, fd, brs = bool(flags & F_EXT), bool(flags & F_FD), bool(flags & F_BRS)
+            if guard is not None and why and aid in guard:
+                self.foreign.append((sender, why, can.Message(
+                    timestamp=now, arbitration_id=aid, is_extended_id=ext, is_fd=fd, bitrate_switch=brs, dlc=n,
+                    data=payload, channel=ch, is_rx=True, check=False)))
+                continue
             out.append(can.Message(timestamp=now if rx_time else ts, arbitration_id=aid, is_extended_id=ext,
                                    is_remote_frame=bool(flags & F_RTR), is_error_frame=bool(flags & F_ERR),
                                    is_fd=fd, bitrate_switch=brs, error_state_indicator=bool(flags & F_ESI),
@@ -237,6 +256,35 @@ class ZenohBus(can.BusABC):
             for _ in range(len(out) - self._queue_size):
                 out.popleft()
                 stats.count_overrun()
+
+    def admit_only(self, ids, zid: str) -> None:
+        """Take frames with these arbitration ids only from the session ``zid``, its samples in sequence; the
+        others go to ``foreign`` (``take_foreign``). The board's command authority: it obeys its controller."""
+        self._guard_ids = frozenset(int(i) for i in ids)
+        self._guard_zid = str(zid)
+        self._guard_sn = -1
+
+    def _admitted(self, info) -> tuple[str, str]:
+        """(sender, "") for a sample of the admitted session in sequence, else (sender, why not)."""
+        if info is None:
+            return "unidentified", "no source information"
+        sid = info.source_id
+        sender = str(sid.zid)
+        if sender != self._guard_zid:
+            return sender, "not the run's controller"
+        sn = info.source_sn
+        if sn <= self._guard_sn:
+            return sender, "replayed or duplicated sample"
+        self._guard_sn = sn
+        return sender, ""
+
+    def take_foreign(self) -> list:
+        """The frames set aside since the last call: (sender zid, why, can.Message)."""
+        out = []
+        foreign = self.foreign
+        while foreign:
+            out.append(foreign.popleft())
+        return out
 
     def _drain(self) -> None:
         """Every sample waiting in the FIFO -> frames (never blocks)."""
@@ -327,7 +375,8 @@ class ZenohBus(can.BusABC):
             return
         sample = b"".join(parts)
         with self._send_lock:
-            self._pub.put(sample)
+            self._sn += 1
+            self._pub.put(sample, source_info=zenoh.SourceInfo(self._pub_id, self._sn))
             self._last_tx = time.monotonic()
         self._stats.count_many(True, counted)
         if self.tap is not None:

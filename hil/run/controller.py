@@ -105,6 +105,7 @@ class ControllerNode(Node):
         self.dt = float(P["simulation"]["integration"]["io_period_s"])
         self.io = BoardIO(CanLink(self.bus, batch=self.lockstep, lockstep=self.lockstep,
                                   first_frame_timeout=cfg.frame_timeout_s))
+        self.identity_token = topics.declare_identity(self.session, "controller")
         self.token = topics.declare_alive(self.session, "controller")
         want = {"plant"} | ({"recorder"} if cfg.record else set())
         topics.wait_for(self.session, want, cfg.startup_timeout_s, "controller")

@@ -38,6 +38,7 @@ from hil.board.truth import TruthSampler
 from recordings import channels as C
 from hil.can.netem import CanFaultFilter
 from hil.run import faulting
+from machine.can.catalogue import BY_ID, FRAMES
 from plant_rt.faults import FaultInjector
 from hil.board.modbus_server import ModbusBoardServer
 
@@ -78,6 +79,7 @@ class PlantNode(Node):
         self.p_min_chamber = np.inf
         self.status = "ok"
         self.periods_run = 0
+        self.foreign: dict[str, int] = {}
 
     # ------------------------------------------------------------------ helpers
     def t_ns(self) -> int:
@@ -95,8 +97,26 @@ class PlantNode(Node):
         self.events.append(rec)
         self.rec.publish_json("/events", self.t_ns(), rec)
 
+    def _admit_controller(self) -> None:
+        """Command authority: the board takes the controller's frames (catalogue sender Controller) from the
+        session that announced itself as the run's controller only (``ZenohBus.admit_only``)."""
+        zid = topics.identity_of(self.session, "controller", self.cfg.startup_timeout_s)
+        self.bus.admit_only([f.frame_id for f in FRAMES if f.sender == "Controller"], zid)
+
+    def _take_foreign(self) -> None:
+        """Frames the bus set aside (another session's, replayed): counted per sender, an event at the first and
+        at every 1000th; none is applied."""
+        for sender, why, msg in self.bus.take_foreign():
+            n = self.foreign[sender] = self.foreign.get(sender, 0) + 1
+            if n == 1 or n % 1000 == 0:
+                frame = BY_ID.get(msg.arbitration_id)
+                self.event("foreign_command", sender=sender, why=why, count=n,
+                           frame=frame.name if frame else f"0x{msg.arbitration_id:03X}",
+                           message=f"{n} command frame(s) from session {sender} not applied: {why}")
+
     def _step(self) -> None:
         """Faults whose time has come, then one I/O period of the board (frames published)."""
+        self._take_foreign()
         for ev in self.injector.before_period():
             self._fault_event(ev)
         self.cb.step()
@@ -143,6 +163,7 @@ class PlantNode(Node):
         try:
             want = {"controller"} | ({"recorder"} if cfg.record else set())
             topics.wait_for(self.session, want, cfg.startup_timeout_s, "plant")
+            self._admit_controller()
             print("ready", flush=True)
             self.event("run_start", message=f"plant {cfg.time}, {self.n} periods of {self.dt * 1e3:g} ms")
             self._record(0.0, 0.0, float("nan"), 0.0, False)
@@ -266,7 +287,10 @@ class PlantNode(Node):
             "pressure_MPa": {"max": self.p_max / 1e6, "min_chamber": self.p_min_chamber / 1e6},
             "cavitation_s": {"lift": float(s[L.S_CAV] + s[L.S_CAV + 1]), "tilt": float(s[L.S_CAV + 2] + s[L.S_CAV + 3])},
             "safety": {"watchdog_trips": self.cb.watchdog_trips, "relief_events": self.truth.relief_events,
-                       "relief_volume_l": (s[L.S_RELIEF:L.S_RELIEF + 3] * 1e3).tolist()},
+                       "relief_volume_l": (s[L.S_RELIEF:L.S_RELIEF + 3] * 1e3).tolist(),
+                       "foreign_command_frames": dict(self.foreign),
+                       "violations": [f"{n} command frames from session {who} (not the run's controller or out "
+                                      f"of sequence), none applied" for who, n in self.foreign.items()]},
             "bus": {"errors": dict(self.cb.errors), "ignored": dict(self.cb.ignored),
                     "frames_received": self.cb.frames_received},
             "timing": {"period_jitter_us_p99": p99(tm["jitter_us"]), "latency_us_p99": p99(tm["latency_us"]),

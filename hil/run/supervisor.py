@@ -358,6 +358,8 @@ def print_summary(s: dict, stream=sys.stdout) -> None:
     sf = s.get("safety") or {}
     print(f"safety: watchdog trips {sf.get('watchdog_trips')}, relief events {sf.get('relief_events')}; "
           f"faults {len(s.get('faults') or [])}", file=stream)
+    for v in sf.get("violations") or []:
+        print(f"safety violation: {v}", file=stream)
 
 
 def arguments(ap) -> None:

@@ -11,7 +11,8 @@ Every node of a run opens one Zenoh session (the bus's, ``ZenohBus.session``) an
   the recorder then need not receive the 1 kHz bus, ``RunConfig.record_can``);
 * ``hil/rec/<topic>``: one record, ``<q publish_time_ns`` + the payload; e.g. ``hil/rec/plant/truth`` is the
   '/plant/truth' channel (``hil replay`` republishes recorded channels this way);
-* ``hil/alive/<role>``: a liveliness token per process (plant, controller, recorder): who is there;
+* ``hil/alive/<role>``: a liveliness token per process (plant, controller, recorder, supervisor): who is there;
+* ``hil/node/<role>/<zid>``: which Zenoh session speaks for a role (the controller's: the board's command authority);
 * ``hil/service/<name>/<port>``: a liveliness token per service a process offers, e.g. the plant's Modbus TCP
   server on the port the OS gave it (no port chosen in advance that another run could take meanwhile);
 * ``hil/result/<role>``: a process's result (JSON) for the supervisor, acknowledged on
@@ -38,6 +39,7 @@ from recordings.schemas import json_encode
 
 REC = "hil/rec"
 ALIVE = "hil/alive"
+NODE = "hil/node"
 SERVICE = "hil/service"
 RESULT = "hil/result"
 _T = struct.Struct("<q")
@@ -191,6 +193,27 @@ def watch_supervisor(session, on_gone):
 def declare_alive(session, role: str):
     """This process's liveliness token (undeclared when the session closes or the process dies)."""
     return session.liveliness().declare_token(f"{ALIVE}/{role}")
+
+
+def declare_identity(session, role: str):
+    """Announce which Zenoh session speaks for ``role`` (``hil/node/<role>/<zid>``): the board obeys the command
+    frames of the controller's session only (``ZenohBus.admit_only``)."""
+    return session.liveliness().declare_token(f"{NODE}/{role}/{session.zid()}")
+
+
+def identity_of(session, role: str, timeout: float = 5.0) -> str:
+    """The zid of the session that announced ``role``; TimeoutError when none did within ``timeout``, ValueError
+    when more than one did (two controllers on one run)."""
+    end = time.monotonic() + timeout
+    while True:
+        zids = _token_leaves(session, f"{NODE}/{role}/*", 0.3)
+        if len(zids) > 1:
+            raise ValueError(f"{len(zids)} sessions announce themselves as the run's {role}: {', '.join(sorted(zids))}")
+        if zids:
+            return zids.pop()
+        if time.monotonic() >= end:
+            raise TimeoutError(f"no {role} announced its session on the bench within {timeout:g} s")
+        time.sleep(0.05)
 
 
 def declare_service(session, name: str, port: int):
