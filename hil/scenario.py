@@ -122,7 +122,7 @@ def _schema() -> dict[str, dict[str, _Field]]:
     """The sections and their fields, in file order (imported lazily: the choices live in heavy modules)."""
     from controllers.trajectory import DIRECTIONS, SPEEDS
     from hil.lockstep import CONTROLLERS
-    from machine.layout import ACTUATORS
+    from machine.catalogue import ACTUATORS
     from plant_rt.plant import SUPPLY_TYPES, VALVE_TYPES
 
     points = tuple(k[:-2] for k in hil_params.load()["boom"]["test_points"] if k.endswith("_m"))
@@ -485,7 +485,7 @@ class Scenario:
     def trajectory(self, P: dict):
         """The reference of [trajectory]: a Circle, Steps or Trapezoid on the boom of ``P``."""
         from controllers.trajectory import Circle, Kinematics, Steps, Trapezoid
-        from machine.layout import ACTUATORS
+        from machine.catalogue import ACTUATORS
 
         tr = self.data["trajectory"]
         if tr["kind"] == "circle":
