@@ -1,10 +1,11 @@
 """Closed loop in one process: plant + mock board + in-memory drivers + the controller stack, lockstep.
 
-Per 1 ms I/O period the controller stack (``hil.stack``: the thesis's controllers behind the drivers)
-runs on the board's latest sensor frame, then the board advances the plant one period. The controllers see
-only the drivers. Deterministic: the same spec and seed give bit-identical results. Plant, board, sensor and controller-timing
-faults (``faults=``, ``machine.faults.Fault``s) act as in ``hil run``; bus faults need the bench bus. The same stack runs
-in the controller process of ``hil run`` with the CAN backend instead (``hil.run``).
+Per 1 ms I/O period the controller stack (``hil.stack``: the thesis's controllers behind the drivers, then
+the bench's meter) runs on the board's latest sensor frame, then the board advances the plant one period. The
+controllers see only the drivers. Deterministic: the same spec and seed give bit-identical results. Plant,
+board, sensor and controller-timing faults (``faults=``, ``machine.faults.Fault``s) act as in ``hil run``; bus
+faults need the bench bus. The same stack runs in the controller process of ``hil run`` with the CAN backend
+instead (``hil.run``).
 """
 
 from __future__ import annotations
@@ -16,8 +17,9 @@ import numpy as np
 
 from drivers.memory import InMemoryIO
 from machine import params
-from hil.stack import CONTROLLERS, VALVES_OF, ControllerStack, lowest_natural_frequency, trajectory_of
-from hil import stack as _stack
+from controllers.thesis import CONTROLLERS, VALVES_OF, lowest_natural_frequency
+from hil import meter
+from hil.stack import ControllerStack, trajectory_of
 from machine import boom
 from machine import layout as L
 from plant_rt.board import MockIOBoard
@@ -65,7 +67,7 @@ class Result:
 
     def tracking(self) -> dict:
         """RMS and max position error of each actuator while the reference moves [mm]."""
-        return _stack.tracking(self.log)
+        return meter.tracking(self.log)
 
 
 def build_plant(spec: RunSpec, P: dict, x0) -> Plant:
@@ -108,21 +110,22 @@ class ClosedLoop:
         hook = (lambda t: not self.timing.skip_step(t)) if self.timing is not None and self.timing.faults else None
         self.stack = ControllerStack(spec, P, self.io, home=x0, prop_maps=prop_maps,
                                      io_period=self.plant.io_period, step_hook=hook)
-        self.traj, self.duration, self.motion_dt = self.stack.traj, self.stack.duration, self.stack.motion_dt
+        self.traj, self.duration = self.stack.traj, self.stack.duration
+        self.motion_dt = self.stack.controller.motion_dt
 
     @property
     def valve_ctl(self):
-        return self.stack.valve_ctl
+        return self.stack.controller.valve_ctl
 
     @property
     def dhpms(self):
-        return self.stack.dhpms
+        return self.stack.controller.dhpms
 
     # ------------------------------------------------------------------ one run
     def run(self, progress=None) -> Result:
         stack, plant, board = self.stack, self.plant, self.board
         n = stack.n_periods
-        rows = np.zeros((n, _stack.LOOP_WIDTH))
+        rows = np.zeros((n, meter.LOOP_WIDTH))
         wall = time.perf_counter()
         inj, timing, events = self.injector, self.timing, self.fault_events
         for k in range(n):
@@ -135,12 +138,14 @@ class ClosedLoop:
             if progress is not None and k % 500 == 0:
                 progress(k * plant.io_period, self.duration)
         wall = time.perf_counter() - wall
+        stack.close()
         e = plant.energy()
         energy = {"E_PM": e["E_PM"], "E_IN": float(e["E_IN"].sum()), "E_OUT": float(e["E_OUT"].sum()),
                   "E_IN_lines": e["E_IN"].tolist(), "E_OUT_cylinders": e["E_OUT"].tolist()}
-        return Result(self.spec, np.arange(n) * plant.io_period, _stack.log_of(rows), energy,
-                      stack.energy_measured(), e["losses"], wall,
-                      {"cavitation_s": plant.s[L.S_CAV:L.S_CAV + 4].tolist(), "mode_name": stack.mode_name,
+        return Result(self.spec, np.arange(n) * plant.io_period, meter.log_of(rows), energy,
+                      stack.meter.energy(), e["losses"], wall,
+                      {"cavitation_s": plant.s[L.S_CAV:L.S_CAV + 4].tolist(),
+                       "mode_name": stack.controller.mode_name,
                        "fault_events": list(events)})
 
 
@@ -148,7 +153,7 @@ def summary(result: Result) -> dict:
     """The run's figures (energies, losses, tracking, modes, pressures, cavitation, timing, scenario)."""
     r = result
     dt = float(r.t[1] - r.t[0]) if len(r.t) > 1 else 0.0
-    modes = _stack.mode_times(r.log, dt, r.extra.get("mode_name"))
+    modes = meter.mode_times(r.log, dt, r.extra.get("mode_name"))
     p_ch = np.concatenate([r.log["pA"], r.log["pB"]], axis=1)
     cav = r.extra["cavitation_s"]
     sim_s = float(len(r.t) * dt)
@@ -175,7 +180,7 @@ def write_recording(result: Result, path) -> None:
     s = summary(result)
     log = result.log
     rows = np.concatenate([log[n] if n != "moving" else log[n][:, None].astype(float)
-                           for n, _ in _stack.LOOP_SIGNALS], axis=1)
+                           for n, _ in meter.LOOP_SIGNALS], axis=1)
     with Recorder(path, epoch="sim") as rec:
         rec.metadata("scenario", {k: str(v) for k, v in s["scenario"].items()})
         h = C.STANDARD[C.LOOP].declare(rec)

@@ -134,7 +134,7 @@ class Recording:
     board: dict[int, list]                  # period k -> the board's frames received before period k
     controller: dict[int, list]             # period k -> the controller's frames of period k (to Sync(k))
     loop_t_ns: np.ndarray                   # '/loop' message times
-    loop: np.ndarray                        # '/loop' rows (hil.stack.LOOP_SIGNALS order)
+    loop: np.ndarray                        # '/loop' rows (hil.meter.LOOP_SIGNALS order)
     notes: list[str]
 
     @property
@@ -152,7 +152,7 @@ def read_recording(path, codec=None) -> Recording:
     readable lockstep recording of ``hil run``."""
     from drivers.replay_backend import message_of
     from machine.can.codec import FrameError, default_codec
-    from hil.stack import LOOP_SIGNALS, LOOP_WIDTH
+    from hil.meter import LOOP_SIGNALS, LOOP_WIDTH
     from recordings.reader import Reader, RecordingError
 
     codec = codec or default_codec()
@@ -274,7 +274,7 @@ class _Compare:
 
     def loop(self, recorded: dict, rows: np.ndarray) -> int:
         """'/loop' rows of the rerun against the recorded ones; returns the number of fields compared."""
-        from hil.stack import LOOP_SIGNALS
+        from hil.meter import LOOP_SIGNALS
 
         names = []
         for name, width in LOOP_SIGNALS:
@@ -318,7 +318,8 @@ def rerun(path, sets=(), *, counters: bool = False) -> Report:
     from machine.faults import TimingFaults
     from hil.run import faulting
     from hil.run.controller import lockstep_period
-    from hil.stack import LOOP_WIDTH, ControllerStack, trajectory_of
+    from hil.meter import LOOP_WIDTH
+    from hil.stack import ControllerStack, trajectory_of
 
     codec = default_codec()
     rec = read_recording(path, codec)
@@ -376,6 +377,7 @@ def rerun(path, sets=(), *, counters: bool = False) -> Report:
         io.sync(n)
         cmp.frames_of(n, rec.controller.get(n, ()), io.take_sent())
     loop_fields = cmp.loop(rec.loop_rows(dt), rows)
+    stack.close()
     io.close()
     return Report(recording=os.fspath(path), sets=list(sets), dt_s=dt, periods=n, frames=cmp.frames,
                   signals=len(cmp.signals), loop_fields=loop_fields, differences=cmp.result(), notes=notes)

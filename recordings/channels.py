@@ -155,7 +155,7 @@ TIMING_FIELDS: dict[str, str] = {
     "lockstep": "bool",
 }
 
-# the controller stack's record of every I/O period (hil.stack.LOOP_SIGNALS): references, measurements, modes
+# the controller stack's record of every I/O period (hil.meter.LOOP_SIGNALS): references, measurements, modes
 LOOP_FIELDS: dict[str, str] = {
     "x_ref": _arr("f8", 2), "x": _arr("f8", 2), "v": _arr("f8", 2), "v_cst": _arr("f8", 2),
     "pA": _arr("f8", 2), "pB": _arr("f8", 2), "p_line": _arr("f8", 2), "p_ref": _arr("f8", 2),

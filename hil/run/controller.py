@@ -17,57 +17,18 @@ Records '/loop' (references, measurements, modes per period), '/controller/mbc' 
 
 from __future__ import annotations
 
-import math
 import sys
 import time
 
 import numpy as np
 
 from hil.run import topics
-from hil.stack import LOOP_SLICES
+from hil import meter
+from hil.meter import LOOP_SLICES
 from hil.run.config import RunConfig, realtime_priority, write_result
 from hil.run.process import Node, node_main, realtime_loop, wait_until, while_alive
 
 RUNNING, STOPPING = 1, 2
-
-
-def _mbc_vector(stack, x, v) -> list:
-    """'/controller/mbc' fields (recordings.channels.CONTROLLER_MBC_FIELDS) from the valve controller's
-    last output; what a controller does not have is NaN (0 for integers)."""
-    out = stack.out
-    acts = (out["lift"], out["tilt"]) if out is not None and not hasattr(out, "spool") else (None, None)
-
-    def g(o, name, default=math.nan):
-        return float(getattr(o, name, default)) if o is not None else default
-
-    vec = [stack.io_time]
-    vec += [int(g(o, "mode_target", 0)) for o in acts] + [int(g(o, "mode_actual", 0)) for o in acts]
-    vec += list(stack.x_ref) + [g(o, "v_ref", c) for o, c in zip(acts, stack.v_cst)]
-    vec += list(x) + list(v)
-    for o in acts:
-        vec += [g(o, "pA_est"), g(o, "pB_est")]
-    vec += list(stack.p_ref)
-    vec += [math.nan, math.nan]                                     # no flow reference as such (5.3)
-    vec += [g(o, "Q_est") for o in acts]
-    for o in acts:
-        vec += list(o.states) if o is not None else [0, 0, 0, 0]
-    vec += [g(o, "cost") for o in acts] + [0, 0]
-    return vec
-
-
-def _dhpms_vector(stack, p_line, speed, angle) -> list:
-    """'/controller/dhpms' fields: per piston its current stroke's line (+1/+2 pumping into line A/B,
-    -1/-2 motoring from it, 0 tank), the port valve windows' modes, references and measurements."""
-    from controllers.dhpms import A, B
-
-    d = stack.dhpms
-    modes = []
-    for i in range(d.n):
-        port = d.stroke_port[i]
-        sign = 1 if d.stroke_kind[i] == "pump" else -1
-        modes.append(sign * (1 if port == A else 2) if port in (A, B) else 0)
-    return [stack.io_time, *modes, *(np.asarray(d.cmd.mode) > 0), *stack.p_ref, *p_line, *stack.q_est,
-            *stack.q_est, math.nan, angle]
 
 
 def lockstep_period(io, stack, k: int, rows, io_faults, hb_every: int, seq: int | None = None):
@@ -92,7 +53,6 @@ class ControllerNode(Node):
 
     def __init__(self, cfg: RunConfig):
         from drivers.can_backend import CanIO
-        from hil import stack as S
         from hil.stack import ControllerStack, trajectory_of
         from recordings import channels as C
 
@@ -121,14 +81,12 @@ class ControllerNode(Node):
         self.mode_switches = 0
         self.stack = ControllerStack(spec, P, self.io, home=trajectory_of(spec, P)(0.0), io_period=self.dt,
                                      step_hook=self._motion_hook)
-        self.stack.io_time = 0.0
         self.n = self.stack.n_periods
         self.hb_every = max(1, int(round(cfg.heartbeat_s / self.dt)))
         self.loop_layout = C.STANDARD[C.LOOP].layout
-        self.mbc_layout = C.STANDARD[C.CONTROLLER_MBC].layout
-        self.dhpms_layout = C.STANDARD[C.CONTROLLER_DHPMS].layout
+        self.record_layouts = {topic: C.STANDARD[topic].layout for topic in (C.CONTROLLER_MBC, C.CONTROLLER_DHPMS)}
         self.timing_layout = C.STANDARD[C.TIMING].layout
-        self.rows = np.zeros((self.n, S.LOOP_WIDTH))
+        self.rows = np.zeros((self.n, meter.LOOP_WIDTH))
         self.timing = {"jitter_us": [], "compute_us": [], "wait_us": [], "overruns": 0}
         self.status = "ok"
         self.slow_io = None
@@ -169,30 +127,23 @@ class ControllerNode(Node):
         for a, name in enumerate(("lift", "tilt")):
             if modes[a] != prev[a]:
                 ev = {"kind": "mode_switch", "t_s": k * self.dt, "source": "controller", "actuator": name,
-                      "from": self.stack.mode_name(prev[a]), "to": self.stack.mode_name(modes[a])}
+                      "from": self.stack.controller.mode_name(prev[a]),
+                      "to": self.stack.controller.mode_name(modes[a])}
                 self.mode_switches += 1
                 self.rec.publish_json("/events", self._stamp(k), ev)
 
     def _publish(self, k: int, row) -> None:
-        stack = self.stack
         self._fault_events()
         self._mode_events(k, row)
         t = self._stamp(k)
-        stack.io_time = k * self.dt
         if not self.cfg.record:
             return
         self.rec.publish("/loop", t, self.loop_layout.encode(row))
-        if k % stack.every == 0 and stack.out is not None:
-            x, v = row[LOOP_SLICES["x"]], row[LOOP_SLICES["v"]]
-            self.rec.publish("/controller/mbc", t, self.mbc_layout.encode(_mbc_vector(stack, x, v)))
-        if stack.dhpms.decisions != self._decisions:
-            self._decisions = stack.dhpms.decisions
-            self.rec.publish("/controller/dhpms", t, self.dhpms_layout.encode(
-                _dhpms_vector(stack, row[LOOP_SLICES["p_line"]], *stack.shaft)))
+        for topic, values in self.stack.controller.records(k).items():   # '/controller/mbc', '/controller/dhpms'
+            self.rec.publish(topic, t, self.record_layouts[topic].encode(values))
         self.rec.end_period()                              # the records (and events) go out in batches
 
     def run(self) -> None:
-        self._decisions = 0
         try:
             self._slow_io_start()
             print("ready", flush=True)
@@ -288,11 +239,10 @@ class ControllerNode(Node):
         io.heartbeat(STOPPING)
 
     def result(self) -> dict:
-        from hil import stack as S
         from hil.run import faulting
 
         done = self.rows[:max(self.k, 1)]
-        log = S.log_of(done)
+        log = meter.log_of(done)
         tm = self.timing
 
         def p99(x):
@@ -302,10 +252,9 @@ class ControllerNode(Node):
             "status": self.status, "periods": int(self.k), "sim_s": self.k * self.dt,
             "loop_wall_s": getattr(self, "loop_wall_s", None),
             "scheduling": getattr(self, "scheduling", "normal scheduling (lockstep)"),
-            "tracking": S.tracking(log), "modes": S.mode_times(log, self.dt, self.stack.mode_name),
-            "energy_measured_kJ": {k: v / 1e3 for k, v in self.stack.energy_measured().items()},
-            "motion_steps": self.stack.motion_steps, "mode_switches": self.mode_switches,
-            "skipped_steps": self.stack.skipped_steps,
+            "tracking": meter.tracking(log), "modes": meter.mode_times(log, self.dt, self.stack.controller.mode_name),
+            "energy_measured_kJ": {k: v / 1e3 for k, v in self.stack.meter.energy().items()},
+            **self.stack.controller.counts(), "mode_switches": self.mode_switches,
             "bus": {"errors": dict(self.io.errors), "frames_received": self.io.link.frames_received},
             "timing": {"period_jitter_us_p99": p99(tm["jitter_us"]), "compute_us_p99": p99(tm["compute_us"]),
                        "compute_us_mean": float(np.mean(tm["compute_us"])) if tm["compute_us"] else None,
@@ -330,6 +279,7 @@ class ControllerNode(Node):
             self.close()
 
     def close(self) -> None:
+        self.stack.close()
         self.token.undeclare()
         self.io.close()
         self.bus.shutdown()

@@ -84,7 +84,7 @@ class WindowStats:
 
 def tracking_effects(faults, log: dict, dt: float) -> list[dict]:
     """Per fault, the tracking error while it was active against the second before it [mm]."""
-    from hil.stack import tracking
+    from hil.meter import tracking
 
     n = len(log["x"])
     t = np.arange(n) * dt

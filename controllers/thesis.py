@@ -1,0 +1,195 @@
+"""The thesis's controllers composed per I/O period behind one ``Controller`` (controllers.base).
+
+Per I/O period (``period(k)``, t = k dt), on the sensor frame the drivers hold: valve controller signal
+processing (5.3.1); DHPMS controller (5.5) on the measured shaft angle and line pressures with the valve
+controller's supply pressure references and flow estimates; every motion-control step (20 ms, or 40 ms): the
+reference (trajectory after inverse kinematics) -> upper-level position control (5.1) -> valve controller
+(MBC 5.3, emulated proportional 6.1.5 or proportional 5.2) -> valve commands.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from controllers.base import Controller
+from controllers.dhpms import A, B, DHPMSController
+from controllers.emulated_prop import EmulatedPropController
+from controllers.mbc.controller import ActuatorMeasurement, MBCController
+from controllers.position import PositionController
+from controllers.prop_valve import ProportionalValveController
+from machine import boom
+from machine import catalogue
+from machine import params
+
+# controller -> its MBC variant (None: not an MBC); controller -> the valves it drives
+CONTROLLERS = {"mbc_orig": "MBC_Orig", "mbc_two_act": "MBC_TwoActMod", "mbc_pres_tank": "MBC_PresTankMod",
+               "emulated_prop": None, "proportional": None}
+VALVES_OF = {"mbc_orig": "dvs", "mbc_two_act": "dvs", "mbc_pres_tank": "dvs", "emulated_prop": "dvs",
+             "proportional": "proportional"}
+
+
+def lowest_natural_frequency(P: dict, m_load: float = 200.0) -> float:
+    """Lowest natural frequency [rad/s] of the boom with 200 kg over the circle and the test points
+    (the controller design point of 5.1, from the eq. 10 linearised model)."""
+    g = boom.geometry_vector(P)
+    pts = list(boom.circle_points(P, 36)) + [P["boom"]["test_points"]["high_frequency_m"],
+                                               P["boom"]["test_points"]["low_frequency_m"]]
+    return min(float(boom.natural_frequencies(P, *boom.tip_inverse(g, float(x), float(y)), m_load)[0])
+               for x, y in pts)
+
+
+class ThesisController(Controller):
+    """Position control, valve controller and DHPMS controller of one of ``CONTROLLERS`` on one ``BoardIO``.
+
+    ``kind``: a key of ``CONTROLLERS``; ``supply``: 'independent' or 'common'; ``reference(t) -> (x1, x2)``:
+    the cylinder position reference [m]; ``dt``: the I/O period [s]; ``motion_dt``: the motion-control step
+    [s] (None: control.rates.motion_s); ``prop_maps``: the proportional valves' command-to-velocity maps
+    (``controllers.prop_valve.VelocityMap`` per actuator, measured on the machine by the bench), needed by
+    'proportional'; ``step_hook(t) -> bool``: asked before each motion-control step, False skips that step
+    (a controller-host timing fault). ``position``, ``valve_ctl``, ``dhpms`` are its parts, ``out`` the valve
+    controller's last output.
+    """
+
+    def __init__(self, io, P: dict, kind: str, supply: str, reference, dt: float, motion_dt: float | None = None,
+                 prop_maps=None, step_hook=None):
+        if kind not in CONTROLLERS:
+            raise params.ParameterError(f"system.controller must be one of {', '.join(CONTROLLERS)}; got {kind!r}")
+        super().__init__(io)
+        self.P, self.kind, self.dt = P, kind, dt
+        self.motion_dt = motion_dt or P["control"]["rates"]["motion_s"]
+        self.every = max(1, int(round(self.motion_dt / self.dt)))
+        self.reference = reference
+        self.step_hook = step_hook
+        self.common = supply == "common"
+        self.dhpms = DHPMSController(P, common_supply=self.common)
+        omega_min = P["control"]["position"]["omega_min_rad_s"] or lowest_natural_frequency(P)
+        self.position = PositionController.from_params(P, omega_min=omega_min, ts=self.motion_dt)
+        if CONTROLLERS[kind]:
+            self.valve_ctl = MBCController(P, CONTROLLERS[kind], supply, motion_dt=self.motion_dt)
+        elif kind == "emulated_prop":
+            self.valve_ctl = EmulatedPropController(P, supply)
+        else:
+            if prop_maps is None:
+                raise ValueError("the proportional controller needs the valves' velocity maps (prop_maps)")
+            self.valve_ctl = ProportionalValveController.from_params(P, prop_maps, self.common)
+        self.p_ref = np.full(2, P["mbc"]["pressure"]["supply_standby_Pa"])
+        self.q_est = np.zeros(2)
+        self.x_ref = np.array(reference(0.0), float)
+        self.motion_steps = self.skipped_steps = 0
+        self.out = None
+        self._measured = (np.zeros(2), np.zeros(2), np.zeros(2), math.nan)   # x, v, p_line, shaft angle
+        self._decisions = 0
+
+    def mode_name(self, number: int) -> str:
+        """The name of an actual-mode number (Table 3; the proportional controllers have no modes)."""
+        variant = getattr(self.valve_ctl, "variant", None)
+        if variant is None or not hasattr(variant, "name_of"):
+            return "none"
+        return variant.name_of(number)
+
+    def period(self, k: int) -> None:
+        io, t = self.io, k * self.dt
+        p = io.pressures.read_array()
+        x = io.encoders.positions()
+        v = io.encoders.velocities()
+        speed = io.torque_speed.speed()
+        angle = io.torque_speed.angle()
+        p_line = p[0:2]
+        pt = p[6]
+        self._measured = (x, v, p_line, angle)
+        if self.kind != "proportional":
+            meas = (ActuatorMeasurement(p_line[0], pt, p[2], p[3], v[0], x[0]),
+                    ActuatorMeasurement(p_line[0] if self.common else p_line[1], pt, p[4], p[5], v[1], x[1]))
+            self.valve_ctl.process(meas, t)
+        if not math.isnan(angle):
+            if self.dhpms.update(angle, speed, p_line, self.p_ref, self.q_est, pt):
+                io.dhpms.set_windows(self.dhpms.cmd.mode, self.dhpms.cmd.on, self.dhpms.cmd.off)
+        if k % self.every == 0:
+            if self.step_hook is None or self.step_hook(t):
+                self.x_ref = np.array(self.reference(t), float)
+                self.v_cst = self.position.step(self.x_ref, x)
+                self.mode_target, self.mode_actual = self._valve_step(self.v_cst, self.x_ref, x, p, t)
+                self.motion_steps += 1
+            else:
+                self.skipped_steps += 1
+
+    def _valve_step(self, v_cst, x_ref, x, p, t):
+        io = self.io
+        if self.kind == "proportional":
+            out = self.valve_ctl.step(v_cst, p_a=(p[2], p[4]), p_b=(p[3], p[5]))
+            io.prop.set_all(out.spool)
+            self.p_ref = out.pS_ref.copy()
+            q = out.Q_est
+            self.q_est = np.array([q.sum(), 0.0]) if self.common else q.copy()
+            self.out = out
+            return (0, 0), (0, 0)
+        if self.kind == "emulated_prop":
+            out = self.valve_ctl.step(x_ref, x, t)
+        else:
+            out = self.valve_ctl.step(v_cst, t)
+        self.out = out
+        on = np.zeros(catalogue.N_DVS, dtype=bool)
+        for a, name in enumerate(catalogue.ACTUATORS):
+            for d, u in enumerate(out[name].states):
+                for b in range(catalogue.BITS):
+                    on[a * 24 + d * 6 + b] = bool((int(u) >> b) & 1)
+        io.valves.set_all(on)
+        self.p_ref = np.array(out.pS_ref_line, float)
+        self.q_est = np.array(out.Q_est_line, float)
+        modes = getattr(out["lift"], "mode_target", 0), getattr(out["tilt"], "mode_target", 0)
+        actual = getattr(out["lift"], "mode_actual", 0), getattr(out["tilt"], "mode_actual", 0)
+        return modes, actual
+
+    def records(self, k: int) -> dict[str, list]:
+        """'/controller/mbc' every motion-control period once the valve controller has an output (its last
+        one), '/controller/dhpms' after each new DHPMS decision; on the measurements of the last period run."""
+        out = {}
+        if k % self.every == 0 and self.out is not None:
+            out["/controller/mbc"] = self._mbc_vector(k * self.dt)
+        if self.dhpms.decisions != self._decisions:
+            self._decisions = self.dhpms.decisions
+            out["/controller/dhpms"] = self._dhpms_vector(k * self.dt)
+        return out
+
+    def counts(self) -> dict[str, int]:
+        return {"motion_steps": self.motion_steps, "skipped_steps": self.skipped_steps}
+
+    def _mbc_vector(self, t: float) -> list:
+        """'/controller/mbc' fields (recordings.channels.CONTROLLER_MBC_FIELDS) from the valve controller's
+        last output; what a controller does not have is NaN (0 for integers)."""
+        out = self.out
+        x, v = self._measured[:2]
+        acts = (out["lift"], out["tilt"]) if not hasattr(out, "spool") else (None, None)
+
+        def g(o, name, default=math.nan):
+            return float(getattr(o, name, default)) if o is not None else default
+
+        vec = [t]
+        vec += [int(g(o, "mode_target", 0)) for o in acts] + [int(g(o, "mode_actual", 0)) for o in acts]
+        vec += list(self.x_ref) + [g(o, "v_ref", c) for o, c in zip(acts, self.v_cst)]
+        vec += list(x) + list(v)
+        for o in acts:
+            vec += [g(o, "pA_est"), g(o, "pB_est")]
+        vec += list(self.p_ref)
+        vec += [math.nan, math.nan]                                     # no flow reference as such (5.3)
+        vec += [g(o, "Q_est") for o in acts]
+        for o in acts:
+            vec += list(o.states) if o is not None else [0, 0, 0, 0]
+        vec += [g(o, "cost") for o in acts] + [0, 0]
+        return vec
+
+    def _dhpms_vector(self, t: float) -> list:
+        """'/controller/dhpms' fields (CONTROLLER_DHPMS_FIELDS): per piston its current stroke's line (+1/+2
+        pumping into line A/B, -1/-2 motoring from it, 0 tank), the port valve windows' modes, references
+        and measurements."""
+        d = self.dhpms
+        p_line, angle = self._measured[2:]
+        modes = []
+        for i in range(d.n):
+            port = d.stroke_port[i]
+            sign = 1 if d.stroke_kind[i] == "pump" else -1
+            modes.append(sign * (1 if port == A else 2) if port in (A, B) else 0)
+        return [t, *modes, *(np.asarray(d.cmd.mode) > 0), *self.p_ref, *p_line, *self.q_est,
+                *self.q_est, math.nan, angle]

@@ -1,0 +1,104 @@
+"""What the bench measures and records of a run, apart from the controller under test.
+
+Per I/O period, after the controller's period and on the same sensor frame (``Meter.period``): the energies
+of 7.3 integrated from the sensors (E_PM = sum torque speed dt at the prime mover, E_IN = sum p dV of the
+supply lines from the flow meters' counted volumes, E_OUT = sum F v dt of the cylinders) and the '/loop'
+record: the controller's reported signals (``controllers.base.Controller``: x_ref, v_cst, p_ref, its modes)
+beside the measurements. ``log_of``, ``tracking`` and ``mode_times`` turn the records into the run's figures.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from machine import catalogue
+
+# one period's record: name -> width (all float64); the '/loop' channel and Result.log use this order
+LOOP_SIGNALS = (("x_ref", 2), ("x", 2), ("v", 2), ("v_cst", 2), ("pA", 2), ("pB", 2), ("p_line", 2),
+                ("p_ref", 2), ("q_line", 2), ("mode_t", 2), ("mode_a", 2), ("moving", 1))
+LOOP_SLICES = {}
+_pos = 0
+for _name, _n in LOOP_SIGNALS:
+    LOOP_SLICES[_name] = slice(_pos, _pos + _n)
+    _pos += _n
+LOOP_WIDTH = _pos
+
+
+class Meter:
+    """The bench's measurements on one ``BoardIO``: energies and the '/loop' record.
+
+    ``dt``: the I/O period [s]; ``moving``: the (start, end) times [s] of the reference's motion (the
+    record's 'moving' flag, over which ``tracking`` is taken).
+    """
+
+    def __init__(self, io, P: dict, dt: float, moving: tuple[float, float]):
+        self.io, self.dt = io, dt
+        self.hold, self.t_end_move = moving
+        aa = math.pi / 4 * P["cylinders"]["common"]["bore_m"] ** 2
+        self.areas = (aa, aa - math.pi / 4 * P["cylinders"]["common"]["rod_m"] ** 2)
+        self.e_meas = {"E_PM": 0.0, "E_IN": np.zeros(2), "E_OUT": np.zeros(2)}
+        self._vol_prev = None
+        self.row = np.zeros(LOOP_WIDTH)
+
+    def period(self, k: int, ctl) -> np.ndarray:
+        """Measure I/O period ``k`` after the controller ``ctl`` ran it; returns its record (``LOOP_SIGNALS``
+        order; reused: copy it to keep it)."""
+        io, t, dt = self.io, k * self.dt, self.dt
+        p = io.pressures.read_array()
+        x = io.encoders.positions()
+        v = io.encoders.velocities()
+        speed = io.torque_speed.speed()
+        flows = io.flow.flows()
+        volumes = io.flow.volumes()
+        torque = io.torque_speed.torque()
+        p_line = p[0:2]
+        e = self.e_meas
+        e["E_PM"] += torque * speed * dt
+        if self._vol_prev is not None:                    # counted volume: exact to one pulse count
+            e["E_IN"] += p_line * (volumes - self._vol_prev)
+        self._vol_prev = volumes
+        force = np.array([p[2] * self.areas[0] - p[3] * self.areas[1], p[4] * self.areas[0] - p[5] * self.areas[1]])
+        e["E_OUT"] += force * v * dt
+        r, s = self.row, LOOP_SLICES
+        r[s["x_ref"]], r[s["x"]], r[s["v"]], r[s["v_cst"]] = ctl.x_ref, x, v, ctl.v_cst
+        r[s["pA"]] = (p[2], p[4])
+        r[s["pB"]] = (p[3], p[5])
+        r[s["p_line"]], r[s["p_ref"]], r[s["q_line"]] = p_line, ctl.p_ref, flows
+        r[s["mode_t"]], r[s["mode_a"]] = ctl.mode_target, ctl.mode_actual
+        r[s["moving"]] = float(self.hold <= t <= self.t_end_move)
+        return r
+
+    def energy(self) -> dict:
+        """The measured energies so far [J]: E_PM, E_IN (both lines), E_OUT (both cylinders)."""
+        e = self.e_meas
+        return {"E_PM": e["E_PM"], "E_IN": float(e["E_IN"].sum()), "E_OUT": float(e["E_OUT"].sum())}
+
+
+def log_of(rows: np.ndarray) -> dict:
+    """Result.log from a (n, LOOP_WIDTH) record array: name -> (n, 2) arrays, 'moving' boolean."""
+    log = {name: rows[:, LOOP_SLICES[name]] for name, _ in LOOP_SIGNALS if name != "moving"}
+    log["moving"] = rows[:, LOOP_SLICES["moving"]][:, 0] > 0.5
+    return log
+
+
+def tracking(log: dict) -> dict:
+    """RMS and max position error of each actuator while the reference moves [mm]."""
+    err = log["x_ref"] - log["x"]
+    moving = log["moving"]
+    e = err[moving] if moving.any() else err
+    return {"lift_rms_mm": float(np.sqrt(np.mean(e[:, 0] ** 2)) * 1e3),
+            "tilt_rms_mm": float(np.sqrt(np.mean(e[:, 1] ** 2)) * 1e3),
+            "lift_max_mm": float(np.abs(e[:, 0]).max() * 1e3), "tilt_max_mm": float(np.abs(e[:, 1]).max() * 1e3)}
+
+
+def mode_times(log: dict, dt: float, name_of=None) -> dict:
+    """Seconds spent in each actual mode, per actuator; ``name_of(number)`` names the mode (the MBC
+    variant's numbering of Table 3), else the number is the key."""
+    out = {}
+    for a, name in enumerate(catalogue.ACTUATORS):
+        m = log["mode_a"][:, a]
+        out[name] = {(name_of(int(k)) if name_of else str(int(k))): float((m == k).sum() * dt)
+                     for k in np.unique(m)}
+    return out

@@ -1,0 +1,84 @@
+"""The stack's two halves: the controller under test behind ``controllers.base.Controller`` and the bench's
+``hil.meter.Meter`` on the same sensor frame."""
+
+import numpy as np
+import pytest
+
+from controllers.base import Controller
+from drivers.memory import InMemoryIO
+from hil.lockstep import ClosedLoop, RunSpec, build_plant
+from hil.meter import LOOP_SLICES, Meter
+from machine import params
+from plant_rt.board import MockIOBoard
+from plant_rt.sensors import SensorBoard
+from recordings import channels as C
+
+P = params.load()
+
+
+class ClosedValves(Controller):
+    """A controller under test that keeps every valve closed and reports fixed signals."""
+
+    def __init__(self, io):
+        super().__init__(io)
+        self.x_ref = np.array([0.41, 0.36])
+        self.v_cst = np.array([0.01, -0.02])
+        self.p_ref = np.array([5e6, 6e6])
+        self.mode_target, self.mode_actual = (3, 4), (1, 2)
+        self.periods = 0
+
+    def period(self, k):
+        self.io.valves.close_all()
+        self.periods += 1
+
+
+def test_the_meter_records_the_controllers_signals_beside_its_measurements_and_integrates_the_energies():
+    spec = RunSpec(controller="mbc_orig")
+    plant = build_plant(spec, P, (0.40, 0.35))
+    board = MockIOBoard(plant, SensorBoard(P, 3))
+    io = InMemoryIO(board)
+    ctl, meter = ClosedValves(io), Meter(io, P, plant.io_period, (0.01, 0.02))
+    e_pm = 0.0
+    for k in range(40):
+        io.poll()
+        ctl.period(k)
+        row = meter.period(k, ctl).copy()
+        e_pm += io.torque_speed.torque() * io.torque_speed.speed() * plant.io_period
+        for name in ("x_ref", "v_cst", "p_ref"):
+            assert np.array_equal(row[LOOP_SLICES[name]], getattr(ctl, name))
+        assert tuple(row[LOOP_SLICES["mode_t"]]) == (3, 4) and tuple(row[LOOP_SLICES["mode_a"]]) == (1, 2)
+        assert np.array_equal(row[LOOP_SLICES["x"]], io.encoders.positions())
+        assert np.array_equal(row[LOOP_SLICES["p_line"]], io.pressures.read_array()[0:2])
+        assert row[LOOP_SLICES["moving"]][0] == float(10 <= k <= 20)
+        board.step()
+        board.commit()
+    assert ctl.periods == 40
+    assert e_pm != 0.0 and meter.energy()["E_PM"] == e_pm
+
+
+@pytest.mark.parametrize("controller", ["mbc_orig", "proportional"])
+def test_the_thesis_controllers_records_are_its_last_motion_step_and_each_new_dhpms_decision(controller):
+    loop = ClosedLoop(RunSpec(controller=controller, load_kg=100.0, duration_s=0.5), P)
+    stack = loop.stack
+    ctl = stack.controller
+    layouts = {t: C.STANDARD[t].layout for t in (C.CONTROLLER_MBC, C.CONTROLLER_DHPMS)}
+    mbc_at, dhpms = [], 0
+    for k in range(stack.n_periods):
+        row = stack.period(k).copy()
+        loop.board.step()
+        loop.board.commit()
+        for topic, values in ctl.records(k).items():
+            layouts[topic].encode(values)                     # the channel's fields, in order
+            if topic == C.CONTROLLER_MBC:
+                mbc_at.append(k)
+                assert values[0] == k * stack.dt
+                assert values[5:7] == list(row[LOOP_SLICES["x_ref"]])
+                assert values[9:13] == list(row[LOOP_SLICES["x"]]) + list(row[LOOP_SLICES["v"]])
+            else:
+                dhpms += 1
+                assert values[-10:-8] == list(row[LOOP_SLICES["p_ref"]])
+                assert values[-8:-6] == list(row[LOOP_SLICES["p_line"]])
+    assert mbc_at == list(range(0, stack.n_periods, ctl.every))
+    assert 0 < dhpms <= ctl.dhpms.decisions
+    assert ctl.counts() == {"motion_steps": len(mbc_at), "skipped_steps": 0}
+    assert C.CONTROLLER_DHPMS not in ctl.records(stack.n_periods - 1)   # no new decision since the last call
