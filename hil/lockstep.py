@@ -26,6 +26,10 @@ from machine import layout as L
 from plant_rt.board import MockIOBoard
 from plant_rt.plant import Plant, PlantConfig
 from plant_rt.sensors import SensorBoard
+from machine.faults import FaultError, TimingFaults
+from plant_rt.faults import FaultInjector
+from recordings import channels as C
+from recordings.writer import Recorder
 
 __all__ = ["CONTROLLERS", "VALVES_OF", "RunSpec", "Result", "ClosedLoop", "lowest_natural_frequency", "summary",
            "write_recording", "build_plant"]
@@ -100,9 +104,6 @@ class ClosedLoop:
         self.injector = self.timing = None
         self.fault_events: list = []
         if self.faults:
-            from machine.faults import FaultError, TimingFaults
-            from plant_rt.faults import FaultInjector
-
             bus = [str(f) for f in self.faults if f.where == "bus"]
             if bus:
                 raise FaultError(f"bus faults need the bench bus (hil run): {', '.join(bus)}")
@@ -179,8 +180,6 @@ def write_recording(result: Result, path) -> None:
     """Write a finished run to MCAP: the 1 kHz loop signals as one packed channel '/loop' (sample time =
     log time: lockstep runs are recorded in simulated time), the summary on '/summary' and the scenario as
     metadata."""
-    from recordings import channels as C
-    from recordings.writer import Recorder
 
     s = summary(result)
     log = result.log

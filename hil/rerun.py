@@ -35,6 +35,21 @@ import tempfile
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
+from drivers.replay_backend import message_of
+from machine.can.codec import FrameError, default_codec
+from hil.meter import LOOP_SIGNALS, LOOP_WIDTH
+from recordings.reader import Reader, RecordingError
+from machine import faults
+from hil import scenario as scn_mod
+from drivers.can_backend import STOPPING, BoardTimeout
+from drivers.base import BoardIO
+from drivers.replay_backend import ReplayLink
+from machine import params
+from hil.can.netem import CanFaultFilter
+from machine.faults import TimingFaults
+from hil.run import faulting
+from hil.run.controller import lockstep_period
+from hil.stack import ControllerStack, trajectory_of
 
 EXIT_IDENTICAL, EXIT_ERROR, EXIT_DIFFERENT = 0, 2, 3
 COUNTERS = frozenset({"Sync.Period", "ControllerHeartbeat.Counter", "DhpmsWindows0.Update",
@@ -149,10 +164,6 @@ class Recording:
 def read_recording(path, codec=None) -> Recording:
     """The scenario, the frames grouped by period and the '/loop' rows of ``path``; RerunError if it is not a
     readable lockstep recording of ``hil run``."""
-    from drivers.replay_backend import message_of
-    from machine.can.codec import FrameError, default_codec
-    from hil.meter import LOOP_SIGNALS, LOOP_WIDTH
-    from recordings.reader import Reader, RecordingError
 
     codec = codec or default_codec()
     try:
@@ -240,8 +251,6 @@ class _Compare:
         d.max_abs = max(d.max_abs, diff)
 
     def _group(self, msgs) -> dict[str, list]:
-        from machine.can.codec import FrameError
-
         out: dict[str, list] = {}
         for m in msgs:
             try:
@@ -273,7 +282,6 @@ class _Compare:
 
     def loop(self, recorded: dict, rows: np.ndarray) -> int:
         """'/loop' rows of the rerun against the recorded ones; returns the number of fields compared."""
-        from hil.meter import LOOP_SIGNALS
 
         names = []
         for name, width in LOOP_SIGNALS:
@@ -295,9 +303,6 @@ class _Compare:
 
 # ---------------------------------------------------------------------------------------------- the rerun
 def _scenario(text: str, sets):
-    from machine import faults
-    from hil import scenario as scn_mod
-
     with tempfile.NamedTemporaryFile("w", suffix=".toml", prefix="rerun-scenario-", delete=False) as f:
         f.write(text)
     try:
@@ -309,17 +314,6 @@ def _scenario(text: str, sets):
 def rerun(path, sets=(), *, counters: bool = False) -> Report:
     """Rerun the controllers on the recording ``path`` (``--set`` strings ``sets`` over its scenario) and
     compare; raises RerunError (bad file, realtime recording) or ParameterError (bad ``--set``)."""
-    from drivers.can_backend import STOPPING, BoardTimeout
-    from drivers.base import BoardIO
-    from drivers.replay_backend import ReplayLink
-    from machine import params
-    from machine.can.codec import default_codec
-    from hil.can.netem import CanFaultFilter
-    from machine.faults import TimingFaults
-    from hil.run import faulting
-    from hil.run.controller import lockstep_period
-    from hil.meter import LOOP_WIDTH
-    from hil.stack import ControllerStack, trajectory_of
 
     codec = default_codec()
     rec = read_recording(path, codec)

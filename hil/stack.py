@@ -14,6 +14,7 @@ from __future__ import annotations
 from controllers.thesis import VALVES_OF, ThesisController
 from controllers.trajectory import Circle
 from hil.meter import Meter
+from hil.calibration import velocity_maps
 
 
 def trajectory_of(spec, P: dict):
@@ -45,7 +46,6 @@ class ControllerStack:
         for name, x in zip(("encoder.lift", "encoder.tilt"), home):
             io.encoders.set_reference(name, float(x))
         if prop_maps is None and VALVES_OF.get(spec.controller) == "proportional":
-            from hil.calibration import velocity_maps
             prop_maps = velocity_maps(P)
         self.controller = ThesisController(io, P, spec.controller, spec.supply, self.traj, self.dt,
                                            motion_dt=spec.motion_dt, prop_maps=prop_maps, step_hook=step_hook)

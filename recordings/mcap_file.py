@@ -86,11 +86,14 @@ def _zstd():
 def _decompress(compression: str, data: bytes, size: int) -> bytes:
     if compression == "":
         return data
-    if compression == "zstd":
-        return _zstd().decompress(data, max_output_size=size)
-    if compression == "lz4":
-        import lz4.frame
-        return lz4.frame.decompress(data)
+    try:
+        if compression == "zstd":
+            return _zstd().decompress(data, max_output_size=size)
+        if compression == "lz4":
+            import lz4.frame  # optional: only for lz4 files (the bench writes zstd)
+            return lz4.frame.decompress(data)
+    except Exception as e:              # zstandard.ZstdError, lz4's RuntimeError: the bytes are damaged
+        raise RecordingError(f"corrupt chunk data ({e})") from None
     raise RecordingError(f"unsupported chunk compression {compression!r}")
 
 
@@ -155,6 +158,7 @@ class McapFile:
         self.truncated = False
         self.indexed = False
         self.note = ""
+        self.corrupt_at: int | None = None     # byte offset of the first damaged chunk met while reading
         try:
             index = None
             if not recover:
@@ -349,12 +353,27 @@ class McapFile:
 
     # ---- reading -----------------------------------------------------------------------------------
     def load(self, c: Chunk) -> bytes:
-        """A chunk's uncompressed records."""
+        """A chunk's uncompressed records. Reading stops at a damaged chunk (data that does not decompress, a
+        CRC mismatch, records cut inside it): it and every chunk after it in the file read as empty, and the
+        file is marked ``truncated`` with the reason in ``note``, as for a file that ends early."""
+        if self.corrupt_at is not None and c.offset >= self.corrupt_at:
+            return b""
         self._f.seek(c.offset)
         rec = self._f.read(c.length)
-        if len(rec) != c.length or rec[0] != Opcode.CHUNK:
-            raise RecordingError(f"{self.path}: no chunk record at byte {c.offset}")
-        return _parse_chunk_body(rec[9:], self.validate_crcs)[2]
+        try:
+            if len(rec) != c.length or rec[0] != Opcode.CHUNK:
+                raise RecordingError(f"no chunk record at byte {c.offset}")
+            buf = _parse_chunk_body(rec[9:], self.validate_crcs)[2]
+            for _ in walk(buf):
+                pass
+            return buf
+        except (RecordingError, struct.error) as e:
+            self.corrupt_at = c.offset
+            self.truncated, self.complete = True, False
+            good = sum(1 for x in self.index.chunks if x.offset < c.offset)
+            self.note = (f"damaged chunk at byte {c.offset} ({e}): read up to it ({good} of "
+                         f"{len(self.index.chunks)} chunks)")
+            return b""
 
     def records(self, ids: set[int], start_ns: int | None = None,
                 end_ns: int | None = None) -> Iterator[tuple[int, int, int, bytes]]:
@@ -429,6 +448,8 @@ class McapFile:
 
     def message_offsets(self, c: Chunk, cid: int, buf: bytes) -> list[int]:
         """Offsets (in the uncompressed chunk) of channel ``cid``'s message records, in recorded order."""
+        if not buf:                                      # a damaged chunk, or one after it (``load``)
+            return []
         if c.msg_offsets is not None:
             return c.msg_offsets.get(cid, [])
         if c.index_offsets and cid in c.index_offsets:

@@ -596,6 +596,8 @@ def plot(path: str | os.PathLike, out_dir: str | os.PathLike | None = None, *, d
             w, h = fig.get_size_inches() * fig.dpi
             report.sizes[name] = (int(round(w)), int(round(h)))
         report.notes += run.notes
+        if reader.file.corrupt_at is not None:            # met while plotting: the figures end there
+            report.notes.append(f"plotted what is there: {reader.note}")
     return report
 
 

@@ -29,6 +29,7 @@ from . import summary
 from .decoding import ChannelInfo, Message, channel_infos, select
 from .mcap_file import McapFile, RecordingError, recover
 from .writer import EVENTS_TOPIC, RECORDING_METADATA
+from machine.usage import ArgumentParser
 
 
 class TruncatedRecordingWarning(UserWarning):
@@ -169,7 +170,6 @@ class Reader:
 
 def main(argv=None) -> int:
     """``python -m recordings.reader RUN.mcap [--recover OUT.mcap]``: print the summary (JSON)."""
-    from machine.usage import ArgumentParser
 
     ap = ArgumentParser(prog="python -m recordings.reader", description=main.__doc__)
     ap.add_argument("path")

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from hil import cli
-from recordings import Recorder
+from recordings import Reader, Recorder
 from recordings import channels as C
 from recordings import inspect as I
 from recordings import plot as P
@@ -221,6 +221,30 @@ def test_a_recording_cut_at_half_its_size_still_plots_and_inspects(synthetic, tm
     assert "note: plotting what is there: truncated recording" in out
     for name in ("1_tracking", "6_power", "7_timeline"):
         assert png_size(tmp_path / "figs" / f"{name}.png")[0] == 1200
+
+
+def test_a_recording_with_a_damaged_chunk_plots_up_to_it(lockstep_run, tmp_path, capsys):
+    from mcap.reader import make_reader
+
+    from recordings.mcap_file import recover
+
+    src = tmp_path / "chunked.mcap"
+    recover(lockstep_run, src, chunk_size=16 * 1024)            # the same run in many small chunks
+    with open(src, "rb") as fh:
+        chunks = sorted(make_reader(fh).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
+    data = bytearray(src.read_bytes())
+    bad = chunks[len(chunks) // 2].chunk_start_offset
+    for i in range(bad + 100, bad + 164):                      # inside the chunk's compressed data
+        data[i] ^= 0xFF
+    damaged = tmp_path / "damaged.mcap"
+    damaged.write_bytes(bytes(data))
+    assert cli.main(["plot", str(damaged), "--out", str(tmp_path / "figs"), "--only", "tracking"]) == 0
+    out = capsys.readouterr().out
+    assert f"note: plotted what is there: damaged chunk at byte {bad}" in out
+    assert f"read up to it ({len(chunks) // 2} of {len(chunks)} chunks)" in out
+    r = Reader(damaged)
+    n = len(r.to_arrays("/loop")["_log_time_ns"])
+    assert r.truncated and 0 < n < len(Reader(src).to_arrays("/loop")["_log_time_ns"])
 
 
 def test_missing_data_is_skipped_with_a_note(tmp_path):

@@ -23,6 +23,8 @@ from hil.campaign.results import COLUMNS, fault_text, row_of, write_csv
 from hil.campaign.runner import finished, run_one
 from hil.campaign.spec import Campaign, CampaignError, RunPlan
 from hil.progress import Progress
+import multiprocessing as mp
+from concurrent.futures import ProcessPoolExecutor, as_completed
 
 
 def task(c: Campaign, plan: RunPlan, out: Path) -> dict:
@@ -50,8 +52,6 @@ def _run_local(tasks: list[dict], jobs: int, done: Callable[[dict], None]) -> No
         for t in tasks:
             done(run_one(t))
         return
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor, as_completed
 
     with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
         futures = {pool.submit(run_one, t): t for t in tasks}

@@ -18,6 +18,10 @@ from machine import faults as F
 from machine import params
 from hil import scenario as scn_mod
 from hil.campaign.results import row_of
+from hil.run import faulting
+from machine import layout as L
+from hil.lockstep import ClosedLoop, summary, write_recording
+from hil.run.supervisor import RunFailure, Stopped, Supervisor
 
 
 def run_key(scenario_data: dict, runner: str, repeat: int) -> str:
@@ -37,9 +41,6 @@ class Probe:
     the loop's ``ClosedLoop.run(after_step=...)``."""
 
     def __init__(self, loop):
-        from hil.run import faulting
-        from machine import layout as L
-
         self.loop, self.s, self.L = loop, loop.plant.s, L
         self.windows = faulting.WindowStats()
         self.relief_events, self._open = 0, False
@@ -69,9 +70,6 @@ class Probe:
 
 def _run_inprocess(scn, out: Path) -> dict:
     """The run on hil.lockstep, with the bench summary's fields (truth pressures, reliefs, fault effects)."""
-    from hil.lockstep import ClosedLoop, summary, write_recording
-    from hil.run import faulting
-    from machine import layout as L
 
     P = params.load(scn.params_overrides())
     faults = F.parse_all(scn.data["faults"])
@@ -92,8 +90,6 @@ def _run_inprocess(scn, out: Path) -> dict:
 
 
 def _run_bench(scn, out: Path) -> dict:
-    from hil.run.supervisor import RunFailure, Stopped, Supervisor
-
     try:                                        # force: the campaign owns its run directories (a rerun replaces)
         return Supervisor(scn, out, progress=None, stream=io.StringIO(), force=True).run()
     except Stopped:

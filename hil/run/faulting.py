@@ -14,6 +14,7 @@ import math
 import numpy as np
 from machine import faults as F
 from machine.can.catalogue import FRAMES
+from hil.meter import tracking
 
 
 def scenario_faults(scn) -> list:
@@ -81,7 +82,6 @@ class WindowStats:
 
 def tracking_effects(faults, log: dict, dt: float) -> list[dict]:
     """Per fault, the tracking error while it was active against the second before it [mm]."""
-    from hil.meter import tracking
 
     n = len(log["x"])
     t = np.arange(n) * dt

@@ -251,8 +251,10 @@ class Supervisor:
             rec = self.procs.get("recorder")
             if rec is not None and rec.poll() is not None and failure is None:
                 failure = f"recorder process failed ({_describe_exit(rec.returncode)}): " \
-                          f"{_last_line(self.out / 'recorder.log')}"
-                failed_at = time.monotonic()
+                          f"{_last_line(self.out / 'recorder.log') or 'no message'}"
+                for r in running:                          # a run nobody records is stopped at once
+                    self._stop(r)
+                return failure
             for r in ("plant", "controller"):
                 p = self.procs.get(r)
                 if p is None:
