@@ -199,6 +199,9 @@ def test_killing_the_plant_stops_the_controller_with_a_clear_error(tmp_path):
     assert s["processes"]["controller_exit"] == 1
     r = Reader(out / "run.mcap")                            # readable; the controller's part is complete
     assert r.channels["/loop"].message_count > 1000
+    truth = r.to_arrays("/plant/truth")                     # the dead plant's pressures: from what was recorded
+    expected = max(truth["p_line"].max(), truth["p_cyl"].max()) / 1e6
+    assert s["pressure_MPa"]["max"] == pytest.approx(expected) and "recording" in s["pressure_MPa"]["from"]
 
 
 def test_malformed_frames_are_counted_and_ignored(tmp_path):

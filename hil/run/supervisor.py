@@ -26,6 +26,8 @@ import sys
 import threading
 import time
 
+import numpy as np
+
 from machine import params
 from machine.params import ParameterError
 from hil import scenario as scn_mod
@@ -36,6 +38,7 @@ from hil.can import config as zcfg
 from hil.run import topics
 from hil.run import faulting
 from hil.run.process import SUPERVISOR_PID_ENV
+from recordings.reader import Reader, RecordingError
 
 ROLES = ("recorder", "plant", "controller")
 
@@ -229,6 +232,8 @@ class Supervisor:
             (self.out / "summary.json").write_text(json.dumps(summary, indent=1, default=float))
             if cfg.record:
                 self._stop("recorder", grace=60.0)
+                if not (summary.get("pressure_MPa") or {}).get("max"):
+                    self._pressures_from_recording(summary)
             for log in self.logs.values():
                 log.close()
             if self.hub is not None:
@@ -274,6 +279,20 @@ class Supervisor:
                     self._stop(r)
                 return failure
             time.sleep(0.05)
+
+    def _pressures_from_recording(self, summary: dict) -> None:
+        """A plant that died gave no result: its pressure extremes from the truth the recorder kept (the
+        summary in the MCAP keeps the plant's figures, none; ``summary.json`` gets these, marked so)."""
+        try:
+            truth = Reader(self.out / "run.mcap", warn=False).to_arrays("/plant/truth")
+        except (OSError, RecordingError, KeyError):
+            return
+        if not len(truth.get("p_line", ())):
+            return
+        p = np.concatenate([truth["p_line"], truth["p_cyl"]], axis=1)      # as the plant takes them
+        summary["pressure_MPa"] = {"max": float(p.max()) / 1e6, "min_chamber": float(truth["p_cyl"].min()) / 1e6,
+                                   "from": "the recording's /plant/truth (the plant gave no result)"}
+        (self.out / "summary.json").write_text(json.dumps(summary, indent=1, default=float))
 
     # ------------------------------------------------------------------ the summary
     def summary(self, wall_s: float, failure: str | None, stopped: str | None = None) -> dict:
