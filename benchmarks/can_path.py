@@ -8,10 +8,15 @@ loop (``hil.lockstep.ClosedLoop``: stack + board) and the same stack and board w
 publisher and FIFO are replaced by a direct hand-over of the sample bytes): everything the processes do per
 period but the transport. Prints thread CPU time per period and where the CAN path's share goes.
 """
-import collections, sys, threading, time
+import collections
+import sys
+import threading
+import time
+
 sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[1]))
-from hil.can.zenoh_bus import ZenohBus
 from hil.can.stats import StatisticsCounter
+from hil.can.zenoh_bus import ZenohBus
+
 
 class _Payload:                      # the parts of a zenoh.Sample the bus reads
     def __init__(self, b): self.b = b
@@ -38,14 +43,14 @@ def fake_bus(clock):
     return b
 
 def main(n=6000):
+    from drivers.base import BoardIO
+    from drivers.can_backend import CanLink
     from hil import scenario
+    from hil.board.can_board import CanBoard
     from hil.lockstep import ClosedLoop, build_plant
     from hil.stack import ControllerStack, trajectory_of
     from plant_rt.board import MockIOBoard
-    from hil.board.can_board import CanBoard
     from plant_rt.sensors import SensorBoard
-    from drivers.base import BoardIO
-    from drivers.can_backend import CanLink
     scn = scenario.load("circle", [])
     spec = scn.run_spec()
     # in-process reference

@@ -144,9 +144,9 @@ def main(argv=None) -> int:
     import can
 
     from hil.can import config
+    from hil.replay import ZenohPublisher
     from recordings import Reader
     from recordings.replay import FileSource, Player, select_topics
-    from hil.replay import ZenohPublisher
 
     with tempfile.TemporaryDirectory() as tmp:
         path = pathlib.Path(tmp) / "session.mcap"

@@ -30,9 +30,9 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from controllers.mbc.config import ValveParams
-from machine.catalogue import ACTUATORS, DFCUS
 from controllers.mbc.controller import _act_meas, _pair
 from machine import params
+from machine.catalogue import ACTUATORS, DFCUS
 
 N_STATES = 64
 

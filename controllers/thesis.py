@@ -19,9 +19,7 @@ from controllers.emulated_prop import EmulatedPropController
 from controllers.mbc.controller import ActuatorMeasurement, MBCController
 from controllers.position import PositionController
 from controllers.prop_valve import ProportionalValveController
-from machine import boom
-from machine import catalogue
-from machine import params
+from machine import boom, catalogue, params
 
 # controller -> its MBC variant (None: not an MBC); controller -> the valves it drives
 CONTROLLERS = {"mbc_orig": "MBC_Orig", "mbc_two_act": "MBC_TwoActMod", "mbc_pres_tank": "MBC_PresTankMod",

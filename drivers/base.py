@@ -25,12 +25,11 @@ from typing import Mapping
 
 import numpy as np
 
-from machine import catalogue as ch
-from machine.calibration import Calibration
 from drivers.estimators import CounterUnwrap, EdgeRate
+from machine import catalogue as ch
 from machine import params
-from machine.frames import ActuatorCommands
-from machine.frames import RawFrame
+from machine.calibration import Calibration
+from machine.frames import ActuatorCommands, RawFrame
 
 TWO_PI = 2.0 * math.pi
 

@@ -31,8 +31,15 @@ from collections import Counter
 
 from drivers import base
 from drivers.base import DHPMS, SPEED, SPOOL, VALVES
-from machine.can.codec import (FrameError, Heartbeat, SensorAssembler, batch_reader, default_codec, read_until,
-                               send_frames)
+from machine.can.codec import (
+    FrameError,
+    Heartbeat,
+    SensorAssembler,
+    batch_reader,
+    default_codec,
+    read_until,
+    send_frames,
+)
 
 RUNNING, STOPPING, FAULT = 1, 2, 3
 

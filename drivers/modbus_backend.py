@@ -11,8 +11,8 @@ from __future__ import annotations
 from pymodbus.client import ModbusTcpClient
 from pymodbus.exceptions import ModbusException
 
-from machine.modbus import RegisterMap, SlowIORefused
 from drivers.slow_io import SlowIO
+from machine.modbus import RegisterMap, SlowIORefused
 
 _READ = {"input": "read_input_registers", "holding": "read_holding_registers", "coil": "read_coils",
          "discrete": "read_discrete_inputs"}

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from machine import catalogue as ch
 from machine.modbus import BIT_KINDS, RegisterMap
 
+
 @dataclass(frozen=True)
 class DriveStatus:
     """The prime mover drive's status (input registers drive_state .. watchdog_trips)."""

@@ -19,9 +19,9 @@ import time
 from dataclasses import dataclass
 from typing import Callable
 
-from machine.usage import ArgumentParser
-from machine.params import ParameterError, did_you_mean
 from hil.progress import Progress
+from machine.params import ParameterError, did_you_mean
+from machine.usage import ArgumentParser
 
 
 @dataclass(frozen=True)

@@ -12,9 +12,9 @@ import time
 import numpy as np
 
 from controllers.dhpms import DHPMSController
+from machine import layout as L
 from machine import params
 from machine.catalogue import valve_index
-from machine import layout as L
 from plant_rt.coil_drive import CoilDriveStage
 from plant_rt.plant import Plant, PlantConfig
 

@@ -15,19 +15,18 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from controllers.thesis import CONTROLLERS, VALVES_OF, lowest_natural_frequency
 from drivers.base import BoardIO
 from drivers.memory import MemoryLink
-from machine import params
-from controllers.thesis import CONTROLLERS, VALVES_OF, lowest_natural_frequency
 from hil import meter
 from hil.stack import ControllerStack, trajectory_of
-from machine import boom
+from machine import boom, params
 from machine import layout as L
+from machine.faults import FaultError, TimingFaults
 from plant_rt.board import MockIOBoard
+from plant_rt.faults import FaultInjector
 from plant_rt.plant import Plant, PlantConfig
 from plant_rt.sensors import SensorBoard
-from machine.faults import FaultError, TimingFaults
-from plant_rt.faults import FaultInjector
 from recordings import channels as C
 from recordings.writer import Recorder
 

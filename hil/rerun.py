@@ -35,21 +35,20 @@ import tempfile
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
-from drivers.replay_backend import message_of
-from machine.can.codec import FrameError, default_codec
-from hil.meter import LOOP_SIGNALS, LOOP_WIDTH
-from recordings.reader import Reader, RecordingError
-from machine import faults
-from hil import scenario as scn_mod
-from drivers.can_backend import STOPPING, BoardTimeout
+
 from drivers.base import BoardIO
-from drivers.replay_backend import ReplayLink
-from machine import params
+from drivers.can_backend import STOPPING, BoardTimeout
+from drivers.replay_backend import ReplayLink, message_of
+from hil import scenario as scn_mod
 from hil.can.netem import CanFaultFilter
-from machine.faults import TimingFaults
+from hil.meter import LOOP_SIGNALS, LOOP_WIDTH
 from hil.run import faulting
 from hil.run.controller import lockstep_period
 from hil.stack import ControllerStack, trajectory_of
+from machine import faults, params
+from machine.can.codec import FrameError, default_codec
+from machine.faults import TimingFaults
+from recordings.reader import Reader, RecordingError
 
 EXIT_IDENTICAL, EXIT_ERROR, EXIT_DIFFERENT = 0, 2, 3
 COUNTERS = frozenset({"Sync.Period", "ControllerHeartbeat.Counter", "DhpmsWindows0.Update",

@@ -31,15 +31,11 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
+from controllers.trajectory import DIRECTIONS, SPEEDS, Circle, Kinematics, Steps, Trapezoid
+from hil.lockstep import CONTROLLERS, VALVES_OF, RunSpec
 from machine import faults, params
+from machine.catalogue import ACTUATORS, SUPPLY_TYPES, VALVE_TYPES
 from machine.params import did_you_mean
-from controllers.trajectory import DIRECTIONS, SPEEDS
-from hil.lockstep import CONTROLLERS
-from machine.catalogue import ACTUATORS
-from machine.catalogue import SUPPLY_TYPES, VALVE_TYPES
-from hil.lockstep import VALVES_OF
-from controllers.trajectory import Circle, Kinematics, Steps, Trapezoid
-from hil.lockstep import RunSpec
 
 try:  # Python >= 3.11
     import tomllib

@@ -13,8 +13,8 @@ from __future__ import annotations
 
 from controllers.thesis import VALVES_OF, ThesisController
 from controllers.trajectory import Circle
-from hil.meter import Meter
 from hil.calibration import velocity_maps
+from hil.meter import Meter
 
 
 def trajectory_of(spec, P: dict):

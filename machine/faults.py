@@ -43,10 +43,10 @@ from typing import Any, Callable, Iterable, Mapping
 
 import numpy as np
 
-from machine.params import ParameterError, did_you_mean
 from machine import catalogue as _cat
-from machine.catalogue import DVS_VALVE_NAMES, VALVE_NAMES
 from machine.can import catalogue
+from machine.catalogue import DVS_VALVE_NAMES, VALVE_NAMES
+from machine.params import ParameterError, did_you_mean
 
 WHERE = ("plant", "board", "sensor", "bus", "timing")
 #: tolerance on fault times: a fault due at 2.0 s starts in the period that begins at 1.9999999999 s

@@ -38,8 +38,7 @@ import numba
 import numpy as np
 import scipy.optimize
 
-from machine import params
-from machine import boom
+from machine import boom, params
 from machine.usage import ArgumentParser
 
 LPM = 6e4  # (l/min) per (m^3/s)

@@ -19,8 +19,8 @@ from __future__ import annotations
 from dataclasses import asdict, replace
 from typing import Any, Iterable
 
-from machine.faults import (VALVE_NAMES, Fault, FaultError, FaultEvent, Schedule, fault_rng, leak_conductance)
 from machine import layout as L
+from machine.faults import VALVE_NAMES, Fault, FaultError, FaultEvent, Schedule, fault_rng, leak_conductance
 from plant_rt.sensors import SensorFault
 
 PLANT_SIDE = ("plant", "board", "sensor")

@@ -24,8 +24,8 @@ import numpy as np
 from numba import njit
 
 from machine import boom
-from plant_rt.fluid import enthalpy, oil_for_pressure, pressure_of
 from machine.layout import *  # noqa: F401,F403  (index constants)
+from plant_rt.fluid import enthalpy, oil_for_pressure, pressure_of
 from plant_rt.orifice import eq3, sqrt_orifice
 from plant_rt.valves import armature_step, coil_step, crossing_time
 

@@ -12,15 +12,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from machine import params
-from machine import boom
-from plant_rt import kernel
-from machine import catalogue
-from machine.catalogue import SUPPLY_TYPES, VALVE_TYPES
+from machine import boom, catalogue, params
 from machine import layout as L
+from machine.catalogue import SUPPLY_TYPES, VALVE_TYPES
+from plant_rt import kernel
 from plant_rt.fluid import oil_for_pressure, stored_energy
 from plant_rt.orifice import valve_rows
-
 
 
 def _choice(name: str, value: str, allowed: tuple[str, ...]) -> str:

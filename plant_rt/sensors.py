@@ -32,9 +32,7 @@ from types import MappingProxyType
 import numpy as np
 
 from machine import layout as L
-
-from machine.catalogue import (COIL_NAMES, COUNTER_NAMES, PRESSURE_NAMES, SENSOR_NAMES, TEMPERATURE_NAMES,
-                               TORQUE_NAME)
+from machine.catalogue import COIL_NAMES, COUNTER_NAMES, PRESSURE_NAMES, SENSOR_NAMES, TEMPERATURE_NAMES, TORQUE_NAME
 from machine.frames import RawFrame
 
 

@@ -24,11 +24,19 @@ from __future__ import annotations
 import copy
 import threading
 
-from machine.calibration import Calibration
 from machine import layout as L
+from machine.calibration import Calibration
 from machine.catalogue import TEMPERATURE_NAMES
-from machine.modbus import (BIT_KINDS, ILLEGAL_ADDRESS, ILLEGAL_VALUE, KINDS, STATUS_BITS, WRITABLE, RegisterMap,
-                            SlowIORefused)
+from machine.modbus import (
+    BIT_KINDS,
+    ILLEGAL_ADDRESS,
+    ILLEGAL_VALUE,
+    KINDS,
+    STATUS_BITS,
+    WRITABLE,
+    RegisterMap,
+    SlowIORefused,
+)
 
 _INPUTS = {"board_id", "firmware_version", "serial_number", "io_period_us", "uptime_ms", "update_interval_ms",
            "drive_state", "shaft_speed", "speed_reference", "shaft_torque", "watchdog_trips"}

@@ -7,7 +7,7 @@
 * ``recordings.channels`` -- the standard topics and their field lists.
 """
 
-from .reader import (ChannelInfo, Message, Reader, RecordingError, TruncatedRecordingWarning, recover)
+from .reader import ChannelInfo, Message, Reader, RecordingError, TruncatedRecordingWarning, recover
 from .schemas import PackedLayout, SchemaError, parse_idl
 from .writer import EVENTS_TOPIC, ChannelHandle, Recorder, RecorderClosed
 

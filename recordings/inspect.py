@@ -22,9 +22,11 @@ try:  # Python >= 3.11
 except ModuleNotFoundError:  # pragma: no cover
     import tomli as tomllib
 
-from .reader import Reader, RecordingError
-from controllers.mbc.variants import get_variant
 import datetime as dt
+
+from controllers.mbc.variants import get_variant
+
+from .reader import Reader, RecordingError
 
 SCENARIO_ATTACHMENT = "scenario.toml"
 STATUS_METADATA = "recording_status"

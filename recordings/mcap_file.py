@@ -22,7 +22,6 @@ from dataclasses import dataclass, field
 from typing import Any, Iterator
 
 import numpy as np
-
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
 from mcap.reader import SeekingReader

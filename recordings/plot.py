@@ -30,17 +30,24 @@ import sys
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
+import cantools
 import numpy as np
 
 from machine import catalogue as cat
+from machine import params
+from machine.calibration import Calibration
 
 from . import channels as C
-from .inspect import (UnreadableRecording, controller_of, fault_windows, open_reader, scenario_of,
-                      time_origin_ns, variant_of)
+from .inspect import (
+    UnreadableRecording,
+    controller_of,
+    fault_windows,
+    open_reader,
+    scenario_of,
+    time_origin_ns,
+    variant_of,
+)
 from .reader import Reader
-from machine import params
-import cantools
-from machine.calibration import Calibration
 
 DPI = 100
 WIDTH_IN = 12.0

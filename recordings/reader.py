@@ -21,15 +21,14 @@ import warnings
 from typing import Any, Iterable, Iterator
 
 import numpy as np
-
 from mcap.records import Attachment
 
-from . import arrays
-from . import summary
+from machine.usage import ArgumentParser
+
+from . import arrays, summary
 from .decoding import ChannelInfo, Message, channel_infos, select
 from .mcap_file import McapFile, RecordingError, recover
 from .writer import EVENTS_TOPIC, RECORDING_METADATA
-from machine.usage import ArgumentParser
 
 
 class TruncatedRecordingWarning(UserWarning):

@@ -32,9 +32,11 @@ import time
 from dataclasses import dataclass
 from typing import Callable, Iterable, Iterator
 
-from .reader import Message, Reader
-from recordings import channels as C
 import can
+
+from recordings import channels as C
+
+from .reader import Message, Reader
 
 CAN_RAW = "/can/raw"
 CAN_DECODED = "/can/decoded"

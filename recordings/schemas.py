@@ -30,6 +30,7 @@ are kept too (``t_ns``), though JavaScript reads integers above 2**53 approximat
 
 from __future__ import annotations
 
+import base64
 import json
 import math
 import re
@@ -38,7 +39,6 @@ from dataclasses import dataclass
 from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
-import base64
 
 CDR_LE_HEADER = b"\x00\x01\x00\x00"
 SCHEMA_ENCODING_OMGIDL = "omgidl"

@@ -36,15 +36,14 @@ import threading
 import time
 import weakref
 from dataclasses import dataclass, field
+from importlib.metadata import PackageNotFoundError, version
 from typing import Any, Callable, Mapping
 
 import numpy as np
-
 from mcap.records import MessageIndex
 from mcap.writer import CompressionType, IndexType, Writer
 
 from . import schemas as S
-from importlib.metadata import PackageNotFoundError, version
 
 FORMAT_VERSION = "hil-recording/1"
 EVENTS_TOPIC = "/events"

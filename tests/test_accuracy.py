@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from machine import params
 from machine import layout as L
+from machine import params
 from plant_rt.exercise import Exercise
 from plant_rt.plant import Plant, PlantConfig
 

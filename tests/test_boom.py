@@ -10,8 +10,7 @@ import math
 import numpy as np
 import pytest
 
-from machine import params
-from machine import boom
+from machine import boom, params
 
 P = params.load()
 B = P["boom"]

@@ -10,10 +10,10 @@ import json
 import pytest
 
 from hil import cli
-from machine import faults as F
 from hil import scenario as S
 from hil.campaign import spec
 from hil.campaign.results import COLUMNS, read_csv
+from machine import faults as F
 from recordings.reader import Reader
 
 TINY = """

@@ -11,21 +11,19 @@ import time
 import can
 import numpy as np
 import pytest
+from conftest import bus_pair
 
 from drivers.base import BoardIO
 from drivers.can_backend import BoardTimeout, CanLink
 from drivers.memory import MemoryLink
-from machine import params
-from machine.can.codec import Codec
-from machine import boom
-from machine import layout as L
-from plant_rt.board import MockIOBoard
 from hil.board.can_board import SAFE_STATE, CanBoard
+from machine import boom, params
+from machine import layout as L
+from machine.can.codec import Codec
+from plant_rt.board import MockIOBoard
 from plant_rt.fluid import oil_for_pressure
 from plant_rt.plant import Plant, PlantConfig
 from plant_rt.sensors import SensorBoard
-
-from conftest import bus_pair
 
 P = params.load()
 C = Codec()

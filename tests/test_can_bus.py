@@ -13,11 +13,10 @@ import time
 
 import can
 import pytest
+from conftest import bus_pair
 
 from hil.can import config
 from hil.can.zenoh_bus import ZenohBus, fd_length
-
-from conftest import bus_pair
 
 PY = sys.executable
 #: wall-clock readings of two threads (or one that moved between cores) of this VM disagree by up to ~0.3 ms

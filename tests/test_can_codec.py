@@ -16,12 +16,11 @@ import pytest
 
 from machine import params
 from machine.can import catalogue as cat
-from machine.can.codec import (Codec, CommandAssembler, FrameError, SensorAssembler, decode_commands, decode_raw)
+from machine.can.codec import Codec, CommandAssembler, FrameError, SensorAssembler, decode_commands, decode_raw
 from machine.can.timing import frame_bits, frame_time
-from machine.frames import ActuatorCommands
+from machine.frames import ActuatorCommands, RawFrame
 from plant_rt.board import MockIOBoard
 from plant_rt.plant import Plant, PlantConfig
-from machine.frames import RawFrame
 from plant_rt.sensors import SensorBoard
 
 C = Codec()

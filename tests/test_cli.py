@@ -8,9 +8,9 @@ import sys
 import pytest
 
 from hil import cli
-from machine.usage import ArgumentParser
-from machine.params import did_you_mean
 from hil.progress import Progress
+from machine.params import did_you_mean
+from machine.usage import ArgumentParser
 
 
 def test_no_command_prints_usage_and_exits_2(capsys):

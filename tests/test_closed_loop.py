@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from controllers.trajectory import Kinematics, Steps
-from machine import params
 from hil.lockstep import ClosedLoop, RunSpec
+from machine import params
 
 P = params.load()
 

@@ -6,8 +6,7 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
-from machine import params
-from machine import boom
+from machine import boom, params
 from machine import layout as L
 from plant_rt.coil_drive import CoilDriveStage
 from plant_rt.fluid import oil_for_pressure

@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from machine import params
 from machine import layout as L
+from machine import params
 from plant_rt.exercise import dhpms_windows
 from plant_rt.plant import Plant, PlantConfig
 

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from controllers.dhpms import COMBINATIONS, DHPMSController
-from machine import params
 from machine import layout as L
+from machine import params
 from plant_rt.plant import Plant, PlantConfig
 
 P = params.load()

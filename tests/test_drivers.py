@@ -14,13 +14,12 @@ import numpy as np
 import pytest
 
 from drivers import base
-from machine import catalogue as ch
-from machine.calibration import Calibration
 from drivers.estimators import CounterUnwrap, EdgeRate
 from drivers.memory import MemoryLink
-from machine import params
-from machine import boom
+from machine import boom, params
+from machine import catalogue as ch
 from machine import layout as L
+from machine.calibration import Calibration
 from plant_rt.board import MockIOBoard
 from plant_rt.exercise import dhpms_windows
 from plant_rt.fluid import oil_for_pressure

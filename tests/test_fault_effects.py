@@ -13,11 +13,10 @@ import functools
 import numpy as np
 import pytest
 
-from machine import faults as F
-from machine import params
 from hil import scenario as S
 from hil.lockstep import ClosedLoop
-from machine import boom
+from machine import boom, params
+from machine import faults as F
 from machine import layout as L
 
 P = params.load()

@@ -12,16 +12,15 @@ import pytest
 
 from drivers.base import BoardIO
 from drivers.memory import MemoryLink
+from machine import boom, params
 from machine import faults as F
-from machine import params
-from machine.can import catalogue
-from machine import boom
 from machine import layout as L
+from machine.can import catalogue
+from machine.catalogue import COUNTER_NAMES, SENSOR_NAMES, VALVE_NAMES
 from machine.frames import ActuatorCommands
 from plant_rt.board import MockIOBoard
 from plant_rt.faults import FaultInjector
 from plant_rt.plant import Plant, PlantConfig
-from machine.catalogue import COUNTER_NAMES, SENSOR_NAMES, VALVE_NAMES
 from plant_rt.sensors import SensorBoard, SensorFault
 
 P = params.load()

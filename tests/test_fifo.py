@@ -7,13 +7,12 @@ import time
 
 import can
 import pytest
+from conftest import bus_pair
 
 from hil.can import config
 from hil.can.fifo import TICK_S, SampleFifo
 from hil.run import topics
 from hil.run.process import realtime_loop
-
-from conftest import bus_pair
 
 
 @pytest.fixture
@@ -78,10 +77,10 @@ def test_lockstep_board_stops_at_the_sync_and_keeps_the_next_period_s_commands()
     Sync; the rest stays on the bus for the next call (ZenohBus.unread)."""
     import numpy as np
 
+    from hil.board.can_board import CanBoard
     from machine import params
     from machine.can.codec import Codec
     from plant_rt.board import MockIOBoard
-    from hil.board.can_board import CanBoard
     from plant_rt.plant import Plant, PlantConfig
     from plant_rt.sensors import SensorBoard
 

@@ -24,8 +24,8 @@ import math
 import numpy as np
 import pytest
 
-from machine import params
 from machine import layout as L
+from machine import params
 from plant_rt.board import MockIOBoard
 from plant_rt.plant import Plant, PlantConfig
 

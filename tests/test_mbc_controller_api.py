@@ -8,8 +8,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
 import pytest  # noqa: E402
 
-from controllers.mbc import (ActuatorMeasurement, MBCController, MBCOutput, Measurement,  # noqa: E402
-                             get_variant)
+from controllers.mbc import ActuatorMeasurement, MBCController, MBCOutput, Measurement, get_variant  # noqa: E402
 from controllers.mbc.config import ConfigError  # noqa: E402
 from machine import params  # noqa: E402
 

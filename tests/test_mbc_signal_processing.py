@@ -11,8 +11,7 @@ import pytest  # noqa: E402
 from scipy import signal  # noqa: E402
 
 from controllers.mbc import MBCController  # noqa: E402
-from controllers.mbc.signal_processing import (NonlinearLoadForceFilter, SecondOrderLowPass,  # noqa: E402
-                                               VelocityHysteresis)
+from controllers.mbc.signal_processing import NonlinearLoadForceFilter, SecondOrderLowPass, VelocityHysteresis  # noqa: E402
 from machine import params  # noqa: E402
 
 P = params.load()

@@ -14,19 +14,26 @@ import pytest
 from pymodbus.client import ModbusTcpClient
 
 from drivers.base import BoardIO
-from machine.calibration import Calibration
 from drivers.memory import MemoryLink
 from drivers.modbus_backend import ModbusSlowIO, SlowIOUnavailable
-from machine.modbus import ILLEGAL_ADDRESS, ILLEGAL_VALUE, RegisterMap, SlowIORefused
 from drivers.slow_io import MemorySlowIO
-from machine import params
-from machine import layout as L
-from plant_rt.board import MockIOBoard
-from machine.modbus import DOC_BEGIN, DOC_END, register_map_markdown
-from plant_rt.slow_io_module import SlowIOModule
 from hil.board.modbus_server import ModbusBoardServer
+from machine import layout as L
+from machine import params
+from machine.calibration import Calibration
+from machine.modbus import (
+    DOC_BEGIN,
+    DOC_END,
+    ILLEGAL_ADDRESS,
+    ILLEGAL_VALUE,
+    RegisterMap,
+    SlowIORefused,
+    register_map_markdown,
+)
+from plant_rt.board import MockIOBoard
 from plant_rt.plant import Plant, PlantConfig
 from plant_rt.sensors import SensorBoard
+from plant_rt.slow_io_module import SlowIOModule
 
 P = params.load()
 MAP = RegisterMap(P["modbus"])

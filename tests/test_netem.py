@@ -5,8 +5,8 @@ import math
 import can
 import numpy as np
 
-from machine import faults as F
 from hil.can.netem import CanFaultFilter
+from machine import faults as F
 
 VALVE, SPEED, MEAS = 0x100, 0x102, 0x200
 

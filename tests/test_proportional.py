@@ -5,8 +5,7 @@ import math
 import pytest
 from scipy.optimize import brentq
 
-from machine import params
-from machine import boom
+from machine import boom, params
 from machine import layout as L
 from plant_rt.plant import Plant, PlantConfig
 from tests.test_cylinder import AA, hold_line

@@ -20,13 +20,21 @@ import warnings
 import numpy as np
 import pytest
 from mcap.reader import NonSeekingReader, make_reader
-from mcap.stream_reader import breakup_chunk
 from mcap.records import Message as McapMessage
+from mcap.stream_reader import breakup_chunk
 from mcap.writer import CompressionType
 
-from recordings import (PackedLayout, Reader, Recorder, RecorderClosed, SchemaError, TruncatedRecordingWarning,
-                        parse_idl, recover)
 from machine import catalogue as cat
+from recordings import (
+    PackedLayout,
+    Reader,
+    Recorder,
+    RecorderClosed,
+    SchemaError,
+    TruncatedRecordingWarning,
+    parse_idl,
+    recover,
+)
 from recordings import channels as C
 from recordings.schemas import CDR_LE_HEADER
 
@@ -442,8 +450,8 @@ def _full_and_chunks(path):
         chunks = []
         for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
             f.seek(ci.chunk_start_offset + 9)
-            from mcap.records import Chunk
             from mcap.data_stream import ReadDataStream
+            from mcap.records import Chunk
             chunk = Chunk.read(ReadDataStream(f))
             msgs = [r for r in breakup_chunk(chunk) if isinstance(r, McapMessage)]
             chunks.append((ci.chunk_start_offset + ci.chunk_length, [(m.channel_id, m.log_time, m.data) for m in msgs]))
@@ -722,6 +730,7 @@ def test_fast_message_path_writes_the_library_s_bytes(compression):
     import io
 
     from mcap.writer import IndexType
+
     from recordings.writer import _Writer
 
     def write(fast: bool) -> bytes:

@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 
 from controllers.mbc.variants import MBC_ORIG
-from machine import params
 from hil.lockstep import ClosedLoop, RunSpec
 from machine import layout as L
+from machine import params
 
 P = params.load()
 PPR = MBC_ORIG.number("PPr")

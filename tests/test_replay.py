@@ -9,14 +9,14 @@ import pytest
 import zenoh
 
 from hil import cli
+from hil import replay as HR
+from hil import replay_tty as T
 from hil.can import config
 from hil.can.zenoh_bus import ZenohBus
 from hil.run import topics
 from recordings import Message, Reader, Recorder
 from recordings import channels as C
-from hil import replay as HR
 from recordings import replay as R
-from hil import replay_tty as T
 
 S = 1_000_000_000
 

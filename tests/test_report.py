@@ -3,8 +3,8 @@ campaign's Table 7 report puts the bench next to the thesis."""
 
 import pytest
 
-from machine import params
 from hil.campaign import report, spec
+from machine import params
 
 T = params.load()["thesis_results"]
 

@@ -5,10 +5,9 @@ import json
 import numpy as np
 import pytest
 
-from machine import params
 from hil import scenario as S
 from hil.lockstep import RunSpec
-from machine import boom
+from machine import boom, params
 from plant_rt.plant import Plant, PlantConfig
 
 P = params.load()

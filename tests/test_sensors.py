@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from machine import params
 from machine import layout as L
+from machine import params
 from machine.catalogue import COIL_NAMES, SENSOR_NAMES, SENSOR_UNITS
 from machine.frames import RawFrame
 from plant_rt.sensors import SensorBoard, SensorFault

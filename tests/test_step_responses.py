@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from controllers.trajectory import Kinematics, Steps
-from machine import params
 from hil.lockstep import ClosedLoop, RunSpec
+from machine import params
 
 P = params.load()
 CASES = [("low_frequency_m", 0, 0.004), ("low_frequency_m", 0, -0.004), ("low_frequency_m", 0, 0.016),

@@ -12,8 +12,7 @@ Pure algorithm: no I/O, no plant internals. Modules:
 """
 
 from .config import MBCConfig, ValveParams
-from .controller import (ActuatorMBC, ActuatorMeasurement, ActuatorOutput, MBCController, MBCOutput,
-                         Measurement)
+from .controller import ActuatorMBC, ActuatorMeasurement, ActuatorOutput, MBCController, MBCOutput, Measurement
 from .variants import MBC_ORIG, MBC_TWOACTMOD, VARIANT_NAMES, Variant, get_variant
 
 __all__ = [

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from machine.catalogue import BITS
+
 from .valve_model import reduced_series
 
 PA, AT, PB, BT = 0, 1, 2, 3            # DFCU indices, machine.catalogue.DFCUS order

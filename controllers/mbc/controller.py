@@ -23,6 +23,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from machine import params
 from machine.catalogue import ACTUATORS
 
 from .config import MBCConfig, ValveParams
@@ -30,7 +31,6 @@ from .modes import MODES, ActualModeLogic, TargetModeLogic, chamber_refs, choose
 from .search import R_COST, R_PA, R_PB, R_QS, R_QT, R_V, StateSearch
 from .signal_processing import ActuatorSignals, VelocityHysteresis
 from .variants import Variant, get_variant
-from machine import params
 
 NAN = float("nan")
 SUPPLY_MODES = ("independent", "common")

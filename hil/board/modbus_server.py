@@ -11,13 +11,14 @@ from __future__ import annotations
 import asyncio
 import threading
 
+from pymodbus.constants import ExcCodes
+from pymodbus.pdu.device import ModbusDeviceIdentification
+from pymodbus.server import ModbusTcpServer
+from pymodbus.simulator import DataType, SimData, SimDevice
+from pymodbus.simulator.simutils import SimUtils
+
 from machine.modbus import BIT_KINDS, RegisterMap, SlowIORefused
 from plant_rt.slow_io_module import SlowIOModule
-from pymodbus.pdu.device import ModbusDeviceIdentification
-from pymodbus.simulator import DataType, SimData, SimDevice
-from pymodbus.constants import ExcCodes
-from pymodbus.simulator.simutils import SimUtils
-from pymodbus.server import ModbusTcpServer
 
 # ---- the Modbus TCP server -----------------------------------------------------------------------------------
 _FC_KIND = {1: "coil", 5: "coil", 15: "coil", 2: "discrete", 3: "holding", 6: "holding", 16: "holding",

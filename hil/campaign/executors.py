@@ -12,9 +12,11 @@ workers share, and the workers need this package installed (``pip install 'dh-hi
 from __future__ import annotations
 
 import json
+import multiprocessing as mp
 import re
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Callable
 
@@ -23,8 +25,6 @@ from hil.campaign.results import COLUMNS, fault_text, row_of, write_csv
 from hil.campaign.runner import finished, run_one
 from hil.campaign.spec import Campaign, CampaignError, RunPlan
 from hil.progress import Progress
-import multiprocessing as mp
-from concurrent.futures import ProcessPoolExecutor, as_completed
 
 
 def task(c: Campaign, plan: RunPlan, out: Path) -> dict:

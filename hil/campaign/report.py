@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
+from hil.campaign.spec import Campaign
 from machine import faults as F
 from machine import params
-from hil.campaign.spec import Campaign
 
 SYSTEMS = ("prop_1pS", "prop_2pS", "dvs_1pS", "dvs_2pS")
 SPEEDS = ("fast", "medium", "slow")

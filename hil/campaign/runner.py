@@ -14,14 +14,14 @@ import re
 import time
 from pathlib import Path
 
-from machine import faults as F
-from machine import params
 from hil import scenario as scn_mod
 from hil.campaign.results import row_of
-from hil.run import faulting
-from machine import layout as L
 from hil.lockstep import ClosedLoop, summary, write_recording
+from hil.run import faulting
 from hil.run.supervisor import RunFailure, Stopped, Supervisor
+from machine import faults as F
+from machine import layout as L
+from machine import params
 
 
 def run_key(scenario_data: dict, runner: str, repeat: int) -> str:

@@ -44,9 +44,9 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, Sequence
 
-from machine import faults as F
 from hil import scenario as scn_mod
 from hil.campaign.runner import run_id, run_key
+from machine import faults as F
 from machine.params import ParameterError, did_you_mean, flatten
 
 try:  # Python >= 3.11

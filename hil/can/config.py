@@ -31,6 +31,7 @@ import json
 import os
 import socket
 from dataclasses import dataclass
+
 import zenoh
 
 DEFAULT_CHANNEL = "hil/can0"

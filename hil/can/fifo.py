@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import threading
 import time
+
 import zenoh
 
 TICK_S = 0.01

@@ -50,13 +50,13 @@ import weakref
 from typing import Iterable
 
 import can
+import zenoh
 from can.bus import CanProtocol
 from can.util import dlc2len, len2dlc
 
 from hil.can import config as _config
 from hil.can.fifo import SampleFifo
 from hil.can.stats import DATA_BITRATE, NOMINAL_BITRATE, BusStatistics, StatisticsCounter
-import zenoh
 
 log = logging.getLogger(__name__)
 

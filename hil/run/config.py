@@ -6,8 +6,9 @@ from __future__ import annotations
 import json
 import os
 import pathlib
-from dataclasses import asdict, dataclass, field
 import socket
+from dataclasses import asdict, dataclass, field
+
 from hil.run import topics
 
 TIME_MODES = ("lockstep", "realtime")

@@ -22,20 +22,18 @@ import time
 
 import numpy as np
 
-from hil.run import topics
-from hil import meter
-from hil.meter import LOOP_SLICES
-from hil.run.config import RunConfig, realtime_priority, write_result
-from hil.run.process import Node, Stop, node_main, wrap_up_s, realtime_loop, wait_until, while_alive
 from drivers.base import BoardIO
-from drivers.can_backend import CanLink
-from hil.stack import ControllerStack, trajectory_of
-from recordings import channels as C
-from hil.can.netem import CanFaultFilter
-from machine.faults import TimingFaults
-from hil.run import faulting
+from drivers.can_backend import BoardTimeout, CanLink
 from drivers.modbus_backend import ModbusSlowIO
-from drivers.can_backend import BoardTimeout
+from hil import meter
+from hil.can.netem import CanFaultFilter
+from hil.meter import LOOP_SLICES
+from hil.run import faulting, topics
+from hil.run.config import RunConfig, realtime_priority, write_result
+from hil.run.process import Node, Stop, node_main, realtime_loop, wait_until, while_alive, wrap_up_s
+from hil.stack import ControllerStack, trajectory_of
+from machine.faults import TimingFaults
+from recordings import channels as C
 
 RUNNING, STOPPING = 1, 2
 

@@ -12,9 +12,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
+from hil.meter import tracking
 from machine import faults as F
 from machine.can.catalogue import FRAMES
-from hil.meter import tracking
 
 
 def scenario_faults(scn) -> list:

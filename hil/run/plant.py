@@ -25,22 +25,21 @@ import time
 
 import numpy as np
 
-from hil.run import topics
-from machine import layout as L
+from hil.board.can_board import CanBoard
+from hil.board.modbus_server import ModbusBoardServer
+from hil.board.truth import TruthSampler
+from hil.can.netem import CanFaultFilter
+from hil.lockstep import build_plant
+from hil.run import faulting, topics
 from hil.run.config import RunConfig, realtime_priority, write_result
 from hil.run.process import Node, node_main, realtime_loop, stopped_by, wait_until, while_alive, wrap_up_s
-from hil.lockstep import build_plant
 from hil.stack import trajectory_of
-from plant_rt.board import MockIOBoard
-from hil.board.can_board import CanBoard
-from plant_rt.sensors import SensorBoard
-from hil.board.truth import TruthSampler
-from recordings import channels as C
-from hil.can.netem import CanFaultFilter
-from hil.run import faulting
+from machine import layout as L
 from machine.can.catalogue import BY_ID, FRAMES
+from plant_rt.board import MockIOBoard
 from plant_rt.faults import FaultInjector
-from hil.board.modbus_server import ModbusBoardServer
+from plant_rt.sensors import SensorBoard
+from recordings import channels as C
 
 STOPPING = 2
 

@@ -4,6 +4,8 @@ signals, pacing and their ``main``."""
 from __future__ import annotations
 
 import contextlib
+import cProfile
+import ctypes
 import gc
 import os
 import signal
@@ -11,14 +13,12 @@ import sys
 import time
 import traceback
 
+import can
+
+from hil import scenario as scn_mod
 from hil.run import topics
 from hil.run.config import RunConfig
-import ctypes
-import can
 from machine import params
-from hil import scenario as scn_mod
-import cProfile
-
 
 SUPERVISOR_PID_ENV = "HIL_SUPERVISOR_PID"
 _PR_SET_PDEATHSIG = 1

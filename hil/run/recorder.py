@@ -23,24 +23,23 @@ from __future__ import annotations
 import collections
 import json
 import pathlib
-import struct
 import signal
+import struct
 import sys
 import threading
 import time
 import traceback
 from collections import Counter
 
+from hil.can import config as zcfg
 from hil.can.fifo import SampleFifo
 from hil.can.zenoh_bus import unpack_frames
 from hil.run import topics
 from hil.run.config import RunConfig, write_result
-from hil.can import config as zcfg
-from machine.can.catalogue import CATALOGUE_PATH, load
+from hil.run.process import die_with_supervisor, taps_can
+from machine.can.catalogue import CATALOGUE_PATH, FRAMES, load
 from recordings import channels as C
 from recordings.writer import Recorder
-from machine.can.catalogue import FRAMES
-from hil.run.process import die_with_supervisor, taps_can
 
 # ZenohBus flag bits -> recordings.channels CAN_FLAG_* bits
 _FLAG_MAP = ((1, 1 << 0), (2, 1 << 1), (4, 1 << 2), (8, 1 << 3), (32, 1 << 4), (16, 1 << 5))

@@ -28,16 +28,15 @@ import time
 
 import numpy as np
 
-from machine import params
-from machine.params import ParameterError
 from hil import scenario as scn_mod
-from machine.faults import parse_cli, validate
-from hil.progress import Progress
-from hil.run.config import RunConfig, read_result
 from hil.can import config as zcfg
-from hil.run import topics
-from hil.run import faulting
+from hil.progress import Progress
+from hil.run import faulting, topics
+from hil.run.config import RunConfig, read_result
 from hil.run.process import SUPERVISOR_PID_ENV
+from machine import params
+from machine.faults import parse_cli, validate
+from machine.params import ParameterError
 from recordings.reader import Reader, RecordingError
 
 ROLES = ("recorder", "plant", "controller")

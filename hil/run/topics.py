@@ -34,7 +34,9 @@ import struct
 import threading
 import time
 from collections import Counter
+
 import zenoh
+
 from recordings.schemas import json_encode
 
 REC = "hil/rec"
