@@ -5,37 +5,20 @@ raise an event (recorded in lockstep too) and make the summary report a safety v
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 import time
 
 import can
 import numpy as np
+from bench_runs import start_run, wait_for_progress
 
 from machine.can.codec import default_codec
 from recordings.reader import Reader
 
-HIL = [sys.executable, "-m", "hil.cli"]
-
-
-def _wait_for_progress(proc, t_min, timeout=180.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        parts = proc.stdout.readline().split()
-        if parts and "/" in parts[0]:
-            try:
-                if float(parts[0].split("/")[0]) >= t_min:
-                    return
-            except ValueError:
-                pass
-    raise AssertionError("the run did not get going")
-
 
 def test_a_rogue_nodes_correct_commands_are_not_applied_and_are_reported(tmp_path):
     out = tmp_path / "run"
-    sup = subprocess.Popen([*HIL, "run", "circle", "--out", str(out), "--set", "run.duration_s=5"],
-                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    _wait_for_progress(sup, 0.0)
+    sup = start_run(out, "--set", "run.duration_s=5")
+    wait_for_progress(sup.stdout, 0.0)
     cfg = json.loads((out / "run.json").read_text())
     codec = default_codec()
     open_all = codec.encode_valves(np.ones(48, dtype=bool))             # a frame the codec itself accepts

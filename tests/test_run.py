@@ -18,10 +18,9 @@ import time
 
 import numpy as np
 import pytest
+from bench_runs import HIL, pid_of, start_run, wait_for_progress
 
 from recordings.reader import Reader
-
-HIL = [sys.executable, "-m", "hil.cli"]
 
 
 def hil_run(out, *args, timeout=240):
@@ -125,42 +124,11 @@ def test_a_run_with_delayed_frames_is_repeatable_too(tmp_path):
         assert a[topic] == b[topic], topic
 
 
-def _wait_for_progress(proc_out, t_min, timeout=120.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        line = proc_out.readline()
-        if not line:
-            time.sleep(0.05)
-            continue
-        parts = line.split()
-        if parts and "/" in parts[0]:
-            try:
-                if float(parts[0].split("/")[0]) >= t_min:
-                    return
-            except ValueError:
-                pass
-    raise AssertionError("the run did not get going")
-
-
-def _pid_of(role, out):
-    for _ in range(100):
-        p = subprocess.run(["pgrep", "-f", f"hil.run.{role} {out}/run.json"], capture_output=True, text=True)
-        if p.stdout.strip():
-            return int(p.stdout.split()[0])
-        time.sleep(0.05)
-    raise AssertionError(f"no {role} process")
-
-
-def _start_long_run(out):
-    return subprocess.Popen([*HIL, "run", "circle", "--out", str(out), "--set", "run.duration_s=30"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-
-
 def test_killing_the_controller_trips_the_watchdog_into_the_safe_state(tmp_path):
     out = tmp_path / "k"
-    sup = _start_long_run(out)
-    _wait_for_progress(sup.stdout, 3.0)
-    os.kill(_pid_of("controller", out), signal.SIGKILL)
+    sup = start_run(out, "--set", "run.duration_s=30")
+    wait_for_progress(sup.stdout, 3.0)
+    os.kill(pid_of("controller", out), signal.SIGKILL)
     _, err = sup.communicate(timeout=120)
     assert sup.returncode == 1
     assert "controller process failed (killed by SIGKILL)" in err
@@ -187,9 +155,9 @@ def test_killing_the_controller_trips_the_watchdog_into_the_safe_state(tmp_path)
 
 def test_killing_the_plant_stops_the_controller_with_a_clear_error(tmp_path):
     out = tmp_path / "p"
-    sup = _start_long_run(out)
-    _wait_for_progress(sup.stdout, 2.0)
-    os.kill(_pid_of("plant", out), signal.SIGKILL)
+    sup = start_run(out, "--set", "run.duration_s=30")
+    wait_for_progress(sup.stdout, 2.0)
+    os.kill(pid_of("plant", out), signal.SIGKILL)
     _, err = sup.communicate(timeout=120)
     assert sup.returncode == 1
     assert "plant process failed (killed by SIGKILL)" in err
@@ -210,7 +178,7 @@ def test_malformed_frames_are_counted_and_ignored(tmp_path):
     out = tmp_path / "m"
     sup = subprocess.Popen([*HIL, "run", "circle", "--out", str(out), "--set", "run.duration_s=4"],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    _wait_for_progress(sup.stdout, 0.0)
+    wait_for_progress(sup.stdout, 0.0)
     cfg = json.loads((out / "run.json").read_text())
     with can.Bus(interface="zenoh", channel=cfg["channel"], connect=cfg["endpoint"], mode="client") as bus:
         for i in range(50):
@@ -295,10 +263,10 @@ def test_a_killed_recorder_leaves_a_readable_recording(tmp_path):
     """The MCAP file is written in chunks flushed every 0.5 s: killing the recorder loses at most the last
     ones; the run is a failure (exit 1, naming the recorder), and what is on disk reads."""
     out = tmp_path / "r"
-    sup = _start_long_run(out)
-    _wait_for_progress(sup.stdout, 3.0)
+    sup = start_run(out, "--set", "run.duration_s=30")
+    wait_for_progress(sup.stdout, 3.0)
     time.sleep(1.0)
-    os.kill(_pid_of("recorder", out), signal.SIGKILL)
+    os.kill(pid_of("recorder", out), signal.SIGKILL)
     _, err = sup.communicate(timeout=120)
     assert sup.returncode == 1 and "recorder process failed (killed by SIGKILL)" in err
     r = Reader(out / "run.mcap")

@@ -9,47 +9,23 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import time
 
 import pytest
+from bench_runs import HIL, processes_of, start_run, wait_for_progress
 
 from hil.run.supervisor import EXIT_STOPPED, RunDirError, claim_run_dir
 from recordings.reader import Reader
 
-HIL = [sys.executable, "-m", "hil.cli"]
 
-
-def _start(out, *args):
-    return subprocess.Popen([*HIL, "run", "circle", "--out", str(out), "--set", "run.duration_s=30", *args],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-
-
-def _wait_for_progress(proc, t_min, timeout=180.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        line = proc.stdout.readline()
-        parts = line.split()
-        if parts and "/" in parts[0]:
-            try:
-                if float(parts[0].split("/")[0]) >= t_min:
-                    return
-            except ValueError:
-                pass
-        elif not line and proc.poll() is not None:
-            break
-    raise AssertionError("the run did not get going")
-
-
-def _processes_of(out) -> list[int]:
-    p = subprocess.run(["pgrep", "-f", f"hil.run.[a-z]+ {out}/run.json"], capture_output=True, text=True)
-    return [int(x) for x in p.stdout.split()]
+def _start(out):
+    return start_run(out, "--set", "run.duration_s=30")
 
 
 def _gone_within(out, seconds: float) -> bool:
     end = time.monotonic() + seconds
     while time.monotonic() < end:
-        if not _processes_of(out):
+        if not processes_of(out):
             return True
         time.sleep(0.1)
     return False
@@ -59,7 +35,7 @@ def _gone_within(out, seconds: float) -> bool:
 def test_a_signal_stops_the_run_in_order_with_a_summary(tmp_path, sig):
     out = tmp_path / "run"
     sup = _start(out)
-    _wait_for_progress(sup, 1.0)
+    wait_for_progress(sup.stdout, 1.0)
     sup.send_signal(sig)
     _, err = sup.communicate(timeout=120)
     assert sup.returncode == EXIT_STOPPED, err
@@ -80,11 +56,11 @@ def test_a_signal_stops_the_run_in_order_with_a_summary(tmp_path, sig):
 def test_killing_hil_run_leaves_no_process_behind(tmp_path):
     out = tmp_path / "run"
     sup = _start(out)
-    _wait_for_progress(sup, 1.0)
-    assert len(_processes_of(out)) == 3
+    wait_for_progress(sup.stdout, 1.0)
+    assert len(processes_of(out)) == 3
     sup.kill()
     sup.communicate(timeout=30)
-    assert _gone_within(out, 5.0), f"left behind: {_processes_of(out)}"
+    assert _gone_within(out, 5.0), f"left behind: {processes_of(out)}"
     for role in ("plant", "controller"):                  # the processes' own record of the stop
         res = json.loads((out / f"{role}.json").read_text())
         assert res["status"] == "stopped by SIGTERM", res["status"]
