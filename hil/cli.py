@@ -35,7 +35,9 @@ class Command:
 
 
 def _in(module: str) -> tuple[Callable, Callable]:
-    """The ``arguments(ap)`` and ``command(args)`` of ``module``, imported when the command is used."""
+    """The ``arguments(ap)`` and ``command(args)`` of ``module``, imported when the command is used: each
+    command's module loads numba, Zenoh or matplotlib (0.6-0.8 s to import, against 0.04 s for this one), so a
+    command pays only for its own; the commands below import inside their functions for the same reason."""
     def arguments(ap):
         importlib.import_module(module).arguments(ap)
 
