@@ -15,7 +15,8 @@ Bus faults: ``tx_filter`` (a ``hil.can.netem.CanFaultFilter``) acts on every fra
 the bench's own protocol, as ``Sync``), so a controller waiting for a lost frame goes on.
 
 Realtime latency: set ``command_stamps`` to a list and the sender timestamps of the command frames taken
-are appended to it.
+are appended to it. ``rx_tap``: a callable given every frame the board takes, in the order taken (the plant
+records a foreign controller's frames so, at the period they act in).
 
 Watchdog primitives: ``heartbeat_age()`` (since the last ``ControllerHeartbeat``, on ``clock``: pass the
 plant's simulated time in lockstep, ``time.monotonic`` in realtime), ``watchdog(limit_s)`` trips the board
@@ -64,11 +65,14 @@ class CanBoard:
         self.command_stamps: list | None = None           # a list: the sender stamps of command frames taken
         self.lockstep_ack = False                         # send SyncAck after each period's frames (lockstep)
         self.tx_filter = None                             # hil.can.netem.CanFaultFilter on what the board sends
+        self.rx_tap = None                                # callable(can.Message): every frame taken
 
     # ------------------------------------------------------------------ receiving
     def _take(self, msg) -> int | None:
         """One received frame; returns the period of a Sync frame, else None."""
         self.frames_received += 1
+        if self.rx_tap is not None:
+            self.rx_tap(msg)
         try:
             name, vals = self.codec.decode(msg)
             if name == "Sync":

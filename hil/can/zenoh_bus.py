@@ -26,7 +26,10 @@ Samples that do not parse are counted (``statistics().malformed``) and dropped. 
 publisher's Zenoh source information (the publisher's global id, whose ``zid`` is the sending session, and a
 sequence number counting the samples it sent); ``admit_only(ids, zid)`` makes the bus take the frames of those
 arbitration ids from that session only, in sequence: the others (another session's, a sample without source
-information, a replayed or duplicated one) are set aside on ``take_foreign()`` with their sender. ``statistics()`` gives frames
+information, a replayed or duplicated one) are set aside on ``take_foreign()`` with their sender;
+``admit_first(ids, claims)`` does the same for the first session whose sample carries a frame ``claims``
+accepts (trust on first use: how a node that speaks CAN only claims the controller's role with its first
+heartbeat). ``statistics()`` gives frames
 and bytes per second and the load the frames would make on a real CAN FD bus (``hil.can.stats``).
 
 Close buses (``shutdown()``, a ``with`` block, python-can's tools do it): the session is closed there; any
@@ -201,8 +204,9 @@ class ZenohBus(can.BusABC):
         self._closed = False
         self._sn = 0
         self._guard_ids: frozenset | None = None
-        self._guard_zid = ""
+        self._guard_zid: str | None = ""
         self._guard_sn = -1
+        self._claims = None
         self.foreign: collections.deque = collections.deque(maxlen=100_000)
         where = zenoh.Locality.ANY if self._own else zenoh.Locality.REMOTE
         try:
@@ -235,7 +239,7 @@ class ZenohBus(can.BusABC):
         out, stats, ch, rx_time = self._frames, self._stats, self.channel, self._receiver_time
         guard = self._guard_ids
         if guard is not None:
-            sender, why = self._admitted(sample.source_info)
+            sender, why = self._admitted(sample.source_info, records)
         counted, lat = [], []
         for flags, n, aid, ts, payload in records:
             ext, fd, brs = bool(flags & F_EXT), bool(flags & F_FD), bool(flags & F_BRS)
@@ -263,14 +267,35 @@ class ZenohBus(can.BusABC):
         self._guard_ids = frozenset(int(i) for i in ids)
         self._guard_zid = str(zid)
         self._guard_sn = -1
+        self._claims = None
 
-    def _admitted(self, info) -> tuple[str, str]:
+    def admit_first(self, ids, claims) -> None:
+        """As ``admit_only``, for the session not known yet: the first whose sample holds a frame for which
+        ``claims(arbitration_id, data)`` is true (the controller's first valid heartbeat) is admitted from that
+        sample on; until then every sample with frames of ``ids`` goes to ``foreign``. Trust on first use, as a
+        CAN node claims its role on a bus: ``admitted`` says who did."""
+        self._guard_ids = frozenset(int(i) for i in ids)
+        self._guard_zid = None
+        self._guard_sn = -1
+        self._claims = claims
+
+    @property
+    def admitted(self) -> str | None:
+        """The session whose command frames are taken (None: no guard, or nobody has claimed it yet)."""
+        return self._guard_zid if self._guard_ids is not None and self._guard_zid else None
+
+    def _admitted(self, info, records) -> tuple[str, str]:
         """(sender, "") for a sample of the admitted session in sequence, else (sender, why not)."""
         if info is None:
             return "unidentified", "no source information"
         sid = info.source_id
         sender = str(sid.zid)
-        if sender != self._guard_zid:
+        if self._guard_zid is None:
+            if not any(self._claims(aid, data) for flags, _, aid, _, data in records
+                       if not flags & (F_EXT | F_RTR | F_ERR)):
+                return sender, "before any session claimed the controller's role with a ControllerHeartbeat"
+            self._guard_zid = sender
+        elif sender != self._guard_zid:
             return sender, "not the run's controller"
         sn = info.source_sn
         if sn <= self._guard_sn:
