@@ -39,6 +39,13 @@ class RunConfig:
     scenario_text: str = ""               # the same scenario, carried along for a process on another machine
     links: str = "direct"                 # direct: peers that find each other through the hub (gossip) and
     #                                       link plant <-> controller directly; hub: clients routed by the hub
+    # how the board finds the run's controller: "announced" (a bench controller process: the session of its
+    # hil/node/controller/<zid> token) or "first_heartbeat" (--external controller: that, or else the first
+    # session to send a valid ControllerHeartbeat, trust on first use; a foreign node speaks CAN only,
+    # docs/controller-protocol.md)
+    controller_admission: str = "announced"
+    duration_s: float | None = None       # the run's simulated length and I/O period: what a foreign
+    io_period_s: float = 1e-3             # controller needs of the scenario (lockstep: Sync 0 .. n, n = duration / period)
     extra: dict = field(default_factory=dict)
 
     def zenoh_kwargs(self) -> dict:

@@ -16,32 +16,45 @@ Watchdog: no controller heartbeat for ``watchdog_s`` (on the frames' clock) -> s
 closed, DHPMS to tank), recorded; lockstep also trips when no ``Sync`` comes for ``frame_timeout_s`` of wall
 time and the controller process is gone (its liveliness token; a live one may be slow for ``stall_limit_s``),
 and then runs ``safe_run_s`` on in safe state so the recording shows the machine coming to rest. Everything goes to the recorder: '/plant/truth', '/timing', '/events'.
+
+The run's controller (command authority): the session of the bench controller process that announced itself
+(``hil/node/controller/<zid>``); with ``--external controller`` (``controller_admission = "first_heartbeat"``)
+that, or else the first session to send a valid ``ControllerHeartbeat``: a foreign node that speaks CAN only
+(docs/controller-protocol.md). For a foreign controller the plant also records the frames it takes from it
+(lockstep: in its own stream, at the period they act in), counts them, and measures the tracking from its
+truth against the scenario's reference, since no controller process reports them.
 """
 
 from __future__ import annotations
 
 import sys
 import time
+from collections import Counter
 
+import can
 import numpy as np
 
 from hil.board.can_board import CanBoard
 from hil.board.modbus_server import ModbusBoardServer
 from hil.board.truth import TruthSampler
 from hil.can.netem import CanFaultFilter
+from hil.can.zenoh_bus import VERSION, pack_frame
 from hil.lockstep import build_plant
 from hil.run import faulting, topics
 from hil.run.config import RunConfig, realtime_priority, write_result
-from hil.run.process import Node, node_main, realtime_loop, stopped_by, wait_until, while_alive, wrap_up_s
+from hil.run.process import Node, node_main, realtime_loop, stopped_by, taps_can, wait_until, while_alive, wrap_up_s
 from hil.stack import trajectory_of
+from machine import boom
 from machine import layout as L
 from machine.can.catalogue import BY_ID, FRAMES
+from machine.can.codec import FrameError
 from plant_rt.board import MockIOBoard
 from plant_rt.faults import FaultInjector
 from plant_rt.sensors import SensorBoard
 from recordings import channels as C
 
 STOPPING = 2
+HEARTBEAT_ID = next(f.frame_id for f in FRAMES if f.name == "ControllerHeartbeat")
 
 
 class PlantNode(Node):
@@ -50,7 +63,7 @@ class PlantNode(Node):
     def __init__(self, cfg: RunConfig):
         self._join(cfg, (lambda: self.plant.t) if cfg.time == "lockstep" else time.time)
         P, spec = self.P, self.spec
-        traj = trajectory_of(spec, P)
+        self.traj = traj = trajectory_of(spec, P)
         self.plant = plant = build_plant(spec, P, traj(0.0))
         self.dt = plant.io_period
         self.duration = spec.duration_s or traj.duration
@@ -79,6 +92,12 @@ class PlantNode(Node):
         self.status = "ok"
         self.periods_run = 0
         self.foreign: dict[str, int] = {}
+        self.controller_ids = frozenset(f.frame_id for f in FRAMES if f.sender == "Controller")
+        self.controller_info: dict = {}
+        self.foreign_controller = False                   # the controller is a node on the bus, no process of ours
+        self.taken: list = []                             # frames the board took since the last period (foreign)
+        self.controller_frames: Counter = Counter()
+        self.joints: list[tuple[float, float, float]] = []   # (t, q1, q2) per period (foreign: truth tracking)
 
     # ------------------------------------------------------------------ helpers
     def t_ns(self) -> int:
@@ -97,10 +116,77 @@ class PlantNode(Node):
         self.rec.publish_json("/events", self.t_ns(), rec)
 
     def _admit_controller(self) -> None:
-        """Command authority: the board takes the controller's frames (catalogue sender Controller) from the
-        session that announced itself as the run's controller only (``ZenohBus.admit_only``)."""
-        zid = topics.identity_of(self.session, "controller", self.cfg.startup_timeout_s)
-        self.bus.admit_only([f.frame_id for f in FRAMES if f.sender == "Controller"], zid)
+        """Command authority: the board takes the controller's frames (catalogue sender Controller) from the run's
+        controller's session only (``ZenohBus.admit_only``): the one that announced itself, or, with
+        ``controller_admission = "first_heartbeat"``, the first to send a valid ControllerHeartbeat
+        (``ZenohBus.admit_first``). Waits up to ``startup_timeout_s`` for either."""
+        cfg, ids = self.cfg, self.controller_ids
+        if cfg.controller_admission == "announced":
+            self._admit_announced(topics.identity_of(self.session, "controller", cfg.startup_timeout_s))
+            return
+        if cfg.controller_admission != "first_heartbeat":
+            raise ValueError(f"controller_admission must be 'announced' or 'first_heartbeat', "
+                             f"got {cfg.controller_admission!r}")
+        self.bus.admit_first(ids, self._claims)
+        self.cb.rx_tap = self.taken.append
+        end = time.monotonic() + cfg.startup_timeout_s
+        look = 0.0
+        while (zid := self.bus.admitted) is None:
+            self.cb.poll()                                 # heartbeats before the power-up frame (no Sync yet)
+            now = time.monotonic()
+            if now >= look:                                # a bench controller process started elsewhere
+                announced = topics.identities(self.session, "controller", 0.05)
+                if len(announced) > 1:
+                    raise ValueError(f"{len(announced)} sessions announce themselves as the run's controller: "
+                                     f"{', '.join(sorted(announced))}")
+                if announced:
+                    self.cb.rx_tap = None
+                    self.taken.clear()
+                    self._admit_announced(announced.pop())
+                    return
+                look = now + 0.5
+            if now >= end:
+                raise TimeoutError(f"no controller on bus {cfg.channel} within {cfg.startup_timeout_s:g} s: a "
+                                   f"controller joins by sending ControllerHeartbeat frames "
+                                   f"(docs/controller-protocol.md) or as python -m hil.run.controller run.json")
+            time.sleep(0.005)
+        self.foreign_controller = True
+        self.controller_info = {"node": "foreign", "session": zid,
+                                "admitted": "claimed the role with its first ControllerHeartbeat"}
+        self.event("controller_admitted", session=zid, node="foreign",
+                   message=f"the run's controller: session {zid}, a node on the bus (its first ControllerHeartbeat)")
+        if cfg.record and not topics.announce_foreign(self.session, "controller", zid):
+            print("plant: the recorder did not acknowledge the foreign controller", file=sys.stderr)
+
+    def _admit_announced(self, zid: str) -> None:
+        self.bus.admit_only(self.controller_ids, zid)
+        self.controller_info = {"node": "bench process", "session": zid,
+                                "admitted": "announced itself (hil/node/controller/<zid>)"}
+
+    def _claims(self, aid: int, data: bytes) -> bool:
+        """A frame that claims the controller's role: a ControllerHeartbeat of the right length and CRC."""
+        if aid != HEARTBEAT_ID:
+            return False
+        try:
+            msg = can.Message(arbitration_id=aid, data=data, is_fd=True, is_extended_id=False, check=False)
+            return self.cb.codec.decode(msg)[0] == "ControllerHeartbeat"
+        except FrameError:
+            return False
+
+    def _take_controller_frames(self) -> None:
+        """A foreign controller's frames the board took in the last period: counted by frame and (lockstep, the
+        nodes recording their CAN samples) recorded in the plant's stream at the period they act in."""
+        taken = self.taken
+        if not taken:
+            return
+        ids = self.controller_ids
+        for m in taken:
+            if m.arbitration_id in ids:
+                self.controller_frames[BY_ID[m.arbitration_id].name] += 1
+        if self._record_taken:
+            t = self.plant.t
+            self.rec.publish(topics.CAN_SAMPLE, self.t_ns(), bytes((VERSION,)) + b"".join(pack_frame(m, t) for m in taken))
+        taken.clear()
 
     def _take_foreign(self) -> None:
         """Frames the bus set aside (another session's, replayed): counted per sender, an event at the first and
@@ -116,6 +202,8 @@ class PlantNode(Node):
     def _step(self) -> None:
         """Faults whose time has come, then one I/O period of the board (frames published)."""
         self._take_foreign()
+        if self.foreign_controller:
+            self._take_controller_frames()
         for ev in self.injector.before_period():
             self._fault_event(ev)
         self.cb.step()
@@ -137,6 +225,8 @@ class PlantNode(Node):
         self.p_min_chamber = min(self.p_min_chamber, float(p_cyl.min()))
         if self.windows.active:
             self.windows.sample(p_now / 1e6)
+        if self.foreign_controller:
+            self.joints.append((self.plant.t, float(s[L.S_Q]), float(s[L.S_Q + 1])))
         if not self.cfg.record:
             return
         t = self.t_ns()
@@ -160,8 +250,10 @@ class PlantNode(Node):
             service = topics.declare_service(self.session, "modbus", self.modbus.start())
         token = topics.declare_alive(self.session, "plant")
         try:
-            want = {"controller"} | ({"recorder"} if cfg.record else set())
+            want = ({"controller"} if cfg.controller_admission == "announced" else set()) | \
+                ({"recorder"} if cfg.record else set())
             topics.wait_for(self.session, want, cfg.startup_timeout_s, "plant")
+            self._record_taken = cfg.record and taps_can(cfg)
             self._admit_controller()
             print("ready", flush=True)
             self.event("run_start", message=f"plant {cfg.time}, {self.n} periods of {self.dt * 1e3:g} ms")
@@ -187,8 +279,7 @@ class PlantNode(Node):
         for k in range(self.n):
             if k >= lag:
                 try:                                       # the first sync may take the controllers' set-up
-                    period = while_alive(cb.wait_sync, cfg.frame_timeout_s if k > lag else cfg.startup_timeout_s,
-                                         self.session, "controller", cfg.stall_limit_s)
+                    period = self._wait_sync(cfg.frame_timeout_s if k > lag else cfg.startup_timeout_s)
                 except TimeoutError as exc:
                     self.status = "controller lost"
                     if cb.state == 0:
@@ -208,9 +299,16 @@ class PlantNode(Node):
             wall = now
         try:
             for _ in range(lag + 1):                       # the controller's last syncs: it has every frame
-                while_alive(cb.wait_sync, cfg.frame_timeout_s, self.session, "controller", cfg.stall_limit_s)
+                self._wait_sync(cfg.frame_timeout_s)
         except TimeoutError:
             self.status = "no final sync from the controller"
+
+    def _wait_sync(self, timeout: float) -> int:
+        """The controller's next Sync. A bench controller process may be slow for ``stall_limit_s`` while its
+        token says it is alive; a foreign node has no token: silence for ``timeout`` is a lost controller."""
+        if self.foreign_controller:
+            return self.cb.wait_sync(timeout)
+        return while_alive(self.cb.wait_sync, timeout, self.session, "controller", self.cfg.stall_limit_s)
 
     def _run_free(self, seconds: float) -> None:
         """Keep advancing without a controller (safe state) for ``seconds`` of plant time."""
@@ -298,12 +396,33 @@ class PlantNode(Node):
             "events": self.events,
             "fault_windows": self.windows.finish(self.truth.relief_events, self.cb.watchdog_trips),
             "netem": self.cb.tx_filter.stats() if self.cb.tx_filter is not None else [],
+            "controller": {**self.controller_info,
+                           **({"frames": dict(self.controller_frames)} if self.foreign_controller else {})},
+            **({"tracking_truth": self._truth_tracking()} if self.foreign_controller else {}),
         }
+
+    def _truth_tracking(self) -> dict:
+        """The cylinders' truth against the scenario's reference over the whole run [mm] (a foreign controller:
+        the bench's own measure of the tracking, as no controller process reports one)."""
+        if not self.joints:
+            return {}
+        g = self.plant.geometry
+        err = []
+        for t, q1, q2 in self.joints:
+            x1, _, x2, _ = boom.cylinder_positions(g, q1, q2)
+            r1, r2 = self.traj(t)
+            err.append((r1 - x1, r2 - x2))
+        e = np.array(err) * 1e3
+        return {"lift_rms_mm": float(np.sqrt(np.mean(e[:, 0] ** 2))), "tilt_rms_mm": float(np.sqrt(np.mean(e[:, 1] ** 2))),
+                "lift_max_mm": float(np.abs(e[:, 0]).max()), "tilt_max_mm": float(np.abs(e[:, 1]).max()),
+                "from": "the plant's truth against the scenario's reference, every period of the run"}
 
     def finish(self, token) -> None:
         try:
             if stopped_by() is not None:
                 self.status = f"stopped by {stopped_by()}"
+            if self.foreign_controller:
+                self._take_controller_frames()             # its last Syncs and its STOPPING heartbeat
             self.event("run_end", message=f"plant: {self.status}, {self.periods_run} periods")
             write_result(self.cfg, "plant", self.result(), self.session, wrap_up_s(2.0))
             ran_to_end = self.periods_run >= self.n and self.status == "ok"

@@ -14,7 +14,10 @@ in order: one session, one priority) are merged by log time, the plant first on 
 lockstep period), whatever order the two links delivered them in. The source of a CAN sample is the sender
 of its frames in the catalogue; frames of anyone else (a tool on the bus) are written as they come.
 
-A producer's end marker is acknowledged once all its samples are in; SIGTERM/SIGINT (from the supervisor)
+A role held by a foreign node on the bus (the plant says so on ``hil/rec/foreign/<role>``: a controller that
+speaks CAN only) sends no stream: the merge does not wait for it, the recording is complete without its end
+marker, and the metadata ``recording_status.foreign`` names its session (its frames are in the plant's stream,
+lockstep, or on the bus, realtime). A producer's end marker is acknowledged once all its samples are in; SIGTERM/SIGINT (from the supervisor)
 ends the recording after the samples already received are written, with DIR/summary.json as '/summary' if it is there.
 """
 
@@ -80,6 +83,7 @@ class RecorderNode:
         self.received: Counter = Counter()
         self.expected: dict[str, dict] = {}
         self.acked: set[str] = set()
+        self.foreign: dict[str, str] = {}                      # role -> session of the foreign node holding it
         self.stop = threading.Event()
         self._supervisor_watch = topics.watch_supervisor(self.session, self.stop.set)
         self.frames = 0
@@ -133,6 +137,11 @@ class RecorderNode:
             self.expected[role] = end["counts"]
             self.ran_to_end[role] = bool(end.get("ran_to_end", True))
             self.ended.add(role)
+        elif rest.startswith("foreign/"):
+            role = rest[8:]
+            self.foreign[role] = json.loads(data).get("session", "?")
+            self.ended.add(role)                               # no stream will come: the merge goes on without
+            self.session.put(f"{topics.REC}/ack/foreign/{role}", b"1")
         elif rest.startswith("ack/") or rest.startswith("_"):
             return
         else:                                                  # one record (hil replay republishes so)
@@ -279,14 +288,15 @@ class RecorderNode:
                 end_ns = int(round(float(s.get("timing", {}).get("sim_s", 0.0)) * 1e9)) if self.lockstep \
                     else time.time_ns()
                 self.rec.write(self.handles["/summary"], end_ns, s, log_time_ns=end_ns)
-            complete = {r: r in self.acked for r in ("plant", "controller")}
-            ran_to_end = {r: self.ran_to_end.get(r, False) for r in ("plant", "controller")}
+            producers = [r for r in ("plant", "controller") if r not in self.foreign]
+            complete = {r: r in self.acked for r in producers}
+            ran_to_end = {r: self.ran_to_end.get(r, False) for r in producers}
             lost = {t: n - self.received[t] for counts in self.expected.values() for t, n in counts.items()
                     if n > self.received[t]}
             # complete: both producers' records all in, and the run went to its end (not cut short by a stop)
             self.rec.metadata("recording_status", {"complete": all(complete.values()) and all(ran_to_end.values()),
                                                    **complete, "ran_to_end": ran_to_end,
-                                                   "lost_samples": lost,
+                                                   "lost_samples": lost, "foreign": dict(self.foreign),
                                                    "can_frames": self.frames, "decode_errors": self.decode_errors,
                                                    "unknown_topics": dict(self.unknown_topics)})
         finally:

@@ -129,12 +129,17 @@ class Supervisor:
         endpoint = connect or self.hub_listen.replace("0.0.0.0", "127.0.0.1")
         if {"plant", "controller"} & set(self.external):
             modbus = False                 # the slow I/O server binds the plant machine's loopback
+        P = params.load(scn.params_overrides())
+        spec = scn.run_spec(P)
         self.cfg = RunConfig(out_dir=str(self.out), scenario_path=str(self.out / "scenario.toml"),
                              scenario_text=(self.out / "scenario.toml").read_text(),
                              endpoint=endpoint, time=time_mode, record=record,
                              modbus_port=0 if modbus else None,
                              watchdog_s=bench["watchdog_ms"] / 1e3, heartbeat_s=bench["heartbeat_ms"] / 1e3,
-                             frame_timeout_s=bench["frame_timeout_s"])
+                             frame_timeout_s=bench["frame_timeout_s"],
+                             controller_admission="first_heartbeat" if "controller" in self.external else "announced",
+                             duration_s=float(spec.duration_s or spec.trajectory.duration),
+                             io_period_s=float(P["simulation"]["integration"]["io_period_s"]))
         self.cfg.dump(self.out / "run.json")
         self.procs: dict[str, subprocess.Popen] = {}
         self.logs: dict[str, object] = {}
@@ -212,7 +217,12 @@ class Supervisor:
             for role in ROLES:
                 if role == "recorder" and not cfg.record:
                     continue
-                if role in self.external:
+                if role == "controller" and role in self.external:
+                    print(f"hil run: waiting for the controller: python -m hil.run.controller run.json, or any node "
+                          f"on bus {cfg.channel} at {cfg.endpoint} that sends a ControllerHeartbeat "
+                          f"(docs/controller-protocol.md; the run is in {self.out / 'run.json'})",
+                          file=self.stream, flush=True)
+                elif role in self.external:
                     print(f"hil run: waiting for the {role} process started elsewhere: python -m hil.run.{role} "
                           f"run.json (a copy of {self.out / 'run.json'}; it connects to {cfg.endpoint})",
                           file=self.stream, flush=True)
@@ -252,6 +262,8 @@ class Supervisor:
         while True:
             running = [r for r in ("plant", "controller") if
                        (r in self.procs and self.procs[r].poll() is None) or (r not in self.procs and r not in self.results)]
+            if "controller" in running and self._foreign_controller() is not None:
+                running.remove("controller")               # a node on the bus only: no process, no result
             rec = self.procs.get("recorder")
             if rec is not None and rec.poll() is not None and failure is None:
                 failure = f"recorder process failed ({_describe_exit(rec.returncode)}): " \
@@ -272,12 +284,27 @@ class Supervisor:
                               f"{_last_line(self.out / f'{r}.log') or 'no message'}"
                     failed_at = time.monotonic()
             if not running:
+                foreign = self._foreign_controller()
+                status = self._result("plant").get("status")
+                if failure is None and foreign is not None and status != "ok":
+                    failure = f"plant process: {status} (the foreign controller, session {foreign.get('session')})"
                 return failure
             if failed_at is not None and time.monotonic() - failed_at > grace:
                 for r in running:
                     self._stop(r)
                 return failure
             time.sleep(0.05)
+
+    def _foreign_controller(self) -> dict | None:
+        """The plant's account of the run's controller once the plant is done, when that controller was a foreign
+        node (admitted on its first heartbeat, not a bench controller process): no result will come from it."""
+        if "controller" not in self.external:
+            return None
+        p = self.procs.get("plant")
+        if p is not None and p.poll() is None:
+            return None
+        info = self._result("plant").get("controller") or {}
+        return info if info.get("node") == "foreign" else None
 
     def _pressures_from_recording(self, summary: dict) -> None:
         """A plant that died gave no result: its pressure extremes from the truth the recorder kept (the
@@ -302,6 +329,10 @@ class Supervisor:
         pt, ct = plant.get("timing", {}), ctl.get("timing", {})
         events = sorted(plant.get("events", []) + ctl.get("events", []), key=lambda e: e.get("t_s", 0.0))
 
+        foreign = self._foreign_controller()
+        tracking = ctl.get("tracking", {})
+        if foreign is not None:
+            tracking = plant.get("tracking_truth", {})
         faults = faulting.merge(faulting.scenario_faults(self.scn), plant.get("fault_windows"),
                                 ctl.get("fault_effects"), (plant.get("netem") or []) + (ctl.get("netem") or []))
         return {
@@ -312,7 +343,7 @@ class Supervisor:
             "energy_kJ_detail": plant.get("energy_kJ", {}),
             "energy_measured_kJ": ctl.get("energy_measured_kJ", {}),
             "losses_kJ": plant.get("losses_kJ", {}),
-            "tracking": ctl.get("tracking", {}),
+            "tracking": tracking,
             "modes": ctl.get("modes", {}),
             "pressure_MPa": plant.get("pressure_MPa", {}),
             "cavitation_s": plant.get("cavitation_s", {}),
@@ -331,12 +362,24 @@ class Supervisor:
             | {f"{r}_host": self._result(r).get("host") for r in ("plant", "controller")}
             | {f"{r}_exit": (self.procs[r].returncode if r in self.procs else None) for r in ROLES},
             "process_status": {"plant": plant.get("status"), "controller": ctl.get("status")},
+            "controller": self._controller_summary(plant, foreign),
             "faults": faults,
             "events": events,
             "safety": plant.get("safety", {"watchdog_trips": None, "relief_events": None}),
             "bus": {"plant": plant.get("bus", {}), "controller": ctl.get("bus", {})},
             "scenario": self.scn.to_dict(),
         }
+
+
+    def _controller_summary(self, plant: dict, foreign: dict | None) -> dict:
+        """Who the run's controller was (the plant's account of the session it obeyed) and, for a foreign node,
+        what the summary cannot know without a controller process."""
+        info = dict(plant.get("controller") or {})
+        if foreign is not None:
+            info["unknown"] = ["energy_measured_kJ", "modes", "the controller's own timing and bus figures"]
+            info["note"] = ("a foreign controller on the bus: no controller process, so nothing from its side; "
+                            "tracking is the plant's truth against the scenario's reference over the whole run")
+        return info
 
 
 # ---------------------------------------------------------------------- the command
@@ -375,6 +418,12 @@ def print_summary(s: dict, stream=sys.stdout) -> None:
         line += (f"; period jitter p99 {f(tm.get('period_jitter_us_p99'), '.0f')} us, command latency p99 "
                  f"{f(tm.get('latency_us_p99'), '.0f')} us, overruns {tm.get('overruns')}")
     print(line, file=stream)
+    c = s.get("controller") or {}
+    if c.get("node") == "foreign":
+        frames = c.get("frames") or {}
+        print(f"controller: a foreign node on the bus, session {c.get('session')} ({c.get('admitted')}); "
+              f"{sum(frames.values())} frames taken from it; unknown without a controller process: "
+              f"{', '.join(c.get('unknown') or [])}", file=stream)
     sf = s.get("safety") or {}
     print(f"safety: watchdog trips {sf.get('watchdog_trips')}, relief events {sf.get('relief_events')}; "
           f"faults {len(s.get('faults') or [])}", file=stream)
@@ -441,7 +490,8 @@ def command(a) -> int:
                          hub=a.hub, connect=a.connect, external=a.external, force=a.force)
         d = scn.data
         if not a.quiet:
-            print(f"hil run {scn.name}: {d['system']['controller']}, {d['system']['supply']} supply, "
+            who = "the external controller" if "controller" in a.external else d["system"]["controller"]
+            print(f"hil run {scn.name}: {who}, {d['system']['supply']} supply, "
                   f"{d['load']['mass_kg']:g} kg, {d['trajectory']['kind']}; {sup.cfg.time}; out {out}", flush=True)
         try:
             s = sup.run()

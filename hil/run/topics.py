@@ -17,6 +17,10 @@ Every node of a run opens one Zenoh session (the bus's, ``ZenohBus.session``) an
   server on the port the OS gave it (no port chosen in advance that another run could take meanwhile);
 * ``hil/result/<role>``: a process's result (JSON) for the supervisor, acknowledged on
   ``hil/result/ack/<role>``;
+* ``hil/rec/foreign/<role>`` (JSON ``{"session": zid}``): the plant's word to the recorder that the role is
+  held by a foreign node on the bus (``--external controller``, a session that claimed it with its first
+  ControllerHeartbeat): no records, end marker or result will come from it; acknowledged on
+  ``hil/rec/ack/foreign/<role>``;
 * ``hil/rec/end/<role>`` (JSON ``{"counts": {topic: n}}``): a producer's last sample, the number it sent per
   topic; the recorder answers on ``hil/rec/ack/<role>`` once it has them all, and only then does the producer
   close its session (a session closed right after a burst can lose its tail).
@@ -47,6 +51,7 @@ RESULT = "hil/result"
 _T = struct.Struct("<q")
 _REC_HDR = struct.Struct("<qI")              # batch record, after u8 length + topic: publish time [ns], length
 BATCH = REC + "/batch"
+FOREIGN = REC + "/foreign"                   # a role held by a foreign node on the bus (no stream from it)
 CAN_SAMPLE = "/can/sample"                   # a batch record holding a bus sample as sent (ZenohBus layout)
 MAX_BATCH = 256                              # records staged before a sample goes out anyway
 PERIODS_PER_BATCH = 10                       # end_period() calls per batch sample (10 ms of 1 ms periods)
@@ -216,6 +221,18 @@ def identity_of(session, role: str, timeout: float = 5.0) -> str:
         if time.monotonic() >= end:
             raise TimeoutError(f"no {role} announced its session on the bench within {timeout:g} s")
         time.sleep(0.05)
+
+
+def identities(session, role: str, timeout: float = 0.3) -> set[str]:
+    """The zids of the sessions announcing ``role`` now (``declare_identity``), without waiting for one."""
+    return _token_leaves(session, f"{NODE}/{role}/*", timeout)
+
+
+def announce_foreign(session, role: str, zid: str, timeout: float = 5.0) -> bool:
+    """Tell the recorder that ``role`` is a foreign node's (session ``zid``): it expects no stream from it.
+    True when the recorder acknowledged."""
+    return deliver(session, f"{FOREIGN}/{role}", json.dumps({"session": zid}).encode(), f"{REC}/ack/foreign/{role}",
+                   timeout)
 
 
 def declare_service(session, name: str, port: int):
