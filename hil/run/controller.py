@@ -30,7 +30,7 @@ from hil.can.netem import CanFaultFilter
 from hil.meter import LOOP_SLICES
 from hil.run import faulting, topics
 from hil.run.config import RunConfig, realtime_priority, write_result
-from hil.run.process import Node, Stop, node_main, realtime_loop, wait_until, while_alive, wrap_up_s
+from hil.run.process import Node, node_main, stopped_by, realtime_loop, wait_until, while_alive, wrap_up_s
 from hil.stack import ControllerStack, trajectory_of
 from machine.faults import TimingFaults
 from recordings import channels as C
@@ -160,7 +160,8 @@ class ControllerNode(Node):
             finally:
                 self.loop_wall_s = time.perf_counter() - wall
         except BaseException as exc:
-            self.status = f"stopped by {exc}" if isinstance(exc, Stop) else f"{type(exc).__name__}: {exc}"
+            # a stop signal may surface as another exception (numba's SystemError when it came inside a compiled call)
+            self.status = f"stopped by {stopped_by()}" if stopped_by() else f"{type(exc).__name__}: {exc}"
             raise
         finally:
             self.finish()

@@ -176,6 +176,9 @@ def node_main(role: str, make, argv=None) -> int:
         print(f"{role}: stopped by {exc}", file=sys.stderr)
         return 130
     except Exception as exc:
+        if _stopped_by is not None:                      # the Stop surfaced as another exception, e.g. numba's
+            print(f"{role}: stopped by {_stopped_by}", file=sys.stderr)     # SystemError when it came mid-call
+            return 130
         if not isinstance(exc, TimeoutError):            # a timeout's message says all there is
             traceback.print_exc()
         print(f"{role}: {type(exc).__name__}: {exc}", file=sys.stderr)
