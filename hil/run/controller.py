@@ -30,7 +30,7 @@ from hil.can.netem import CanFaultFilter
 from hil.meter import LOOP_SLICES
 from hil.run import faulting, topics
 from hil.run.config import RunConfig, realtime_priority, write_result
-from hil.run.process import Node, node_main, stopped_by, realtime_loop, wait_until, while_alive, wrap_up_s
+from hil.run.process import Node, node_main, realtime_loop, stopped_by, wait_until, while_alive, wrap_up_s
 from hil.stack import ControllerStack, trajectory_of
 from machine.faults import TimingFaults
 from recordings import channels as C
