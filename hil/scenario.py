@@ -16,6 +16,7 @@ the ``--set`` it comes from, the field path and what is allowed.
     [bench]      watchdog_ms, heartbeat_ms, frame_timeout_s
     [params]     dotted overrides of machine/data ("mbc.dp.target_Pa" = 1.6e6)
     [[faults]]   kind, target, at_s, until_s, ... (plain tables; kinds are checked by a caller's hook)
+    [[checks]]   name, metric | signal + reduce (+ from_s, to_s, from_fault), max, min (hil.verdict)
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from controllers.trajectory import DIRECTIONS, SPEEDS, Circle, Kinematics, Steps, Trapezoid
+from hil import verdict
 from hil.lockstep import CONTROLLERS, VALVES_OF, RunSpec
 from machine import faults, params
 from machine.catalogue import ACTUATORS, SUPPLY_TYPES, VALVE_TYPES
@@ -146,7 +148,7 @@ def _schema() -> dict[str, dict[str, _Field]]:
 
 
 def _sections() -> tuple[str, ...]:
-    return (*_schema(), "params", "faults")
+    return (*_schema(), "params", "faults", "checks")
 
 
 # ---------------------------------------------------------------------------------------------- sources
@@ -310,6 +312,11 @@ def _check_layer(raw: dict, prefix: str) -> _Layer:
                 if not isinstance(value, list):
                     raise _Invalid(f"faults: must be an array of tables ([[faults]]), got {value!r}")
                 out[key] = [_check_fault(f, f"faults[{i}]") for i, f in enumerate(value)]
+            elif key == "checks":
+                try:
+                    out[key] = verdict.check_tables(_check_plain(value, "checks"))
+                except verdict.CheckError as e:
+                    raise _Invalid(str(e)) from None
             elif isinstance(value, dict):
                 raise _Invalid(f"[{key}]: unknown section; sections: {', '.join(sections)}"
                                f"{did_you_mean(key, sections)}")
@@ -380,7 +387,7 @@ def _chain(src: _Source, seen: tuple[_Source, ...]) -> list[_Layer]:
 # ---------------------------------------------------------------------------------------------- resolution
 def _merge(layers: list[_Layer]) -> tuple[dict, dict]:
     """Deep-merge the layers; returns the data and, per field path, the index of the layer that set it last."""
-    data: dict = {"params": {}, "faults": []}
+    data: dict = {"params": {}, "faults": [], "checks": []}
     setter: dict[str, int] = {}
     for i, layer in enumerate(layers):
         for key, value in layer.data.items():
@@ -406,6 +413,7 @@ def _resolve(layers: list[_Layer], validate_fault: FaultHook | None) -> dict:
             sec[name] = given.get(name)
     data["params"] = dict(merged["params"])
     data["faults"] = copy.deepcopy(merged["faults"])
+    data["checks"] = copy.deepcopy(merged["checks"])
 
     system = data["system"]
     want = VALVES_OF[system["controller"]]
@@ -540,6 +548,8 @@ class Scenario:
             lines += ["", "[params]"] + [f"{_toml_key(k)} = {_toml_value(v)}" for k, v in d["params"].items()]
         for fault in d["faults"]:
             lines += ["", "[[faults]]"] + [f"{_toml_key(k)} = {_toml_value(v)}" for k, v in fault.items()]
+        for check in d["checks"]:
+            lines += ["", "[[checks]]"] + [f"{_toml_key(k)} = {_toml_value(v)}" for k, v in check.items()]
         return "\n".join(lines) + "\n"
 
 

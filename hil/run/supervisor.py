@@ -7,9 +7,12 @@ die without cutting the others off), and starts the recorder, the plant and the 
 its own session with its stderr in DIR/<role>.log. It shows the controller's progress, and when a process
 dies it lets the others react (the plant's watchdog puts the machine in its safe state, the controller
 stops on missing frames), then stops what is left: SIGTERM, SIGKILL after a grace period. Ctrl-C does
-the same. At the end it merges the processes' results into DIR/summary.json (also recorded as '/summary').
+the same. At the end it merges the processes' results into DIR/summary.json (also recorded as '/summary'),
+and once the recording is closed it evaluates the scenario's ``[[checks]]`` on both into its ``checks`` and
+``verdict`` (``hil.verdict``).
 
-Exit status: 0 success, 1 a run failure (which process and why), 2 a bad scenario or option.
+Exit status: 0 success, 1 a run failure (which process and why), 2 a bad scenario or option, 4 a check
+failed, 5 stopped by a signal.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ import time
 import numpy as np
 
 from hil import scenario as scn_mod
+from hil import verdict
 from hil.can import config as zcfg
 from hil.progress import Progress
 from hil.run import faulting, topics
@@ -233,6 +237,8 @@ class Supervisor:
                 self._stop("recorder", grace=60.0)
                 if not (summary.get("pressure_MPa") or {}).get("max"):
                     self._pressures_from_recording(summary)
+            verdict.apply(summary, self.out / "run.mcap" if cfg.record else None)
+            (self.out / "summary.json").write_text(json.dumps(summary, indent=1, default=float))
             for log in self.logs.values():
                 log.close()
             if self.hub is not None:
@@ -291,7 +297,6 @@ class Supervisor:
         p = np.concatenate([truth["p_line"], truth["p_cyl"]], axis=1)      # as the plant takes them
         summary["pressure_MPa"] = {"max": float(p.max()) / 1e6, "min_chamber": float(truth["p_cyl"].min()) / 1e6,
                                    "from": "the recording's /plant/truth (the plant gave no result)"}
-        (self.out / "summary.json").write_text(json.dumps(summary, indent=1, default=float))
 
     # ------------------------------------------------------------------ the summary
     def summary(self, wall_s: float, failure: str | None, stopped: str | None = None) -> dict:
@@ -380,6 +385,7 @@ def print_summary(s: dict, stream=sys.stdout) -> None:
           f"faults {len(s.get('faults') or [])}", file=stream)
     for v in sf.get("violations") or []:
         print(f"safety violation: {v}", file=stream)
+    verdict.print_checks(s, stream)
 
 
 def arguments(ap) -> None:
@@ -399,6 +405,7 @@ def arguments(ap) -> None:
     ap.add_argument("--external", action="append", default=[], choices=ROLES,
                     help="do not start this process: it is started elsewhere with the run's run.json")
     ap.add_argument("--force", action="store_true", help="replace an earlier run in --out (default: refuse it)")
+    ap.add_argument("--junit", metavar="FILE", help="write the run and its checks as JUnit XML (for CI servers)")
     ap.add_argument("-q", "--quiet", action="store_true")
 
 
@@ -425,13 +432,41 @@ def stop_on_signals():
             signal.signal(sig, handler)
 
 
+def resolve_scenario(source, sets=(), faults=(), controller: str | None = None, record: bool = True):
+    """The scenario of a run, checked before anything starts: a built-in name, a TOML file or a resolved
+    ``Scenario``; ``sets`` (``--set``), ``faults`` (``--fault`` specs) and ``controller`` (``system.controller``,
+    last) on it; its run (duration, faults) and its checks (the faults they name, ``record`` for signals).
+    Raises ``ParameterError`` (exit 2) naming the field."""
+    if isinstance(source, scn_mod.Scenario):
+        scn = source
+    else:
+        sets = [*sets, *([f"system.controller={json.dumps(controller)}"] if controller is not None else [])]
+        scn = scn_mod.load(source, sets, validate_fault=validate)
+    if faults:
+        scn = _with_cli_faults(scn, faults)
+    scn.run_spec(params.load(scn.params_overrides()))
+    verdict.check_run(scn.data["checks"], len(scn.data["faults"]), record, f"scenario {scn.name}: ")
+    return scn
+
+
+def _write_junit(path: str | None, out: pathlib.Path, name: str) -> None:
+    """``--junit FILE``: the run as one JUnit test case (its summary.json, or a failed run without one)."""
+    if not path:
+        return
+    try:
+        s = json.loads((out / "summary.json").read_text())
+    except (OSError, ValueError):
+        s = {"status": "failed", "failure": f"no summary.json in {out}"}
+    case = verdict.junit_case(s, name, f"hil.run.{name}", properties={"run_dir": out})
+    verdict.write_junit(path, "hil run", [case])
+
+
 def command(a) -> int:
     """``hil run``: 0 success, 1 a run failure, 2 a bad scenario or option (``ParameterError``, one line),
-    5 (EXIT_STOPPED) stopped by a signal."""
-    scn = scn_mod.load(a.scenario, a.set, validate_fault=validate)
-    if a.fault:
-        scn = _with_cli_faults(scn, a.fault)
-    scn.run_spec(params.load(scn.params_overrides()))
+    4 (``hil.verdict.EXIT_CHECK_FAILED``) a check failed, 5 (EXIT_STOPPED) stopped by a signal."""
+    scn = resolve_scenario(a.scenario, a.set, a.fault, record=not a.no_record)
+    if a.junit and pathlib.Path(a.junit).is_dir():
+        raise ParameterError(f"--junit {a.junit}: is a directory; give a file name such as junit.xml")
     out = pathlib.Path(a.out) if a.out else default_out_dir(scn.name)
     display = Progress(sys.stdout, quiet=a.quiet)
     with stop_on_signals():
@@ -449,17 +484,22 @@ def command(a) -> int:
             display.finish()
             print(f"hil run: {exc}", file=sys.stderr)
             print(f"hil run: logs in {out}/*.log; what was recorded is in {out}/run.mcap", file=sys.stderr)
+            _write_junit(a.junit, out, scn.name)
             return 1
         except Stopped as exc:
             display.finish()
             print(f"hil run: stopped by {exc}; processes stopped, summary in {out}/summary.json, what was recorded "
                   f"in {out}/run.mcap", file=sys.stderr)
+            _write_junit(a.junit, out, scn.name)
             return EXIT_STOPPED
     display.finish()
+    _write_junit(a.junit, out, scn.name)
     if not a.quiet:
         print_summary(s)
-        print(f"wrote {out / 'run.mcap'} and {out / 'summary.json'}")
-    return 0
+        print(f"wrote {out / 'run.mcap'} and {out / 'summary.json'}" + (f"; {a.junit}" if a.junit else ""))
+    elif s["verdict"] == "fail":
+        verdict.print_checks(s, sys.stderr)
+    return verdict.exit_status(s)
 
 
 def _with_cli_faults(scn, specs):
