@@ -4,6 +4,8 @@ Table 7: E_PM, E_IN, E_OUT per case. Table 8: reduction of E_PM by independent m
 proportional valves at the same supply). Table 9: by independent supply pressures (2 pS against 1 pS with
 the same valves). Table 10: by both (DVS 2 pS against proportional 1 pS, the state-of-the-art reference).
 The 6.1.9 simulation study's report: totals per system (Fig. 49) and its reductions next to the thesis's.
+Every report of runs with checks (``[[checks]]`` of the scenario, ``hil.verdict``) counts their verdicts per
+value of each axis.
 """
 
 from __future__ import annotations
@@ -218,8 +220,41 @@ def _runs_markdown(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def verdict_counts(c: Campaign, rows: list[dict]) -> dict[str, dict[str, dict[str, int]]]:
+    """Per axis and value of the campaign: how many runs passed their checks, failed one, had none, failed to
+    run (``{axis: {value: {"pass": n, "fail": n, "none": n, "run failed": n}}}``), over the runs of ``rows``."""
+    plans = {p.id: p for p in c.runs}
+    out: dict[str, dict[str, dict[str, int]]] = {}
+    for r in rows:
+        plan = plans.get(r["id"])
+        outcome = "run failed" if r["status"] != "ok" else (r.get("verdict") or "none")
+        for axis, value in (plan.axes if plan is not None else ()):
+            n = out.setdefault(axis, {}).setdefault(value, dict.fromkeys(("pass", "fail", "none", "run failed"), 0))
+            n[outcome] += 1
+    return out
+
+
+def _verdicts_markdown(c: Campaign, rows: list[dict]) -> str:
+    """The checks' verdicts: the totals and the counts per axis value (empty when no run has checks)."""
+    if not any(r.get("verdict") in ("pass", "fail") for r in rows):
+        return ""
+    total = {k: sum(1 for r in rows if (r.get("verdict") or "none") == k and r["status"] == "ok")
+             for k in ("pass", "fail", "none")}
+    lines = ["## Checks", "", f"Runs passing their checks: {total['pass']}; failing one: {total['fail']}; without "
+             f"checks: {total['none']}; failed to run: {len(rows) - sum(total.values())}.", "",
+             "| axis | value | pass | fail | no checks | run failed |", "|---|---|---|---|---|---|"]
+    for axis, values in verdict_counts(c, rows).items():
+        for value, n in values.items():
+            lines.append(f"| {axis} | {value} | {n['pass']} | {n['fail']} | {n['none']} | {n['run failed']} |")
+    failed = [r for r in rows if r["status"] == "ok" and r.get("verdict") == "fail"]
+    if failed:
+        lines += ["", "| run | failed checks |", "|---|---|"]
+        lines += [f"| {r['name']} | {str(r.get('checks_failed')).replace('|', '/')} |" for r in failed]
+    return "\n".join(lines) + "\n"
+
+
 def report_markdown(c: Campaign, rows: list[dict], note: str = "") -> str:
-    """DIR/report.md: the campaign's report (``c.report``) and the failed runs."""
+    """DIR/report.md: the campaign's report (``c.report``), the checks' verdicts per axis, the failed runs."""
     ok = len(_ok(rows))
     lines = [f"# Campaign {c.name}", "", c.description, "",
              f"{len(rows)} runs ({ok} ok, {len(rows) - ok} failed), runner {c.runner}, base scenario "
@@ -228,6 +263,9 @@ def report_markdown(c: Campaign, rows: list[dict], note: str = "") -> str:
     body = {"table7": _table7_markdown, "simulation": _simulation_markdown, "faults": _faults_markdown,
             "runs": _runs_markdown}[c.report](rows)
     lines.append(body)
+    checks = _verdicts_markdown(c, rows)
+    if checks:
+        lines.append(checks)
     failed = [r for r in rows if r["status"] != "ok"]
     if failed:
         lines += ["## Failed runs", "", "| run | failure |", "|---|---|"]

@@ -10,8 +10,8 @@ from typing import Any
 from machine import faults as F
 from machine.params import ParameterError
 
-COLUMNS = ("id", "name", "status", "failure", "runner", "overrides", "faults", "seed", "repeat",
-           "controller", "supply", "load_kg", "speed", "direction", "period_s",
+COLUMNS = ("id", "name", "status", "verdict", "failure", "checks_failed", "runner", "overrides", "faults", "seed",
+           "repeat", "controller", "supply", "load_kg", "speed", "direction", "period_s",
            "E_PM_kJ", "E_IN_kJ", "E_OUT_kJ", "E_PM_measured_kJ", "E_IN_measured_kJ", "E_OUT_measured_kJ",
            "lift_rms_mm", "tilt_rms_mm", "lift_max_mm", "tilt_max_mm", "p_max_MPa", "p_min_chamber_MPa",
            "cavitation_lift_s", "cavitation_tilt_s", "watchdog_trips", "watchdog_first_s", "relief_events",
@@ -34,7 +34,9 @@ def row_of(s: dict) -> dict:
     c, scn = s.get("campaign", {}), s.get("scenario") or {}
     faults = s.get("faults") or []
     first = faults[0] if faults else {}
-    row = {"id": c.get("id"), "name": c.get("name"), "status": s.get("status"), "failure": s.get("failure") or "",
+    row = {"id": c.get("id"), "name": c.get("name"), "status": s.get("status"),
+           "verdict": s.get("verdict") or "none", "failure": s.get("failure") or "",
+           "checks_failed": "; ".join(k["name"] for k in s.get("checks") or [] if not k.get("passed")),
            "runner": c.get("runner"), "overrides": " ".join(c.get("sets") or []),
            "faults": " ".join(fault_text(f) for f in (c.get("faults") or [])), "seed": _get(scn, "run", "seed"),
            "repeat": c.get("repeat"), "group": c.get("group"), "controller": _get(scn, "system", "controller"),

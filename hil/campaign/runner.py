@@ -1,7 +1,8 @@
 """One campaign run: its key and id, and the run itself on the in-process loop or on ``hil run``'s processes.
 
 ``run_one`` is what a worker process or a Dask worker calls; it writes DIR/runs/<id>/scenario.toml, run.mcap
-and summary.json (``hil run``'s summary, plus a ``campaign`` entry) and returns the run's results.csv row.
+and summary.json (``hil run``'s summary with the scenario's checks and verdict, plus a ``campaign`` entry) and
+returns the run's results.csv row.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import time
 from pathlib import Path
 
 from hil import scenario as scn_mod
+from hil import verdict
 from hil.campaign.results import row_of
 from hil.lockstep import ClosedLoop, summary, write_recording
 from hil.run import faulting
@@ -69,7 +71,8 @@ class Probe:
 
 
 def _run_inprocess(scn, out: Path) -> dict:
-    """The run on hil.lockstep, with the bench summary's fields (truth pressures, reliefs, fault effects)."""
+    """The run on hil.lockstep, with the bench summary's fields (truth pressures, reliefs, fault effects) and the
+    scenario's checks on it and on the recording it writes."""
 
     P = params.load(scn.params_overrides())
     faults = F.parse_all(scn.data["faults"])
@@ -86,7 +89,7 @@ def _run_inprocess(scn, out: Path) -> dict:
                                  faulting.tracking_effects(faults, r.log, dt), [])
     s["events"] = [faulting.event_record(ev, "plant") for ev in r.extra["fault_events"]]
     s["scenario"] = scn.to_dict()
-    return s
+    return verdict.apply(s, out / "run.mcap")
 
 
 def _run_bench(scn, out: Path) -> dict:

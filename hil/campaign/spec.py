@@ -45,6 +45,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from hil import scenario as scn_mod
+from hil import verdict
 from hil.campaign.runner import run_id, run_key
 from machine import faults as F
 from machine.params import ParameterError, did_you_mean, flatten
@@ -128,6 +129,7 @@ class RunPlan:
     group: str                          # the name without the fault axis: its healthy reference's group
     realtime: bool
     scenario_toml: str = field(repr=False)
+    axes: tuple[tuple[str, str], ...] = ()  # (axis, value) per axis of the campaign: the report counts verdicts by
 
 
 @dataclass
@@ -346,8 +348,11 @@ def _load(name: str, text: str, folder: Path | None, label: str, cli_sets: tuple
     if not isinstance(common, dict):
         raise CampaignError(f"set: must be a table [set] of overrides, got {common!r}")
     common_sets = _sets_of(common, "set")
-    axes = [es for _, es in _select(_axes(raw), only)]
+    selected = _select(_axes(raw), only)
+    names = [n for n, _ in selected]
+    axes = [es for _, es in selected]
     if repeats > 1:
+        names.append("repeats")
         axes.append([_Element(f"r{i}", repeat=i) for i in range(repeats)])
     runs, seen = [], {}
     for combo in itertools.product(*axes) if axes else [()]:
@@ -368,13 +373,15 @@ def _load(name: str, text: str, folder: Path | None, label: str, cli_sets: tuple
                                 f"{', '.join(bus)}; use runner = \"bench\"")
         if runner == "inprocess" and scn.data["run"]["time"] == "realtime":
             raise CampaignError(f"run {run_name}: run.time = realtime needs runner = \"bench\"")
+        verdict.check_run(scn.data["checks"], len(parsed), True, f"run {run_name}: ")
         scn.name = run_name
         key = run_key(scn.data, runner, repeat)
         if key in seen:
             raise CampaignError(f"runs {seen[key]} and {run_name} are the same run (same resolved scenario)")
         seen[key] = run_name
         realtime = scn.data["run"]["time"] == "realtime"
-        runs.append(RunPlan(run_id(run_name, key), run_name, sets, faults, repeat, group, realtime, scn.dumps()))
+        runs.append(RunPlan(run_id(run_name, key), run_name, sets, faults, repeat, group, realtime, scn.dumps(),
+                            tuple(zip(names, (e.label for e in combo)))))
     options = tuple(f"--set {s}" for s in cli_sets) + tuple(f"--only {o}" for o in only)
     return Campaign(name, label, description, base, runner, report, runs, text, options)
 
