@@ -5,6 +5,8 @@ import os
 
 import pytest
 
+pytest_plugins = ("pytester",)      # pytest's own plugin for testing plugins (tests/test_verdict.py: hil_bench)
+
 
 @contextlib.contextmanager
 def bus_pair(channel: str):
