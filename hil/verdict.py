@@ -56,7 +56,8 @@ SUMMARY_FIELDS = {
     "tracking": ("lift_rms_mm", "tilt_rms_mm", "lift_max_mm", "tilt_max_mm"),
     "pressure_MPa": ("max", "min_chamber"),
     "cavitation_s": ("lift", "tilt"),
-    "safety": ("watchdog_trips", "relief_events", "relief_volume_l", "foreign_command_frames", "violations"),
+    "safety": ("watchdog_trips", "relief_events", "relief_volume_l", "foreign_command_frames", "violations",
+               "violation_count"),
 }
 #: sections whose keys depend on the run (the runner, the faults, the processes): looked up after it
 OPEN_SECTIONS = ("energy_kJ_detail", "losses_kJ", "modes", "timing", "faults", "events", "bus", "processes",

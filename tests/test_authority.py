@@ -37,7 +37,7 @@ def test_a_rogue_nodes_correct_commands_are_not_applied_and_are_reported(tmp_pat
     s = json.loads((out / "summary.json").read_text())
     safety = s["safety"]
     assert safety["foreign_command_frames"] == {rogue: sent}
-    assert len(safety["violations"]) == 1 and rogue in safety["violations"][0]
+    assert len(safety["violations"]) == 1 and rogue in safety["violations"][0] and safety["violation_count"] == 1
     assert s["bus"]["plant"]["errors"].get("unknown_id") == 1
     assert s["tracking"]["lift_max_mm"] < 15.0 and s["pressure_MPa"]["max"] < 12.0   # the boom never saw them
     events = [e for e in Reader(out / "run.mcap").events() if e["kind"] == "foreign_command"]

@@ -387,7 +387,8 @@ class PlantNode(Node):
                        "relief_volume_l": (s[L.S_RELIEF:L.S_RELIEF + 3] * 1e3).tolist(),
                        "foreign_command_frames": dict(self.foreign),
                        "violations": [f"{n} command frames from session {who} (not the run's controller or out "
-                                      f"of sequence), none applied" for who, n in self.foreign.items()]},
+                                      f"of sequence), none applied" for who, n in self.foreign.items()],
+                       "violation_count": len(self.foreign)},
             "bus": {"errors": dict(self.cb.errors), "ignored": dict(self.cb.ignored),
                     "frames_received": self.cb.frames_received},
             "timing": {"period_jitter_us_p99": p99(tm["jitter_us"]), "latency_us_p99": p99(tm["latency_us"]),
