@@ -83,7 +83,8 @@ def _run_inprocess(scn, out: Path) -> dict:
     s = {"status": "ok", "failure": None, **summary(r)}
     dt = float(r.t[1] - r.t[0]) if len(r.t) > 1 else loop.plant.io_period
     s["pressure_MPa"] = {"max": probe.p_max / 1e6, "min_chamber": probe.p_min / 1e6}
-    s["safety"] = {"watchdog_trips": 0, "relief_events": probe.relief_events,
+    s["safety"] = {"watchdog_trips": 0, "relief_events": probe.relief_events, "foreign_command_frames": {},
+                   "violations": [], "violation_count": 0,                  # one process: no bus, no foreign node
                    "relief_volume_l": (loop.plant.s[L.S_RELIEF:L.S_RELIEF + 3] * 1e3).tolist()}
     s["faults"] = faulting.merge(faults, probe.windows.finish(probe.relief_events, 0),
                                  faulting.tracking_effects(faults, r.log, dt), [])
