@@ -1,33 +1,276 @@
-"""The controller under test, as the bench sees it: one small interface.
+"""The controller under test, as the bench sees it: the plug-in API (docs/controllers.md).
 
-A controller is built on the run's ``io`` (a ``drivers.base.BoardIO``, duck-typed: a controller imports no
-driver) and reads the sensors and writes the commands through it only. Per I/O period the bench polls the
-drivers, calls ``period(k)`` (t = k dt), then measures on the same sensor frame (``hil.meter``). For the
-bench's '/loop' record the controller reports a few signals, attributes held between its updates;
-``mode_name``, ``records`` and ``counts`` add what the bench's records and result show of it.
+A controller is a ``Controller`` built by the bench with one ``Context``: ``io`` (the run's
+``drivers.base.BoardIO``, duck-typed: a controller imports no driver; its only way to the machine),
+``params`` (the scenario's ``[controller]`` table, checked against the controller's ``params_schema``),
+``dt_s`` (the I/O period), ``reference`` (the scenario's trajectory: positions and velocities of both
+actuators), ``machine`` (the parameter dict), ``supply``, and the bench's services: ``channel`` (the
+controller's own recorded signals, '/controller/<name>/<channel>'), ``take_step`` (the bench's say on each
+slower control step: controller-timing faults act there), ``supply_manager`` (the thesis's DHPMS controller,
+5.5, as a component) and ``velocity_maps`` (the proportional valves' maps the bench measures on the machine).
+
+Per I/O period the bench polls the drivers, calls ``period(k)`` (t = k dt_s), then measures on the same
+sensor frame (``hil.meter``); ``close()`` at the end. The bench owns the timing of these calls. For the
+bench's '/loop' record a controller reports a few signals, attributes held between its updates (defaults:
+none reported); ``mode_name``, ``records`` and ``counts`` add what the bench's records and result show of it.
 """
 
 from __future__ import annotations
 
+import math
+import re
 from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import Any, Callable, Mapping
 
 import numpy as np
 
+from controllers.dhpms import DHPMSController
+from machine import params as machine_params
 
+VALVES = ("dvs", "proportional")
+CHANNEL_NAME = re.compile(r"[A-Za-z][A-Za-z0-9_]*")
+
+
+class ControllerError(machine_params.ParameterError):
+    """A controller that cannot be found, built or given its parameters; the message names what (exit 2),
+    ``field`` the parameter it is about (None: the controller itself)."""
+
+    def __init__(self, message: str, field: str | None = None):
+        super().__init__(message)
+        self.field = field
+
+
+# ---------------------------------------------------------------------------------------------- parameters
+@dataclass(frozen=True)
+class Param:
+    """One parameter of a controller's ``params_schema``: its kind, default, allowed values, unit and doc.
+
+    ``kind``: 'number' (with ``lo`` / ``hi``, ``lo_open``: > lo), 'integer' (>= ``lo``), 'bool', 'text',
+    'choice' (one of ``choices``) or 'table' (any TOML table, e.g. a port map). ``default`` None: required.
+    """
+
+    kind: str = "number"
+    default: Any = None
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False
+    choices: tuple = ()
+    unit: str = ""
+    doc: str = ""
+
+    def what(self) -> str:
+        """What the parameter must be, as the error message says it."""
+        if self.kind == "number":
+            if self.lo is not None and self.hi is not None:
+                return f"a number {'>' if self.lo_open else '>='} {self.lo:g} and <= {self.hi:g}"
+            if self.lo is not None:
+                return f"a number {'>' if self.lo_open else '>='} {self.lo:g}"
+            return f"a number <= {self.hi:g}" if self.hi is not None else "a number"
+        if self.kind == "integer":
+            return f"an integer >= {self.lo:g}" if self.lo is not None else "an integer"
+        return {"bool": "true or false", "text": "a string", "table": "a table",
+                "choice": f"one of {', '.join(map(str, self.choices))}"}[self.kind]
+
+    def check(self, v: Any) -> Any:
+        """The value, normalised; ValueError('must be ..., got ...') when it is not allowed."""
+        k = self.kind
+        number = isinstance(v, (int, float)) and not isinstance(v, bool)
+        if k == "number":
+            ok = number and math.isfinite(v) and (self.lo is None or (v > self.lo if self.lo_open else v >= self.lo))
+            ok = ok and (self.hi is None or v <= self.hi)
+            v = float(v) if ok else v
+        elif k == "integer":
+            ok = isinstance(v, int) and not isinstance(v, bool) and (self.lo is None or v >= self.lo)
+        elif k == "bool":
+            ok = isinstance(v, bool)
+        elif k == "text":
+            ok = isinstance(v, str)
+        elif k == "choice":
+            ok = v in self.choices
+        elif k == "table":
+            ok = isinstance(v, dict)
+        else:
+            raise ValueError(f"unknown parameter kind {k!r}; kinds: number, integer, bool, text, choice, table")
+        if not ok:
+            extra = machine_params.did_you_mean(v, self.choices) if k == "choice" else ""
+            raise ValueError(f"must be {self.what()}, got {v!r}{extra}")
+        return v
+
+
+def check_params(schema: Mapping[str, Param] | None, given: Mapping[str, Any], prefix: str = "controller.",
+                 owner: str = "the controller") -> dict:
+    """The parameters a controller (``owner``) is built with: ``given`` checked against ``schema`` with the
+    defaults filled in (a schema of None takes any table unchecked). ControllerError names the field."""
+    if schema is None:
+        return dict(given)
+    out = {}
+    for name, value in given.items():
+        if name not in schema:
+            known = ", ".join(schema) or "none"
+            raise ControllerError(f"{prefix}{name}: unknown parameter of {owner}; its parameters: {known}"
+                                  f"{machine_params.did_you_mean(name, schema)}", name)
+        try:
+            out[name] = schema[name].check(value)
+        except ValueError as e:
+            raise ControllerError(f"{prefix}{name}: {e}", name) from None
+    for name, p in schema.items():
+        if name not in out:
+            if p.default is None:
+                raise ControllerError(f"{prefix}{name}: missing; must be {p.what()}")
+            out[name] = p.default
+    return out
+
+
+# ---------------------------------------------------------------------------------------------- reference
+class Reference:
+    """The scenario's reference: ``ref(t) -> (x, v)``, cylinder positions [m] and velocities [m/s] of lift and
+    tilt (arrays of 2). The velocity is the central difference over +-``h`` s (a step's is one spike)."""
+
+    def __init__(self, trajectory: Callable[[float], tuple[float, float]], h: float = 5e-4):
+        self.trajectory, self.h = trajectory, h
+        self.duration = float(getattr(trajectory, "duration", math.inf))
+
+    def position(self, t: float) -> np.ndarray:
+        return np.array(self.trajectory(t), float)
+
+    def velocity(self, t: float) -> np.ndarray:
+        return (self.position(t + self.h) - self.position(t - self.h)) / (2.0 * self.h)
+
+    def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        return self.position(t), self.velocity(t)
+
+
+# ---------------------------------------------------------------------------------------------- services
+class SupplyManager:
+    """The thesis's DHPMS controller (5.5) as a component: per I/O period ``period(p_ref, q_est)`` with the
+    supply line pressure references [Pa] and the actuators' flow estimates [m^3/s] (its feedforward) of
+    lines A and B; it reads the shaft angle and speed and the line and tank pressures from ``io`` and sends
+    new port valve windows to ``io.dhpms`` at its decision instants. ``dhpms`` is the algorithm."""
+
+    def __init__(self, io, P: dict, common_supply: bool):
+        self.io = io
+        self.dhpms = DHPMSController(P, common_supply=common_supply)
+
+    def period(self, p_ref, q_est) -> bool:
+        """One I/O period; True when the windows changed (a decision was taken)."""
+        io = self.io
+        angle = io.torque_speed.angle()
+        if math.isnan(angle):                     # before the shaft's first reference pulse
+            return False
+        p = io.pressures.read_array()
+        if not self.dhpms.update(angle, io.torque_speed.speed(), p[0:2], p_ref, q_est, p[6]):
+            return False
+        cmd = self.dhpms.cmd
+        io.dhpms.set_windows(cmd.mode, cmd.on, cmd.off)
+        return True
+
+
+class Channel:
+    """A controller's own recorded signals: ``write(values)`` once per period it has them (a flat sequence
+    in field order, arrays expanded, or a dict by field name), stamped with the current period's time."""
+
+    def __init__(self, topic: str, fields: dict, write: Callable[[Any], None]):
+        self.topic, self.fields = topic, fields
+        self._write = write
+
+    def write(self, values) -> None:
+        self._write(values)
+
+
+@dataclass
+class Context:
+    """What the bench builds a controller with (see the module doc). ``name``: the controller as the scenario
+    names it; ``slug``: its part of the recorded topics; ``motion_dt_s``: the scenario's motion-control step
+    (run.motion_dt_s) for a controller with a slower loop; ``duration_s``: the run's length."""
+
+    name: str
+    io: Any
+    params: dict
+    dt_s: float
+    reference: Reference
+    machine: dict
+    supply: str
+    motion_dt_s: float
+    duration_s: float
+    slug: str = "controller"
+    declare: Callable[..., Callable[[Any], None]] | None = None      # the bench's recording of channels
+    step_hook: Callable[[float], bool] | None = None                 # the bench's timing faults of a step
+    maps: Callable[[], Any] | None = None                            # the bench's proportional valve maps
+    steps: dict = field(default_factory=lambda: {"motion_steps": 0, "skipped_steps": 0})
+    _channels: dict = field(default_factory=dict)
+
+    @property
+    def common_supply(self) -> bool:
+        return self.supply == "common"
+
+    def channel(self, name: str, fields: Mapping[str, str], units: Mapping[str, str] | None = None,
+                description: str = "") -> Channel:
+        """Declare a recorded channel '/controller/<slug>/<name>' (call in ``__init__``): ``fields`` name ->
+        type ('f8', 'i4', 'u1', 'bool', 'f8[2]', ...), ``units`` field -> unit. Runs without a recording
+        take the writes and drop them."""
+        if not CHANNEL_NAME.fullmatch(name or ""):
+            raise ControllerError(f"controller {self.name}: channel name {name!r}: letters, digits and _ only, "
+                                  "starting with a letter")
+        topic = f"/controller/{self.slug}/{name}"
+        if topic in self._channels:
+            raise ControllerError(f"controller {self.name}: channel {name!r} is declared twice")
+        write = self.declare(topic, dict(fields), dict(units or {}), description) if self.declare else (
+            lambda values: None)
+        ch = self._channels[topic] = Channel(topic, dict(fields), write)
+        return ch
+
+    def take_step(self, t: float) -> bool:
+        """Ask before each step of a slower control loop (e.g. every ``motion_dt_s``) due at ``t`` [s]: False
+        when a controller-timing fault skips it (skipped_step); in realtime a late_step or timing_jitter
+        fault delays it here. Counted in the run's result (motion_steps, skipped_steps)."""
+        ok = self.step_hook is None or self.step_hook(t)
+        self.steps["motion_steps" if ok else "skipped_steps"] += 1
+        return ok
+
+    def supply_manager(self) -> SupplyManager:
+        """The thesis's DHPMS controller (5.5) on this run's ``io`` and supply (see ``SupplyManager``)."""
+        return SupplyManager(self.io, self.machine, self.common_supply)
+
+    def velocity_maps(self):
+        """The proportional valves' command-to-velocity maps (``controllers.prop_valve.VelocityMap`` per
+        actuator), measured on the machine by the bench."""
+        if self.maps is None:
+            raise ControllerError(f"controller {self.name}: the bench offers no velocity maps here")
+        return self.maps()
+
+
+# ---------------------------------------------------------------------------------------------- controller
 class Controller(ABC):
     """The interface between the bench and a controller under test (see the module doc).
 
-    Reported signals (two actuators, lift and tilt): ``x_ref`` the position reference it tracks [m],
-    ``v_cst`` its velocity command [m/s], ``p_ref`` its supply pressure references of the two lines [Pa],
-    ``mode_target`` and ``mode_actual`` its target and actual mode numbers (0 without modes).
+    Declarations (class attributes): ``valves`` the valves it drives ('dvs' or 'proportional'; a controller
+    whose valves follow its parameters overrides ``valves_for``), ``dvs_compensator`` True when it needs
+    the plant's ideal pressure compensators ahead of the DVS (the emulated proportional valve of 6.1.5),
+    ``params_schema`` its parameters (name -> ``Param``; None: any table, unchecked).
+
+    Reported signals (two actuators, lift and tilt), for the '/loop' record: ``x_ref`` the position
+    reference it tracks [m] (None: the scenario's reference at t, which the bench then measures tracking
+    against), ``v_cst`` its velocity command [m/s], ``p_ref`` its supply pressure references of the two lines
+    [Pa], ``mode_target`` and ``mode_actual`` its target and actual mode numbers (0 without modes).
     """
 
-    def __init__(self, io):
-        self.io = io
-        self.x_ref = np.zeros(2)
+    valves: str = "dvs"
+    dvs_compensator: bool = False
+    params_schema: Mapping[str, Param] | None = {}
+
+    def __init__(self, ctx: Context):
+        self.ctx = ctx
+        self.io = ctx.io
+        self.x_ref = None
         self.v_cst = np.zeros(2)
         self.p_ref = np.zeros(2)
         self.mode_target = self.mode_actual = (0, 0)
+
+    @classmethod
+    def valves_for(cls, params: Mapping[str, Any]) -> str:
+        """The valves this controller drives with these parameters."""
+        return cls.valves
 
     @abstractmethod
     def period(self, k: int) -> None:
@@ -41,10 +284,11 @@ class Controller(ABC):
         return "none"
 
     def records(self, k: int) -> dict[str, list]:
-        """The controller's own records due after period ``k``: topic -> one message's values, flat in the
-        order of the channel's fields (``recordings.channels``); empty when none is due."""
+        """The bench's standard controller records due after period ``k`` ('/controller/mbc',
+        '/controller/dhpms': topic -> one message's values, flat in the order of the channel's fields,
+        ``recordings.channels``); empty when none is due. A plug-in records its own through ``ctx.channel``."""
         return {}
 
     def counts(self) -> dict[str, int]:
-        """Counters of the run for the bench's result (e.g. control steps taken and skipped)."""
+        """Counters of the run for the bench's result, besides the bench's own (motion_steps, skipped_steps)."""
         return {}

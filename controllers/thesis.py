@@ -1,4 +1,6 @@
-"""The thesis's controllers composed per I/O period behind one ``Controller`` (controllers.base).
+"""The thesis's controllers composed per I/O period behind one ``Controller`` (controllers.base), and the five
+the bench registers (pyproject.toml, entry points ``dh_hil.controllers``): mbc_orig, mbc_two_act,
+mbc_pres_tank (the MBC variants of 5.3, 6.1.6-6.1.8), emulated_prop (6.1.5), proportional (5.2).
 
 Per I/O period (``period(k)``, t = k dt), on the sensor frame the drivers hold: valve controller signal
 processing (5.3.1); DHPMS controller (5.5) on the measured shaft angle and line pressures with the valve
@@ -13,19 +15,13 @@ import math
 
 import numpy as np
 
-from controllers.base import Controller
-from controllers.dhpms import A, B, DHPMSController
+from controllers.base import Context, Controller
+from controllers.dhpms import A, B
 from controllers.emulated_prop import EmulatedPropController
 from controllers.mbc.controller import ActuatorMeasurement, MBCController
 from controllers.position import PositionController
 from controllers.prop_valve import ProportionalValveController
-from machine import boom, catalogue, params
-
-# controller -> its MBC variant (None: not an MBC); controller -> the valves it drives
-CONTROLLERS = {"mbc_orig": "MBC_Orig", "mbc_two_act": "MBC_TwoActMod", "mbc_pres_tank": "MBC_PresTankMod",
-               "emulated_prop": None, "proportional": None}
-VALVES_OF = {"mbc_orig": "dvs", "mbc_two_act": "dvs", "mbc_pres_tank": "dvs", "emulated_prop": "dvs",
-             "proportional": "proportional"}
+from machine import boom, catalogue
 
 
 def lowest_natural_frequency(P: dict, m_load: float = 200.0) -> float:
@@ -39,43 +35,40 @@ def lowest_natural_frequency(P: dict, m_load: float = 200.0) -> float:
 
 
 class ThesisController(Controller):
-    """Position control, valve controller and DHPMS controller of one of ``CONTROLLERS`` on one ``BoardIO``.
+    """Position control, valve controller and DHPMS controller of the thesis on the context's ``io``.
 
-    ``kind``: a key of ``CONTROLLERS``; ``supply``: 'independent' or 'common'; ``reference(t) -> (x1, x2)``:
-    the cylinder position reference [m]; ``dt``: the I/O period [s]; ``motion_dt``: the motion-control step
-    [s] (None: control.rates.motion_s); ``prop_maps``: the proportional valves' command-to-velocity maps
-    (``controllers.prop_valve.VelocityMap`` per actuator, measured on the machine by the bench), needed by
-    'proportional'; ``step_hook(t) -> bool``: asked before each motion-control step, False skips that step
-    (a controller-host timing fault). ``position``, ``valve_ctl``, ``dhpms`` are its parts, ``out`` the valve
-    controller's last output.
+    A subclass names its ``kind`` and, for an MBC, its ``variant`` (5.3). Per motion-control step
+    (``ctx.motion_dt_s``, asked of ``ctx.take_step``): the reference, position control (5.1), the valve
+    controller; per I/O period its signal processing and the DHPMS controller (``ctx.supply_manager``).
+    'proportional' takes the bench's velocity maps of the valves (``ctx.velocity_maps``). ``position``,
+    ``valve_ctl``, ``supply`` (``dhpms`` its algorithm) are its parts, ``out`` the valve controller's last
+    output.
     """
 
-    def __init__(self, io, P: dict, kind: str, supply: str, reference, dt: float, motion_dt: float | None = None,
-                 prop_maps=None, step_hook=None):
-        if kind not in CONTROLLERS:
-            raise params.ParameterError(f"system.controller must be one of {', '.join(CONTROLLERS)}; got {kind!r}")
-        super().__init__(io)
-        self.P, self.kind, self.dt = P, kind, dt
-        self.motion_dt = motion_dt or P["control"]["rates"]["motion_s"]
+    kind = ""
+    variant: str | None = None
+
+    def __init__(self, ctx: Context):
+        super().__init__(ctx)
+        P = self.P = ctx.machine
+        self.dt = ctx.dt_s
+        self.motion_dt = ctx.motion_dt_s
         self.every = max(1, int(round(self.motion_dt / self.dt)))
-        self.reference = reference
-        self.step_hook = step_hook
-        self.common = supply == "common"
-        self.dhpms = DHPMSController(P, common_supply=self.common)
+        self.reference = ctx.reference
+        self.common = ctx.common_supply
+        self.supply = ctx.supply_manager()
+        self.dhpms = self.supply.dhpms
         omega_min = P["control"]["position"]["omega_min_rad_s"] or lowest_natural_frequency(P)
         self.position = PositionController.from_params(P, omega_min=omega_min, ts=self.motion_dt)
-        if CONTROLLERS[kind]:
-            self.valve_ctl = MBCController(P, CONTROLLERS[kind], supply, motion_dt=self.motion_dt)
-        elif kind == "emulated_prop":
-            self.valve_ctl = EmulatedPropController(P, supply)
+        if self.variant:
+            self.valve_ctl = MBCController(P, self.variant, ctx.supply, motion_dt=self.motion_dt)
+        elif self.kind == "emulated_prop":
+            self.valve_ctl = EmulatedPropController(P, ctx.supply)
         else:
-            if prop_maps is None:
-                raise ValueError("the proportional controller needs the valves' velocity maps (prop_maps)")
-            self.valve_ctl = ProportionalValveController.from_params(P, prop_maps, self.common)
+            self.valve_ctl = ProportionalValveController.from_params(P, ctx.velocity_maps(), self.common)
         self.p_ref = np.full(2, P["mbc"]["pressure"]["supply_standby_Pa"])
         self.q_est = np.zeros(2)
-        self.x_ref = np.array(reference(0.0), float)
-        self.motion_steps = self.skipped_steps = 0
+        self.x_ref = self.reference.position(0.0)
         self.out = None
         self._measured = (np.zeros(2), np.zeros(2), np.zeros(2), math.nan)   # x, v, p_line, shaft angle
         self._decisions = 0
@@ -92,7 +85,6 @@ class ThesisController(Controller):
         p = io.pressures.read_array()
         x = io.encoders.positions()
         v = io.encoders.velocities()
-        speed = io.torque_speed.speed()
         angle = io.torque_speed.angle()
         p_line = p[0:2]
         pt = p[6]
@@ -101,17 +93,11 @@ class ThesisController(Controller):
             meas = (ActuatorMeasurement(p_line[0], pt, p[2], p[3], v[0], x[0]),
                     ActuatorMeasurement(p_line[0] if self.common else p_line[1], pt, p[4], p[5], v[1], x[1]))
             self.valve_ctl.process(meas, t)
-        if not math.isnan(angle):
-            if self.dhpms.update(angle, speed, p_line, self.p_ref, self.q_est, pt):
-                io.dhpms.set_windows(self.dhpms.cmd.mode, self.dhpms.cmd.on, self.dhpms.cmd.off)
-        if k % self.every == 0:
-            if self.step_hook is None or self.step_hook(t):
-                self.x_ref = np.array(self.reference(t), float)
-                self.v_cst = self.position.step(self.x_ref, x)
-                self.mode_target, self.mode_actual = self._valve_step(self.v_cst, self.x_ref, x, p, t)
-                self.motion_steps += 1
-            else:
-                self.skipped_steps += 1
+        self.supply.period(self.p_ref, self.q_est)
+        if k % self.every == 0 and self.ctx.take_step(t):
+            self.x_ref = self.reference.position(t)
+            self.v_cst = self.position.step(self.x_ref, x)
+            self.mode_target, self.mode_actual = self._valve_step(self.v_cst, self.x_ref, x, p, t)
 
     def _valve_step(self, v_cst, x_ref, x, p, t):
         io = self.io
@@ -151,9 +137,6 @@ class ThesisController(Controller):
             out["/controller/dhpms"] = self._dhpms_vector(k * self.dt)
         return out
 
-    def counts(self) -> dict[str, int]:
-        return {"motion_steps": self.motion_steps, "skipped_steps": self.skipped_steps}
-
     def _mbc_vector(self, t: float) -> list:
         """'/controller/mbc' fields (recordings.channels.CONTROLLER_MBC_FIELDS) from the valve controller's
         last output; what a controller does not have is NaN (0 for integers)."""
@@ -191,3 +174,28 @@ class ThesisController(Controller):
             modes.append(sign * (1 if port == A else 2) if port in (A, B) else 0)
         return [t, *modes, *(np.asarray(d.cmd.mode) > 0), *self.p_ref, *p_line, *self.q_est,
                 *self.q_est, math.nan, angle]
+
+
+class MbcOrig(ThesisController):
+    """MBC_Orig (5.3, 6.1.6): the model-based DVS controller of the thesis."""
+    kind, variant = "mbc_orig", "MBC_Orig"
+
+
+class MbcTwoAct(ThesisController):
+    """MBC_TwoActMod (6.1.7): the MBC with both actuators' modes chosen together."""
+    kind, variant = "mbc_two_act", "MBC_TwoActMod"
+
+
+class MbcPresTank(ThesisController):
+    """MBC_PresTankMod (6.1.8): the MBC for a pressurised tank line."""
+    kind, variant = "mbc_pres_tank", "MBC_PresTankMod"
+
+
+class EmulatedProp(ThesisController):
+    """The DVS as an emulated proportional valve behind the plant's ideal pressure compensators (6.1.5)."""
+    kind, dvs_compensator = "emulated_prop", True
+
+
+class Proportional(ThesisController):
+    """Proportional valves with pressure compensators (5.2, 7.3)."""
+    kind, valves = "proportional", "proportional"

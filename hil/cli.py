@@ -73,13 +73,37 @@ def _params(a) -> int:
     return 0
 
 
+def _controllers(a) -> int:
+    from controllers import registry
+    from controllers.base import ControllerError
+
+    rows = []
+    for name, e in registry.installed().items():
+        try:
+            try:
+                params = e.params({})
+            except ControllerError:             # required parameters: the valves of the schema's defaults
+                params = {}
+            valves = e.valves(params)
+        except ControllerError as exc:
+            valves = f"cannot load: {exc}"
+        rows.append((name, e.target, f"{e.distribution} {e.version}".strip() or "-", valves))
+    rows.append(("fmu:PATH", registry.FMU_TARGET, "(an FMU file)", "from its port map"))
+    widths = [max(len(r[i]) for r in rows) for i in range(3)]
+    for r in rows:
+        print("  ".join(f"{c:<{w}}" for c, w in zip(r, widths)) + f"  {r[3]}")
+    return 0
+
+
 def _loop_arguments(ap) -> None:
     from controllers.trajectory import DIRECTIONS, SPEEDS
-    from hil.lockstep import CONTROLLERS
 
     ap.description = ("Closed-loop circle (thesis 7.3) in one process: plant + board + in-memory drivers + "
-                      "controllers, lockstep.")
-    ap.add_argument("--controller", choices=tuple(CONTROLLERS), default="mbc_orig")
+                      "the controller under test, lockstep.")
+    ap.add_argument("--controller", default="mbc_orig",
+                    help="a name of hil controllers, package.module:Name or fmu:PATH (default mbc_orig)")
+    ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                    help="a parameter of the controller (its [controller] table in a scenario)")
     ap.add_argument("--supply", choices=("independent", "common"), default="independent")
     ap.add_argument("--load", type=float, default=100.0, help="tip load [kg], 0-300 (default 100)")
     ap.add_argument("--speed", choices=SPEEDS, default="medium")
@@ -88,14 +112,38 @@ def _loop_arguments(ap) -> None:
     ap.add_argument("--out", help="directory for run.mcap (all loop signals) and summary.json")
 
 
+def _controller_params(entry, texts) -> dict:
+    """``--param NAME=VALUE`` strings as the controller's checked parameters (a value as in TOML)."""
+    from controllers.base import ControllerError
+    from hil.scenario import _parse_value
+
+    given = {}
+    for text in texts:
+        name, eq, value = text.partition("=")
+        if not eq or not name.strip():
+            raise ParameterError(f"--param {text!r}: expected NAME=VALUE, e.g. kp=2.0")
+        given[name.strip()] = _parse_value(value.strip())
+    try:
+        return entry.params(given, prefix="--param ")
+    except ControllerError as e:
+        raise ParameterError(str(e)) from None
+
+
 def _loop(a) -> int:
+    from controllers import registry
+    from controllers.base import ControllerError
     from hil.lockstep import ClosedLoop, RunSpec, summary, write_recording
 
-    spec = RunSpec(controller=a.controller, supply=a.supply, load_kg=a.load, speed=a.speed,
-                   direction=a.direction, seed=a.seed)
+    try:
+        entry = registry.resolve(a.controller)
+        entry.load()
+    except ControllerError as e:
+        raise ParameterError(f"--controller: {e}") from None
+    spec = RunSpec(controller=a.controller, controller_params=_controller_params(entry, a.param), supply=a.supply,
+                   load_kg=a.load, speed=a.speed, direction=a.direction, seed=a.seed)
     t0 = time.perf_counter()
     loop = ClosedLoop(spec)
-    print(f"closed loop: {a.controller}, {a.supply} supply, {a.load:.0f} kg, {a.speed} {a.direction.upper()} "
+    print(f"closed loop: {registry.describe(loop.identity)}, {a.supply} supply, {a.load:.0f} kg, {a.speed} {a.direction.upper()} "
           f"circle ({loop.duration:.1f} s)", flush=True)
     display = Progress(sys.stdout)
     r = loop.run(progress=lambda t, total: display.show(t / total, f"{t:5.1f}/{total:.1f} s"))
@@ -135,8 +183,10 @@ COMMANDS = {c.name: c for c in (
             "powers)", *_in("recordings.plot")),
     Command("inspect", "what a recording holds: channels, counts, events, faults, summary",
             *_in("recordings.inspect")),
-    Command("loop", "closed loop in one process: a circle with the thesis's controllers, energy and tracking",
+    Command("loop", "closed loop in one process: a circle with any controller, energy and tracking",
             _loop_arguments, _loop),
+    Command("controllers", "the controllers installed (entry points dh_hil.controllers): name, where from, "
+            "which valves", _none, _controllers),
     Command("demo", "plant demonstration: DHPMS pumping, a fixed DVS valve schedule, energy accounts",
             *_in("hil.demo")),
     Command("params", "the parameter files", _none, _params),

@@ -1,6 +1,6 @@
 """Closed loop in one process: plant + mock board + in-memory drivers + the controller stack, lockstep.
 
-Per 1 ms I/O period the controller stack (``hil.stack``: the thesis's controllers behind the drivers, then
+Per 1 ms I/O period the controller stack (``hil.stack``: the controller under test behind the drivers, then
 the bench's meter) runs on the board's latest sensor frame, then the board advances the plant one period. The
 controllers see only the drivers. Deterministic: the same spec and seed give bit-identical results. Plant,
 board, sensor and controller-timing faults (``faults=``, ``machine.faults.Fault``s) act as in ``hil run``; bus
@@ -15,7 +15,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from controllers.thesis import CONTROLLERS, VALVES_OF, lowest_natural_frequency
+from controllers import registry
+from controllers.thesis import lowest_natural_frequency
 from drivers.base import BoardIO
 from drivers.memory import MemoryLink
 from hil import meter
@@ -30,15 +31,17 @@ from plant_rt.sensors import SensorBoard
 from recordings import channels as C
 from recordings.writer import Recorder
 
-__all__ = ["CONTROLLERS", "VALVES_OF", "RunSpec", "Result", "ClosedLoop", "lowest_natural_frequency", "summary",
+__all__ = ["RunSpec", "Result", "ClosedLoop", "lowest_natural_frequency", "summary",
            "write_recording", "build_plant"]
 
 
 @dataclass
 class RunSpec:
-    """One closed-loop run: the system and the reference."""
+    """One closed-loop run: the system and the reference. ``controller``: a name of ``controllers.registry``
+    (a registered name, package.module:Name or fmu:PATH), ``controller_params`` its [controller] table."""
 
     controller: str = "mbc_orig"
+    controller_params: dict = field(default_factory=dict)
     supply: str = "independent"
     load_kg: float = 100.0
     speed: str = "medium"
@@ -54,8 +57,14 @@ class RunSpec:
     command_delay_periods: int = 0            # 1: commands act one I/O period after their sample (latched)
 
     @property
+    def entry(self) -> registry.Entry:
+        return registry.resolve(self.controller)
+
+    @property
     def valves(self) -> str:
-        return VALVES_OF[self.controller]
+        """The valves the controller drives (its declaration)."""
+        entry = self.entry
+        return entry.valves(entry.params(self.controller_params))
 
 
 @dataclass
@@ -76,7 +85,7 @@ class Result:
 
 def build_plant(spec: RunSpec, P: dict, x0) -> Plant:
     """The plant of a run, at the start pose of cylinder positions ``x0`` (the trajectory's start)."""
-    comp = P["mbc"]["emulated_prop"]["compensator_dp_Pa"] if spec.controller == "emulated_prop" else 0.0
+    comp = P["mbc"]["emulated_prop"]["compensator_dp_Pa"] if spec.entry.dvs_compensator() else 0.0
     g = boom.geometry_vector(P)
     q0 = boom.joints_from_cylinders(g, x0[0], x0[1])
     tip0 = boom.tip_position(g, *q0)
@@ -89,9 +98,6 @@ class ClosedLoop:
     """Build and run one closed loop (see module doc)."""
 
     def __init__(self, spec: RunSpec, P: dict | None = None, prop_maps=None, faults=()):
-        if spec.controller not in CONTROLLERS:
-            raise params.ParameterError(f"system.controller must be one of {', '.join(CONTROLLERS)}; "
-                                        f"got {spec.controller!r}")
         self.spec = spec
         self.P = P = P if P is not None else params.load()
         x0 = trajectory_of(spec, P)(0.0)
@@ -109,18 +115,23 @@ class ClosedLoop:
             self.injector = FaultInjector(self.faults, self.plant, self.board, seed=spec.seed)
             self.timing = TimingFaults(self.faults, spec.seed, loop="motion")
         hook = (lambda t: not self.timing.skip_step(t)) if self.timing is not None and self.timing.faults else None
+        self.channels: dict[str, dict] = {}
         self.stack = ControllerStack(spec, P, self.io, home=x0, prop_maps=prop_maps,
-                                     io_period=self.plant.io_period, step_hook=hook)
+                                     io_period=self.plant.io_period, step_hook=hook, declare=self._declare)
         self.traj, self.duration = self.stack.traj, self.stack.duration
-        self.motion_dt = self.stack.controller.motion_dt
+        self.motion_dt = self.stack.ctx.motion_dt_s
+        self.identity = registry.identity(self.stack.entry, self.stack.ctx.params)
+
+    def _declare(self, topic: str, fields: dict, units: dict, description: str):
+        """A controller's own channel, kept in memory for ``write_recording``: (t_ns, values) per write."""
+        ch = self.channels[topic] = {"fields": fields, "units": units, "description": description, "messages": []}
+        return lambda t_ns, values: ch["messages"].append((t_ns, values if isinstance(values, dict) else
+                                                           np.array(values, float)))
 
     @property
     def valve_ctl(self):
+        """The thesis controller's valve controller (benchmarks/controller_speed.py times it)."""
         return self.stack.controller.valve_ctl
-
-    @property
-    def dhpms(self):
-        return self.stack.controller.dhpms
 
     # ------------------------------------------------------------------ one run
     def run(self, progress=None, after_step=None) -> Result:
@@ -151,7 +162,8 @@ class ClosedLoop:
                       stack.meter.energy(), e["losses"], wall,
                       {"cavitation_s": plant.s[L.S_CAV:L.S_CAV + 4].tolist(),
                        "mode_name": stack.controller.mode_name,
-                       "fault_events": list(events)})
+                       "fault_events": list(events), "controller": self.identity,
+                       "channels": self.channels, "counts": stack.counts()})
 
 
 def summary(result: Result) -> dict:
@@ -171,13 +183,15 @@ def summary(result: Result) -> dict:
         "pressure_MPa": {"max": float(max(p_ch.max(), r.log["p_line"].max()) / 1e6), "min_chamber": float(p_ch.min() / 1e6)},
         "cavitation_s": {"lift": cav[0] + cav[1], "tilt": cav[2] + cav[3]},
         "timing": {"mode": "lockstep-in-process", "sim_s": sim_s, "wall_s": r.wall_s, "rtf": sim_s / r.wall_s},
+        "controller": r.extra.get("controller"),
         "scenario": {k: v for k, v in vars(r.spec).items() if k != "trajectory"},
     }
 
 
 def write_recording(result: Result, path) -> None:
     """Write a finished run to MCAP: the 1 kHz loop signals as one packed channel '/loop' (sample time =
-    log time: lockstep runs are recorded in simulated time), the summary on '/summary' and the scenario as
+    log time: lockstep runs are recorded in simulated time), the controller's own channels
+    ('/controller/<name>/...'), the summary on '/summary', the scenario and the controller's identity as
     metadata."""
 
     s = summary(result)
@@ -186,10 +200,17 @@ def write_recording(result: Result, path) -> None:
                            for n, _ in meter.LOOP_SIGNALS], axis=1)
     with Recorder(path, epoch="sim") as rec:
         rec.metadata("scenario", {k: str(v) for k, v in s["scenario"].items()})
+        if s["controller"]:
+            rec.metadata("controller", s["controller"])
         h = C.STANDARD[C.LOOP].declare(rec)
         for k, t in enumerate(result.t):
             t_ns = int(round(t * 1e9))
             rec.write(h, t_ns, rows[k], log_time_ns=t_ns)
+        for topic, ch in result.extra.get("channels", {}).items():
+            hc = rec.channel(topic, ch["fields"], kind="packed", units=ch["units"] or None,
+                             description=ch["description"] or None)
+            for t_ns, values in ch["messages"]:
+                rec.write(hc, t_ns, values, log_time_ns=t_ns)
         end = int(round(s["timing"]["sim_s"] * 1e9))
         hs = rec.channel("/summary", json_schema={"type": "object"}, kind="json")
         rec.write(hs, end, s, log_time_ns=end)

@@ -3,8 +3,8 @@
 Per I/O period, after the controller's period and on the same sensor frame (``Meter.period``): the energies
 of 7.3 integrated from the sensors (E_PM = sum torque speed dt at the prime mover, E_IN = sum p dV of the
 supply lines from the flow meters' counted volumes, E_OUT = sum F v dt of the cylinders) and the '/loop'
-record: the controller's reported signals (``controllers.base.Controller``: x_ref, v_cst, p_ref, its modes)
-beside the measurements. ``log_of``, ``tracking`` and ``mode_times`` turn the records into the run's figures.
+record: the controller's reported signals (``controllers.base.Controller``: x_ref, v_cst, p_ref, its modes;
+x_ref the scenario's reference at t where the controller reports none) beside the measurements. ``log_of``, ``tracking`` and ``mode_times`` turn the records into the run's figures.
 """
 
 from __future__ import annotations
@@ -30,11 +30,12 @@ class Meter:
     """The bench's measurements on one ``BoardIO``: energies and the '/loop' record.
 
     ``dt``: the I/O period [s]; ``moving``: the (start, end) times [s] of the reference's motion (the
-    record's 'moving' flag, over which ``tracking`` is taken).
+    record's 'moving' flag, over which ``tracking`` is taken); ``reference``: the scenario's
+    (``controllers.base.Reference``), the record's x_ref when the controller reports none.
     """
 
-    def __init__(self, io, P: dict, dt: float, moving: tuple[float, float]):
-        self.io, self.dt = io, dt
+    def __init__(self, io, P: dict, dt: float, moving: tuple[float, float], reference):
+        self.io, self.dt, self.reference = io, dt, reference
         self.hold, self.t_end_move = moving
         aa = math.pi / 4 * P["cylinders"]["common"]["bore_m"] ** 2
         self.areas = (aa, aa - math.pi / 4 * P["cylinders"]["common"]["rod_m"] ** 2)
@@ -62,7 +63,8 @@ class Meter:
         force = np.array([p[2] * self.areas[0] - p[3] * self.areas[1], p[4] * self.areas[0] - p[5] * self.areas[1]])
         e["E_OUT"] += force * v * dt
         r, s = self.row, LOOP_SLICES
-        r[s["x_ref"]], r[s["x"]], r[s["v"]], r[s["v_cst"]] = ctl.x_ref, x, v, ctl.v_cst
+        x_ref = ctl.x_ref if ctl.x_ref is not None else self.reference.position(t)
+        r[s["x_ref"]], r[s["x"]], r[s["v"]], r[s["v_cst"]] = x_ref, x, v, ctl.v_cst
         r[s["pA"]] = (p[2], p[4])
         r[s["pB"]] = (p[3], p[5])
         r[s["p_line"]], r[s["p_ref"]], r[s["q_line"]] = p_line, ctl.p_ref, flows

@@ -7,7 +7,10 @@ SECTION.FIELD=VALUE`` strings come last. Each layer is checked on its own, so an
 the ``--set`` it comes from, the field path and what is allowed.
 
     description = "..."        extends = "circle"
-    [system]     valves, supply, controller   (valves follow a controller set in a later layer than them)
+    [system]     valves, supply, controller   (controller: a registered name, package.module:Name or fmu:PATH,
+                 controllers.registry; valves follow a controller set in a later layer than them)
+    [controller] the controller's parameters, checked against its schema (those set in a layer before the
+                 one that names another controller are left out: they were that one's)
     [trajectory] kind, direction, speed, period_s, hold_s, point, actuator, step_mm, t_step_s,
                  stroke_mm, velocity_mm_s, ramp_s
     [load]       mass_kg
@@ -31,8 +34,10 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
+from controllers import registry
+from controllers.base import ControllerError
 from controllers.trajectory import DIRECTIONS, SPEEDS, Circle, Kinematics, Steps, Trapezoid
-from hil.lockstep import CONTROLLERS, VALVES_OF, RunSpec
+from hil.lockstep import RunSpec
 from machine import faults, params
 from machine.catalogue import ACTUATORS, SUPPLY_TYPES, VALVE_TYPES
 from machine.params import did_you_mean
@@ -111,6 +116,15 @@ def _text(v):
     return v
 
 
+def _controller(v):
+    """A name ``controllers.registry`` resolves (the controller's module is imported later, at resolution)."""
+    try:
+        registry.resolve(v)
+    except ControllerError as e:
+        raise _Invalid(str(e)) from None
+    return v
+
+
 @dataclass(frozen=True)
 class _Field:
     check: Callable[[Any], Any]
@@ -125,7 +139,7 @@ def _schema() -> dict[str, dict[str, _Field]]:
     seconds = _number(0.0, MAX_DURATION_S)
     return {
         "system": {"valves": _Field(_choice(VALVE_TYPES)), "supply": _Field(_choice(SUPPLY_TYPES)),
-                   "controller": _Field(_choice(tuple(CONTROLLERS)))},
+                   "controller": _Field(_controller)},
         "trajectory": {"kind": _Field(_choice(KINDS)), "direction": _Field(_choice(DIRECTIONS)),
                        "speed": _Field(_choice(SPEEDS)),
                        "period_s": _Field(_number(0.0, MAX_DURATION_S, lo_open=True), optional=True),
@@ -146,7 +160,7 @@ def _schema() -> dict[str, dict[str, _Field]]:
 
 
 def _sections() -> tuple[str, ...]:
-    return (*_schema(), "params", "faults")
+    return (*_schema(), "controller", "params", "faults")
 
 
 # ---------------------------------------------------------------------------------------------- sources
@@ -298,6 +312,11 @@ def _check_layer(raw: dict, prefix: str) -> _Layer:
                         raise _Invalid(f"{key}.{name}: unknown field; fields of [{key}]: {', '.join(fields)}"
                                        f"{did_you_mean(name, list(fields))}")
                     sec[name] = _check_field(f"{key}.{name}", v, fields[name].check)
+            elif key == "controller":
+                if not isinstance(value, dict):
+                    raise _Invalid(f"controller: must be a table [controller] of the controller's parameters, "
+                                   f"got {value!r}")
+                out[key] = _check_plain(value, "controller")
             elif key == "params":
                 if not isinstance(value, dict):
                     raise _Invalid(f"params: must be a table of dotted parameter keys, got {value!r}")
@@ -380,7 +399,7 @@ def _chain(src: _Source, seen: tuple[_Source, ...]) -> list[_Layer]:
 # ---------------------------------------------------------------------------------------------- resolution
 def _merge(layers: list[_Layer]) -> tuple[dict, dict]:
     """Deep-merge the layers; returns the data and, per field path, the index of the layer that set it last."""
-    data: dict = {"params": {}, "faults": []}
+    data: dict = {"controller": {}, "params": {}, "faults": []}
     setter: dict[str, int] = {}
     for i, layer in enumerate(layers):
         for key, value in layer.data.items():
@@ -408,15 +427,20 @@ def _resolve(layers: list[_Layer], validate_fault: FaultHook | None) -> dict:
     data["faults"] = copy.deepcopy(merged["faults"])
 
     system = data["system"]
-    want = VALVES_OF[system["controller"]]
+    ic = setter["system.controller"]
+    data["controller"] = _controller_params(layers, setter, merged, system["controller"])
+    entry = registry.resolve(system["controller"])
+    try:
+        want = entry.valves(data["controller"])
+    except ControllerError as e:
+        raise ScenarioError(f"{layers[ic].prefix}system.controller: {e}") from None
     if system["valves"] != want:
-        iv, ic = setter["system.valves"], setter["system.controller"]
+        iv = setter["system.valves"]
         if iv >= ic:
-            dvs = ", ".join(c for c, v in VALVES_OF.items() if v == "dvs")
             raise ScenarioError(
                 f"{layers[iv].prefix}system.valves: {system['valves']!r} does not fit system.controller "
-                f"{system['controller']!r}, which drives {want} valves (proportional valves: controller "
-                f"proportional; dvs: {dvs})")
+                f"{system['controller']!r}, which drives {want} valves (hil controllers lists each "
+                f"controller's valves)")
         system["valves"] = want
 
     tr = data["trajectory"]
@@ -441,6 +465,21 @@ def _resolve(layers: list[_Layer], validate_fault: FaultHook | None) -> dict:
             except ValueError as e:
                 raise ScenarioError(f"{prefix}{e}") from None
     return data
+
+
+def _controller_params(layers: list[_Layer], setter: dict, merged: dict, name: str) -> dict:
+    """The [controller] table of the controller ``name``: the fields set in a layer where it is the named
+    controller, checked against its schema with its defaults filled in; an error names the field's layer."""
+    named = []                                     # the controller named at each layer
+    for layer in layers:
+        named.append(layer.data.get("system", {}).get("controller", named[-1] if named else None))
+    given = {k: v for k, v in merged.get("controller", {}).items() if named[setter[f"controller.{k}"]] == name}
+    entry = registry.resolve(name)
+    try:
+        return entry.params(given)
+    except ControllerError as e:
+        at = setter.get(f"controller.{e.field}", setter["system.controller"])
+        raise ScenarioError(f"{layers[at].prefix}{e}") from None
 
 
 def _check_params(overrides: dict, prefix_of: Callable[[str], str]) -> None:
@@ -511,7 +550,8 @@ class Scenario:
             P = params.load(self.params_overrides())
         d = self.data
         tr, run = d["trajectory"], d["run"]
-        spec = RunSpec(controller=d["system"]["controller"], supply=d["system"]["supply"],
+        spec = RunSpec(controller=d["system"]["controller"], controller_params=dict(d["controller"]),
+                       supply=d["system"]["supply"],
                        load_kg=d["load"]["mass_kg"], speed=tr["speed"], direction=tr["direction"],
                        period_s=tr["period_s"], hold_s=tr["hold_s"], seed=run["seed"],
                        motion_dt=run["motion_dt_s"], tank_gauge_Pa=d["plant"]["tank_gauge_Pa"],
@@ -536,6 +576,8 @@ class Scenario:
         for section in _schema():
             lines += ["", f"[{section}]"]
             lines += [f"{_toml_key(k)} = {_toml_value(v)}" for k, v in d[section].items() if v is not None]
+        if d["controller"]:
+            lines += ["", "[controller]"] + [f"{_toml_key(k)} = {_toml_value(v)}" for k, v in d["controller"].items()]
         if d["params"]:
             lines += ["", "[params]"] + [f"{_toml_key(k)} = {_toml_value(v)}" for k, v in d["params"].items()]
         for fault in d["faults"]:

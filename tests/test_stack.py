@@ -4,7 +4,7 @@
 import numpy as np
 import pytest
 
-from controllers.base import Controller
+from controllers.base import Context, Controller, Reference
 from drivers.base import BoardIO
 from drivers.memory import MemoryLink
 from hil.lockstep import ClosedLoop, RunSpec, build_plant
@@ -20,8 +20,8 @@ P = params.load()
 class ClosedValves(Controller):
     """A controller under test that keeps every valve closed and reports fixed signals."""
 
-    def __init__(self, io):
-        super().__init__(io)
+    def __init__(self, ctx):
+        super().__init__(ctx)
         self.x_ref = np.array([0.41, 0.36])
         self.v_cst = np.array([0.01, -0.02])
         self.p_ref = np.array([5e6, 6e6])
@@ -38,7 +38,9 @@ def test_the_meter_records_the_controllers_signals_beside_its_measurements_and_i
     plant = build_plant(spec, P, (0.40, 0.35))
     board = MockIOBoard(plant, SensorBoard(P, 3))
     io = BoardIO(MemoryLink(board))
-    ctl, meter = ClosedValves(io), Meter(io, P, plant.io_period, (0.01, 0.02))
+    ref = Reference(lambda t: (0.40, 0.35))
+    ctx = Context("closed_valves", io, {}, plant.io_period, ref, P, "independent", 0.02, 0.04)
+    ctl, meter = ClosedValves(ctx), Meter(io, P, plant.io_period, (0.01, 0.02), ref)
     e_pm = 0.0
     for k in range(40):
         io.poll()
@@ -81,5 +83,5 @@ def test_the_thesis_controllers_records_are_its_last_motion_step_and_each_new_dh
                 assert values[-8:-6] == list(row[LOOP_SLICES["p_line"]])
     assert mbc_at == list(range(0, stack.n_periods, ctl.every))
     assert 0 < dhpms <= ctl.dhpms.decisions
-    assert ctl.counts() == {"motion_steps": len(mbc_at), "skipped_steps": 0}
+    assert stack.counts() == {"motion_steps": len(mbc_at), "skipped_steps": 0}
     assert C.CONTROLLER_DHPMS not in ctl.records(stack.n_periods - 1)   # no new decision since the last call

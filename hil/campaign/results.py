@@ -11,7 +11,7 @@ from machine import faults as F
 from machine.params import ParameterError
 
 COLUMNS = ("id", "name", "status", "failure", "runner", "overrides", "faults", "seed", "repeat",
-           "controller", "supply", "load_kg", "speed", "direction", "period_s",
+           "controller", "controller_version", "controller_hash", "supply", "load_kg", "speed", "direction", "period_s",
            "E_PM_kJ", "E_IN_kJ", "E_OUT_kJ", "E_PM_measured_kJ", "E_IN_measured_kJ", "E_OUT_measured_kJ",
            "lift_rms_mm", "tilt_rms_mm", "lift_max_mm", "tilt_max_mm", "p_max_MPa", "p_min_chamber_MPa",
            "cavitation_lift_s", "cavitation_tilt_s", "watchdog_trips", "watchdog_first_s", "relief_events",
@@ -38,6 +38,7 @@ def row_of(s: dict) -> dict:
            "runner": c.get("runner"), "overrides": " ".join(c.get("sets") or []),
            "faults": " ".join(fault_text(f) for f in (c.get("faults") or [])), "seed": _get(scn, "run", "seed"),
            "repeat": c.get("repeat"), "group": c.get("group"), "controller": _get(scn, "system", "controller"),
+           "controller_version": _get(s, "controller", "version"), "controller_hash": _get(s, "controller", "source_hash"),
            "supply": _get(scn, "system", "supply"), "load_kg": _get(scn, "load", "mass_kg"),
            "speed": _get(scn, "trajectory", "speed"), "direction": _get(scn, "trajectory", "direction"),
            "period_s": _get(scn, "trajectory", "period_s")}

@@ -14,6 +14,7 @@ import re
 import time
 from pathlib import Path
 
+from controllers import registry
 from hil import scenario as scn_mod
 from hil.campaign.results import row_of
 from hil.lockstep import ClosedLoop, summary, write_recording
@@ -25,8 +26,11 @@ from machine import params
 
 
 def run_key(scenario_data: dict, runner: str, repeat: int) -> str:
-    """What decides a run's figures, hashed: the resolved scenario, the runner and the repeat."""
-    key = json.dumps({"scenario": scenario_data, "runner": runner, "repeat": repeat}, sort_keys=True, default=str)
+    """What decides a run's figures, hashed: the resolved scenario, the controller's identity (its version and
+    source hash: a changed controller is a new run), the runner and the repeat."""
+    ident = registry.identity(registry.resolve(scenario_data["system"]["controller"]), scenario_data["controller"])
+    key = json.dumps({"scenario": scenario_data, "controller": {k: ident[k] for k in ("version", "source_hash")},
+                      "runner": runner, "repeat": repeat}, sort_keys=True, default=str)
     return hashlib.sha1(key.encode()).hexdigest()[:8]
 
 

@@ -11,8 +11,11 @@ on ``drivers.can_backend.CanLink`` (nothing of the controllers changes; only the
 
 The controller stops with a clear error (exit 1) when the board's frames stop for ``frame_timeout_s`` (lockstep:
 and the plant process is gone, or silent for ``stall_limit_s``).
-Records '/loop' (references, measurements, modes per period), '/controller/mbc' (per motion step),
-'/controller/dhpms' (per DHPMS decision), '/controller/timing'; prints ``progress T TOTAL`` lines.
+Records '/loop' (references, measurements, modes per period), the thesis controllers' '/controller/mbc' (per
+motion step) and '/controller/dhpms' (per DHPMS decision), a plug-in's own '/controller/<name>/...' channels
+(declared to the recorder first, ``topics.DECLARE``); prints ``progress T TOTAL`` lines. A controller that
+raises ends the process (exit 1, its traceback in DIR/controller.log): its heartbeat stops, and the plant's
+watchdog puts the machine in its safe state.
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ from hil.run.process import Node, Stop, node_main, realtime_loop, wait_until, wh
 from hil.stack import ControllerStack, trajectory_of
 from machine.faults import TimingFaults
 from recordings import channels as C
+from recordings.schemas import PackedLayout
 
 RUNNING, STOPPING = 1, 2
 
@@ -83,7 +87,7 @@ class ControllerNode(Node):
         self.events: list[dict] = []
         self.mode_switches = 0
         self.stack = ControllerStack(spec, P, self.io, home=trajectory_of(spec, P)(0.0), io_period=self.dt,
-                                     step_hook=self._motion_hook)
+                                     step_hook=self._motion_hook, declare=self._declare)
         self.n = self.stack.n_periods
         self.hb_every = max(1, int(round(cfg.heartbeat_s / self.dt)))
         self.loop_layout = C.STANDARD[C.LOOP].layout
@@ -94,6 +98,13 @@ class ControllerNode(Node):
         self.status = "ok"
         self._progress_out = True
         self.slow_io = None
+
+    def _declare(self, topic: str, fields: dict, units: dict, description: str):
+        """A controller's own channel: declared to the recorder, then its records stamped as '/loop'."""
+        layout = PackedLayout("ControllerChannel", fields)
+        self.rec.publish_json(topics.DECLARE, self._stamp(self.k), {"topic": topic, "fields": fields,
+                                                                    "units": units, "description": description})
+        return lambda t_ns, values: self.rec.publish(topic, self._stamp(self.k), layout.encode(values))
 
     def _motion_hook(self, t: float) -> bool:
         """Controller-host timing faults of the motion-control step: skipped (both modes), late (realtime)."""
@@ -255,7 +266,7 @@ class ControllerNode(Node):
             "scheduling": getattr(self, "scheduling", "normal scheduling (lockstep)"),
             "tracking": meter.tracking(log), "modes": meter.mode_times(log, self.dt, self.stack.controller.mode_name),
             "energy_measured_kJ": {k: v / 1e3 for k, v in self.stack.meter.energy().items()},
-            **self.stack.controller.counts(), "mode_switches": self.mode_switches,
+            **self.stack.counts(), "mode_switches": self.mode_switches,
             "bus": {"errors": dict(self.io.link.errors), "frames_received": self.io.link.frames_received},
             "timing": {"period_jitter_us_p99": p99(tm["jitter_us"]), "compute_us_p99": p99(tm["compute_us"]),
                        "compute_us_mean": float(np.mean(tm["compute_us"])) if tm["compute_us"] else None,

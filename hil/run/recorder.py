@@ -63,8 +63,10 @@ class RecorderNode:
         plan = zcfg.resolve(connect=cfg.endpoint, connect_timeout=30.0, **cfg.zenoh_kwargs())
         self.session, _ = zcfg.open_session(plan)
         scenario_text = pathlib.Path(cfg.scenario_file()).read_text()
-        self.rec = Recorder(self.path, epoch="sim" if self.lockstep else "unix",
-                            metadata={"run": {"time": cfg.time, "channel": cfg.channel, "endpoint": cfg.endpoint}})
+        meta = {"run": {"time": cfg.time, "channel": cfg.channel, "endpoint": cfg.endpoint}}
+        if cfg.extra.get("controller"):                        # the controller's identity (controllers.registry)
+            meta["controller"] = cfg.extra["controller"]
+        self.rec = Recorder(self.path, epoch="sim" if self.lockstep else "unix", metadata=meta)
         self.rec.attach("scenario.toml", scenario_text.encode(), "application/toml")
         self.rec.attach("catalogue.dbc", CATALOGUE_PATH.read_bytes(), "text/plain")
         # the channels a run writes ('/sensors' and '/controller/timing' are not produced by the processes yet)
@@ -191,11 +193,16 @@ class RecorderNode:
 
     def _write_topic(self, topic: str, t: int, payload: bytes, recv_ns: int) -> None:
         h = self.handles.get(topic)
-        if h is None:
+        if h is None and topic != topics.DECLARE:
             self.unknown_topics[topic] += 1
             return
         log_t = t if self.lockstep else recv_ns
-        if topic == "/events":
+        if topic == topics.DECLARE:                            # a controller's own channel, before its records
+            d = json.loads(payload)
+            self.handles[d["topic"]] = self.rec.channel(d["topic"], d["fields"], kind="packed",
+                                                        units=d.get("units") or None,
+                                                        description=d.get("description") or None)
+        elif topic == "/events":
             ev = json.loads(payload)
             kind = ev.pop("kind", "event")
             ev.pop("t_ns", None)

@@ -28,6 +28,7 @@ import time
 
 import numpy as np
 
+from controllers import registry
 from hil import scenario as scn_mod
 from hil.can import config as zcfg
 from hil.progress import Progress
@@ -129,12 +130,14 @@ class Supervisor:
         endpoint = connect or self.hub_listen.replace("0.0.0.0", "127.0.0.1")
         if {"plant", "controller"} & set(self.external):
             modbus = False                 # the slow I/O server binds the plant machine's loopback
+        system = scn.data["system"]
+        self.controller = registry.identity(registry.resolve(system["controller"]), scn.data["controller"])
         self.cfg = RunConfig(out_dir=str(self.out), scenario_path=str(self.out / "scenario.toml"),
                              scenario_text=(self.out / "scenario.toml").read_text(),
                              endpoint=endpoint, time=time_mode, record=record,
                              modbus_port=0 if modbus else None,
                              watchdog_s=bench["watchdog_ms"] / 1e3, heartbeat_s=bench["heartbeat_ms"] / 1e3,
-                             frame_timeout_s=bench["frame_timeout_s"])
+                             frame_timeout_s=bench["frame_timeout_s"], extra={"controller": self.controller})
         self.cfg.dump(self.out / "run.json")
         self.procs: dict[str, subprocess.Popen] = {}
         self.logs: dict[str, object] = {}
@@ -335,6 +338,7 @@ class Supervisor:
             "events": events,
             "safety": plant.get("safety", {"watchdog_trips": None, "relief_events": None}),
             "bus": {"plant": plant.get("bus", {}), "controller": ctl.get("bus", {})},
+            "controller": self.controller,
             "scenario": self.scn.to_dict(),
         }
 
@@ -441,7 +445,7 @@ def command(a) -> int:
                          hub=a.hub, connect=a.connect, external=a.external, force=a.force)
         d = scn.data
         if not a.quiet:
-            print(f"hil run {scn.name}: {d['system']['controller']}, {d['system']['supply']} supply, "
+            print(f"hil run {scn.name}: {registry.describe(sup.controller)}, {d['system']['supply']} supply, "
                   f"{d['load']['mass_kg']:g} kg, {d['trajectory']['kind']}; {sup.cfg.time}; out {out}", flush=True)
         try:
             s = sup.run()

@@ -8,7 +8,9 @@ Every node of a run opens one Zenoh session (the bus's, ``ZenohBus.session``) an
   the topic, ``<q publish_time_ns``, ``<I`` payload length, the payload already encoded for its MCAP channel
   (packed CDR, or JSON);
   a record of topic ``/can/sample`` is a CAN bus sample the node sent, as it went on the bus (lockstep:
-  the recorder then need not receive the 1 kHz bus, ``RunConfig.record_can``);
+  the recorder then need not receive the 1 kHz bus, ``RunConfig.record_can``); a record of topic
+  ``/_declare`` (JSON: topic, fields, units, description) declares a packed channel the recorder does not
+  know (a controller's own, '/controller/<name>/...'), before the channel's first record;
 * ``hil/rec/<topic>``: one record, ``<q publish_time_ns`` + the payload; e.g. ``hil/rec/plant/truth`` is the
   '/plant/truth' channel (``hil replay`` republishes recorded channels this way);
 * ``hil/alive/<role>``: a liveliness token per process (plant, controller, recorder, supervisor): who is there;
@@ -48,6 +50,7 @@ _T = struct.Struct("<q")
 _REC_HDR = struct.Struct("<qI")              # batch record, after u8 length + topic: publish time [ns], length
 BATCH = REC + "/batch"
 CAN_SAMPLE = "/can/sample"                   # a batch record holding a bus sample as sent (ZenohBus layout)
+DECLARE = "/_declare"                        # a batch record declaring a packed channel (JSON)
 MAX_BATCH = 256                              # records staged before a sample goes out anyway
 PERIODS_PER_BATCH = 10                       # end_period() calls per batch sample (10 ms of 1 ms periods)
 ROLES = ("plant", "controller", "recorder")
