@@ -1,7 +1,9 @@
 """``hil rerun RUN.mcap [--set ...]``: the controllers, open loop, on a lockstep recording's sensor frames.
 
-The regression check for a changed controller. The recording's attached scenario (with ``--set`` on top)
-gives the parameters, the ``RunSpec``, the seed and the faults; the controller stack is built as the
+The regression check for a changed controller. The recording's attached scenario (with ``--set`` on top, e.g.
+``--set system.controller=NAME`` for another controller) gives the parameters, the ``RunSpec``, the seed and
+the faults; the report notes the recorded controller's identity beside the rerun's when they differ (a
+changed source, version or name: ``controllers.registry.identity``); the controller stack is built as the
 controller process of ``hil run`` builds it (hil/run/controller.py: same home, I/O period, controller-side
 bus fault filter and timing faults, seeded) on ``drivers.replay_backend.ReplayLink``, so the recorded
 frames are decoded by the same ``CanLink``. Per I/O period k it is fed the board's frames the controller
@@ -36,6 +38,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from controllers import registry
 from drivers.base import BoardIO
 from drivers.can_backend import STOPPING, BoardTimeout
 from drivers.replay_backend import ReplayLink, message_of
@@ -149,6 +152,7 @@ class Recording:
     loop_t_ns: np.ndarray                   # '/loop' message times
     loop: np.ndarray                        # '/loop' rows (hil.meter.LOOP_SIGNALS order)
     notes: list[str]
+    identity: dict = field(default_factory=dict)     # the recorded controller's identity (none: older recordings)
 
     @property
     def periods(self) -> int:
@@ -172,6 +176,7 @@ def read_recording(path, codec=None) -> Recording:
     notes = []
     with r:
         run = r.metadata.get("run", {})
+        identity = dict(r.metadata.get("controller", {}))
         if run.get("time") == "realtime" or r.epoch == "unix":
             raise RerunError(f"{path} is a realtime recording: rerun needs a lockstep recording (hil run without "
                              "--realtime), whose frames carry the simulated time of their I/O period; a realtime "
@@ -220,7 +225,8 @@ def read_recording(path, codec=None) -> Recording:
         raise RerunError(f"{path}: '/loop' has no field {exc}: recorded by another version of the stack") from None
     if rows.shape[1] != LOOP_WIDTH:
         raise RerunError(f"{path}: '/loop' rows of {rows.shape[1]} values, the stack's have {LOOP_WIDTH}")
-    return Recording(text.decode() if isinstance(text, bytes) else str(text), board, controller, t_ns, rows, notes)
+    return Recording(text.decode() if isinstance(text, bytes) else str(text), board, controller, t_ns, rows, notes,
+                     identity)
 
 
 # ---------------------------------------------------------------------------------------------- comparison
@@ -350,6 +356,9 @@ def rerun(path, sets=(), *, counters: bool = False) -> Report:
     stack = ControllerStack(spec, P, io, home=trajectory_of(spec, P)(0.0), io_period=dt, step_hook=motion_hook)
     hb_every = max(1, int(round(scn.data["bench"]["heartbeat_ms"] * 1e-3 / dt)))
     notes = list(rec.notes)
+    now_id = registry.identity(stack.entry, stack.ctx.params)
+    if rec.identity and any(rec.identity.get(k) != now_id[k] for k in ("name", "version", "source_hash")):
+        notes.append(f"controller: recorded {registry.describe(rec.identity)}, rerun {registry.describe(now_id)}")
     n = min(stack.n_periods, rec.periods)
     if stack.n_periods != rec.periods:
         notes.append(f"the rerun has {stack.n_periods} periods, the recording {rec.periods}: compared the first {n}")

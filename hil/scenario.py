@@ -478,8 +478,9 @@ def _controller_params(layers: list[_Layer], setter: dict, merged: dict, name: s
     try:
         return entry.params(given)
     except ControllerError as e:
-        at = setter.get(f"controller.{e.field}", setter["system.controller"])
-        raise ScenarioError(f"{layers[at].prefix}{e}") from None
+        if e.field is None:
+            raise ScenarioError(f"{layers[setter['system.controller']].prefix}system.controller: {e}") from None
+        raise ScenarioError(f"{layers[setter[f'controller.{e.field}']].prefix}{e}") from None
 
 
 def _check_params(overrides: dict, prefix_of: Callable[[str], str]) -> None:
