@@ -8,7 +8,8 @@ control step (the scenario's motion step, asked of the bench) and actuator
 then the direction's two DFCUs: extending, PA feeds the piston side A and BT lets the rod side B out;
 retracting, PB feeds B and AT lets A out. Each DFCU gets the state (of its 64 valve combinations) whose
 flow at the measured pressure difference is closest to the flow the velocity needs (A_in |v| into the inflow
-chamber, A_out |v| out of the outflow chamber): the valves' measured parameters of eq. 3 in the nominal
+chamber times ``in_margin``, so that an overrunning load, which the meter-out holds back, does not
+cavitate the inflow chamber; A_out |v| out of the outflow chamber): the valves' measured parameters of eq. 3 in the nominal
 direction without choking, ``Q = sum_k Kv1_k dp^x1_k`` (the bench's machine parameters, thesis Appendix B).
 A meter-in DFCU stays closed when the supply is not ``dp_min_Pa`` above its chamber (it would let oil back
 into the supply). Below ``deadband_m_s`` both stay closed (the load is held on closed seat valves). The
@@ -47,14 +48,15 @@ class FlowMatch(Controller):
         "deadband_m_s": Param("number", 0.002, lo=0.0, unit="m/s", doc="below it the valves stay closed"),
         "dp_min_Pa": Param("number", 0.3e6, lo=0.0, unit="Pa", doc="least supply margin for a meter-in"),
         "v_max_m_s": Param("number", 0.15, lo=0.0, lo_open=True, unit="m/s", doc="velocity command limit"),
+        "in_margin": Param("number", 1.5, lo=1.0, doc="meter-in flow over the flow the velocity needs"),
     }
 
     def __init__(self, ctx):
         super().__init__(ctx)
         prm, P = ctx.params, ctx.machine
         self.kp, self.ki = prm["kp"], prm["ki"]
-        self.p_s, self.dead, self.dp_min, self.v_max = (prm[k] for k in ("p_supply_Pa", "deadband_m_s",
-                                                                          "dp_min_Pa", "v_max_m_s"))
+        self.p_s, self.dead, self.dp_min, self.v_max, self.margin = (
+            prm[k] for k in ("p_supply_Pa", "deadband_m_s", "dp_min_Pa", "v_max_m_s", "in_margin"))
         bore, rod = P["cylinders"]["common"]["bore_m"], P["cylinders"]["common"]["rod_m"]
         self.area_a = np.pi / 4 * bore ** 2
         self.area_b = self.area_a - np.pi / 4 * rod ** 2
@@ -102,7 +104,7 @@ class FlowMatch(Controller):
                 q_out = a_out * abs(v[a])
                 states[d_out] = best_state(*self.kv[name, out_set], p_out - p_t, q_out)
                 if p_line[a] - p_in > self.dp_min:
-                    q_in = a_in * abs(v[a])
+                    q_in = self.margin * a_in * abs(v[a])
                     states[d_in] = best_state(*self.kv[name, ("PA", "AT", "PB", "BT")[d_in]], p_line[a] - p_in, q_in)
                     self.q_in[a] = q_in
             for d, s in enumerate(states):
