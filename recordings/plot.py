@@ -23,6 +23,7 @@ run's file is plotted up to its last complete chunk. matplotlib (Agg, no pyplot)
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import pathlib
@@ -539,6 +540,27 @@ def fig_timeline(run: Run, opts: Options):
     return fig
 
 
+def fig_controller(run: Run, opts: Options):
+    """The controller's own channels ('/controller/<name>/<channel>', declared by a plug-in through its
+    context): one panel per field (arrays element by element) against time."""
+    own = [t for t, info in sorted(run.reader.channels.items()) if t.count("/") >= 3
+           and t.startswith("/controller/") and info.message_count and info.kind == "packed"]
+    if not own:
+        raise Skip("no controller channels of its own ('/controller/<name>/...') in the recording")
+    panels = [(topic, name) for topic in own for name in run.get(topic) if not name.startswith("_")]
+    fig, axes = _figure(run, opts, "controller signals", len(panels), 1)
+    for ax, (topic, name) in zip(axes[:, 0], panels):
+        cols = run.get(topic)
+        unit = json.loads(run.reader.channels[topic].metadata.get("units", "{}")).get(name)
+        v = np.asarray(cols[name], float).reshape(len(cols["_t"]), -1)
+        for i in range(v.shape[1]):
+            ax.plot(cols["_t"], v[:, i], lw=0.9, label=name if v.shape[1] == 1 else f"{name}[{i}]")
+        ax.set_ylabel(f"{name} [{unit}]" if unit else name, fontsize=8)
+        ax.set_title(f"{topic}.{name}", fontsize=9)
+    _finish(run, axes)
+    return fig
+
+
 FIGURES: dict[str, Callable] = {
     "1_tracking": fig_tracking,
     "2_modes": fig_modes,
@@ -547,6 +569,7 @@ FIGURES: dict[str, Callable] = {
     "5_flows": fig_flows,
     "6_power": fig_power,
     "7_timeline": fig_timeline,
+    "8_controller": fig_controller,
 }
 
 

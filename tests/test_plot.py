@@ -122,7 +122,8 @@ def png_size(path) -> tuple[int, int]:
 def test_every_figure_of_a_full_recording_is_built(synthetic_figures):
     figs, _ = synthetic_figures
     assert list(figs) == list(P.FIGURES)
-    assert all(not isinstance(f, str) for f in figs.values()), {k: f for k, f in figs.items() if isinstance(f, str)}
+    skipped = {k: f for k, f in figs.items() if isinstance(f, str)}
+    assert list(skipped) == ["8_controller"], skipped          # the thesis's controllers record no channels of their own
 
 
 def test_timeline_bars_start_and_end_at_the_recorded_fault_times(synthetic_figures):
@@ -181,7 +182,7 @@ def test_power_figure_integrates_the_recorded_powers_to_the_booked_energies(synt
 
 def test_pngs_are_written_with_the_stated_size(synthetic, tmp_path):
     rep = P.plot(synthetic, tmp_path / "figs", dpi=50, width_in=8.0)
-    assert set(rep.written) == set(P.FIGURES) and not rep.skipped
+    assert set(rep.written) == set(P.FIGURES) - {"8_controller"} and list(rep.skipped) == ["8_controller"]
     for name, path in rep.written.items():
         assert path == tmp_path / "figs" / f"{name}.png"
         assert png_size(path) == rep.sizes[name]
@@ -276,7 +277,7 @@ def test_a_missing_or_unreadable_file_exits_2_naming_it(cmd, tmp_path, capsys):
 
 def test_a_lockstep_run_plots_and_inspects(lockstep_run, tmp_path, capsys):
     rep = P.plot(lockstep_run, tmp_path / "figs")
-    assert set(rep.written) == set(P.FIGURES) - {"3_dfcu"}
+    assert set(rep.written) == set(P.FIGURES) - {"3_dfcu", "8_controller"}
     assert "/controller/mbc" in rep.skipped["3_dfcu"]
     for name, path in rep.written.items():
         assert png_size(path) == rep.sizes[name]

@@ -3,7 +3,8 @@
 What is checked: the registry finds a controller by its entry point and by package.module:Name, lists what
 is installed, and refuses an unknown name with the known ones (exit 2); a bad controller parameter is exit 2
 naming the field; a plug-in runs through ``hil run`` in both time modes (its identity in the run header,
-summary.json and the recording's metadata, its own channel recorded and seen by ``hil inspect``) and through
+summary.json and the recording's metadata, its own channel recorded and seen by ``hil inspect`` and
+``hil plot``) and through
 a campaign with an axis over controllers (identity in results.csv; a changed controller is a new run, the
 others are kept); ``hil rerun`` of a changed controller on a recording of the old one names both; a
 controller that raises ends the run with exit 1, its traceback in controller.log, the plant in its safe
@@ -165,7 +166,8 @@ def test_a_plugin_runs_through_hil_run(plugin_path, tmp_path, mode):
     ident = s["controller"]
     assert ident["name"] == "flow_match:FlowMatch" and ident["target"] == "flow_match:FlowMatch"
     assert ident["source_hash"] == registry.identity(registry.resolve("flow_match:FlowMatch"))["source_hash"]
-    assert p.stdout.splitlines()[0].startswith(f"hil run circle: flow_match:FlowMatch (src {ident['source_hash']})")
+    assert p.stdout.splitlines()[0].startswith(f"hil run circle: {registry.describe(ident)}, independent supply")
+    assert f"(src {ident['source_hash']})" in p.stdout.splitlines()[0]
     assert s["status"] == "ok" and s["timing"]["mode"] == mode and s["scenario"]["controller"]["kp"] == 5.0
     assert s["tracking"]["lift_max_mm"] < 20 and s["safety"]["watchdog_trips"] == 0
     r = Reader(out / "run.mcap")
@@ -178,6 +180,9 @@ def test_a_plugin_runs_through_hil_run(plugin_path, tmp_path, mode):
         k = np.round(pi["_publish_time_ns"] / 1e6).astype(int)
         assert np.allclose(pi["e"], loop["x_ref"][k] - loop["x"][k], atol=1e-9)
     assert "/controller/flowmatch/pi" in hil("inspect", str(out / "run.mcap")).stdout
+    if mode == "lockstep":
+        plot = hil("plot", str(out / "run.mcap"), "--out", str(tmp_path / "plots"), "--only", "8_controller")
+        assert plot.returncode == 0 and (tmp_path / "plots" / "8_controller.png").stat().st_size > 10_000
 
 
 def test_rerun_of_a_changed_controller_on_a_recording_of_the_old_one(plugin_path, tmp_path):
