@@ -143,8 +143,8 @@ def _loop(a) -> int:
                    load_kg=a.load, speed=a.speed, direction=a.direction, seed=a.seed)
     t0 = time.perf_counter()
     loop = ClosedLoop(spec)
-    print(f"closed loop: {registry.describe(loop.identity)}, {a.supply} supply, {a.load:.0f} kg, {a.speed} {a.direction.upper()} "
-          f"circle ({loop.duration:.1f} s)", flush=True)
+    print(f"closed loop: {registry.describe(loop.identity)}, {a.supply} supply, {a.load:.0f} kg, {a.speed} "
+          f"{a.direction.upper()} circle ({loop.duration:.1f} s)", flush=True)
     display = Progress(sys.stdout)
     r = loop.run(progress=lambda t, total: display.show(t / total, f"{t:5.1f}/{total:.1f} s"))
     display.finish()

@@ -4,7 +4,8 @@ Per I/O period, after the controller's period and on the same sensor frame (``Me
 of 7.3 integrated from the sensors (E_PM = sum torque speed dt at the prime mover, E_IN = sum p dV of the
 supply lines from the flow meters' counted volumes, E_OUT = sum F v dt of the cylinders) and the '/loop'
 record: the controller's reported signals (``controllers.base.Controller``: x_ref, v_cst, p_ref, its modes;
-x_ref the scenario's reference at t where the controller reports none) beside the measurements. ``log_of``, ``tracking`` and ``mode_times`` turn the records into the run's figures.
+x_ref the scenario's reference at t where the controller reports none) beside the measurements. ``log_of``,
+``tracking`` and ``mode_times`` turn the records into the run's figures.
 """
 
 from __future__ import annotations

@@ -123,7 +123,7 @@ def test_every_figure_of_a_full_recording_is_built(synthetic_figures):
     figs, _ = synthetic_figures
     assert list(figs) == list(P.FIGURES)
     skipped = {k: f for k, f in figs.items() if isinstance(f, str)}
-    assert list(skipped) == ["8_controller"], skipped          # the thesis's controllers record no channels of their own
+    assert list(skipped) == ["8_controller"], skipped          # the thesis's controllers have no channels of their own
 
 
 def test_timeline_bars_start_and_end_at_the_recorded_fault_times(synthetic_figures):

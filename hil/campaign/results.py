@@ -38,7 +38,8 @@ def row_of(s: dict) -> dict:
            "runner": c.get("runner"), "overrides": " ".join(c.get("sets") or []),
            "faults": " ".join(fault_text(f) for f in (c.get("faults") or [])), "seed": _get(scn, "run", "seed"),
            "repeat": c.get("repeat"), "group": c.get("group"), "controller": _get(scn, "system", "controller"),
-           "controller_version": _get(s, "controller", "version"), "controller_hash": _get(s, "controller", "source_hash"),
+           "controller_version": _get(s, "controller", "version"),
+           "controller_hash": _get(s, "controller", "source_hash"),
            "supply": _get(scn, "system", "supply"), "load_kg": _get(scn, "load", "mass_kg"),
            "speed": _get(scn, "trajectory", "speed"), "direction": _get(scn, "trajectory", "direction"),
            "period_s": _get(scn, "trajectory", "period_s")}

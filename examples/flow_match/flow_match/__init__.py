@@ -9,8 +9,9 @@ then the direction's two DFCUs: extending, PA feeds the piston side A and BT let
 retracting, PB feeds B and AT lets A out. Each DFCU gets the state (of its 64 valve combinations) whose
 flow at the measured pressure difference is closest to the flow the velocity needs (A_in |v| into the inflow
 chamber times ``in_margin``, so that an overrunning load, which the meter-out holds back, does not
-cavitate the inflow chamber; A_out |v| out of the outflow chamber): the valves' measured parameters of eq. 3 in the nominal
-direction without choking, ``Q = sum_k Kv1_k dp^x1_k`` (the bench's machine parameters, thesis Appendix B).
+cavitate the inflow chamber; A_out |v| out of the outflow chamber): the valves' measured parameters of eq. 3
+in the nominal direction without choking, ``Q = sum_k Kv1_k dp^x1_k`` (the bench's machine parameters, thesis
+Appendix B).
 A meter-in DFCU stays closed when the supply is not ``dp_min_Pa`` above its chamber (it would let oil back
 into the supply). Below ``deadband_m_s`` both stay closed (the load is held on closed seat valves). The
 supply: both lines held at ``p_supply_Pa`` by the thesis's DHPMS controller (the bench's supply manager),

@@ -4,9 +4,9 @@ import importlib.metadata as md
 
 import numpy as np
 import pytest
+from flow_match import STATES, FlowMatch, best_state, dfcu_flows
 
 from controllers import registry
-from flow_match import STATES, FlowMatch, best_state, dfcu_flows
 from hil import scenario
 from hil.lockstep import ClosedLoop, summary
 from machine import params
