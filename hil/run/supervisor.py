@@ -31,6 +31,7 @@ import time
 
 import numpy as np
 
+from controllers import registry
 from hil import scenario as scn_mod
 from hil import verdict
 from hil.can import config as zcfg
@@ -135,6 +136,8 @@ class Supervisor:
             modbus = False                 # the slow I/O server binds the plant machine's loopback
         P = params.load(scn.params_overrides())
         spec = scn.run_spec(P)
+        system = scn.data["system"]
+        self.controller = registry.identity(registry.resolve(system["controller"]), scn.data["controller"])
         self.cfg = RunConfig(out_dir=str(self.out), scenario_path=str(self.out / "scenario.toml"),
                              scenario_text=(self.out / "scenario.toml").read_text(),
                              endpoint=endpoint, time=time_mode, record=record,
@@ -143,7 +146,8 @@ class Supervisor:
                              frame_timeout_s=bench["frame_timeout_s"],
                              controller_admission="first_heartbeat" if "controller" in self.external else "announced",
                              duration_s=float(spec.duration_s or spec.trajectory.duration),
-                             io_period_s=float(P["simulation"]["integration"]["io_period_s"]))
+                             io_period_s=float(P["simulation"]["integration"]["io_period_s"]),
+                             extra={"controller": self.controller})
         self.cfg.dump(self.out / "run.json")
         self.procs: dict[str, subprocess.Popen] = {}
         self.logs: dict[str, object] = {}
@@ -372,6 +376,7 @@ class Supervisor:
             "events": events,
             "safety": plant.get("safety", {"watchdog_trips": None, "relief_events": None}),
             "bus": {"plant": plant.get("bus", {}), "controller": ctl.get("bus", {})},
+            "controller": self.controller,
             "scenario": self.scn.to_dict(),
         }
 
@@ -525,7 +530,7 @@ def command(a) -> int:
                          hub=a.hub, connect=a.connect, external=a.external, force=a.force)
         d = scn.data
         if not a.quiet:
-            who = "the external controller" if "controller" in a.external else d["system"]["controller"]
+            who = "the external controller" if "controller" in a.external else registry.describe(sup.controller)
             print(f"hil run {scn.name}: {who}, {d['system']['supply']} supply, "
                   f"{d['load']['mass_kg']:g} kg, {d['trajectory']['kind']}; {sup.cfg.time}; out {out}", flush=True)
         try:
