@@ -135,8 +135,17 @@ class FmuController(Controller):
     ``ParameterError`` naming the field.
     """
 
+    params_schema = None                # the table is checked here, against the FMU's model description
+
+    @classmethod
+    def valves_for(cls, params) -> str:
+        """Proportional valves when the port map drives spools, else the DVS."""
+        outs = dict(params.get("outputs") or {})
+        chans = [v.get("channel", "") if isinstance(v, dict) else str(v) for v in outs.values()]
+        return "proportional" if any(c.startswith("spool.") for c in chans) else "dvs"
+
     def __init__(self, ctx):
-        super().__init__(ctx.io)
+        super().__init__(ctx)
         if fmpy is None:
             raise ParameterError("system.controller: an FMU controller needs fmpy: pip install 'dh-hil-bench[fmu]'")
         self.ctx, self.dt = ctx, float(ctx.dt_s)
@@ -166,11 +175,11 @@ class FmuController(Controller):
                                    FLOAT_TYPES + INT_TYPES + BOOL_TYPES)
         self._check_claims()
         self.every = self._step_periods(table.get("step_s"))
-        P = params.load()
+        P = getattr(ctx, "machine", None) or params.load()
         self.p_max = float(P["control"]["proportional"]["max_pressure_Pa"])
         self.p_ref = self._supply(table.get("supply_Pa", P["mbc"]["pressure"]["supply_standby_Pa"]))
         self.q_est = np.zeros(ch.N_LINES)
-        self.dhpms = DHPMSController(P, common_supply=False)
+        self.dhpms = DHPMSController(P, common_supply=getattr(ctx, "supply", "independent") == "common")
         self._on = np.zeros(ch.N_DVS, dtype=bool)
         self._spool = np.zeros(ch.N_ACT)
         kinds = {OUTPUT_CHANNELS[p.channel].group for p in self.outputs}

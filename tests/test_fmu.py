@@ -114,11 +114,11 @@ def bench():
 def test_an_fmu_controller_moves_the_lift_to_its_reference_and_holds_the_tilt(fmus, version, step_mm):
     b = Bench()
     target = b.x0 + [step_mm * 1e-3, 0.0]
-    ctl = b.controller({"path": str(fmus[version]), **LIFT},
-                       lambda t: (target if t >= 0.2 else b.x0, np.zeros(2)))
+    ref = lambda t: (target if t >= 0.2 else b.x0, np.zeros(2))      # noqa: E731
+    ctl = b.controller({"path": str(fmus[version]), **LIFT}, ref)
     assert [(p.var, p.a) for p in ctl.inputs] == [("x_lift", 1000.0), ("x_ref_lift", 1000.0)]   # mm
     assert ctl.outputs[-1].var == "p_ref" and ctl.outputs[-1].a == 1e-6                          # MPa
-    meter = Meter(b.io, P, b.dt, (0.2, 2.0))
+    meter = Meter(b.io, P, b.dt, (0.2, 2.0), lambda t: ref(t)[0])
     p_line = []
     b.run(ctl, 2000, meter, lambda k: p_line.append(b.io.pressures.read("line.A")) if k >= 1500 else None)
     x = b.io.encoders.positions()
@@ -176,3 +176,25 @@ def test_a_port_map_that_does_not_fit_the_fmu_is_one_line_naming_the_field(fmus,
     with pytest.raises(ParameterError) as e:
         bench.controller({"path": str(fmus[2]), **table})
     assert str(e.value).startswith(message) and "\n" not in str(e.value)
+
+
+def test_an_fmu_is_the_controller_of_a_bench_run_named_in_its_scenario(fmus, tmp_path):
+    """``system.controller = "fmu:PATH"`` through the front door: the process bench, the registry, the port map
+    of the scenario's [controller] table; the FMU holds the boom at the circle's start pose over its 1 s hold."""
+    import json
+    import sys
+
+    scn = tmp_path / "fmu.toml"
+    ports = "\n".join(f'{k} = "{v}"' for k, v in LIFT["inputs"].items())
+    outs = "\n".join(f'{k} = "{v}"' for k, v in LIFT["outputs"].items())
+    scn.write_text(f'extends = "circle"\n[system]\ncontroller = "fmu:{fmus[2]}"\n[run]\nduration_s = 1.0\n'
+                   f"[controller.inputs]\n{ports}\n[controller.outputs]\n{outs}\n")
+    out = tmp_path / "run"
+    p = subprocess.run([sys.executable, "-m", "hil.cli", "run", str(scn), "--out", str(out), "-q"],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    s = json.loads((out / "summary.json").read_text())
+    assert s["status"] == "ok" and s["safety"]["watchdog_trips"] == 0
+    ident = s["controller"]["identity"] if "identity" in s["controller"] else s["controller"]
+    assert "fmu" in json.dumps(ident) and len(json.dumps(ident)) > 20
+    assert s["tracking"]["lift_max_mm"] < 2.0                  # held within the FMU's deadband and the creep

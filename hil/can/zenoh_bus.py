@@ -456,7 +456,10 @@ class ZenohBus(can.BusABC):
 
 
 @atexit.register
-def _close_all() -> None:
+def shutdown_all() -> None:
+    """Shut down every bus still open (at interpreter exit; and by a process that fails before it closed its
+    own: an open Zenoh session's threads would keep the interpreter from exiting, and a process that hangs in
+    its exit keeps its liveliness token, so its peers would wait for it)."""
     for bus in list(_open_buses):
         try:
             bus.shutdown()

@@ -16,6 +16,7 @@ import traceback
 import can
 
 from hil import scenario as scn_mod
+from hil.can import zenoh_bus
 from hil.run import topics
 from hil.run.config import RunConfig
 from machine import params
@@ -183,4 +184,6 @@ def node_main(role: str, make, argv=None) -> int:
             traceback.print_exc()
         print(f"{role}: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 1
+    finally:                                             # a node that failed before closing its bus
+        zenoh_bus.shutdown_all()
     return 0
