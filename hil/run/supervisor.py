@@ -371,19 +371,18 @@ class Supervisor:
             | {f"{r}_host": self._result(r).get("host") for r in ("plant", "controller")}
             | {f"{r}_exit": (self.procs[r].returncode if r in self.procs else None) for r in ROLES},
             "process_status": {"plant": plant.get("status"), "controller": ctl.get("status")},
-            "controller": self._controller_summary(plant, foreign),
+            "controller": {**self._controller_summary(plant, foreign), **self.controller},
             "faults": faults,
             "events": events,
             "safety": plant.get("safety", {"watchdog_trips": None, "relief_events": None}),
             "bus": {"plant": plant.get("bus", {}), "controller": ctl.get("bus", {})},
-            "controller": self.controller,
             "scenario": self.scn.to_dict(),
         }
 
 
     def _controller_summary(self, plant: dict, foreign: dict | None) -> dict:
-        """Who the run's controller was (the plant's account of the session it obeyed) and, for a foreign node,
-        what the summary cannot know without a controller process."""
+        """The plant's account of the controller session it obeyed and, for a foreign node, what the summary
+        cannot know without a controller process (the summary's ``controller`` adds the identity to it)."""
         info = dict(plant.get("controller") or {})
         if foreign is not None:
             info["unknown"] = ["energy_measured_kJ", "modes", "the controller's own timing and bus figures"]
