@@ -1,7 +1,7 @@
 """Plant demonstration: the DHPMS pumps both supply lines to their references while the boom is moved by
 a fixed DVS valve schedule; prints pressures, positions and the energy accounts (thesis 6.1.9 terms).
 
-This is the main job until the full bench (controllers behind drivers, separate plant process) exists.
+The plant alone, in one process and without controllers (``hil demo``): a look at the machine's physics.
 """
 
 from __future__ import annotations
