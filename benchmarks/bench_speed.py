@@ -2,6 +2,7 @@
 
     python benchmarks/bench_speed.py [--seconds S] [--realtime-seconds S] [--no-record]
 
+0. the plant alone at its production step (benchmarks/plant_speed.py), its real-time factor (goal >= 50);
 1. lockstep, the 15 s medium circle (17 s with the holds) of the default scenario, measured side by side:
    in one process (``hil.lockstep.ClosedLoop``: plant + in-memory drivers + controllers) and through the full
    stack (``hil run``: plant, controller and recorder processes over the Zenoh CAN bus, every signal to MCAP),
@@ -9,8 +10,9 @@
    Goal: the full stack within 2x of in-process.
 2. realtime, a 60 s run: the plant's period jitter (start of each 1 ms cycle against its deadline), the
    command latency (a controller frame's send time to its application at a plant period start), overruns.
-   Goals: p99 jitter <= 100 us, 0 overruns, p99 latency <= 1 ms. Side by side, what the machine itself
-   allows: a bare 1 ms sleep loop alone in a process (SCHED_FIFO where allowed, 1 us timer slack), just before.
+   Goals: p99 jitter <= 100 us, 0 overruns, p99 latency <= 1 ms, the processes' CPU per second of realtime
+   <= 0.7 core, no sample lost by the recorder. Side by side, what the machine itself allows: a bare 1 ms
+   sleep loop alone in a process (SCHED_FIFO where allowed, 1 us timer slack), just before.
 No assertions: the figures vary with the machine's load (2 shared cores); the load average is printed.
 """
 
@@ -49,7 +51,11 @@ def full_stack(duration: float | None, realtime: bool = False, record: bool = Tr
         if record:
             import json
 
+            from recordings.reader import Reader
+
             s["timing"]["cpu_s"]["recorder"] = json.loads((run / "recorder.json").read_text()).get("cpu_s")
+            status = Reader(run / "run.mcap", warn=False).metadata.get("recording_status", {})
+            s["lost_samples"] = json.loads(status.get("lost_samples", "{}"))
     s["mcap_MB"] = size / 1e6
     return s
 
@@ -93,6 +99,10 @@ def main(argv=None) -> int:
     ap.add_argument("--no-record", action="store_true", help="skip the run with the recorder")
     a = ap.parse_args(argv)
     print(f"load average before: {os.getloadavg()[0]:.2f} (2 cores)")
+    from plant_speed import measure                # benchmarks/plant_speed.py: the plant alone at 100 us
+
+    rtf, _ = measure(None, 5.0, 3)
+    print(f"plant alone at the production step (100 us): rtf {rtf:.1f} (best of 3, 5 s each)")
     t_mem, c_mem = in_process(a.seconds)
     runs = [("full stack, recorder off", full_stack(a.seconds, record=False))]
     if not a.no_record:
@@ -102,7 +112,8 @@ def main(argv=None) -> int:
     sim = runs[0][1]["timing"]["sim_s"]
     print(f"lockstep {sim:.1f} s circle (default scenario):")
     print(f"  in one process:                    {mem:6.2f} s loop wall  ({sim / mem:5.2f}x real time; "
-          f"before/after {t_mem:.2f}/{t_mem2:.2f} s); CPU {cmem:.2f} s")
+          f"before/after {t_mem:.2f}/{t_mem2:.2f} s); CPU {cmem:.2f} s = {cmem / sim:.2f} core per second of "
+          f"machine time")
     for name, s in runs:
         tm = s["timing"]
         lw = tm["loop_wall_s"]
@@ -125,6 +136,10 @@ def main(argv=None) -> int:
         print(f"  tracking: lift RMS {s['tracking']['lift_rms_mm']:.2f} mm, tilt RMS {s['tracking']['tilt_rms_mm']:.2f} mm; "
               f"watchdog trips {s['safety']['watchdog_trips']}; CPU " +
               ", ".join(f"{k} {v:.1f} s" for k, v in tm["cpu_s"].items() if v is not None))
+        cpu = {k: v for k, v in tm["cpu_s"].items() if v is not None}
+        print("  CPU per second of realtime: " + " + ".join(f"{k} {v / tm['sim_s']:.2f}" for k, v in cpu.items())
+              + f" = {sum(cpu.values()) / tm['sim_s']:.2f} core; recording lost samples: "
+              + (", ".join(f"{k} {n}" for k, n in s.get("lost_samples", {}).items()) or "none"))
     print(f"load average after: {os.getloadavg()[0]:.2f}")
     return 0
 
