@@ -19,6 +19,7 @@ import tempfile
 import time
 
 import numpy as np
+from mcap.writer import CompressionType, Writer
 
 from machine.usage import ArgumentParser
 
@@ -120,7 +121,6 @@ def _run(seconds: float, out: str) -> None:
                   f"{size / dt / 1e6:10.1f}")
 
     # the floor: mcap's Writer alone with the same bytes
-    from mcap.writer import CompressionType, Writer
     datas = [truth.encode(r) for r in records]
     path = os.path.join(out, "bare.mcap")
     with open(path, "wb") as f:

@@ -77,7 +77,7 @@ _ZSTD = None
 def _zstd():
     global _ZSTD
     if _ZSTD is None:
-        import zstandard
+        import zstandard  # with the first compressed chunk: a file without one needs no decompressor
         _ZSTD = zstandard.ZstdDecompressor()
     return _ZSTD
 
