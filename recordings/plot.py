@@ -18,7 +18,7 @@ into the lines, out of the cylinders). Here each subject is one figure with both
 A figure whose channels the recording lacks (no /plant/truth in a ``hil loop`` recording, no DFCUs with
 proportional valves) is skipped with a note. Time is in seconds from the recording's first message:
 simulated time for lockstep runs (epoch 'sim'), the wall clock for realtime ones (epoch 'unix'). A killed
-run's file is plotted up to its last complete chunk. matplotlib (Agg, no pyplot) is imported on use.
+run's file is plotted up to its last complete chunk. matplotlib (Agg, no pyplot) is imported on use (0.6 s).
 """
 
 from __future__ import annotations
@@ -70,7 +70,7 @@ def _mpl():
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
     except ImportError as e:  # pragma: no cover
-        raise ImportError("hil plot needs matplotlib: pip install 'dh-hil-bench[plot]'") from e
+        raise ImportError("hil plot needs matplotlib (a dependency of the bench): pip install matplotlib") from e
     return Figure, FigureCanvasAgg
 
 
