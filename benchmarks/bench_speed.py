@@ -99,7 +99,7 @@ def main(argv=None) -> int:
     ap.add_argument("--no-record", action="store_true", help="skip the run with the recorder")
     a = ap.parse_args(argv)
     print(f"load average before: {os.getloadavg()[0]:.2f} (2 cores)")
-    from plant_speed import measure                # benchmarks/plant_speed.py: the plant alone at 100 us
+    from plant_speed import measure  # benchmarks/plant_speed.py: the plant alone at 100 us
 
     rtf, _ = measure(None, 5.0, 3)
     print(f"plant alone at the production step (100 us): rtf {rtf:.1f} (best of 3, 5 s each)")

@@ -353,8 +353,8 @@ class McapFile:
     # ---- reading -----------------------------------------------------------------------------------
     def load(self, c: Chunk) -> bytes:
         """A chunk's uncompressed records. Reading stops at a damaged chunk (data that does not decompress, a
-        CRC mismatch, records cut inside it): it and every chunk after it in the file read as empty, and the
-        file is marked ``truncated`` with the reason in ``note``, as for a file that ends early."""
+        CRC mismatch): it and every chunk after it in the file read as empty, and the file is marked
+        ``truncated`` with the reason in ``note``, as for a file that ends early."""
         if self.corrupt_at is not None and c.offset >= self.corrupt_at:
             return b""
         self._f.seek(c.offset)
@@ -362,10 +362,7 @@ class McapFile:
         try:
             if len(rec) != c.length or rec[0] != Opcode.CHUNK:
                 raise RecordingError(f"no chunk record at byte {c.offset}")
-            buf = _parse_chunk_body(rec[9:], self.validate_crcs)[2]
-            for _ in walk(buf):
-                pass
-            return buf
+            return _parse_chunk_body(rec[9:], self.validate_crcs)[2]
         except (RecordingError, struct.error) as e:
             self.corrupt_at = c.offset
             self.truncated, self.complete = True, False
