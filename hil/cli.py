@@ -144,7 +144,7 @@ def _loop(a) -> int:
     spec = RunSpec(controller=a.controller, controller_params=_controller_params(entry, a.param), supply=a.supply,
                    load_kg=a.load, speed=a.speed, direction=a.direction, seed=a.seed)
     t0 = time.perf_counter()
-    loop = ClosedLoop(spec)
+    loop = ClosedLoop(spec, sensors=bool(a.out))
     print(f"closed loop: {registry.describe(loop.identity)}, {a.supply} supply, {a.load:.0f} kg, {a.speed} "
           f"{a.direction.upper()} circle ({loop.duration:.1f} s)", flush=True)
     display = Progress(sys.stdout)

@@ -97,7 +97,7 @@ def build_plant(spec: RunSpec, P: dict, x0) -> Plant:
 class ClosedLoop:
     """Build and run one closed loop (see module doc)."""
 
-    def __init__(self, spec: RunSpec, P: dict | None = None, prop_maps=None, faults=()):
+    def __init__(self, spec: RunSpec, P: dict | None = None, prop_maps=None, faults=(), sensors: bool = False):
         self.spec = spec
         self.P = P = P if P is not None else params.load()
         x0 = trajectory_of(spec, P)(0.0)
@@ -121,6 +121,8 @@ class ClosedLoop:
         self.traj, self.duration = self.stack.traj, self.stack.duration
         self.motion_dt = self.stack.ctx.motion_dt_s
         self.identity = registry.identity(self.stack.entry, self.stack.ctx.params)
+        if sensors:                                         # '/sensors' of every period, for write_recording
+            self.stack.meter.sensors = meter.SensorFrame(self.io)
 
     def _declare(self, topic: str, fields: dict, units: dict, description: str):
         """A controller's own channel, kept in memory for ``write_recording``: (t_ns, values) per write."""
@@ -142,8 +144,12 @@ class ClosedLoop:
         rows = np.zeros((n, meter.LOOP_WIDTH))
         wall = time.perf_counter()
         inj, timing, events = self.injector, self.timing, self.fault_events
+        frame = stack.meter.sensors
+        frames: list[bytes] = []
         for k in range(n):
             rows[k] = stack.period(k)
+            if frame is not None:
+                frames.append(frame.message())
             if inj is not None:
                 events += inj.before_period()
                 events += timing.take_events()
@@ -163,7 +169,7 @@ class ClosedLoop:
                       {"cavitation_s": plant.s[L.S_CAV:L.S_CAV + 4].tolist(),
                        "mode_name": stack.controller.mode_name,
                        "fault_events": list(events), "controller": self.identity,
-                       "channels": self.channels, "counts": stack.counts()})
+                       "channels": self.channels, "counts": stack.counts(), "sensors": frames})
 
 
 def summary(result: Result) -> dict:
@@ -190,9 +196,10 @@ def summary(result: Result) -> dict:
 
 def write_recording(result: Result, path) -> None:
     """Write a finished run to MCAP: the 1 kHz loop signals as one packed channel '/loop' (sample time =
-    log time: lockstep runs are recorded in simulated time), the controller's own channels
-    ('/controller/<name>/...'), the summary on '/summary', the scenario and the controller's identity as
-    metadata."""
+    log time: lockstep runs are recorded in simulated time), the drivers' measured frames on '/sensors' (a
+    ``ClosedLoop(sensors=True)`` run), the controller's own channels ('/controller/<name>/...'), the summary on
+    '/summary', the run's start and end, its mode switches and fault events on '/events' (and '/log'), the
+    scenario and the controller's identity as metadata."""
 
     s = summary(result)
     log = result.log
@@ -202,10 +209,19 @@ def write_recording(result: Result, path) -> None:
         rec.metadata("scenario", {k: str(v) for k, v in s["scenario"].items()})
         if s["controller"]:
             rec.metadata("controller", s["controller"])
+        rec.event("run_start", 0, log_time_ns=0, source="bench", message="lockstep run in process")
         h = C.STANDARD[C.LOOP].declare(rec)
         for k, t in enumerate(result.t):
             t_ns = int(round(t * 1e9))
             rec.write(h, t_ns, rows[k], log_time_ns=t_ns)
+        frames = result.extra.get("sensors") or []
+        if frames:
+            hs = C.STANDARD[C.SENSORS].declare(rec)
+            for t, data in zip(result.t, frames):
+                t_ns = int(round(t * 1e9))
+                rec.write_raw(hs, t_ns, data, log_time_ns=t_ns)
+        for t_ns, kind, fields in _events_of(result):
+            rec.event(kind, t_ns, log_time_ns=t_ns, **fields)
         for topic, ch in result.extra.get("channels", {}).items():
             hc = rec.channel(topic, ch["fields"], kind="packed", units=ch["units"] or None,
                              description=ch["description"] or None)
@@ -214,4 +230,25 @@ def write_recording(result: Result, path) -> None:
         end = int(round(s["timing"]["sim_s"] * 1e9))
         hs = rec.channel("/summary", json_schema={"type": "object"}, kind="json")
         rec.write(hs, end, s, log_time_ns=end)
-        rec.event("run_end", end, log_time_ns=end, message="lockstep run finished")
+        rec.event("run_end", end, log_time_ns=end, source="bench", message="lockstep run finished")
+
+
+def _events_of(result: Result) -> list[tuple[int, str, dict]]:
+    """The run's mode switches (actual and target modes of each actuator, Table 3 names) and fault events, in
+    time order: (t_ns, kind, fields)."""
+    out = []
+    name_of = result.extra.get("mode_name") or str
+    t = result.t
+    for kind, key in (("mode_switch", "mode_a"), ("mode_target", "mode_t")):
+        m = result.log[key]
+        for a, act in enumerate(("lift", "tilt")):
+            for k in np.flatnonzero(m[1:, a] != m[:-1, a]) + 1:
+                fields = {"t_s": float(t[k]), "source": "controller", "actuator": act,
+                          "from": name_of(int(m[k - 1, a])), "to": name_of(int(m[k, a]))}
+                if kind == "mode_switch":
+                    fields["target"] = name_of(int(result.log["mode_t"][k, a]))
+                out.append((int(round(t[k] * 1e9)), kind, fields))
+    for ev in result.extra.get("fault_events", []):
+        out.append((int(round(ev.t * 1e9)), ev.event_kind, {"t_s": ev.t, "source": "plant", **ev.fields()}))
+    out.sort(key=lambda e: e[0])
+    return out

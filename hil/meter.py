@@ -15,6 +15,8 @@ import math
 import numpy as np
 
 from machine import catalogue
+from recordings import channels as C
+from recordings.schemas import CDR_LE_HEADER
 
 # one period's record: name -> width (all float64); the '/loop' channel and Result.log use this order
 LOOP_SIGNALS = (("x_ref", 2), ("x", 2), ("v", 2), ("v_cst", 2), ("pA", 2), ("pB", 2), ("p_line", 2),
@@ -43,6 +45,7 @@ class Meter:
         self.e_meas = {"E_PM": 0.0, "E_IN": np.zeros(2), "E_OUT": np.zeros(2)}
         self._vol_prev = None
         self.row = np.zeros(LOOP_WIDTH)
+        self.sensors: SensorFrame | None = None           # set to record '/sensors' (a recording run)
 
     def period(self, k: int, ctl) -> np.ndarray:
         """Measure I/O period ``k`` after the controller ``ctl`` ran it; returns its record (``LOOP_SIGNALS``
@@ -71,12 +74,58 @@ class Meter:
         r[s["p_line"]], r[s["p_ref"]], r[s["q_line"]] = p_line, ctl.p_ref, flows
         r[s["mode_t"]], r[s["mode_a"]] = ctl.mode_target, ctl.mode_actual
         r[s["moving"]] = float(self.hold <= t <= self.t_end_move)
+        if self.sensors is not None:
+            self.sensors.take(p, x, v, speed, torque, flows, volumes)
         return r
 
     def energy(self) -> dict:
         """The measured energies so far [J]: E_PM, E_IN (both lines), E_OUT (both cylinders)."""
         e = self.e_meas
         return {"E_PM": e["E_PM"], "E_IN": float(e["E_IN"].sum()), "E_OUT": float(e["E_OUT"].sum())}
+
+
+class SensorFrame:
+    """The drivers' measured frame of one I/O period as a '/sensors' message (``recordings.channels``
+    SENSORS_FIELDS, SI units): what the controller saw, taken by ``Meter.period`` on the same frame.
+
+    The message is built in place: one float64 view over the record's leading float fields and the frame
+    number behind them, so a period costs a few slice copies and one ``tobytes``."""
+
+    def __init__(self, io):
+        self.io = io
+        self.layout = C.STANDARD[C.SENSORS].layout
+        self.record = self.layout.new_record()
+        body = self.record.reshape(1).view(np.uint8)
+        n_f8 = self.layout.fields[-1].offset // 8                 # 'seq' last, every field before it float64
+        self.values = body[:n_f8 * 8].view("<f8")
+        self._seq = body[n_f8 * 8:n_f8 * 8 + 4].view("<u4")
+        pos, self.slices = 0, {}
+        for f in self.layout.fields[:-1]:
+            self.slices[f.name] = slice(pos, pos + f.count)
+            pos += f.count
+
+    def take(self, p, x, v, speed: float, torque: float, flows, volumes) -> None:
+        """This period's frame: the values ``Meter.period`` read, and the rest read here."""
+        io, val, s = self.io, self.values, self.slices
+        frame = io.link.receive()
+        val[s["t"]] = io.pressures.timestamp
+        val[s["p_line"]] = p[0:2]
+        val[s["p_cyl"]] = p[2:6]
+        val[s["p_tank"]] = p[6]
+        val[s["x_cyl"]] = x
+        val[s["v_cyl"]] = v
+        val[s["shaft_speed"]] = speed
+        val[s["shaft_angle"]] = io.torque_speed.angle()
+        val[s["torque"]] = torque
+        val[s["q_flow"]] = flows
+        val[s["volume"]] = volumes
+        val[s["oil_temp"]] = io.thermometers.temperatures()
+        val[s["coil_current"]] = io.valves.currents()
+        self._seq[0] = frame.seq if frame is not None else 0
+
+    def message(self) -> bytes:
+        """The last frame taken, as the '/sensors' CDR message."""
+        return CDR_LE_HEADER + self.record.tobytes()
 
 
 def log_of(rows: np.ndarray) -> dict:

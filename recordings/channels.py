@@ -29,6 +29,7 @@ CONTROLLER_MBC = "/controller/mbc"
 CONTROLLER_DHPMS = "/controller/dhpms"
 TIMING = "/timing"
 EVENTS = "/events"
+LOG = "/log"
 SUMMARY = "/summary"
 LOOP = "/loop"
 CONTROLLER_TIMING = "/controller/timing"
@@ -46,7 +47,7 @@ CAN_MAX_DATA = 64
 # event kinds the bench uses on '/events' (free text is allowed; these are the stable names)
 EVENT_KINDS = ("run_start", "run_end", "fault_start", "fault_end", "watchdog_trip", "safe_state", "mode_switch",
                "relief_open", "relief_close", "cavitation", "overrun", "frame_timeout", "process_exit", "foreign_command",
-               "note")
+               "mode_target", "note")
 
 
 @dataclass(frozen=True)
@@ -107,14 +108,26 @@ PLANT_TRUTH_FIELDS: dict[str, str] = {
     "relief_open": _arr("bool", 4),              # DHPMS, lines, cylinder reliefs
 }
 
+# the drivers' measured frame of one I/O period, what the controller sees (hil.meter.SensorFrame; Table 1's
+# sensors, machine.catalogue's names): the float64 fields first, contiguous, then the frame's number
 SENSORS_FIELDS: dict[str, str] = {
-    "t": "f8", "seq": "u4",
-    "p_line": _arr("f8", N_LINES), "p_cyl": _arr("f8", N_CYL_CH), "p_chamber": _arr("f8", PISTONS),
-    "x_cyl": _arr("f8", N_ACT), "v_cyl": _arr("f8", N_ACT),
-    "shaft_speed": "f8", "shaft_angle": "f8", "torque": "f8",
-    "q_flow": _arr("f8", N_LINES), "oil_temp": _arr("f8", 2),
-    "coil_current": _arr("f8", N_DVS),
+    "t": "f8",                                   # board time of the frame [s]
+    "p_line": _arr("f8", N_LINES),               # pressure.line.A/B [Pa, gauge]
+    "p_cyl": _arr("f8", N_CYL_CH),               # pressure.lift.A/B, pressure.tilt.A/B [Pa, gauge]
+    "p_tank": "f8",                              # pressure.tank [Pa, gauge]
+    "x_cyl": _arr("f8", N_ACT), "v_cyl": _arr("f8", N_ACT),  # encoder.lift/tilt: positions [m], M/T velocities [m/s]
+    "shaft_speed": "f8",                         # speed.shaft, M/T [rad/s]
+    "shaft_angle": "f8",                         # shaft angle from the reference pulse [rad, 0..2 pi; nan before it]
+    "torque": "f8",                              # torque.shaft [N m]
+    "q_flow": _arr("f8", N_LINES),               # flow.line.A/B, M/T [m^3/s]
+    "volume": _arr("f8", N_LINES),               # flow.line.A/B, counted volume since the start [m^3]
+    "oil_temp": _arr("f8", 2),                   # temperature.oil.tank/return [degC]
+    "coil_current": _arr("f8", N_DVS),           # coil current read-back of the 48 DVS valves [A]
+    "seq": "u4",                                 # the board's frame number
 }
+SENSORS_UNITS = {"t": "s", "p_line": "Pa", "p_cyl": "Pa", "p_tank": "Pa", "x_cyl": "m", "v_cyl": "m/s",
+                 "shaft_speed": "rad/s", "shaft_angle": "rad", "torque": "N m", "q_flow": "m^3/s", "volume": "m^3",
+                 "oil_temp": "degC", "coil_current": "A"}
 
 CAN_RAW_FIELDS: dict[str, str] = {
     "can_id": "u4",                    # arbitration id (11 or 29 bits; CAN_FLAG_EXTENDED says which)
@@ -181,7 +194,8 @@ STANDARD: dict[str, ChannelSpec] = {s.topic: s for s in (
     ChannelSpec(PLANT_TRUTH, "packed", PLANT_TRUTH_FIELDS, schema_name="PlantTruth", rate_hz=1000.0,
                 description="plant truth at every I/O period"),
     ChannelSpec(SENSORS, "packed", SENSORS_FIELDS, schema_name="Sensors", rate_hz=1000.0,
-                description="measurements as decoded by the controller side (engineering units)"),
+                description="the drivers' measured frame of every I/O period, as the controller sees it (SI units)",
+                units=SENSORS_UNITS),
     ChannelSpec(CAN_RAW, "packed", CAN_RAW_FIELDS, schema_name="CanFrame", rate_hz=None,
                 description="every CAN frame, raw; publish_time = frame timestamp"),
     ChannelSpec(CAN_DECODED, "json", json_schema=CAN_DECODED_SCHEMA, rate_hz=None,
@@ -199,6 +213,8 @@ STANDARD: dict[str, ChannelSpec] = {s.topic: s for s in (
                 description="controller cycle timing (realtime)"),
     ChannelSpec(EVENTS, "json", json_schema=None, rate_hz=None,
                 description="faults, watchdog, mode switches: Recorder.event()"),
+    ChannelSpec(LOG, "json", json_schema=S.FOXGLOVE_LOG_SCHEMA, rate_hz=None,
+                description="the events as Foxglove log lines (derived from /events)"),
     ChannelSpec(SUMMARY, "json", json_schema=SUMMARY_SCHEMA, rate_hz=None, description="end-of-run summary"),
 )}
 

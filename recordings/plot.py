@@ -57,7 +57,8 @@ HEAD_IN = 0.9                # title and time axis [in]
 MM, MPA, LPM, KW, KJ = 1e3, 1e-6, 6e4, 1e-3, 1e-3
 LINE_NAMES = ("A", "B")
 FAULT_COLOR = "tab:red"
-NOT_MARKED = ("run_start", "run_end", "fault_start", "fault_end", "mode_switch", "relief_close")   # bars or too many
+NOT_MARKED = ("run_start", "run_end", "fault_start", "fault_end", "mode_switch", "mode_target",
+              "relief_close")   # bars or too many
 SAFETY_EVENTS = ("watchdog_trip", "safe_state", "frame_timeout", "process_exit")
 
 

@@ -441,11 +441,14 @@ class CanFrames:
 
 def select_topics(reader: Reader, topics: str | None = None, exclude: str | None = None) -> list[str]:
     """The recording's topics (with messages) to replay: ``topics`` and ``exclude`` are regexes matched against
-    whole topic names; '/can/decoded' is dropped when '/can/raw' is in (re.error for a bad regex)."""
+    whole topic names; '/can/decoded' is dropped when '/can/raw' is in, '/log' when '/events' is in (both
+    derived: the recorder writes them again from what it receives; re.error for a bad regex)."""
     inc = re.compile(topics) if topics is not None else None
     exc = re.compile(exclude) if exclude is not None else None
     sel = [t for t, c in reader.channels.items() if c.message_count
            and (inc is None or inc.fullmatch(t)) and not (exc is not None and exc.fullmatch(t))]
     if CAN_RAW in sel and CAN_DECODED in sel:
         sel.remove(CAN_DECODED)
+    if C.EVENTS in sel and C.LOG in sel:
+        sel.remove(C.LOG)
     return sel

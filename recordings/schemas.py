@@ -543,3 +543,41 @@ def json_encode(obj: Mapping) -> bytes:
 
 def json_decode(data: bytes) -> Any:
     return json.loads(data)
+
+
+# ---- Foxglove's well-known schemas -------------------------------------------------------------------------
+#: foxglove.Log, the JSON schema Foxglove publishes (foxglove-sdk schemas/jsonschema/Log.json, the fields of
+#: docs.foxglove.dev/docs/visualization/message-schemas/log): the Log panel lists a channel of this schema name
+FOXGLOVE_LOG = "foxglove.Log"
+FOXGLOVE_LOG_SCHEMA = {
+    "title": "foxglove.Log",
+    "description": "A log message",
+    "type": "object",
+    "properties": {
+        "timestamp": {"type": "object", "title": "time",
+                      "properties": {"sec": {"type": "integer", "minimum": 0},
+                                     "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}},
+                      "description": "Timestamp of log message"},
+        "level": {"title": "foxglove.LogLevel", "description": "Log level",
+                  "oneOf": [{"title": "UNKNOWN", "const": 0, "description": "Unknown log level"},
+                            {"title": "DEBUG", "const": 1, "description": "Debug log level"},
+                            {"title": "INFO", "const": 2, "description": "Info log level"},
+                            {"title": "WARNING", "const": 3, "description": "Warning log level"},
+                            {"title": "ERROR", "const": 4, "description": "Error log level"},
+                            {"title": "FATAL", "const": 5, "description": "Fatal log level"}]},
+        "message": {"type": "string", "description": "Log message"},
+        "name": {"type": "string", "description": "Process or node name"},
+        "file": {"type": "string", "description": "Filename"},
+        "line": {"type": "integer", "minimum": 0, "description": "Line number in the file"},
+    },
+}
+#: foxglove.LogLevel
+LOG_UNKNOWN, LOG_DEBUG, LOG_INFO, LOG_WARNING, LOG_ERROR, LOG_FATAL = range(6)
+
+
+def foxglove_log(t_ns: int, level: int, message: str, name: str) -> dict:
+    """One foxglove.Log message (``file`` empty and ``line`` 0: a bench event has no source line)."""
+    if level not in range(6):
+        raise ValueError(f"foxglove.Log level must be 0..5 (UNKNOWN..FATAL), got {level!r}")
+    return {"timestamp": time_object(t_ns), "level": level, "message": str(message), "name": str(name),
+            "file": "", "line": 0}

@@ -43,6 +43,7 @@ import numpy as np
 from mcap.records import MessageIndex
 from mcap.writer import CompressionType, IndexType, Writer
 
+from . import eventlog
 from . import schemas as S
 
 FORMAT_VERSION = "hil-recording/1"
@@ -241,6 +242,7 @@ class Recorder:
         for name, data in (metadata or {}).items():
             self.metadata(name, data)
         self.events_channel = self.channel(EVENTS_TOPIC, json_schema=EVENT_SCHEMA, kind="json")
+        self._log_channel: ChannelHandle | None = None
         self._stop = threading.Event()
         self._thread = None
         if background_flush and self._interval_ns:
@@ -361,7 +363,8 @@ class Recorder:
 
     def event(self, kind: str, t_ns: int, log_time_ns: int | None = None, **fields: Any) -> None:
         """An event on the standard '/events' JSON channel: {"kind", "t_ns", "timestamp": {sec, nsec}, **fields};
-        publish_time = t_ns."""
+        publish_time = t_ns. The same event as a foxglove.Log line on '/log' (``recordings.eventlog``; the
+        channel is declared with the first event)."""
         if not isinstance(kind, str) or not kind:
             raise ValueError("event kind must be a non-empty string")
         t = _check_time(t_ns, "t_ns")
@@ -370,6 +373,10 @@ class Recorder:
                 raise ValueError(f"event field {reserved!r} is reserved")
         msg = {"kind": kind, "t_ns": t, "timestamp": S.time_object(t), **fields}
         self.write(self.events_channel, t, msg, log_time_ns=log_time_ns)
+        if self._log_channel is None:
+            self._log_channel = self.channel(eventlog.LOG_TOPIC, json_schema=S.FOXGLOVE_LOG_SCHEMA, kind="json",
+                                             description="the events as Foxglove log lines (derived from /events)")
+        self.write(self._log_channel, t, eventlog.log_message(kind, t, fields), log_time_ns=log_time_ns)
 
     # ---- records outside chunks ------------------------------------------------------------------
     def metadata(self, name: str, data: Mapping[str, Any]) -> None:

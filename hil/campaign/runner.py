@@ -80,7 +80,7 @@ def _run_inprocess(scn, out: Path) -> dict:
 
     P = params.load(scn.params_overrides())
     faults = F.parse_all(scn.data["faults"])
-    loop = ClosedLoop(scn.run_spec(P), P, faults=faults)
+    loop = ClosedLoop(scn.run_spec(P), P, faults=faults, sensors=True)
     probe = Probe(loop)
     r = loop.run(after_step=probe.after_step)
     write_recording(r, out / "run.mcap")

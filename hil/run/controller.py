@@ -11,7 +11,8 @@ on ``drivers.can_backend.CanLink`` (nothing of the controllers changes; only the
 
 The controller stops with a clear error (exit 1) when the board's frames stop for ``frame_timeout_s`` (lockstep:
 and the plant process is gone, or silent for ``stall_limit_s``).
-Records '/loop' (references, measurements, modes per period), the thesis controllers' '/controller/mbc' (per
+Records '/loop' (references, measurements, modes per period), '/sensors' (the drivers' measured frame of
+every period, SI units, ``hil.meter.SensorFrame``), the thesis controllers' '/controller/mbc' (per
 motion step) and '/controller/dhpms' (per DHPMS decision), a plug-in's own '/controller/<name>/...' channels
 (declared to the recorder first, ``topics.DECLARE``); prints ``progress T TOTAL`` lines. A controller that
 raises ends the process (exit 1, its traceback in DIR/controller.log): its heartbeat stops, and the plant's
@@ -88,6 +89,8 @@ class ControllerNode(Node):
         self.mode_switches = 0
         self.stack = ControllerStack(spec, P, self.io, home=trajectory_of(spec, P)(0.0), io_period=self.dt,
                                      step_hook=self._motion_hook, declare=self._declare)
+        if cfg.record:                                     # '/sensors': the frame the controller saw, every period
+            self.stack.meter.sensors = meter.SensorFrame(self.io)
         self.n = self.stack.n_periods
         self.hb_every = max(1, int(round(cfg.heartbeat_s / self.dt)))
         self.loop_layout = C.STANDARD[C.LOOP].layout
@@ -131,19 +134,23 @@ class ControllerNode(Node):
         return int(round(k * self.dt * 1e9)) if self.lockstep else time.time_ns()
 
     def _mode_events(self, k: int, row) -> None:
-        """A 'mode_switch' event when an actuator's actual mode changes (Table 3 names)."""
-        modes = tuple(int(m) for m in row[LOOP_SLICES["mode_a"]])
+        """A 'mode_switch' event when an actuator's actual mode changes, a 'mode_target' event when its target
+        mode does (Table 3 names)."""
+        modes = (tuple(int(m) for m in row[LOOP_SLICES["mode_a"]]), tuple(int(m) for m in row[LOOP_SLICES["mode_t"]]))
         prev = getattr(self, "_modes", None)
         self._modes = modes
         if prev is None or prev == modes:
             return
-        for a, name in enumerate(("lift", "tilt")):
-            if modes[a] != prev[a]:
-                ev = {"kind": "mode_switch", "t_s": k * self.dt, "source": "controller", "actuator": name,
-                      "from": self.stack.controller.mode_name(prev[a]),
-                      "to": self.stack.controller.mode_name(modes[a])}
-                self.mode_switches += 1
-                self.rec.publish_json("/events", self._stamp(k), ev)
+        name_of = self.stack.controller.mode_name
+        for kind, now, before in (("mode_switch", modes[0], prev[0]), ("mode_target", modes[1], prev[1])):
+            for a, name in enumerate(("lift", "tilt")):
+                if now[a] != before[a]:
+                    ev = {"kind": kind, "t_s": k * self.dt, "source": "controller", "actuator": name,
+                          "from": name_of(before[a]), "to": name_of(now[a])}
+                    if kind == "mode_switch":
+                        ev["target"] = name_of(modes[1][a])
+                        self.mode_switches += 1
+                    self.rec.publish_json("/events", self._stamp(k), ev)
 
     def _publish(self, k: int, row) -> None:
         self._fault_events()
@@ -152,6 +159,8 @@ class ControllerNode(Node):
         if not self.cfg.record:
             return
         self.rec.publish("/loop", t, self.loop_layout.encode(row))
+        if self.stack.meter.sensors is not None:
+            self.rec.publish("/sensors", t, self.stack.meter.sensors.message())
         for topic, values in self.stack.controller.records(k).items():   # '/controller/mbc', '/controller/dhpms'
             self.rec.publish(topic, t, self.record_layouts[topic].encode(values))
         self.rec.end_period()                              # the records (and events) go out in batches

@@ -3,7 +3,8 @@
 ``python -m hil.run.recorder DIR/run.json``. A Zenoh client of the run's hub subscribing to the CAN bus
 (every frame to '/can/raw'; the low-rate frames, i.e. all but ``Sync``/``SyncAck`` and the 1 kHz measurements,
 also decoded with the DBC to '/can/decoded') and to ``hil/rec/**`` (the nodes' channels, already encoded, one
-sample per node and period: '/plant/truth', '/timing', '/loop', '/controller/...', '/events'). Samples wait
+sample per node and period: '/plant/truth', '/timing', '/loop', '/sensors', '/controller/...', '/events'; each
+event also as a foxglove.Log line on '/log'). Samples wait
 in a Zenoh FIFO (``hil.can.fifo``; one for both when the bus is under ``hil/``) and the main thread writes
 them (``recordings.writer.Recorder``: chunked, indexed, flushed every 0.5 s, so a killed run keeps all but
 its last half second). Times: lockstep runs are recorded in simulated time (log time = sample time: a
@@ -72,8 +73,9 @@ class RecorderNode:
         self.rec = Recorder(self.path, epoch="sim" if self.lockstep else "unix", metadata=meta)
         self.rec.attach("scenario.toml", scenario_text.encode(), "application/toml")
         self.rec.attach("catalogue.dbc", CATALOGUE_PATH.read_bytes(), "text/plain")
-        # the channels a run writes ('/sensors' and '/controller/timing' are not produced by the processes yet)
-        self.handles = C.declare(self.rec, [t for t in C.STANDARD if t not in (C.SENSORS, C.CONTROLLER_TIMING)])
+        # the channels a run writes ('/controller/timing' is not produced by the processes yet); '/log' is
+        # written with every event (Recorder.event)
+        self.handles = C.declare(self.rec, [t for t in C.STANDARD if t not in (C.CONTROLLER_TIMING, C.LOG)])
         self.raw_layout = C.STANDARD[C.CAN_RAW].layout
         self.db = load()
         self._msg_by_id = {m.frame_id: m for m in self.db.messages}
