@@ -183,6 +183,8 @@ COMMANDS = {c.name: c for c in (
             "and report.md", *_in("hil.campaign.cli")),
     Command("plot", "figures of a recording (thesis Fig. 52-53: tracking, modes, DFCUs, pressures, flows, "
             "powers)", *_in("recordings.plot")),
+    Command("report", "one self-contained HTML page of a run: summary, checks and verdict, faults, events, "
+            "figures", *_in("hil.report")),
     Command("inspect", "what a recording holds: channels, counts, events, faults, summary",
             *_in("recordings.inspect")),
     Command("loop", "closed loop in one process: a circle with any controller, energy and tracking",

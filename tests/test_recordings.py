@@ -211,11 +211,11 @@ def test_order_by_log_time_ties_in_write_order_matches_mcap(tmp_path):
             rec.write(hs[k], 5_000 - i, [i, k], log_time_ns=lt)
             written.append((f"/c{k}", lt, i))
         rec.event("note", 150, log_time_ns=150, text="tie with the packed ones")
-        written.append(("/events", 150, None))
+        written += [("/events", 150, None), ("/log", 150, None)]     # the event, then its log line
     expect = sorted(written, key=lambda w: w[1])           # stable: ties keep write order
     with Reader(path) as r:
         assert len(r.file.index.chunks) > 20
-        got = [(m.topic, m.log_time_ns, m.data["i"] if m.topic != "/events" else None) for m in r.messages()]
+        got = [(m.topic, m.log_time_ns, m.data["i"] if m.topic.startswith("/c") else None) for m in r.messages()]
     assert got == expect
     with open(path, "rb") as f:                            # the mcap library agrees
         ref = [(c.topic, m.log_time) for _, c, m in make_reader(f).iter_messages(log_time_order=True)]
@@ -633,7 +633,9 @@ def test_sigkill_mid_write_leaves_everything_up_to_the_last_chunk(tmp_path):
         assert np.array_equal(can["data"][:, :8], (np.arange(8)[None, :] + j[:, None]) % 256)
         ev = r.events()
         assert [e["i"] for e in ev] == list(range(0, 100 * len(ev), 100)) and len(ev) >= (k - 1) // 100
-        assert n == k + len(j) + len(ev)
+        logs = r.to_arrays("/log")["_log_time_ns"] if "/log" in r.channels else []
+        assert len(logs) in (len(ev), len(ev) - 1)       # an event and its log line may straddle the boundary
+        assert n == k + len(j) + len(ev) + len(logs)
         order = [m.log_time_ns for m in r.messages()]
         assert order == sorted(order) and len(order) == n
         assert r.summary()["truncated"]

@@ -217,7 +217,7 @@ def test_file_source_order_and_topic_selection(tmp_path):
         assert R.select_topics(r) == ["/events", "/loop", "/can/raw", "/my/json"]       # no /can/decoded
         assert R.select_topics(r, "/can/.*") == ["/can/raw"]
         assert R.select_topics(r, "/can/decoded") == ["/can/decoded"]                   # alone: replayed
-        assert R.select_topics(r, exclude="/can/raw|/events") == ["/loop", "/can/decoded", "/my/json"]
+        assert R.select_topics(r, exclude="/can/raw|/events") == ["/loop", "/can/decoded", "/my/json", "/log"]
         assert R.select_topics(r, "/can") == []                                          # whole names
         src = R.FileSource(r, ["/my/json", "/loop"])
         out, _ = play(None, source=src)
