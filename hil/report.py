@@ -6,11 +6,12 @@ external asset (the figures are PNGs embedded as base64 ``data:`` URIs, the styl
 * the run: scenario, controller, status, the recording's state, and the verdict with the exit status
   ``hil run`` gave (``hil.verdict``);
 * the summary: energies (plant truth and measured, 7.3), the largest losses, tracking RMS and max, time per
-  mode, pressures, cavitation, safety counts, timing, and counts (messages per channel, events per kind);
+  mode, pressures, cavitation, safety counts, timing;
 * the checks of the scenario's ``[[checks]]`` (what, value, limit, passed) and the run as the JUnit test case
   ``--junit`` writes;
-* the faults (summary.json's rows and the windows '/events' shows) and every event as the '/log' line;
-* the figures of ``hil plot`` (``recordings.plot``).
+* the faults (summary.json's rows and the windows '/events' shows);
+* the figures of ``hil plot`` (``recordings.plot``);
+* every event as its '/log' line, and the counts (messages per channel, events per kind).
 
 summary.json is read when it is next to the recording (it has the checks, evaluated after the recording is
 closed); else the recording's '/summary'. Every figure of the summary tables carries its exact value in a
@@ -51,7 +52,7 @@ th{background:#f6f8fa;font-weight:600}td.n{text-align:right;font-variant-numeric
 .badge{display:inline-block;padding:2px 10px;border-radius:12px;font-weight:700;color:#fff;font-size:13px}
 .pass{background:#1a7f37}.fail{background:#cf222e}.none{background:#6e7781}
 tr.failed td{background:#ffebe9}.lv3{background:#fff8c5}.lv4,.lv5{background:#ffebe9}
-.grid{display:grid;grid-template-columns:repeat(auto-fit,minmax(340px,1fr));gap:0 24px}
+.grid{columns:3 320px;column-gap:24px}.grid>div{break-inside:avoid}
 figure{margin:12px 0 20px}figure img{max-width:100%;border:1px solid #d0d7de}
 figcaption{color:#57606a;font-size:12px}
 details pre{background:#f6f8fa;padding:8px;overflow:auto;font-size:12px}
@@ -63,12 +64,14 @@ def _e(x: Any) -> str:
     return html.escape(str(x), quote=True)
 
 
-def _num(v: Any, nd: int = 3, key: str = "") -> str:
-    """A table cell of one figure: rounded text, the exact value in data-value (and its key in data-key)."""
+def _num(v: Any, nd: int | str = 3, key: str = "") -> str:
+    """A table cell of one figure: rounded text (``nd`` decimals, or a format such as '.6g'), the exact value
+    in data-value (and its key in data-key)."""
     attrs = f' data-key="{_e(key)}"' if key else ""
     if isinstance(v, bool) or v is None or not isinstance(v, (int, float)):
         return f"<td{attrs}>{_e('-' if v is None else v)}</td>"
-    text = str(v) if isinstance(v, int) else (f"{v:.{nd}f}" if math.isfinite(v) else str(v))
+    spec = nd if isinstance(nd, str) else f".{nd}f"
+    text = str(v) if isinstance(v, int) else (format(v, spec) if math.isfinite(v) else str(v))
     return f'<td class="n"{attrs} data-value="{_e(repr(v))}">{_e(text)}</td>'
 
 
@@ -202,7 +205,7 @@ def _checks(s: dict | None) -> str:
         val = c.get("error") or c.get("value")
         rows.append(f"<tr class='{'passed' if c['passed'] else 'failed'}'><td>{'pass' if c['passed'] else 'FAIL'}"
                     f"</td><td>{_e(c['name'])}</td><td>{_e(c['what'])}</td>"
-                    + (f"<td>{_e(val)}</td>" if c.get("error") else _num(val, 6))
+                    + (f"<td>{_e(val)}</td>" if c.get("error") else _num(val, ".6g"))
                     + f"<td>{_e(lim)}</td></tr>")
     failed = sum(not c["passed"] for c in checks)
     junit = verdict.junit_case(s, (s.get("scenario") or {}).get("name", "run"), "hil.run")
@@ -278,9 +281,10 @@ def render(run: str | os.PathLike, figures: bool = True) -> str:
         body = [_head(reader, s, source)]
         body.append(_figures_table(s) if s else "<h2>Summary</h2><p class='note'>No summary: the run did not "
                                                 "finish, or the recording lost its end.</p>")
-        body += [_checks(s), _faults(reader, s, events), _events(reader, events), _counts(reader, events)]
+        body += [_checks(s), _faults(reader, s, events)]
         if figures:
             body.append(_figures(reader))
+        body += [_events(reader, events), _counts(reader, events)]
         title = (s or {}).get("scenario", {}).get("name") or os.path.basename(str(rec_path))
     return (f"<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'><title>hil report: {_e(title)}</title>"
             f"<style>{CSS}</style></head><body>{''.join(body)}"
