@@ -11,6 +11,7 @@ x_ref the scenario's reference at t where the controller reports none) beside th
 from __future__ import annotations
 
 import math
+import struct
 
 import numpy as np
 
@@ -27,6 +28,7 @@ for _name, _n in LOOP_SIGNALS:
     LOOP_SLICES[_name] = slice(_pos, _pos + _n)
     _pos += _n
 LOOP_WIDTH = _pos
+_U4 = struct.Struct("<I")
 
 
 class Meter:
@@ -88,44 +90,42 @@ class SensorFrame:
     """The drivers' measured frame of one I/O period as a '/sensors' message (``recordings.channels``
     SENSORS_FIELDS, SI units): what the controller saw, taken by ``Meter.period`` on the same frame.
 
-    The message is built in place: one float64 view over the record's leading float fields and the frame
-    number behind them, so a period costs a few slice copies and one ``tobytes``."""
+    The float64 fields lie back to back from the start of the CDR body in the order the drivers give them
+    (the 7 pressures in catalogue order are p_line, p_cyl, p_tank), then 'seq', the board's frame number: the
+    message is the header, one concatenated float64 vector's bytes and the frame number."""
+
+    ORDER = (("t", 1), ("p_line", 2), ("p_cyl", 4), ("p_tank", 1), ("x_cyl", 2), ("v_cyl", 2), ("shaft_speed", 1),
+             ("shaft_angle", 1), ("torque", 1), ("q_flow", 2), ("volume", 2), ("oil_temp", 2),
+             ("coil_current", catalogue.N_DVS), ("seq", 1))
 
     def __init__(self, io):
         self.io = io
-        self.layout = C.STANDARD[C.SENSORS].layout
-        self.record = self.layout.new_record()
-        body = self.record.reshape(1).view(np.uint8)
-        n_f8 = self.layout.fields[-1].offset // 8                 # 'seq' last, every field before it float64
-        self.values = body[:n_f8 * 8].view("<f8")
-        self._seq = body[n_f8 * 8:n_f8 * 8 + 4].view("<u4")
-        pos, self.slices = 0, {}
-        for f in self.layout.fields[:-1]:
-            self.slices[f.name] = slice(pos, pos + f.count)
-            pos += f.count
+        fields = C.STANDARD[C.SENSORS].layout.fields
+        if tuple((f.name, f.count) for f in fields) != self.ORDER or any(f.code != "f8" for f in fields[:-1]):
+            raise AssertionError("recordings.channels SENSORS_FIELDS and SensorFrame.ORDER differ")
+        self.values = np.zeros(sum(n for _, n in self.ORDER[:-1]))
+        self.seq = 0
 
     def take(self, p, x, v, speed: float, torque: float, flows, volumes) -> None:
-        """This period's frame: the values ``Meter.period`` read, and the rest read here."""
-        io, val, s = self.io, self.values, self.slices
+        """This period's frame: the values ``Meter.period`` read, and the rest read here (offsets of ORDER)."""
+        io, val = self.io, self.values
         frame = io.link.receive()
-        val[s["t"]] = io.pressures.timestamp
-        val[s["p_line"]] = p[0:2]
-        val[s["p_cyl"]] = p[2:6]
-        val[s["p_tank"]] = p[6]
-        val[s["x_cyl"]] = x
-        val[s["v_cyl"]] = v
-        val[s["shaft_speed"]] = speed
-        val[s["shaft_angle"]] = io.torque_speed.angle()
-        val[s["torque"]] = torque
-        val[s["q_flow"]] = flows
-        val[s["volume"]] = volumes
-        val[s["oil_temp"]] = io.thermometers.temperatures()
-        val[s["coil_current"]] = io.valves.currents()
-        self._seq[0] = frame.seq if frame is not None else 0
+        self.seq = frame.seq if frame is not None else 0
+        val[0] = io.pressures.timestamp
+        val[1:8] = p
+        val[8:10] = x
+        val[10:12] = v
+        val[12] = speed
+        val[13] = io.torque_speed.angle()
+        val[14] = torque
+        val[15:17] = flows
+        val[17:19] = volumes
+        val[19:21] = io.thermometers.temperatures()
+        val[21:] = io.valves.currents()
 
     def message(self) -> bytes:
         """The last frame taken, as the '/sensors' CDR message."""
-        return CDR_LE_HEADER + self.record.tobytes()
+        return CDR_LE_HEADER + self.values.tobytes() + _U4.pack(self.seq)
 
 
 def log_of(rows: np.ndarray) -> dict:
