@@ -34,14 +34,17 @@ import time
 import traceback
 from collections import Counter
 
+from hil import scenario as scn_mod
 from hil.can import config as zcfg
 from hil.can.fifo import SampleFifo
 from hil.can.zenoh_bus import unpack_frames
 from hil.run import topics
 from hil.run.config import RunConfig, write_result
 from hil.run.process import die_with_supervisor, taps_can
+from machine import params
 from machine.can.catalogue import CATALOGUE_PATH, FRAMES, load
 from recordings import channels as C
+from recordings import scene as boom_scene
 from recordings.writer import Recorder
 
 # ZenohBus flag bits -> recordings.channels CAN_FLAG_* bits
@@ -75,6 +78,9 @@ class RecorderNode:
         # the channels a run writes ('/sensors' and '/controller/timing' are not produced by the processes yet)
         self.handles = C.declare(self.rec, [t for t in C.STANDARD if t not in (C.SENSORS, C.CONTROLLER_TIMING)])
         self.raw_layout = C.STANDARD[C.CAN_RAW].layout
+        # the boom in 3D at 50 Hz from '/loop' (recordings/scene.py)
+        self.handles.update(boom_scene.declare(self.rec))
+        self.scene = boom_scene.LoopScene(*_machine_and_load(cfg))
         self.db = load()
         self._msg_by_id = {m.frame_id: m for m in self.db.messages}
 
@@ -216,9 +222,18 @@ class RecorderNode:
             kind = ev.pop("kind", "event")
             ev.pop("t_ns", None)
             ev.pop("timestamp", None)
+            self.scene.event({"kind": kind, **ev})
             self.rec.event(kind, t, log_time_ns=log_t, **ev)
         else:
             self.rec.write_raw(h, t, payload, log_time_ns=log_t)
+            if topic == C.LOOP:
+                self._write_scene(t, payload, log_t)
+
+    def _write_scene(self, t: int, payload: bytes, log_t: int) -> None:
+        out = self.scene.take(t, payload)
+        if out is not None:
+            self.rec.write(self.handles[boom_scene.SCENE], t, out[0], log_time_ns=log_t)
+            self.rec.write(self.handles[boom_scene.TRANSFORMS], t, out[1], log_time_ns=log_t)
 
     def _write(self, topic: str, t: int, payload: bytes, recv_ns: int) -> None:
         if topic == "can":
@@ -314,6 +329,12 @@ class RecorderNode:
         write_result(self.cfg, "recorder", {"path": str(self.path), "messages": self.rec.messages_written,
                                             "can_frames": self.frames, "acked": sorted(self.acked),
                                             "decode_errors": self.decode_errors})
+
+
+def _machine_and_load(cfg: RunConfig) -> tuple[dict, float]:
+    """The run's machine parameters and tip load (its scenario), for the boom's scene."""
+    scn = scn_mod.load(cfg.scenario_file())
+    return params.load(scn.params_overrides()), float(scn.data["load"]["mass_kg"])
 
 
 def main(argv=None) -> int:
