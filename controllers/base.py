@@ -247,7 +247,8 @@ class Controller(ABC):
     Declarations (class attributes): ``valves`` the valves it drives ('dvs' or 'proportional'; a controller
     whose valves follow its parameters overrides ``valves_for``), ``dvs_compensator`` True when it needs
     the plant's ideal pressure compensators ahead of the DVS (the emulated proportional valve of 6.1.5),
-    ``params_schema`` its parameters (name -> ``Param``; None: any table, unchecked).
+    ``params_schema`` its parameters (name -> ``Param``; None: any table, unchecked), ``live_params`` those
+    a client may change during a run (``set_param``; hil/live).
 
     Reported signals (two actuators, lift and tilt), for the '/loop' record: ``x_ref`` the position
     reference it tracks [m] (None: the scenario's reference at t, which the bench then measures tracking
@@ -258,6 +259,7 @@ class Controller(ABC):
     valves: str = "dvs"
     dvs_compensator: bool = False
     params_schema: Mapping[str, Param] | None = {}
+    live_params: Mapping[str, Param] = {}
 
     def __init__(self, ctx: Context):
         self.ctx = ctx
@@ -292,3 +294,27 @@ class Controller(ABC):
     def counts(self) -> dict[str, int]:
         """Counters of the run for the bench's result, besides the bench's own (motion_steps, skipped_steps)."""
         return {}
+
+    def param_value(self, name: str) -> Any:
+        """The value of a live parameter now (default: ``ctx.params``)."""
+        return self.ctx.params.get(name)
+
+    def set_param(self, name: str, value: Any) -> Any:
+        """Change a live parameter during the run, checked against ``live_params`` like a scenario value;
+        returns the value set. ControllerError (naming the parameter and what it must be) changes nothing."""
+        p = self.live_params.get(name)
+        if p is None:
+            raise ControllerError(f"{name}: not a live parameter of the controller; its live parameters: "
+                                  f"{', '.join(self.live_params) or 'none'}"
+                                  f"{machine_params.did_you_mean(name, self.live_params)}", name)
+        try:
+            value = p.check(value)
+        except ValueError as e:
+            raise ControllerError(f"{name}: {e}", name) from None
+        self.apply_param(name, value)
+        return value
+
+    def apply_param(self, name: str, value: Any) -> None:
+        """Act on a checked live parameter (default: ``ctx.params[name] = value``, for a controller that reads
+        its parameters there each step; one that keeps them elsewhere overrides this)."""
+        self.ctx.params[name] = value

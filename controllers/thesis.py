@@ -15,11 +15,11 @@ import math
 
 import numpy as np
 
-from controllers.base import Context, Controller
+from controllers.base import Context, Controller, Param
 from controllers.dhpms import A, B
 from controllers.emulated_prop import EmulatedPropController
 from controllers.mbc.controller import ActuatorMeasurement, MBCController
-from controllers.position import PositionController
+from controllers.position import PositionController, gain_eq1
 from controllers.prop_valve import ProportionalValveController
 from machine import boom, catalogue
 
@@ -47,6 +47,12 @@ class ThesisController(Controller):
 
     kind = ""
     variant: str | None = None
+    #: what a client may change during a run (hil/live): the upper-level position control of 5.1
+    live_params = {
+        "position.feedforward_gain": Param("number", 0.6, lo=0.0, hi=1.5, doc="velocity feedforward gain (5.1: 0.6)"),
+        "position.damping": Param("number", 0.7, lo=0.1, hi=2.0, doc="target damping of eq. 1; the gain Kp follows"),
+        "position.v_max_m_s": Param("number", 0.25, lo=0.0, lo_open=True, hi=1.0, unit="m/s", doc="v_cst limit"),
+    }
 
     def __init__(self, ctx: Context):
         super().__init__(ctx)
@@ -60,6 +66,7 @@ class ThesisController(Controller):
         self.dhpms = self.supply.dhpms
         omega_min = P["control"]["position"]["omega_min_rad_s"] or lowest_natural_frequency(P)
         self.position = PositionController.from_params(P, omega_min=omega_min, ts=self.motion_dt)
+        self._omega_min, self._damping = omega_min, P["control"]["position"]["damping"]
         if self.variant:
             self.valve_ctl = MBCController(P, self.variant, ctx.supply, motion_dt=self.motion_dt)
         elif self.kind == "emulated_prop":
@@ -72,6 +79,22 @@ class ThesisController(Controller):
         self.out = None
         self._measured = (np.zeros(2), np.zeros(2), np.zeros(2), math.nan)   # x, v, p_line, shaft angle
         self._decisions = 0
+
+    def param_value(self, name: str):
+        pc = self.position
+        return {"position.feedforward_gain": pc.kff, "position.damping": self._damping,
+                "position.v_max_m_s": pc.v_max}[name]
+
+    def apply_param(self, name: str, value) -> None:
+        """A live parameter of the position control, from its next motion-control step (eq. 1 for the gain)."""
+        pc = self.position
+        if name == "position.feedforward_gain":
+            pc.kff = value
+        elif name == "position.damping":
+            self._damping = value
+            pc.kp = gain_eq1(self._omega_min, value)
+        else:
+            pc.v_max = value
 
     def mode_name(self, number: int) -> str:
         """The name of an actual-mode number (Table 3; the proportional controllers have no modes)."""

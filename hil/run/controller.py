@@ -30,6 +30,7 @@ from drivers.can_backend import BoardTimeout, CanLink
 from drivers.modbus_backend import ModbusSlowIO
 from hil import meter
 from hil.can.netem import CanFaultFilter
+from hil.live.steer import ParamPort
 from hil.meter import LOOP_SLICES
 from hil.run import faulting, topics
 from hil.run.config import RunConfig, realtime_priority, write_result
@@ -89,6 +90,9 @@ class ControllerNode(Node):
         self.stack = ControllerStack(spec, P, self.io, home=trajectory_of(spec, P)(0.0), io_period=self.dt,
                                      step_hook=self._motion_hook, declare=self._declare)
         self.n = self.stack.n_periods
+        # hil run --live: the controller's live parameters, changed from period k + 1 after period k's records
+        self.live = ParamPort(self.session, self.stack.controller, self._param_event, self.dt) \
+            if cfg.extra.get("live") else None
         self.hb_every = max(1, int(round(cfg.heartbeat_s / self.dt)))
         self.loop_layout = C.STANDARD[C.LOOP].layout
         self.record_layouts = {topic: C.STANDARD[topic].layout for topic in (C.CONTROLLER_MBC, C.CONTROLLER_DHPMS)}
@@ -127,6 +131,10 @@ class ControllerNode(Node):
             self.events.append(rec)
             self.rec.publish_json("/events", self._stamp(self.k), rec)
 
+    def _param_event(self, k: int, rec: dict) -> None:
+        self.events.append(rec)
+        self.rec.publish_json("/events", self._stamp(k), rec)
+
     def _stamp(self, k: int) -> int:
         return int(round(k * self.dt * 1e9)) if self.lockstep else time.time_ns()
 
@@ -146,6 +154,8 @@ class ControllerNode(Node):
                 self.rec.publish_json("/events", self._stamp(k), ev)
 
     def _publish(self, k: int, row) -> None:
+        if self.live is not None:
+            self.live.poll(k + 1)
         self._fault_events()
         self._mode_events(k, row)
         t = self._stamp(k)
@@ -279,6 +289,7 @@ class ControllerNode(Node):
             "fault_effects": faulting.tracking_effects(self.faults, log, self.dt),
             "netem": self.io.link.tx_filter.stats() if self.io.link.tx_filter is not None else [],
             "timing_fault_steps": {**self.timing_faults.counts, **self.io_faults.counts},
+            "param_changes": self.live.changes if self.live is not None else [],
         }
 
     def finish(self) -> None:

@@ -35,6 +35,7 @@ from controllers import registry
 from hil import scenario as scn_mod
 from hil import verdict
 from hil.can import config as zcfg
+from hil.live.address import DEFAULT_LIVE, parse_address
 from hil.progress import Progress
 from hil.run import faulting, topics
 from hil.run.config import RunConfig, read_result
@@ -52,7 +53,8 @@ STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 LOCK_FILE = ".run.lock"
 #: what a run writes into its directory: an earlier run's files are replaced only with ``force``
 RUN_FILES = ("run.mcap", "summary.json", "run.json", *(f"{r}.{x}" for r in ("recorder", "plant", "controller")
-                                                     for x in ("json", "log", "prof")))
+                                                     for x in ("json", "log", "prof")), "live.json", "live.log")
+LIVE_MODULE = "hil.live.node"    # hil run --live: the Foxglove WebSocket server process
 
 
 class RunFailure(RuntimeError):
@@ -115,8 +117,10 @@ def _describe_exit(rc: int) -> str:
 class Supervisor:
     def __init__(self, scn, out_dir: pathlib.Path, *, realtime: bool = False, record: bool = True,
                  modbus: bool = True, progress=None, stream=sys.stdout, hub: str | None = None,
-                 connect: str | None = None, external=(), force: bool = False):
+                 connect: str | None = None, external=(), force: bool = False, live: str | None = None):
+        """``live``: 'HOST:PORT' of a Foxglove WebSocket server of the run (``hil.live``), None: none."""
         self.scn = scn
+        live_at = "%s:%d" % parse_address(live) if live is not None else None
         self.out = out_dir
         self.stream = stream
         self.progress = progress
@@ -147,7 +151,7 @@ class Supervisor:
                              controller_admission="first_heartbeat" if "controller" in self.external else "announced",
                              duration_s=float(spec.duration_s or spec.trajectory.duration),
                              io_period_s=float(P["simulation"]["integration"]["io_period_s"]),
-                             extra={"controller": self.controller})
+                             extra={"controller": self.controller, **({"live": live_at} if live_at else {})})
         self.cfg.dump(self.out / "run.json")
         self.procs: dict[str, subprocess.Popen] = {}
         self.logs: dict[str, object] = {}
@@ -156,11 +160,11 @@ class Supervisor:
         self.results: dict[str, dict] = {}
 
     # ------------------------------------------------------------------ processes
-    def _start(self, role: str) -> subprocess.Popen:
+    def _start(self, role: str, module: str | None = None) -> subprocess.Popen:
         log = open(self.out / f"{role}.log", "w")
         self.logs[role] = log
         env = dict(os.environ, PYTHONUNBUFFERED="1", **{SUPERVISOR_PID_ENV: str(os.getpid())})
-        p = subprocess.Popen([sys.executable, "-m", f"hil.run.{role}", str(self.out / "run.json")],
+        p = subprocess.Popen([sys.executable, "-m", module or f"hil.run.{role}", str(self.out / "run.json")],
                              stdout=subprocess.PIPE, stderr=log, text=True, env=env, start_new_session=True)
         self.procs[role] = p
         threading.Thread(target=self._read_stdout, args=(role, p), daemon=True).start()
@@ -222,6 +226,8 @@ class Supervisor:
         failure = stopped = None
         try:
             self._open_hub()
+            if cfg.extra.get("live"):
+                self._start("live", LIVE_MODULE)
             for role in ROLES:
                 if role == "recorder" and not cfg.record:
                     continue
@@ -242,7 +248,7 @@ class Supervisor:
             failure = f"stopped by {stopped}"
             _hold_signals()                                   # the stop itself runs to its end
         finally:
-            for role in ("controller", "plant"):
+            for role in ("controller", "plant", "live"):
                 self._stop(role)
             wall = time.perf_counter() - wall0
             summary = self.summary(wall, failure, stopped)
@@ -377,6 +383,7 @@ class Supervisor:
             "safety": plant.get("safety", {"watchdog_trips": None, "relief_events": None}),
             "bus": {"plant": plant.get("bus", {}), "controller": ctl.get("bus", {})},
             "scenario": self.scn.to_dict(),
+            **({"live": self._result("live")} if cfg.extra.get("live") else {}),
         }
 
 
@@ -459,6 +466,9 @@ def arguments(ap) -> None:
                     help="do not start this process: it is started elsewhere with the run's run.json")
     ap.add_argument("--force", action="store_true", help="replace an earlier run in --out (default: refuse it)")
     ap.add_argument("--junit", metavar="FILE", help="write the run and its checks as JUnit XML (for CI servers)")
+    ap.add_argument("--live", nargs="?", const=DEFAULT_LIVE, metavar="HOST:PORT",
+                    help="serve the run to Foxglove (WebSocket, default 127.0.0.1:8765): its channels at 50 Hz, the "
+                         "boom in 3D, the controller's live parameters (docs/live.md)")
     ap.add_argument("-q", "--quiet", action="store_true")
 
 
@@ -526,12 +536,15 @@ def command(a) -> int:
         sup = Supervisor(scn, out, realtime=a.realtime, record=not a.no_record, modbus=not a.no_modbus,
                          progress=lambda t, total: display.show(t / total if total else 0.0,
                                                                 f"{t:5.1f}/{total:.1f} s"),
-                         hub=a.hub, connect=a.connect, external=a.external, force=a.force)
+                         hub=a.hub, connect=a.connect, external=a.external, force=a.force, live=a.live)
         d = scn.data
         if not a.quiet:
             who = "the external controller" if "controller" in a.external else registry.describe(sup.controller)
             print(f"hil run {scn.name}: {who}, {d['system']['supply']} supply, "
                   f"{d['load']['mass_kg']:g} kg, {d['trajectory']['kind']}; {sup.cfg.time}; out {out}", flush=True)
+            if sup.cfg.extra.get("live"):
+                print(f"hil run: live on ws://{sup.cfg.extra['live']} (Foxglove: open a connection, Foxglove "
+                      f"WebSocket; docs/live.md)", flush=True)
         try:
             s = sup.run()
         except RunFailure as exc:
