@@ -46,6 +46,7 @@ from hil import scenario as scn_mod
 from hil.can.netem import CanFaultFilter
 from hil.meter import LOOP_SIGNALS, LOOP_WIDTH
 from hil.run import faulting
+from hil.live.steer import recorded_changes
 from hil.run.controller import lockstep_period
 from hil.stack import ControllerStack, trajectory_of
 from machine import faults, params
@@ -153,6 +154,7 @@ class Recording:
     loop: np.ndarray                        # '/loop' rows (hil.meter.LOOP_SIGNALS order)
     notes: list[str]
     identity: dict = field(default_factory=dict)     # the recorded controller's identity (none: older recordings)
+    param_changes: dict = field(default_factory=dict)   # period -> [(name, value)]: live changes (hil.live.steer)
 
     @property
     def periods(self) -> int:
@@ -192,6 +194,7 @@ def read_recording(path, codec=None) -> Recording:
         try:
             raw = r.to_arrays("/can/raw")
             loop = r.to_arrays("/loop")
+            changes = recorded_changes(r.events())
         except Exception as exc:
             raise RerunError(f"{path}: {type(exc).__name__}: {exc}") from None
     senders = {m.frame_id: (m.senders or ["?"])[0] for m in codec.db.messages}
@@ -226,7 +229,7 @@ def read_recording(path, codec=None) -> Recording:
     if rows.shape[1] != LOOP_WIDTH:
         raise RerunError(f"{path}: '/loop' rows of {rows.shape[1]} values, the stack's have {LOOP_WIDTH}")
     return Recording(text.decode() if isinstance(text, bytes) else str(text), board, controller, t_ns, rows, notes,
-                     identity)
+                     identity, changes)
 
 
 # ---------------------------------------------------------------------------------------------- comparison
@@ -371,6 +374,8 @@ def rerun(path, sets=(), *, counters: bool = False) -> Report:
         now[0] = k
         if k:
             io.link.feed(rec.board.get(k, ()))
+        for name, value in rec.param_changes.get(k, ()):      # a live change, at the period it acted from
+            stack.controller.set_param(name, value)
         lockstep_period(io, stack, k, rows, io_faults, hb_every)
         cmp.frames_of(k, rec.controller.get(k, ()), io.link.take_sent())
     if n == stack.n_periods == rec.periods:
