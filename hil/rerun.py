@@ -44,9 +44,9 @@ from drivers.can_backend import STOPPING, BoardTimeout
 from drivers.replay_backend import ReplayLink, message_of
 from hil import scenario as scn_mod
 from hil.can.netem import CanFaultFilter
+from hil.live.steer import recorded_changes
 from hil.meter import LOOP_SIGNALS, LOOP_WIDTH
 from hil.run import faulting
-from hil.live.steer import recorded_changes
 from hil.run.controller import lockstep_period
 from hil.stack import ControllerStack, trajectory_of
 from machine import faults, params

@@ -153,7 +153,7 @@ class BoomScene:
 
     def _cylinder(self, fixed, moving, lmin: float, name: str, ts) -> dict:
         """One cylinder in the base frame, pin ``fixed`` to pin ``moving``: barrel lmin long, the rod the rest."""
-        pose, length = _along(fixed, moving)
+        length = math.hypot(moving[0] - fixed[0], moving[1] - fixed[1])
         u = ((moving[0] - fixed[0]) / length, (moving[1] - fixed[1]) / length)
         end = (fixed[0] + u[0] * min(lmin, length), fixed[1] + u[1] * min(lmin, length))
         barrel_pose, barrel_len = _along(fixed, end)
@@ -184,9 +184,11 @@ class BoomScene:
         tip = boom.tip_position(g, q1, q2)
         self.trace.append(_vec(*tip))
         d = self.rod_d
-        link = lambda length: {"pose": {"position": {"x": 0.5 * length, "y": 0.0, "z": 0.0},   # noqa: E731
-                                        "orientation": dict(_IDENTITY)},
-                               "size": {"x": length, "y": d, "z": d}, "color": _YELLOW}
+
+        def link(length):
+            return {"pose": {"position": {"x": 0.5 * length, "y": 0.0, "z": 0.0}, "orientation": dict(_IDENTITY)},
+                    "size": {"x": length, "y": d, "z": d}, "color": _YELLOW}
+
         r = 0.05 + 0.15 * (self.load_kg / 300.0) ** (1.0 / 3.0)
         entities = [
             _entity(ts, "base", "base", cubes=[{"pose": {"position": _vec(o[0], o[1] - 0.05), "orientation":

@@ -70,7 +70,8 @@ class FoxgloveClient:
         end = time.monotonic() + timeout
         while time.monotonic() < end:
             got = self.recv(max(0.01, end - time.monotonic()))
-            if got and got[0] == "text" and got[1].get("op") == op and all(got[1].get(k) == v for k, v in match.items()):
+            if got and got[0] == "text" and got[1].get("op") == op \
+                    and all(got[1].get(k) == v for k, v in match.items()):
                 return got[1]
         raise TimeoutError(f"no {op} from the server within {timeout:g} s")
 

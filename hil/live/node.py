@@ -20,7 +20,6 @@ import sys
 import threading
 import time
 import traceback
-
 from collections import Counter
 
 from hil import scenario as scn_mod

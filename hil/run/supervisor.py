@@ -120,7 +120,7 @@ class Supervisor:
                  connect: str | None = None, external=(), force: bool = False, live: str | None = None):
         """``live``: 'HOST:PORT' of a Foxglove WebSocket server of the run (``hil.live``), None: none."""
         self.scn = scn
-        live_at = "%s:%d" % parse_address(live) if live is not None else None
+        live_at = "{}:{}".format(*parse_address(live)) if live is not None else None
         self.out = out_dir
         self.stream = stream
         self.progress = progress
