@@ -25,6 +25,8 @@ import can
 import zenoh
 
 from hil import replay_tty
+from hil.live.address import DEFAULT_LIVE, parse_address
+from hil.live.node import serve_recording
 from hil.run.topics import pack, rec_key
 from machine.params import ParameterError
 from recordings.reader import Reader, RecordingError
@@ -123,6 +125,8 @@ def arguments(ap) -> None:
     ap.add_argument("--mode", choices=("auto", "peer", "client"), help="Zenoh mode (hil.can.config)")
     ap.add_argument("--listen", metavar="ENDPOINTS", help="Zenoh endpoints to listen on")
     ap.add_argument("--connect", metavar="ENDPOINTS", help="Zenoh endpoints to connect to")
+    ap.add_argument("--live", nargs="?", const=DEFAULT_LIVE, metavar="HOST:PORT",
+                    help="also serve the replay to Foxglove (WebSocket, default 127.0.0.1:8765; docs/live.md)")
     ap.add_argument("-q", "--quiet", action="store_true", help="no status line")
 
 
@@ -144,6 +148,8 @@ def command(a) -> int:
                 re.compile(pat)
             except re.error as exc:
                 raise ParameterError(f"bad --{name} regex {pat!r}: {exc}") from None
+    if a.live is not None:
+        parse_address(a.live)
     if not os.path.exists(a.path):
         raise ParameterError(f"no such file: {a.path}")
     try:
@@ -185,11 +191,22 @@ def _replay(a, reader: Reader) -> int:
     except (can.CanError, ValueError) as exc:
         print(f"hil replay: cannot open the bus: {exc}", file=sys.stderr)
         return 1
+    out = sys.stdout
     source = FileSource(reader, sel)
     pub = ZenohPublisher(bus, rebase=a.rebase, can_layout=can_layout)
-    player = Player(source, pub, origin_ns=origin, start_ns=start_ns, end_ns=end_ns, rate=a.rate, loop=a.loop,
+    live = None
+    publish = pub
+    if a.live is not None:
+        live, serve = serve_recording(reader, a.live)
+
+        def publish(batch):
+            pub(batch)
+            serve(batch)
+
+        print(f"hil replay: live on ws://{live.host}:{live.port} (Foxglove WebSocket; docs/live.md)", file=out,
+              flush=True)
+    player = Player(source, publish, origin_ns=origin, start_ns=start_ns, end_ns=end_ns, rate=a.rate, loop=a.loop,
                     paused=a.paused)
-    out = sys.stdout
     old_term = signal.signal(signal.SIGTERM, lambda *_: player.quit())
     try:
         if reader.truncated:
@@ -216,6 +233,8 @@ def _replay(a, reader: Reader) -> int:
     finally:
         signal.signal(signal.SIGTERM, old_term)
         source.close()
+        if live is not None:
+            live.close()
         try:
             pub.close()
         finally:

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import math
 import socket
+import subprocess
+import sys
 import threading
 
 import numpy as np
@@ -204,3 +206,33 @@ def test_rerun_applies_the_recorded_change(live_run):
     out, _, _ = live_run
     rep = rerun(out / "run.mcap")
     assert rep.identical, rep.text()
+
+
+def test_replay_is_served_live(live_run):
+    """hil replay --live: the recorded scene passes as recorded, '/loop' at 50 Hz, with the recording's schemas."""
+    out, _, _ = live_run
+    port = _free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "hil.cli", "replay", str(out / "run.mcap"), "--rate", "2", "-q",
+                             "--topics", "/loop|/boom/.*|/events", "--live", f"127.0.0.1:{port}", "--wait", "0"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    got: dict = {"/loop": [], "/boom/scene": []}
+    try:
+        c = FoxgloveClient(f"ws://127.0.0.1:{port}", timeout=120)
+        c.wait_channels(list(got), 60)
+        c.subscribe(list(got))
+        dec = {t: c.decoder(t) for t in got}
+        while min(len(v) for v in got.values()) < 5:
+            m = c.recv(60)
+            assert m is not None, "no message from the replay's live server"
+            if m[0] == "data":
+                got[m[1]].append((m[2], dec[m[1]](m[3])))
+        c.close()
+    finally:
+        proc.terminate()
+        proc.wait(30)
+    with Reader(out / "run.mcap") as r:
+        recorded = {m.publish_time_ns: m.data for m in r.messages(["/boom/scene"])}
+        assert c.channels["/loop"]["schema"] == r.channels["/loop"].schema_text
+    for t, sc in got["/boom/scene"]:
+        assert sc == recorded[t]
+    assert all(t % 20_000_000 == 0 for t, _ in got["/loop"])

@@ -15,8 +15,10 @@ against what arrived), the clients' lag notices, the parameter sets and refusals
 from __future__ import annotations
 
 import json
+import pathlib
 import signal
 import sys
+import tempfile
 import threading
 import time
 import traceback
@@ -189,3 +191,30 @@ def main(argv=None) -> int:
 
 if __name__ == "__main__":
     raise SystemExit(main())
+
+
+def serve_recording(reader, address: str | None):
+    """``hil replay --live``: a ``LiveServer`` with the recording's channels (its own schemas; '/can/*' left
+    out) and the function that serves a replayed batch (``recordings.replay.Player`` messages). A recording
+    without '/boom/scene' gets it from its '/loop' with its attached scenario's machine."""
+    host, port = parse_address(address)
+    live = LiveServer(host, port, name="dh-hil-bench replay")
+    for topic, ch in reader.channels.items():
+        if not topic.startswith("/can/"):
+            live.advertise(topic, ch.schema_name, ch.schema_encoding, ch.schema_text, ch.message_encoding)
+    P, load_kg = None, 0.0
+    if boom_scene.SCENE not in reader.channels and C.LOOP in reader.channels:
+        text = next((a.data for a in reader.attachments() if a.name == "scenario.toml"), None)
+        if text is not None:
+            with tempfile.TemporaryDirectory() as d:
+                path = pathlib.Path(d) / "scenario.toml"
+                path.write_bytes(text)
+                scn = scn_mod.load(str(path))
+            P, load_kg = params.load(scn.params_overrides()), float(scn.data["load"]["mass_kg"])
+    feed = Feed(live, P, load_kg)
+
+    def serve(batch) -> None:
+        for m in batch:
+            feed.take(m.topic, m.publish_time_ns, m.data)
+
+    return live, serve
