@@ -587,6 +587,11 @@ class Schedule:
     def active(self) -> list[Fault]:
         return list(self._active)
 
+    def add(self, fault: Fault) -> None:
+        """A fault given during the run (hil/live): it starts at the first update at or after its at_s."""
+        self._pending.append(fault)
+        self._pending.sort(key=lambda f: (f.at_s, f.index))
+
 
 def fault_rng(seed: int, fault: Fault) -> np.random.Generator:
     """The random stream of one fault: depends on the run's seed and the fault's index only."""

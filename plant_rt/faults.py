@@ -52,17 +52,27 @@ class FaultInjector:
         self.sensors = sensors if sensors is not None else getattr(board, "sensors", None)
         self.seed = seed
         self.common = plant.prm[L.P_COMMON] > 0.5
-        proportional = plant.config.valves == "proportional"
         for f in self.faults:
-            dvs = f.where == "board" or (f.kind.startswith("valve_") and not f.target.startswith("dhpms."))
-            if f.where == "board" and board is None:
-                raise FaultError(f"fault {f}: coil driver faults need the I/O board")
-            if f.where == "sensor" and self.sensors is None:
-                raise FaultError(f"fault {f}: sensor faults need the sensor board")
-            if proportional and dvs:
-                raise FaultError(f"fault {f}: the plant has proportional valves, no DVS valve {f.target}")
+            self._check(f)
         self._schedule = Schedule(self.faults)
         self._healthy: dict[tuple, Any] = {}        # place -> its value before the first fault on it
+
+    def _check(self, f: Fault) -> None:
+        dvs = f.where == "board" or (f.kind.startswith("valve_") and not f.target.startswith("dhpms."))
+        if f.where == "board" and self.board is None:
+            raise FaultError(f"fault {f}: coil driver faults need the I/O board")
+        if f.where == "sensor" and self.sensors is None:
+            raise FaultError(f"fault {f}: sensor faults need the sensor board")
+        if self.plant.config.valves == "proportional" and dvs:
+            raise FaultError(f"fault {f}: the plant has proportional valves, no DVS valve {f.target}")
+
+    def add(self, f: Fault) -> None:
+        """A fault given during the run (a client's, hil/live): checked as the scenario's, then scheduled."""
+        if f.where not in PLANT_SIDE:
+            raise FaultError(f"fault {f}: a {f.where} fault is not the plant's")
+        self._check(f)
+        self.faults.append(f)
+        self._schedule.add(f)
 
     # ------------------------------------------------------------------ places
     def _place(self, f: Fault) -> tuple:

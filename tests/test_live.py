@@ -236,3 +236,37 @@ def test_replay_is_served_live(live_run):
     for t, sc in got["/boom/scene"]:
         assert sc == recorded[t]
     assert all(t % 20_000_000 == 0 for t, _ in got["/loop"])
+
+
+def test_fault_started_from_the_client_in_a_realtime_run(tmp_path):
+    """A realtime run: the client's fault service starts a load change now (recorded as the plant's fault_start,
+    its mass in the plant from then on); a bus fault and a bad parameter are refused with the reason."""
+    port = _free_port()
+    out = tmp_path / "run"
+    sup = Supervisor(scenario.load("circle", ["run.duration_s=4"]), out, realtime=True, modbus=False,
+                     live=f"127.0.0.1:{port}")
+    done: dict = {}
+    th = threading.Thread(target=lambda: done.update(summary=sup.run()), daemon=True)
+    th.start()
+    c = FoxgloveClient(f"ws://127.0.0.1:{port}", timeout=300)
+    try:
+        c.wait_channels(["/loop"], 300)
+        c.subscribe(["/loop"])
+        while (m := c.recv(300)) is not None and m[0] != "data":
+            pass
+        with pytest.raises(RuntimeError, match="starts from the scenario only"):
+            c.call_service("fault", {"fault": "can_drop:0x200,probability=0.5"})
+        with pytest.raises(RuntimeError, match="mass_kg"):
+            c.call_service("fault", {"fault": "load_change,mass_kg=900"})
+        ans = c.call_service("fault", {"fault": "load_change,mass_kg=290", "duration_s": 1.0})
+    finally:
+        c.close()
+    th.join(600)
+    assert ans["ok"] and ans["kind"] == "load_change" and ans["until_s"] == pytest.approx(ans["at_s"] + 1.0)
+    with Reader(out / "run.mcap") as r:
+        ev = {e["kind"]: e for e in r.events() if e.get("fault") == "load_change"}
+    assert ev["fault_start"]["index"] == ans["index"] and ev["fault_start"]["details"]["now"] == 290.0
+    assert ev["fault_start"]["t_s"] == pytest.approx(ans["at_s"], abs=2e-3)
+    assert ev["fault_end"]["t_s"] == pytest.approx(ans["until_s"], abs=2e-3)
+    assert done["summary"]["live"]["faults_started"][0]["index"] == ans["index"]
+    assert done["summary"]["live"]["fault_refusals"] == 2

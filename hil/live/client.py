@@ -1,9 +1,11 @@
 """A small Foxglove WebSocket client (the ``websockets`` package): what the tests and the benchmark connect
 with to a live run, speaking the protocol as the Foxglove app does.
 
-Text messages are JSON with an ``op`` (serverInfo, advertise, parameterValues, status, ...); binary ones
-start with an opcode byte: 1 message data (``u32`` subscription id, ``u64`` log time [ns], the message as the
-channel encodes it), 2 time. ``decoder(topic)`` decodes a channel's messages with the schema the server
+Text messages are JSON with an ``op`` (serverInfo, advertise, advertiseServices, parameterValues, status,
+serviceCallFailure, ...); binary ones start with an opcode byte: from the server 1 message data (``u32``
+subscription id, ``u64`` log time [ns], the message as the channel encodes it), 2 time, 3 a service call's
+response (``u32`` service id, ``u32`` call id, ``u32`` length + the encoding, the payload); from the client 2 a
+service call request (the same layout). ``decoder(topic)`` decodes a channel's messages with the schema the server
 advertised: omgidl (packed CDR, ``recordings.schemas.parse_idl``) or jsonschema (JSON).
 """
 
@@ -37,6 +39,7 @@ class FoxgloveClient:
                     raise
                 time.sleep(0.2)
         self.channels: dict[str, dict] = {}
+        self.services: dict[str, dict] = {}
         self.subscriptions: dict[int, str] = {}
         self.texts: list[dict] = []
         self._ids = itertools.count(1)
@@ -57,6 +60,9 @@ class FoxgloveClient:
             if d.get("op") == "advertise":
                 for c in d["channels"]:
                     self.channels[c["topic"]] = c
+            elif d.get("op") == "advertiseServices":
+                for sv in d["services"]:
+                    self.services[sv["name"]] = sv
             self.texts.append(d)
             return "text", d
         if m[0] == 1:
@@ -64,6 +70,9 @@ class FoxgloveClient:
             return "data", self.subscriptions.get(sid), t, m[1 + _DATA.size:]
         if m[0] == 2:
             return "time", struct.unpack_from("<Q", m, 1)[0]
+        if m[0] == 3:
+            sid, cid, n = struct.unpack_from("<III", m, 1)
+            return "service", sid, cid, m[13 + n:]
         return "binary", m[0], m[1:]
 
     def _next_text(self, timeout: float, op: str, **match) -> dict:
@@ -114,3 +123,23 @@ class FoxgloveClient:
         self.ws.send(json.dumps({"op": "setParameters", "parameters": params, "id": rid}))
         reply = self._next_text(timeout, "parameterValues", id=rid)
         return {p["name"]: p.get("value") for p in reply["parameters"]}
+
+    def call_service(self, name: str, request: dict, timeout: float = 10.0) -> dict:
+        """Call a service with a JSON request: its JSON response, or RuntimeError with the server's failure."""
+        end = time.monotonic() + timeout
+        while name not in self.services:
+            if time.monotonic() >= end:
+                raise TimeoutError(f"service {name!r} not advertised within {timeout:g} s")
+            self.recv(0.1)
+        sid, cid = self.services[name]["id"], next(self._ids)
+        enc = b"json"
+        self.ws.send(struct.pack("<BIII", 2, sid, cid, len(enc)) + enc + json.dumps(request).encode())
+        while time.monotonic() < end:
+            got = self.recv(max(0.01, end - time.monotonic()))
+            if not got:
+                continue
+            if got[0] == "service" and got[1:3] == (sid, cid):
+                return json.loads(got[3])
+            if got[0] == "text" and got[1].get("op") == "serviceCallFailure" and got[1].get("callId") == cid:
+                raise RuntimeError(got[1].get("message"))
+        raise TimeoutError(f"service {name!r}: no response within {timeout:g} s")

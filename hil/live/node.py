@@ -28,6 +28,7 @@ from hil import scenario as scn_mod
 from hil.can import config as zcfg
 from hil.can.fifo import SampleFifo
 from hil.live.address import parse_address
+from hil.live.faults import REQUEST_SCHEMA, FaultService
 from hil.live.server import LiveServer, schema_of
 from hil.live.steer import ParamBridge
 from hil.run import topics
@@ -88,7 +89,9 @@ class LiveNode:
         plan = zcfg.resolve(connect=cfg.endpoint, connect_timeout=30.0, **cfg.zenoh_kwargs())
         self.session, _ = zcfg.open_session(plan)
         self.params = ParamBridge(self.session)
-        self.live = LiveServer(host, port, params=self.params)
+        self.faults = None if self.lockstep else FaultService(self.session)     # realtime: faults start now
+        services = {"fault": (REQUEST_SCHEMA, self.faults.start)} if self.faults is not None else None
+        self.live = LiveServer(host, port, params=self.params, services=services)
         self.live.advertise_standard(_LIVE_TOPICS)
         self.feed = Feed(self.live, P, float(scn.data["load"]["mass_kg"]))
         self.fifo = SampleFifo(self.session, f"{topics.REC}/**", wake_key=f"{topics.REC}/_wake/live",
@@ -149,7 +152,9 @@ class LiveNode:
                 if n > self.records[t]}
         return {"status": "ok", **stats, "batches": self.batches, "decode_errors": self.decode_errors,
                 "lost": lost, "ends_seen": sorted(self.expected), "parameter_sets": self.params.sets,
-                "parameter_refusals": self.params.refused}
+                "parameter_refusals": self.params.refused,
+                "faults_started": self.faults.started if self.faults is not None else [],
+                "fault_refusals": self.faults.refused if self.faults is not None else 0}
 
     def close(self) -> None:
         try:

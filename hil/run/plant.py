@@ -39,6 +39,7 @@ from hil.board.modbus_server import ModbusBoardServer
 from hil.board.truth import TruthSampler
 from hil.can.netem import CanFaultFilter
 from hil.can.zenoh_bus import VERSION, pack_frame
+from hil.live.faults import FaultPort
 from hil.lockstep import build_plant
 from hil.run import faulting, topics
 from hil.run.config import RunConfig, realtime_priority, write_result
@@ -74,6 +75,9 @@ class PlantNode(Node):
 
         self.faults = faulting.scenario_faults(self.scn)
         self.injector = FaultInjector(self.faults, plant, self.board, seed=spec.seed)
+        # hil run --realtime --live: faults a client starts, from the next period (hil/live/faults.py)
+        self.live_faults = FaultPort(self.session, self.injector, len(self.faults)) \
+            if cfg.extra.get("live") and not self.lockstep else None
         board_faults = faulting.bus_faults(self.faults, "Board")
         if board_faults:
             self.cb.tx_filter = CanFaultFilter(board_faults, spec.seed)
@@ -204,6 +208,8 @@ class PlantNode(Node):
         self._take_foreign()
         if self.foreign_controller:
             self._take_controller_frames()
+        if self.live_faults is not None:
+            self.live_faults.poll(self.plant.t)
         for ev in self.injector.before_period():
             self._fault_event(ev)
         self.cb.step()
