@@ -1,6 +1,6 @@
 """The bench's cost: the full process stack against the in-process loop, and realtime timing health.
 
-    python benchmarks/bench_speed.py [--seconds S] [--realtime-seconds S] [--no-record]
+    python benchmarks/bench_speed.py [--seconds S] [--realtime-seconds S] [--no-record] [--live]
 
 0. the plant alone at its production step (benchmarks/plant_speed.py), its real-time factor (goal >= 50);
 1. lockstep, the 15 s medium circle (17 s with the holds) of the default scenario, measured side by side:
@@ -13,6 +13,8 @@
    Goals: p99 jitter <= 100 us, 0 overruns, p99 latency <= 1 ms, the processes' CPU per second of realtime
    <= 0.7 core, no sample lost by the recorder. Side by side, what the machine itself allows: a bare 1 ms
    sleep loop alone in a process (SCHED_FIFO where allowed, 1 us timer slack), just before.
+3. with ``--live``: realtime runs without and with the Foxglove live server, without and with a connected
+   client, side by side (benchmarks/live_cost.py).
 No assertions: the figures vary with the machine's load (2 shared cores); the load average is printed.
 """
 
@@ -97,6 +99,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seconds", type=float, default=None, help="lockstep run length (default: the whole circle)")
     ap.add_argument("--realtime-seconds", type=float, default=60.0, help="0: skip the realtime part")
     ap.add_argument("--no-record", action="store_true", help="skip the run with the recorder")
+    ap.add_argument("--live", action="store_true", help="also the live server's cost (benchmarks/live_cost.py)")
     a = ap.parse_args(argv)
     print(f"load average before: {os.getloadavg()[0]:.2f} (2 cores)")
     from plant_speed import measure  # benchmarks/plant_speed.py: the plant alone at 100 us
@@ -140,6 +143,10 @@ def main(argv=None) -> int:
         print("  CPU per second of realtime: " + " + ".join(f"{k} {v / tm['sim_s']:.2f}" for k, v in cpu.items())
               + f" = {sum(cpu.values()) / tm['sim_s']:.2f} core; recording lost samples: "
               + (", ".join(f"{k} {n}" for k, n in s.get("lost_samples", {}).items()) or "none"))
+    if a.live:
+        from live_cost import table  # benchmarks/live_cost.py: realtime with and without hil run --live
+
+        table(min(a.realtime_seconds, 20.0) if a.realtime_seconds > 0 else 20.0)
     print(f"load average after: {os.getloadavg()[0]:.2f}")
     return 0
 

@@ -32,7 +32,7 @@ from hil.live.faults import REQUEST_SCHEMA, FaultService
 from hil.live.server import LiveServer, schema_of
 from hil.live.steer import ParamBridge
 from hil.run import topics
-from hil.run.config import RunConfig, write_result
+from hil.run.config import RunConfig, cpu_seconds, write_result
 from hil.run.process import die_with_supervisor
 from machine import params
 from recordings import channels as C
@@ -72,7 +72,8 @@ class Feed:
         elif topic == boom_scene.SCENE:
             self.recorded_scene = True
         live.take(topic, t_ns, payload)
-        if topic == C.LOOP and self.scene is not None and not self.recorded_scene:
+        if topic == C.LOOP and self.scene is not None and not self.recorded_scene \
+                and (live.wanted(boom_scene.SCENE) or live.wanted(boom_scene.TRANSFORMS)):
             out = self.scene.take(t_ns, payload)
             if out is not None:
                 live.take(boom_scene.SCENE, t_ns, json_encode(out[0]))
@@ -128,6 +129,7 @@ class LiveNode:
         token = topics.declare_alive(self.session, "live")
         print(f"live ws://{self.live.host}:{self.live.port}", flush=True)
         next_refresh = 0.0
+        self._cpu0 = cpu_seconds()
         try:
             while not self.stop.is_set():
                 s = self.fifo.recv(0.1)
@@ -150,7 +152,7 @@ class LiveNode:
         stats = self.live.stats()
         lost = {t: n - self.records[t] for counts in self.expected.values() for t, n in counts.items()
                 if n > self.records[t]}
-        return {"status": "ok", **stats, "batches": self.batches, "decode_errors": self.decode_errors,
+        return {"status": "ok", **stats, "loop_cpu_s": cpu_seconds() - getattr(self, "_cpu0", cpu_seconds()), "batches": self.batches, "decode_errors": self.decode_errors,
                 "lost": lost, "ends_seen": sorted(self.expected), "parameter_sets": self.params.sets,
                 "parameter_refusals": self.params.refused,
                 "faults_started": self.faults.started if self.faults is not None else [],

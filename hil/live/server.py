@@ -4,7 +4,8 @@
 with its omgidl schema, or JSON with its jsonschema, the same schema names and texts as the recording,
 ``schema_of``). Packed channels (the 1 kHz signals) are decimated to ``rate_hz`` (50 Hz, the motion-control
 step: one record per 20 ms slot of message time, the first of the slot); JSON channels (events, the summary,
-the boom's scene at its own 50 Hz) pass whole. Nothing waits for a client: the SDK keeps at most ``backlog``
+the boom's scene at its own 50 Hz) pass whole; a channel no client subscribes to is not sent (``served``
+counts what went to the clients). Nothing waits for a client: the SDK keeps at most ``backlog``
 messages per client and drops the oldest of a client that lags; those drops are counted from the SDK's own
 notices ("outbox for client ... full", at most one a second per client: a lower bound of the episodes, not of
 the messages).
@@ -103,6 +104,8 @@ class LiveServer:
         self._next: dict[str, int] = {}
         self.received: Counter = Counter()
         self.served: Counter = Counter()
+        self.decimated: Counter = Counter()
+        self.unwanted: Counter = Counter()               # records of channels no client subscribed to
         self.subscribers: Counter = Counter()
         self._time_next = 0
         self._lock = threading.Lock()
@@ -143,14 +146,23 @@ class LiveServer:
         if decimate:
             nxt = self._next.get(topic)
             if nxt is not None and t_ns < nxt:
+                self.decimated[topic] += 1
                 return False
             self._next[topic] = (t_ns // self.period_ns + 1) * self.period_ns
+        if not ch.has_sinks():                           # no client subscribed: nothing to send
+            self.unwanted[topic] += 1
+            return False
         ch.log(payload, log_time=int(t_ns))
         self.served[topic] += 1
         if t_ns >= self._time_next:
             self._time_next = t_ns + TIME_EVERY_NS
             self.server.broadcast_time(int(t_ns))
         return True
+
+    def wanted(self, topic: str) -> bool:
+        """Whether a client is subscribed to ``topic`` (what is not wanted is not built)."""
+        entry = self.channels.get(topic)
+        return entry is not None and entry[0].has_sinks()
 
     def status(self, message: str, error: bool = False) -> None:
         self.server.publish_status(message, StatusLevel.Error if error else StatusLevel.Info)
@@ -159,7 +171,7 @@ class LiveServer:
         """What the server took, served (decimated), and the clients' lag (see the module doc)."""
         return {"address": f"{self.host}:{self.port}", "rate_hz": self.rate_hz,
                 "received": dict(self.received), "served": dict(self.served),
-                "decimated": {t: self.received[t] - self.served[t] for t in self.received},
+                "decimated": dict(self.decimated), "unsubscribed": dict(self.unwanted),
                 "subscriptions": dict(self.subscribers),
                 "client_outbox_full_notices": _lag.count - self._lag0}
 
