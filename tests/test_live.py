@@ -163,7 +163,8 @@ def test_live_run_is_served_with_the_recordings_schemas(live_run):
     assert {e["frame_id"] for e in sc["entities"]} <= set(scene.FRAMES)
     live = summary["live"]
     assert live["lost"] == {} and live["served"]["/loop"] < live["received"]["/loop"]
-    assert live["decimated"]["/loop"] + live["unsubscribed"]["/loop"] == live["received"]["/loop"] - live["served"]["/loop"]
+    n = live["received"]["/loop"]
+    assert live["decimated"]["/loop"] + live["unsubscribed"]["/loop"] == n - live["served"]["/loop"]
     assert live["decimated"]["/loop"] == live["received"]["/loop"] - math.ceil(live["received"]["/loop"] / 20)
 
 

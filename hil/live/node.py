@@ -152,7 +152,8 @@ class LiveNode:
         stats = self.live.stats()
         lost = {t: n - self.records[t] for counts in self.expected.values() for t, n in counts.items()
                 if n > self.records[t]}
-        return {"status": "ok", **stats, "loop_cpu_s": cpu_seconds() - getattr(self, "_cpu0", cpu_seconds()), "batches": self.batches, "decode_errors": self.decode_errors,
+        return {"status": "ok", **stats, "loop_cpu_s": cpu_seconds() - getattr(self, "_cpu0", cpu_seconds()),
+                "batches": self.batches, "decode_errors": self.decode_errors,
                 "lost": lost, "ends_seen": sorted(self.expected), "parameter_sets": self.params.sets,
                 "parameter_refusals": self.params.refused,
                 "faults_started": self.faults.started if self.faults is not None else [],
