@@ -11,7 +11,8 @@ The joint angles come from the piston positions by the closed-form inverse of ``
 (``joints_from_cylinders``), so the scene shows what the encoders measure; the entities: both links (rods of
 the App. C diameter), both cylinders pin to pin (the barrel of the retracted length, the rod out of it by the
 stroke x), the tip load (a sphere, its mass as text), the reference point (the tip at the reference piston
-positions) and the tip's trace (the last ``trace_s``). Every message carries the whole scene, so a viewer that
+positions) and the tip's trace (the last ``trace_s``, 2 s, a point every 0.1 s; coordinates to the micrometre,
+few points: the JSON is short to write at 50 Hz). Every message carries the whole scene, so a viewer that
 joins or seeks shows it at once.
 """
 
@@ -28,6 +29,7 @@ SCENE = "/boom/scene"
 TRANSFORMS = "/boom/transforms"
 FRAMES = ("base", "lift_arm", "tilt_arm", "tip")
 RATE_HZ = 50.0                       # the scene's rate: the motion-control step of 20 ms (control.toml)
+TRACE_DT_S = 0.1                     # the tip's trace: a point every 0.1 s
 
 _VEC3 = {"type": "object", "properties": {k: {"type": "number"} for k in "xyz"}}
 _QUAT = {"type": "object", "properties": {k: {"type": "number"} for k in "xyzw"}}
@@ -80,13 +82,13 @@ _IDENTITY = {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
 
 
 def _vec(x: float, z: float) -> dict:
-    """A point (x, y) of the boom's plane in Foxglove's frame: (x, 0, y)."""
-    return {"x": float(x), "y": 0.0, "z": float(z)}
+    """A point (x, y) of the boom's plane in Foxglove's frame: (x, 0, y), to the micrometre (short JSON)."""
+    return {"x": round(float(x), 6), "y": 0.0, "z": round(float(z), 6)}
 
 
 def _turn(q: float) -> dict:
     """The quaternion of a counter-clockwise turn by q in the boom's plane (about -y)."""
-    return {"x": 0.0, "y": -math.sin(0.5 * q), "z": 0.0, "w": math.cos(0.5 * q)}
+    return {"x": 0.0, "y": round(-math.sin(0.5 * q), 9), "z": 0.0, "w": round(math.cos(0.5 * q), 9)}
 
 
 def _along(p0, p1) -> tuple[dict, float]:
@@ -96,7 +98,7 @@ def _along(p0, p1) -> tuple[dict, float]:
     # z turned onto the direction (dx, dy) of the plane, i.e. a turn about +y by atan2(dx, dy)
     a = math.atan2(dx, dy)
     pose = {"position": _vec(0.5 * (p0[0] + p1[0]), 0.5 * (p0[1] + p1[1])),
-            "orientation": {"x": 0.0, "y": math.sin(0.5 * a), "z": 0.0, "w": math.cos(0.5 * a)}}
+            "orientation": {"x": 0.0, "y": round(math.sin(0.5 * a), 9), "z": 0.0, "w": round(math.cos(0.5 * a), 9)}}
     return pose, length
 
 
@@ -118,7 +120,9 @@ class BoomScene:
         self.tilt_link = tuple(b["tilt_cylinder"]["tilt_link_point_m"])
         self.load_kg = float(load_kg)
         self.period_ns = int(round(1e9 / rate_hz))
-        self.trace: deque = deque(maxlen=max(2, int(round(trace_s * rate_hz))))
+        self.trace_every = max(1, int(round(rate_hz * TRACE_DT_S)))
+        self.trace: deque = deque(maxlen=max(2, int(round(trace_s / TRACE_DT_S))))
+        self._scenes = 0
         self._next_ns: int | None = None
 
     def set_load(self, mass_kg: float) -> None:
@@ -182,7 +186,10 @@ class BoomScene:
         tilt_fixed = in_base(self.tilt_lift, q1, tilt_joint)
         tilt_moving = in_base(self.tilt_link, q1 + q2, tilt_joint)
         tip = boom.tip_position(g, q1, q2)
-        self.trace.append(_vec(*tip))
+        if self._scenes % self.trace_every == 0:
+            self.trace.append(_vec(*tip))
+        self._scenes += 1
+        points = [*self.trace, _vec(*tip)]
         d = self.rod_d
 
         def link(length):
@@ -207,7 +214,7 @@ class BoomScene:
             _entity(ts, "base", "trace", lines=[{"type": 0, "pose": {"position": _vec(0, 0),
                                                                      "orientation": dict(_IDENTITY)},
                                                  "thickness": 3.0, "scale_invariant": True,
-                                                 "points": list(self.trace), "color": _GREEN, "colors": [],
+                                                 "points": points, "color": _GREEN, "colors": [],
                                                  "indices": []}]),
         ]
         if x_ref is not None and all(math.isfinite(float(v)) for v in x_ref):
