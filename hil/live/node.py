@@ -138,7 +138,7 @@ class LiveNode:
                     while (s := self.fifo.try_recv()) is not None:
                         self._sample(s)
                 now = time.monotonic()
-                if not self.params.values() and now >= next_refresh:      # the controller's parameters, once
+                if not self.params.answered and now >= next_refresh:      # the controller's parameters, once
                     next_refresh = now + 1.0
                     if self.params.refresh(0.2):
                         self.live.server.publish_parameter_values(self.live.parameters())

@@ -105,6 +105,7 @@ class ParamBridge:
                                               congestion_control=zenoh.CongestionControl.BLOCK)
         self._sub = session.declare_subscriber(ACK, topics.callback(self._on_ack))
         self.sets = self.refused = 0
+        self.answered = False
 
     def refresh(self, timeout: float = 0.5) -> bool:
         """Ask the controller for its parameters; True when it answered."""
@@ -114,6 +115,7 @@ class ParamBridge:
                     self._decl = json.loads(rep.ok.payload.to_bytes())
                 except ValueError:
                     continue
+                self.answered = True
                 return True
         return False
 

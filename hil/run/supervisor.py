@@ -383,9 +383,18 @@ class Supervisor:
             "safety": plant.get("safety", {"watchdog_trips": None, "relief_events": None}),
             "bus": {"plant": plant.get("bus", {}), "controller": ctl.get("bus", {})},
             "scenario": self.scn.to_dict(),
-            **({"live": self._result("live")} if cfg.extra.get("live") else {}),
+            **({"live": self._live_result()} if cfg.extra.get("live") else {}),
         }
 
+
+    def _live_result(self) -> dict:
+        """The live server's result, or why there is none (e.g. its port was taken: DIR/live.log)."""
+        res = self._result("live")
+        if res:
+            return res
+        p = self.procs.get("live")
+        how = _describe_exit(p.returncode) if p is not None and p.returncode is not None else "no result"
+        return {"status": f"failed ({how}): {_last_line(self.out / 'live.log') or 'no message'}"}
 
     def _controller_summary(self, plant: dict, foreign: dict | None) -> dict:
         """The plant's account of the controller session it obeyed and, for a foreign node, what the summary
@@ -445,6 +454,15 @@ def print_summary(s: dict, stream=sys.stdout) -> None:
           f"faults {len(s.get('faults') or [])}", file=stream)
     for v in sf.get("violations") or []:
         print(f"safety violation: {v}", file=stream)
+    lv = s.get("live")
+    if lv:
+        if lv.get("status") != "ok":
+            print(f"live: {lv.get('status')}", file=stream)
+        else:
+            print(f"live: {lv.get('address')}: {sum((lv.get('served') or {}).values())} messages to clients, lost "
+                  f"{sum((lv.get('lost') or {}).values())}, client outbox full {lv.get('client_outbox_full_notices')} "
+                  f"times; parameter sets {lv.get('parameter_sets')} (refused {lv.get('parameter_refusals')}), "
+                  f"faults started {len(lv.get('faults_started') or [])}", file=stream)
     verdict.print_checks(s, stream)
 
 
