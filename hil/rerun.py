@@ -39,6 +39,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from controllers import registry
+from controllers.base import ControllerError
 from drivers.base import BoardIO
 from drivers.can_backend import STOPPING, BoardTimeout
 from drivers.replay_backend import ReplayLink, message_of
@@ -375,7 +376,10 @@ def rerun(path, sets=(), *, counters: bool = False) -> Report:
         if k:
             io.link.feed(rec.board.get(k, ()))
         for name, value in rec.param_changes.get(k, ()):      # a live change, at the period it acted from
-            stack.controller.set_param(name, value)
+            try:
+                stack.controller.set_param(name, value)
+            except ControllerError as exc:
+                notes.append(f"the recorded live change at period {k} is not applied: {exc}")
         lockstep_period(io, stack, k, rows, io_faults, hb_every)
         cmp.frames_of(k, rec.controller.get(k, ()), io.link.take_sent())
     if n == stack.n_periods == rec.periods:
