@@ -272,3 +272,13 @@ def test_fault_started_from_the_client_in_a_realtime_run(tmp_path):
     assert ev["fault_end"]["t_s"] == pytest.approx(ans["until_s"], abs=2e-3)
     assert done["summary"]["live"]["faults_started"][0]["index"] == ans["index"]
     assert done["summary"]["live"]["fault_refusals"] == 2
+
+
+def test_live_port_taken_is_refused_before_the_run(tmp_path):
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        with pytest.raises(ParameterError, match=f"--live 127.0.0.1:{port}: cannot listen there"):
+            Supervisor(scenario.load("circle", ["run.duration_s=1"]), tmp_path / "run", modbus=False,
+                       live=f"127.0.0.1:{port}")

@@ -127,7 +127,7 @@ class LiveNode:
 
     def run(self) -> None:
         token = topics.declare_alive(self.session, "live")
-        print(f"live ws://{self.live.host}:{self.live.port}", flush=True)
+        print(f"live: serving on ws://{self.live.host}:{self.live.port}", file=sys.stderr, flush=True)
         next_refresh = 0.0
         self._cpu0 = cpu_seconds()
         try:

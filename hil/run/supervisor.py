@@ -35,7 +35,7 @@ from controllers import registry
 from hil import scenario as scn_mod
 from hil import verdict
 from hil.can import config as zcfg
-from hil.live.address import DEFAULT_LIVE, parse_address
+from hil.live.address import DEFAULT_LIVE, check_free, parse_address
 from hil.progress import Progress
 from hil.run import faulting, topics
 from hil.run.config import RunConfig, read_result
@@ -120,7 +120,11 @@ class Supervisor:
                  connect: str | None = None, external=(), force: bool = False, live: str | None = None):
         """``live``: 'HOST:PORT' of a Foxglove WebSocket server of the run (``hil.live``), None: none."""
         self.scn = scn
-        live_at = "{}:{}".format(*parse_address(live)) if live is not None else None
+        live_at = None
+        if live is not None:
+            live_host, live_port = parse_address(live)
+            check_free(live_host, live_port)
+            live_at = f"{live_host}:{live_port}"
         self.out = out_dir
         self.stream = stream
         self.progress = progress
@@ -561,8 +565,11 @@ def command(a) -> int:
             print(f"hil run {scn.name}: {who}, {d['system']['supply']} supply, "
                   f"{d['load']['mass_kg']:g} kg, {d['trajectory']['kind']}; {sup.cfg.time}; out {out}", flush=True)
             if sup.cfg.extra.get("live"):
-                print(f"hil run: live on ws://{sup.cfg.extra['live']} (Foxglove: open a connection, Foxglove "
-                      f"WebSocket; docs/live.md)", flush=True)
+                at = sup.cfg.extra["live"]
+                where = f"a free port of {at.rsplit(':', 1)[0]} (live.log names it)" if at.endswith(":0") \
+                    else f"ws://{at}"
+                print(f"hil run: live on {where} (Foxglove: open a connection, Foxglove WebSocket; docs/live.md)",
+                      flush=True)
         try:
             s = sup.run()
         except RunFailure as exc:
