@@ -8,6 +8,7 @@ refused with its reason, and a rerun that gives the same outputs only with the r
 
 from __future__ import annotations
 
+import json
 import math
 import socket
 import subprocess
@@ -282,3 +283,31 @@ def test_live_port_taken_is_refused_before_the_run(tmp_path):
         with pytest.raises(ParameterError, match=f"--live 127.0.0.1:{port}: cannot listen there"):
             Supervisor(scenario.load("circle", ["run.duration_s=1"]), tmp_path / "run", modbus=False,
                        live=f"127.0.0.1:{port}")
+
+
+def test_a_client_that_lags_loses_the_oldest_and_the_server_says_so():
+    """The server never waits for a client: one that does not read while 2000 messages of 20 kB go out gets the
+    newest that fit its outbox, and the SDK's notice of the full outbox is counted."""
+    from hil.live.server import LiveServer
+
+    live = LiveServer("127.0.0.1", _free_port(), backlog=8)
+    try:
+        live.advertise("/x", "hil.X", "jsonschema", json.dumps({"type": "object"}), "json", decimate=False)
+        c = FoxgloveClient(f"ws://127.0.0.1:{live.port}")
+        c.wait_channels(["/x"])
+        c.subscribe(["/x"])
+        while not live.wanted("/x"):
+            c.recv(0.05)
+        payload = json.dumps({"a": "x" * 20000}).encode()
+        for i in range(2000):
+            live.take("/x", i, payload)
+        got = []
+        while (m := c.recv(1.0)) is not None:
+            if m[0] == "data":
+                got.append(m[2])
+        c.close()
+    finally:
+        live.close()
+    assert live.stats()["served"]["/x"] == 2000
+    assert 0 < len(got) < 2000 and got[-1] == 1999 and got == sorted(got)
+    assert live.stats()["client_outbox_full_notices"] >= 1
