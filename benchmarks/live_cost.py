@@ -54,7 +54,7 @@ def _client(port: int, stop: threading.Event, got: dict) -> None:
 def run(seconds: float, live: bool, client: bool) -> dict:
     """One realtime circle of ``seconds``; its summary, with the client's counts under ``client``."""
     from hil import scenario
-    from hil.run.supervisor import Supervisor
+    from hil.run.supervisor import RunFailure, Supervisor
 
     port = _free_port()
     got: dict = {}
@@ -64,8 +64,11 @@ def run(seconds: float, live: bool, client: bool) -> dict:
         th = threading.Thread(target=_client, args=(port, stop, got), daemon=True)
         th.start()
     with tempfile.TemporaryDirectory() as d:
-        s = Supervisor(scenario.load("circle", [f"run.duration_s={seconds}"]), pathlib.Path(d) / "run",
-                       realtime=True, live=f"127.0.0.1:{port}" if live else None).run()
+        try:
+            s = Supervisor(scenario.load("circle", [f"run.duration_s={seconds}"]), pathlib.Path(d) / "run",
+                           realtime=True, live=f"127.0.0.1:{port}" if live else None).run()
+        except RunFailure as exc:                         # the table says so and goes on
+            s = {"failure": str(exc)}
     stop.set()
     if th is not None:
         th.join(10)
@@ -82,6 +85,9 @@ def table(seconds: float, repeat: int = 1, stream=sys.stdout) -> list[tuple[str,
     print(f"{'':<22} {'plant jitter p99':>16} {'latency p99':>11} {'overruns':>8} {'ctl jitter p99':>14} "
           f"{'ctl overruns':>12}  CPU per s of realtime", file=stream)
     for name, s in rows:
+        if "timing" not in s:
+            print(f"{name:<22} run failed: {s['failure']}", file=stream)
+            continue
         tm = s["timing"]
         cpu = {k: v for k, v in tm["cpu_s"].items() if v is not None}
         live = s.get("live") or {}
