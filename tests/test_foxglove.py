@@ -29,7 +29,7 @@ from recordings.writer import Recorder
 
 ROOT = Path(__file__).resolve().parents[1]
 LAYOUT = ROOT / "docs" / "foxglove" / "bench-layout.json"
-SCENE_TOPIC = "/boom/scene"                      # built by the live view: foxglove.SceneUpdate + FrameTransforms
+SCENE_TOPICS = {"/boom/scene": "foxglove.SceneUpdate", "/boom/transforms": "foxglove.FrameTransforms"}   # recordings/scene.py
 SCENE_FRAMES = {"base", "lift_arm", "tilt_arm", "tip"}
 
 
@@ -182,7 +182,7 @@ def test_the_foxglove_layout_opens_on_a_bench_recording(bench_run):
     kinds = {p.split("!")[0] for p in panels}
     assert {"3D", "Plot", "StateTransitions", "RosOut", "Tab"} <= kinds
     three_d = panels["3D!boom"]
-    assert list(three_d["topics"]) == [SCENE_TOPIC] and three_d["followTf"] in SCENE_FRAMES
+    assert set(three_d["topics"]) == set(SCENE_TOPICS) and three_d["followTf"] in SCENE_FRAMES
     assert {k.split(":", 1)[1] for k in three_d["transforms"]} == SCENE_FRAMES
     paths = [p["value"] for cfg in panels.values() for p in cfg.get("paths", [])]
     with Reader(bench_run / "run.mcap") as r:
@@ -190,6 +190,8 @@ def test_the_foxglove_layout_opens_on_a_bench_recording(bench_run):
             _check_path(value, r)
         log_topic = panels["RosOut!log"]["topicToRender"]
         assert r.channels[log_topic].schema_name == "foxglove.Log"
+        for topic, schema in SCENE_TOPICS.items():
+            assert r.channels[topic].schema_name == schema
     plotted = set(paths)
     for i in (0, 1):                                                       # what the layout is for
         assert {f"/loop.x_ref[{i}]", f"/loop.x[{i}]", f"/loop.p_line[{i}]", f"/loop.p_ref[{i}]",
