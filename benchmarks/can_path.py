@@ -31,7 +31,20 @@ class _Fifo:
     def close(self): pass
 class _Pub:
     def __init__(self): self.peer = None
-    def put(self, b): self.peer._fifo.q.append(_Sample(b))
+    def put(self, b, **kw): self.peer._fifo.q.append(_Sample(b))
+
+def _global_id():
+    """A real publisher id for the samples' source information (a session of no network)."""
+    import zenoh
+    conf = zenoh.Config()
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", "[]")
+    s = zenoh.open(conf)
+    return s, s.declare_publisher("hil/fake").id
+
+
+_SESSION, _ID = _global_id()
+
 
 def fake_bus(clock):
     """A ZenohBus without a session: what it puts goes to its peer's FIFO."""
@@ -40,6 +53,8 @@ def fake_bus(clock):
     b._linger = 0.0; b.clock = clock; b._last_tx = 0.0; b._frames = collections.deque(); b._queue_size = 100000
     b._rx_lock = threading.Lock(); b._stats = StatisticsCounter(1e6, 5e6); b._send_lock = threading.Lock()
     b._closed = False; b._fifo = _Fifo(); b._pub = _Pub(); b._is_shutdown = True; b._filters = None; b.tap = None
+    b._sn = 0; b._guard_ids = None; b.foreign = collections.deque()
+    b._pub_id = _ID
     return b
 
 def main(n=6000):

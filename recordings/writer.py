@@ -37,9 +37,11 @@ import time
 import weakref
 from dataclasses import dataclass, field
 from importlib.metadata import PackageNotFoundError, version
+from itertools import chain
 from typing import Any, Callable, Mapping
 
 import numpy as np
+from mcap.opcode import Opcode
 from mcap.records import MessageIndex
 from mcap.writer import CompressionType, IndexType, Writer
 
@@ -87,7 +89,7 @@ class _Writer(Writer):
             cb.message_end_time = log_time
         index = cb.message_indices.get(channel_id)
         if index is None:
-            index = cb.message_indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
+            index = cb.message_indices[channel_id] = _MessageIndex(channel_id=channel_id, records=[])
         buf = cb.record_writer._buffer
         index.records.append((log_time, buf.tell()))
         cb.num_messages += 1
@@ -95,6 +97,63 @@ class _Writer(Writer):
                                        publish_time))
         buf.write(data)
         self._Writer__maybe_finalize_chunk()
+
+    def add_messages_fast(self, channel_id: int, messages, sequence: int) -> int:
+        """``add_message_fast`` for several messages of one channel at once: ``messages`` (log time, publish
+        time, data), sequence numbers counting up from ``sequence``; returns the next sequence number. One write
+        into the chunk and one extension of its index (the recorder's path for the frames of a CAN sample)."""
+        if not self._fast:
+            for lt, pt, data in messages:
+                self.add_message(channel_id=channel_id, log_time=lt, data=data, publish_time=pt, sequence=sequence)
+                sequence = (sequence + 1) & 0xFFFFFFFF
+            return sequence
+        n = len(messages)
+        if not n:
+            return sequence
+        lts = [m[0] for m in messages]
+        lo, hi = min(lts), max(lts)
+        st = self._Writer__statistics
+        if st.message_count == 0 or lo < st.message_start_time:
+            st.message_start_time = lo
+        if hi > st.message_end_time:
+            st.message_end_time = hi
+        st.channel_message_counts[channel_id] += n
+        st.message_count += n
+        cb = self._Writer__chunk_builder
+        if cb.num_messages == 0 or lo < cb.message_start_time:
+            cb.message_start_time = lo
+        if hi > cb.message_end_time:
+            cb.message_end_time = hi
+        index = cb.message_indices.get(channel_id)
+        if index is None:
+            index = cb.message_indices[channel_id] = _MessageIndex(channel_id=channel_id, records=[])
+        buf = cb.record_writer._buffer
+        pos = buf.tell()
+        parts, offsets = [], []
+        pack = _MESSAGE_HEADER.pack
+        for lt, pt, data in messages:
+            offsets.append(pos)
+            parts.append(pack(0x05, _MESSAGE_BODY_HEADER + len(data), channel_id, sequence, lt, pt))
+            parts.append(data)
+            pos += _MESSAGE_RECORD_OVERHEAD + len(data)
+            sequence = (sequence + 1) & 0xFFFFFFFF
+        index.records.extend(zip(lts, offsets))
+        cb.num_messages += n
+        buf.write(b"".join(parts))
+        self._Writer__maybe_finalize_chunk()
+        return sequence
+
+
+class _MessageIndex(MessageIndex):
+    """mcap's message index record written in one pack (the library writes two fields per message)."""
+
+    def write(self, stream) -> None:
+        recs = self.records
+        stream.start_record(Opcode.MESSAGE_INDEX)
+        stream.write2(self.channel_id)
+        stream.write4(len(recs) * 16)
+        stream.write(struct.pack(f"<{2 * len(recs)}Q", *chain.from_iterable(recs)))
+        stream.finish_record()
 
 EVENT_SCHEMA = S.json_object_schema(
     "hil.Event",
@@ -354,6 +413,34 @@ class Recorder:
             self.messages_written += 1
             self._pending_messages += 1
             self._pending_bytes += _MESSAGE_RECORD_OVERHEAD + len(data)
+            if self._pending_bytes >= self.chunk_size:
+                self._flush_locked()
+            elif self._interval_ns is not None and time.monotonic_ns() - self._last_flush_mono >= self._interval_ns:
+                self._flush_locked()
+
+    def write_raw_many(self, handle: ChannelHandle, messages) -> None:
+        """Record already-encoded messages of one channel: ``messages`` a list of (publish_time_ns, log_time_ns,
+        data), integer nanoseconds (the recorder's path for the frames of one CAN sample: one lock, one write)."""
+        if handle.recorder_token != self._token:
+            raise ValueError(f"channel handle {handle.topic!r} belongs to another recorder")
+        if not messages:
+            return
+        rows = []
+        size = 0
+        for pt, lt, data in messages:
+            if type(pt) is not int or not 0 <= pt < _U64:
+                pt = _check_time(pt, "publish_time_ns")
+            if type(lt) is not int or not 0 <= lt < _U64:
+                lt = _check_time(lt, "log_time_ns")
+            rows.append((lt, pt, data))
+            size += _MESSAGE_RECORD_OVERHEAD + len(data)
+        with self._lock:
+            self._check_open()
+            cid = handle.id
+            self._seq[cid] = self._writer.add_messages_fast(cid, rows, self._seq[cid])
+            self.messages_written += len(rows)
+            self._pending_messages += len(rows)
+            self._pending_bytes += size
             if self._pending_bytes >= self.chunk_size:
                 self._flush_locked()
             elif self._interval_ns is not None and time.monotonic_ns() - self._last_flush_mono >= self._interval_ns:

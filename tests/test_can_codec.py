@@ -99,6 +99,12 @@ def test_compiled_layouts_agree_with_cantools_on_random_data(name):
         assert d["Crc"] == binascii.crc_hqx(m.frame_id.to_bytes(2, "little") + data[:lay.crc_byte], 0xFFFF)
         enc = m.encode({**dict(zip(lay.names, vals)), "Crc": d["Crc"]}, scaling=False, strict=False)
         assert lay.unpack(enc) == vals and enc == data
+        # the recorder's '/can/decoded' reading: cantools' physical values, their types and order, any bytes
+        noise = bytes(rng.integers(0, 256, lay.length, dtype=np.uint8))
+        for blob in (data, noise):
+            want, got = m.decode(blob, decode_choices=False), lay.physical(blob)
+            assert list(got.items()) == list(want.items())
+            assert [type(v) for v in got.values()] == [type(v) for v in want.values()]
     bad = [random_value(rng, s) for s in lay.signals]
     bad[-1] = (1 << lay.signals[-1].length) + 5
     with pytest.raises(ValueError):

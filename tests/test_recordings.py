@@ -733,7 +733,7 @@ def test_fast_message_path_writes_the_library_s_bytes(compression):
 
     from recordings.writer import _Writer
 
-    def write(fast: bool) -> bytes:
+    def write(fast) -> bytes:
         f = io.BytesIO()
         w = _Writer(f, chunk_size=1 << 62, compression=compression, index_types=IndexType.ALL,
                     repeat_channels=True, repeat_schemas=True, use_chunking=True, use_statistics=True,
@@ -743,18 +743,26 @@ def test_fast_message_path_writes_the_library_s_bytes(compression):
         sid = w.register_schema("s", "jsonschema", b"{}")
         ch = [w.register_channel(f"/c{i}", "json", sid) for i in range(3)]
         rng = np.random.default_rng(1)
-        for k in range(2000):
+        k = 0
+        while k < 2000:                      # runs of 1-4 messages of one channel ("many": in one call)
             c = ch[k % 3]
-            lt = 5_000_000 + 1_000_000 * k + int(rng.integers(-3_000_000, 3_000_000))
-            data = bytes(rng.integers(0, 256, int(rng.integers(0, 80)), dtype=np.uint8))
-            if fast:
-                w.add_message_fast(c, lt, data, lt + 7, k & 0xFFFF)
-            else:
-                w.add_message(channel_id=c, log_time=lt, data=data, publish_time=lt + 7, sequence=k & 0xFFFF)
-            if k % 700 == 699:
+            run = []
+            for _ in range(int(rng.integers(1, 5))):
+                lt = 5_000_000 + 1_000_000 * k + int(rng.integers(-3_000_000, 3_000_000))
+                run.append((lt, lt + 7, bytes(rng.integers(0, 256, int(rng.integers(0, 80)), dtype=np.uint8))))
+                k += 1
+            seq = (k - len(run)) & 0xFFFF
+            if fast == "many":
+                assert w.add_messages_fast(c, run, seq) == (seq + len(run)) & 0xFFFFFFFF
+            for i, (lt, pt, data) in enumerate(run if fast != "many" else ()):
+                if fast:
+                    w.add_message_fast(c, lt, data, pt, seq + i)
+                else:
+                    w.add_message(channel_id=c, log_time=lt, data=data, publish_time=pt, sequence=seq + i)
+            if k // 700 != (k - len(run)) // 700:
                 w._Writer__finalize_chunk()
         w.finish()
         return f.getvalue()
 
-    fast, lib = write(True), write(False)
-    assert len(lib) > 100_000 and fast == lib
+    one, many, lib = write(True), write("many"), write(False)
+    assert len(lib) > 100_000 and one == lib and many == lib

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from machine import boom
 from machine import layout as L
 from recordings import channels as C
 
@@ -15,7 +16,8 @@ WIDTH = max(s.stop for s in SLICES.values())
 
 class TruthSampler:
     """``sample(plant) -> np.ndarray`` (reused buffer). ``relief_open``: oil went through the relief valves
-    (DHPMS, cylinders, lines) during the period; the fourth flag is any of them."""
+    (DHPMS, cylinders, lines) during the period; the fourth flag is any of them. The fields that are state
+    entries are gathered with one precomputed index (this runs every I/O period in the plant process)."""
 
     def __init__(self, plant):
         self.buf = np.zeros(WIDTH)
@@ -23,31 +25,42 @@ class TruthSampler:
         self._pvap = float(plant.prm[L.P_PVAP])
         self.relief_events = 0
         self._was_open = False
+        S = SLICES
+        pairs = [("t", L.S_T, 1), ("theta", L.S_THETA, 1), ("omega", L.S_OMEGA, 1), ("torque", L.S_TORQUE, 1),
+                 ("p_chamber", L.S_P_CH, L.N_PIST), ("p_line", L.S_P_LINE, 2), ("p_cyl", L.S_P_CYL, 4),
+                 ("q", L.S_Q, 2), ("qd", L.S_QD, 2), ("q_line", L.S_QL_DH, 2), ("coil_current", L.S_COIL_I, L.N_DVS),
+                 ("E_PM", L.S_E_PM, 1), ("E_IN", L.S_E_IN, 2), ("E_OUT", L.S_E_OUT, 2), ("losses", L.S_LOSS, L.N_LOSS)]
+        dst, src = [], []
+        for name, first, n in pairs:
+            sl = S[name]
+            if sl.stop - sl.start != n:
+                raise ValueError(f"/plant/truth field {name}: {sl.stop - sl.start} values, the state has {n}")
+            dst += range(sl.start, sl.stop)
+            src += range(first, first + n)
+        vo = S["valve_opening"]
+        dst += range(vo.start, vo.stop)
+        src += [*range(L.S_DV_Y, L.S_DV_Y + L.N_DVS), *range(L.S_DH_Y, L.S_DH_Y + L.N_DHV)]
+        self._dst, self._src = np.array(dst), np.array(src)
+        cav = S["cavitating"]
+        self._cav_dst = np.arange(cav.start, cav.stop)
+        self._cav_src = np.array([*range(L.S_P_CYL, L.S_P_CYL + 4), *range(L.S_P_CH, L.S_P_CH + L.N_PIST)])
+        self._xv = np.array([S["x_cyl"].start, S["x_cyl"].start + 1, S["v_cyl"].start, S["v_cyl"].start + 1])
+        self._tip = S["tip"]
+        self._relief = S["relief_open"]
+        self.buf[S["q_cyl"]] = np.nan                 # not integrated per chamber by the kernel
+        self.buf[S["stored"]] = np.nan                # the stored-energy sum costs more than a period: at the end
 
     def sample(self, plant) -> np.ndarray:
-        s, b, S = plant.s, self.buf, SLICES
-        b[S["t"]] = s[L.S_T]
-        b[S["theta"]], b[S["omega"]], b[S["torque"]] = s[L.S_THETA], s[L.S_OMEGA], s[L.S_TORQUE]
-        b[S["p_chamber"]] = s[L.S_P_CH:L.S_P_CH + L.N_PIST]
-        b[S["p_line"]] = s[L.S_P_LINE:L.S_P_LINE + 2]
-        p_cyl = s[L.S_P_CYL:L.S_P_CYL + 4]
-        b[S["p_cyl"]] = p_cyl
-        b[S["q"]], b[S["qd"]] = s[L.S_Q:L.S_Q + 2], s[L.S_QD:L.S_QD + 2]
-        cyl = plant.cylinders()
-        b[S["x_cyl"]], b[S["v_cyl"]] = cyl["x"], cyl["v"]
-        b[S["tip"]] = plant.tip()
-        b[S["q_line"]] = s[L.S_QL_DH:L.S_QL_DH + 2]
-        b[S["q_cyl"]] = np.nan                       # not integrated per chamber by the kernel
-        b[S["valve_opening"]] = np.concatenate([s[L.S_DV_Y:L.S_DV_Y + L.N_DVS], s[L.S_DH_Y:L.S_DH_Y + L.N_DHV]])
-        b[S["coil_current"]] = s[L.S_COIL_I:L.S_COIL_I + L.N_DVS]
-        b[S["E_PM"]] = s[L.S_E_PM]
-        b[S["E_IN"]], b[S["E_OUT"]] = s[L.S_E_IN:L.S_E_IN + 2], s[L.S_E_OUT:L.S_E_OUT + 2]
-        b[S["losses"]] = s[L.S_LOSS:L.S_LOSS + L.N_LOSS]
-        b[S["stored"]] = np.nan                      # the stored-energy sum costs more than a period: at the end
-        b[S["cavitating"]] = np.concatenate([p_cyl <= self._pvap + 1.0,
-                                             s[L.S_P_CH:L.S_P_CH + L.N_PIST] <= self._pvap + 1.0])
+        s, b = plant.s, self.buf
+        b[self._dst] = s[self._src]
+        q1, q2 = s[L.S_Q], s[L.S_Q + 1]
+        g = plant.geometry
+        x1, j1, x2, j2 = boom.cylinder_positions(g, q1, q2)
+        b[self._xv] = (x1, x2, j1 * s[L.S_QD], j2 * s[L.S_QD + 1])
+        b[self._tip] = boom.tip_position(g, q1, q2)
+        b[self._cav_dst] = s[self._cav_src] <= self._pvap + 1.0
         opened, any_open = self.relief(plant)
-        b[S["relief_open"]] = (*opened, any_open)
+        b[self._relief] = (*opened, any_open)
         return b
 
     def relief(self, plant) -> tuple[np.ndarray, bool]:

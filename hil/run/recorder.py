@@ -24,7 +24,9 @@ ends the recording after the samples already received are written, with DIR/summ
 from __future__ import annotations
 
 import collections
+import cProfile
 import json
+import os
 import pathlib
 import signal
 import struct
@@ -40,7 +42,8 @@ from hil.can.zenoh_bus import unpack_frames
 from hil.run import topics
 from hil.run.config import RunConfig, write_result
 from hil.run.process import die_with_supervisor, taps_can
-from machine.can.catalogue import CATALOGUE_PATH, FRAMES, load
+from machine.can.catalogue import CATALOGUE_PATH, FRAMES
+from machine.can.codec import default_codec
 from recordings import channels as C
 from recordings.writer import Recorder
 
@@ -75,8 +78,9 @@ class RecorderNode:
         # the channels a run writes ('/sensors' and '/controller/timing' are not produced by the processes yet)
         self.handles = C.declare(self.rec, [t for t in C.STANDARD if t not in (C.SENSORS, C.CONTROLLER_TIMING)])
         self.raw_layout = C.STANDARD[C.CAN_RAW].layout
-        self.db = load()
-        self._msg_by_id = {m.frame_id: m for m in self.db.messages}
+        # the frames written to '/can/decoded' too, by id: their compiled layouts read them as cantools does
+        self._decode_layouts = {lay.frame_id: lay for lay in default_codec().layouts.values()
+                                if lay.name not in _SKIP_DECODE and not lay.is_extended}
 
         self._id_source = {f.frame_id: ("plant" if f.sender == "Board" else "controller") for f in FRAMES}
         self.streams = {src: collections.deque() for src in SOURCES}
@@ -182,23 +186,24 @@ class RecorderNode:
         except ValueError:
             self.decode_errors += 1
             return
-        h_raw = self.handles["/can/raw"]
-        h_dec = self.handles["/can/decoded"]
+        lockstep, pack, flag_bits, layouts = self.lockstep, _CAN_RAW.pack, _FLAGS, self._decode_layouts
+        rows, decoded = [], []
         for flags, n, aid, ts, data in frames:
             t = int(round(ts * 1e9))
-            log_t = t if self.lockstep else recv_ns
-            self.rec.write_raw(h_raw, t, _CAN_RAW.pack(_CDR_LE, aid, n, _FLAGS[flags & 63], 0, bytes(data)),
-                               log_time_ns=log_t)
-            self.frames += 1
-            m = self._msg_by_id.get(aid)
-            if m is None or m.name in _SKIP_DECODE:
-                continue
-            try:
-                sig = m.decode(bytes(data), decode_choices=False)
-            except Exception:
+            log_t = t if lockstep else recv_ns
+            rows.append((t, log_t, pack(_CDR_LE, aid, n, flag_bits[flags & 63], 0, data)))
+            lay = layouts.get(aid)
+            if lay is not None:
+                decoded.append((t, log_t, aid, lay, data))
+        self.rec.write_raw_many(self.handles["/can/raw"], rows)
+        self.frames += len(rows)
+        h_dec = self.handles["/can/decoded"]
+        for t, log_t, aid, lay, data in decoded:
+            if len(data) != lay.length:
                 self.decode_errors += 1
                 continue
-            self.rec.write(h_dec, t, {"can_id": aid, "name": m.name, "signals": sig}, log_time_ns=log_t)
+            self.rec.write(h_dec, t, {"can_id": aid, "name": lay.name, "signals": lay.physical(data)},
+                           log_time_ns=log_t)
 
     def _write_topic(self, topic: str, t: int, payload: bytes, recv_ns: int) -> None:
         h = self.handles.get(topic)
@@ -335,8 +340,16 @@ def main(argv=None) -> int:
 
     for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
         signal.signal(sig, stop)
+    prof_dir = os.environ.get("HIL_PROFILE_DIR")       # developers: cProfile of the writer loop (hil.run.process)
     try:
-        node.run()
+        if prof_dir:
+            prof = cProfile.Profile()
+            try:
+                prof.runcall(node.run)
+            finally:
+                prof.dump_stats(os.path.join(prof_dir, "recorder.prof"))
+        else:
+            node.run()
     except Exception as exc:
         traceback.print_exc()
         print(f"recorder: {type(exc).__name__}: {exc}", file=sys.stderr)

@@ -110,6 +110,34 @@ class Layout:
         self.n = len(self.signals)
         self._simple = all(it[0] == "s" for it in self._items)
         self.scale = {s.name: float(s.scale) for s in self.signals}
+        # physical values as cantools reads them (decode_choices=False): in the DBC's signal order
+        at = {s.name: i for i, s in enumerate(sigs)}
+        self._physical = [(s.name, at[s.name], s.conversion.scale, s.conversion.offset) for s in message.signals]
+        if any(s.conversion.is_float for s in message.signals):
+            raise ValueError(f"{self.name}: only integer signals are supported")
+
+    def physical(self, data) -> dict:
+        """Every signal's physical value (the CRC's raw value included), as cantools'
+        ``decode(data, decode_choices=False)`` gives it, without checking the CRC (a recorder writes what was
+        on the bus)."""
+        v = self.values(data)
+        return {name: v[i] * a + b for name, i, a, b in self._physical}
+
+    def values(self, data) -> list[int]:
+        """Raw values of all signals, the CRC included (start-bit order), without checking the CRC."""
+        vals = self.struct.unpack(data)
+        if self._simple:
+            return list(vals)
+        out: list = []
+        k = 0
+        for it in self._items:
+            if it[0] == "s":
+                out.extend(vals[k:k + it[1]])
+                k += it[1]
+            else:
+                out.extend(_unpack_bits(vals[k], it[1], it[2], it[3]))
+                k += 1
+        return out
 
     def crc(self, data) -> int:
         """The frame's end-to-end CRC over its id and the bytes before the CRC signal."""
