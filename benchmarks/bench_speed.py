@@ -13,6 +13,9 @@
    Goals: p99 jitter <= 100 us, 0 overruns, p99 latency <= 1 ms, the processes' CPU per second of realtime
    <= 0.7 core, no sample lost by the recorder. Side by side, what the machine itself allows: a bare 1 ms
    sleep loop alone in a process (SCHED_FIFO where allowed, 1 us timer slack), just before.
+3. the table: every figure above in one summary with its goal. CPU per second of realtime is given twice: the
+   whole processes' (start-up included) and the steady state (the slope of the processes' CPU time, sampled
+   from /proc every 0.5 s, over the middle of the run): the table's goal is on the steady state.
 No assertions: the figures vary with the machine's load (2 shared cores); the load average is printed.
 """
 
@@ -39,18 +42,86 @@ def in_process(duration: float | None) -> float:
     return wall, now.user + now.system - cpu.user - cpu.system
 
 
+class CpuSampler:
+    """The CPU time of a run's plant, controller and recorder processes (their ``/proc/PID/stat``, found by the
+    run directory on their command lines), sampled every ``every_s`` in a thread."""
+
+    def __init__(self, run_dir: pathlib.Path, every_s: float = 0.5):
+        import threading
+
+        self.key = str(run_dir).encode()
+        self.every_s = every_s
+        self.samples: list[tuple[float, dict[str, float]]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, daemon=True)
+        self._tick = os.sysconf("SC_CLK_TCK")
+
+    def __enter__(self):
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join()
+
+    def _pids(self) -> dict[str, int]:
+        out = {}
+        for pid in os.listdir("/proc"):
+            if not pid.isdigit():
+                continue
+            try:
+                cmd = pathlib.Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+            except OSError:
+                continue
+            if any(self.key in c for c in cmd):
+                for role in ("plant", "controller", "recorder"):
+                    if f"hil.run.{role}".encode() in cmd:
+                        out[role] = int(pid)
+        return out
+
+    def _loop(self) -> None:
+        import time
+
+        pids: dict[str, int] = {}
+        while not self._stop.wait(self.every_s):
+            if len(pids) < 3:
+                pids = self._pids()
+            cpu = {}
+            for role, pid in pids.items():
+                try:
+                    f = pathlib.Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+                except OSError:
+                    continue
+                cpu[role] = (int(f[11]) + int(f[12])) / self._tick
+            if cpu:
+                self.samples.append((time.monotonic(), cpu))
+
+    def steady(self, first: float = 0.25, last: float = 0.9) -> dict[str, float]:
+        """CPU seconds per second of each process over the [first, last] part of the samples in which all
+        three processes were seen."""
+        full = [(t, c) for t, c in self.samples if len(c) == 3]
+        if len(full) < 4:
+            return {}
+        a, b = full[int(first * (len(full) - 1))], full[int(last * (len(full) - 1))]
+        span = b[0] - a[0]
+        return {r: (b[1][r] - a[1][r]) / span for r in ("plant", "controller", "recorder")} if span > 0 else {}
+
+
 def full_stack(duration: float | None, realtime: bool = False, record: bool = True) -> dict:
+    import json
+
     from hil import scenario
     from hil.run.supervisor import Supervisor
 
     sets = [f"run.duration_s={duration}"] if duration else []
     with tempfile.TemporaryDirectory() as d:
         run = pathlib.Path(d) / "run"
-        s = Supervisor(scenario.load("circle", sets), run, realtime=realtime, record=record).run()
+        with CpuSampler(run) as cpu:
+            s = Supervisor(scenario.load("circle", sets), run, realtime=realtime, record=record).run()
+        s["cpu_steady"] = cpu.steady()
+        s["controller_timing"] = json.loads((run / "controller.json").read_text()).get("timing", {})
         size = (run / "run.mcap").stat().st_size if record else 0
         if record:
-            import json
-
             from recordings.reader import Reader
 
             s["timing"]["cpu_s"]["recorder"] = json.loads((run / "recorder.json").read_text()).get("cpu_s")
@@ -58,6 +129,24 @@ def full_stack(duration: float | None, realtime: bool = False, record: bool = Tr
             s["lost_samples"] = json.loads(status.get("lost_samples", "{}"))
     s["mcap_MB"] = size / 1e6
     return s
+
+
+def _split(ct: dict) -> tuple[float | None, float | None]:
+    """The controller's 1 ms path and its motion step, p99 compute [us], when the controller reports them
+    apart (keys ``io_compute_us_p99`` / ``motion_compute_us_p99`` of its timing); else None."""
+    return ct.get("io_compute_us_p99"), ct.get("motion_compute_us_p99")
+
+
+def summary_table(rows) -> str:
+    """``rows``: (figure, value text, goal text, met: True/False/None)."""
+    w0 = max(len("figure"), *(len(r[0]) for r in rows))
+    w1 = max(len("measured"), *(len(r[1]) for r in rows))
+    w2 = max(len("goal"), *(len(r[2]) for r in rows))
+    out = [f"  {'figure':<{w0}}  {'measured':>{w1}}  {'goal':<{w2}}  met",
+           f"  {'-' * w0}  {'-' * w1}  {'-' * w2}  ---"]
+    for name, value, goal, met in rows:
+        out.append(f"  {name:<{w0}}  {value:>{w1}}  {goal:<{w2}}  {'-' if met is None else ('yes' if met else 'NO')}")
+    return "\n".join(out)
 
 
 _BARE_LOOP = """
@@ -114,14 +203,22 @@ def main(argv=None) -> int:
     print(f"  in one process:                    {mem:6.2f} s loop wall  ({sim / mem:5.2f}x real time; "
           f"before/after {t_mem:.2f}/{t_mem2:.2f} s); CPU {cmem:.2f} s = {cmem / sim:.2f} core per second of "
           f"machine time")
+    ratios = []
     for name, s in runs:
         tm = s["timing"]
+        ratios.append(tm["loop_wall_s"] / mem)
         lw = tm["loop_wall_s"]
         cpu = {k: v for k, v in tm["cpu_s"].items() if v is not None}
         print(f"  {name:<34} {lw:6.2f} s loop wall  ({sim / lw:5.2f}x real time) = x{lw / mem:.2f} of in-process; "
               f"{tm['wall_s']:.1f} s with start-up" + (f"; {s['mcap_MB']:.1f} MB MCAP" if s["mcap_MB"] else ""))
         print(f"  {'':<34} CPU (whole processes, start-up included): "
               + ", ".join(f"{k} {v:.2f} s" for k, v in cpu.items()) + f"; sum x{sum(cpu.values()) / cmem:.2f}")
+    rows = [("plant alone rtf (100 us step)", f"{rtf:.1f}", ">= 50", rtf >= 50.0),
+            ("in-process loop CPU [core per s of machine time]", f"{cmem / sim:.2f}", "(reference)", None),
+            ("lockstep full stack / in-process, recorder off", f"x{ratios[0]:.2f}", "<= x1.5", ratios[0] <= 1.5)]
+    if len(ratios) > 1:
+        rows.append(("lockstep full stack / in-process, all to MCAP", f"x{ratios[1]:.2f}", "<= x2.0",
+                     ratios[1] <= 2.0))
     if a.realtime_seconds > 0:
         b = bare_loop(min(a.realtime_seconds, 20.0))
         print(f"bare 1 ms sleep loop ({'SCHED_FIFO' if b['fifo'] else 'normal scheduling'}), "
@@ -137,10 +234,43 @@ def main(argv=None) -> int:
               f"watchdog trips {s['safety']['watchdog_trips']}; CPU " +
               ", ".join(f"{k} {v:.1f} s" for k, v in tm["cpu_s"].items() if v is not None))
         cpu = {k: v for k, v in tm["cpu_s"].items() if v is not None}
-        print("  CPU per second of realtime: " + " + ".join(f"{k} {v / tm['sim_s']:.2f}" for k, v in cpu.items())
+        lost = s.get("lost_samples", {})
+        print("  CPU per second of realtime, whole processes: " +
+              " + ".join(f"{k} {v / tm['sim_s']:.2f}" for k, v in cpu.items())
               + f" = {sum(cpu.values()) / tm['sim_s']:.2f} core; recording lost samples: "
-              + (", ".join(f"{k} {n}" for k, n in s.get("lost_samples", {}).items()) or "none"))
-    print(f"load average after: {os.getloadavg()[0]:.2f}")
+              + (", ".join(f"{k} {n}" for k, n in lost.items()) or "none"))
+        steady = s["cpu_steady"]
+        if steady:
+            print("  CPU per second of realtime, steady state: " + " + ".join(f"{k} {v:.2f}" for k, v in steady.items())
+                  + f" = {sum(steady.values()):.2f} core")
+        io_p99, motion_p99 = _split(s["controller_timing"])
+        n_lost = sum(lost.values())
+        jit, lat50, lat99 = tm["period_jitter_us_p99"], tm["latency_us_p50"], tm["latency_us_p99"]
+        comp = tm["controller_compute_us_p99"]
+        rows[1:1] = [
+            ("bare 1 ms loop lateness p99 [us]", f"{b['p99_us']:.0f}", "(the machine)", None),
+            ("bare 1 ms loop periods > 1 ms late [%]", f"{b['late_pct']:.1f}", "(the machine)", None)]
+        rows += [
+            (f"realtime {tm['sim_s']:.0f} s: plant period jitter p99 [us]", f"{jit:.0f}", "<= 100", jit <= 100.0),
+            ("realtime: overruns plant / controller", f"{tm['overruns']} / {tm['controller_overruns']}", "0 / 0",
+             tm["overruns"] == 0 and tm["controller_overruns"] == 0),
+            ("realtime: command latency p50 / p99 [us]", f"{lat50:.0f} / {lat99:.0f}", "p99 <= 1000", lat99 <= 1000.0),
+            ("realtime: controller compute p99 per period [us]", f"{comp:.0f}", "<= 300", comp <= 300.0),
+            ("  of it the 1 ms path p99 [us]", "n/a" if io_p99 is None else f"{io_p99:.0f}",
+             "(motion-step split)", None),
+            ("  of it the 20 ms motion step p99 [us]", "n/a" if motion_p99 is None else f"{motion_p99:.0f}",
+             "(motion-step split)", None)]
+        whole = {k: v / tm["sim_s"] for k, v in cpu.items()}
+        for role in ("plant", "controller", "recorder"):
+            rows.append((f"realtime CPU {role} [core], steady (whole process)",
+                         f"{steady.get(role, float('nan')):.2f} ({whole.get(role, float('nan')):.2f})", "", None))
+        tot = sum(steady.values()) if steady else float("nan")
+        rows += [("realtime CPU plant+controller+recorder [core], steady (whole)",
+                  f"{tot:.2f} ({sum(whole.values()):.2f})", "<= 0.7", tot <= 0.7 if steady else None),
+                 ("realtime: samples lost by the recorder", f"{n_lost}", "0", n_lost == 0)]
+    print(f"load average after: {os.getloadavg()[0]:.2f} (2 cores, shared: wall-time figures are noisy)")
+    print("summary:")
+    print(summary_table(rows))
     return 0
 
 

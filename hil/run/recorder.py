@@ -93,6 +93,8 @@ class RecorderNode:
         self.stop = threading.Event()
         self._supervisor_watch = topics.watch_supervisor(self.session, self.stop.set)
         self.frames = 0
+        self._bus_sn: dict[tuple, int] = {}                    # bus sender -> sequence number of its last sample
+        self.lost_bus_samples = 0
         self.unknown_topics: Counter = Counter()
         self.decode_errors = 0
         # one FIFO for the bus and the recording topics when the bus is under hil/ (one blocking wait), else two
@@ -121,6 +123,7 @@ class RecorderNode:
         now = time.time_ns()
         if key == self.channel:
             if len(data) > 1:                                  # not a frameless (wake-up) sample
+                self._count_bus_sample(sample.source_info)
                 self._take_can(data, now)
             return
         if not key.startswith(self._rec_prefix):
@@ -162,6 +165,19 @@ class RecorderNode:
         if self.expected:
             self._check_ends()
         self._merge(final=False)
+
+    def _count_bus_sample(self, info) -> None:
+        """Bus samples that never arrived (realtime: the FIFO is a ring, a congested link drops): each sender's
+        samples carry a sequence number counting up by one (``ZenohBus``), so a gap is a loss."""
+        if info is None:
+            return
+        sid = info.source_id
+        who = (str(sid.zid), sid.eid)
+        sn = info.source_sn
+        last = self._bus_sn.get(who)
+        if last is not None and sn > last + 1:
+            self.lost_bus_samples += sn - last - 1
+        self._bus_sn[who] = sn
 
     def _source_of_topic(self, topic: str, payload: bytes) -> str | None:
         src = _TOPIC_SOURCE.get(topic)
@@ -305,6 +321,8 @@ class RecorderNode:
             ran_to_end = {r: self.ran_to_end.get(r, False) for r in producers}
             lost = {t: n - self.received[t] for counts in self.expected.values() for t, n in counts.items()
                     if n > self.received[t]}
+            if self.lost_bus_samples:
+                lost["bus samples"] = self.lost_bus_samples
             # complete: both producers' records all in, and the run went to its end (not cut short by a stop)
             self.rec.metadata("recording_status", {"complete": all(complete.values()) and all(ran_to_end.values()),
                                                    **complete, "ran_to_end": ran_to_end,
@@ -318,7 +336,8 @@ class RecorderNode:
             self.session.close()
         write_result(self.cfg, "recorder", {"path": str(self.path), "messages": self.rec.messages_written,
                                             "can_frames": self.frames, "acked": sorted(self.acked),
-                                            "decode_errors": self.decode_errors})
+                                            "decode_errors": self.decode_errors,
+                                            "lost_bus_samples": self.lost_bus_samples})
 
 
 def main(argv=None) -> int:
