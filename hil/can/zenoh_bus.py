@@ -66,6 +66,8 @@ log = logging.getLogger(__name__)
 VERSION = 1
 _REC = struct.Struct("<BBId")
 F_EXT, F_FD, F_BRS, F_ESI, F_RTR, F_ERR = 1, 2, 4, 8, 16, 32
+_FLAG_BITS = tuple((bool(f & F_EXT), bool(f & F_FD), bool(f & F_BRS), bool(f & F_RTR), bool(f & F_ERR),
+                    bool(f & F_ESI)) for f in range(64))     # flags -> (ext, fd, brs, rtr, err, esi)
 _FD_OK = frozenset((0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64))
 _PRIORITIES = ("real_time", "interactive_high", "interactive_low", "data_high", "data", "data_low", "background")
 _HEADER = bytes((VERSION,))          # a sample's first byte
@@ -241,17 +243,17 @@ class ZenohBus(can.BusABC):
         if guard is not None:
             sender, why = self._admitted(sample.source_info, records)
         counted, lat = [], []
+        Message, bits = can.Message, _FLAG_BITS
         for flags, n, aid, ts, payload in records:
-            ext, fd, brs = bool(flags & F_EXT), bool(flags & F_FD), bool(flags & F_BRS)
+            ext, fd, brs, rtr, err, esi = bits[flags]
             if guard is not None and why and aid in guard:
-                self.foreign.append((sender, why, can.Message(
+                self.foreign.append((sender, why, Message(
                     timestamp=now, arbitration_id=aid, is_extended_id=ext, is_fd=fd, bitrate_switch=brs, dlc=n,
                     data=payload, channel=ch, is_rx=True, check=False)))
                 continue
-            out.append(can.Message(timestamp=now if rx_time else ts, arbitration_id=aid, is_extended_id=ext,
-                                   is_remote_frame=bool(flags & F_RTR), is_error_frame=bool(flags & F_ERR),
-                                   is_fd=fd, bitrate_switch=brs, error_state_indicator=bool(flags & F_ESI),
-                                   dlc=n, data=payload, channel=ch, is_rx=True, check=False))
+            out.append(Message(timestamp=now if rx_time else ts, arbitration_id=aid, is_extended_id=ext,
+                               is_remote_frame=rtr, is_error_frame=err, is_fd=fd, bitrate_switch=brs,
+                               error_state_indicator=esi, dlc=n, data=payload, channel=ch, is_rx=True, check=False))
             counted.append((n, ext, fd, brs))
             lat.append(now - ts)
         if counted:

@@ -152,8 +152,7 @@ class Layout:
         FrameError('bad_crc') when the end-to-end CRC does not match."""
         vals = self.struct.unpack(data)
         if self.crc_byte is not None:
-            b = self.crc_byte
-            if data[b] | (data[b + 1] << 8) != self.crc(data):
+            if vals[-1] != binascii.crc_hqx(data[:self.crc_byte], self._crc_seed):    # the CRC: the last field
                 raise FrameError("bad_crc", f"{self.name}: end-to-end CRC mismatch")
             vals = vals[:-1]
         if self._simple:
@@ -176,13 +175,16 @@ class Layout:
             raise ValueError(f"{self.name}: need {self.n} values, got {len(values)}")
         if self.crc_byte is not None:
             vals = values.tolist() if hasattr(values, "tolist") else list(values)
-            return self._sealed(self._pack([*vals, 0]))
+            vals.append(0)
+            return self._sealed(self._pack(vals))
         return self._pack(values)
 
     def _sealed(self, data: bytes) -> bytes:
-        crc = self.crc(data)
         b = self.crc_byte
-        return data[:b] + bytes((crc & 0xFF, crc >> 8)) + data[b + 2:]
+        crc = binascii.crc_hqx(data[:b], self._crc_seed)
+        if b + 2 == len(data):                     # the CRC ends the frame (every frame of the catalogue)
+            return data[:b] + _CRC_BYTES.pack(crc)
+        return data[:b] + _CRC_BYTES.pack(crc) + data[b + 2:]
 
     def _pack(self, values) -> bytes:
         if self._simple:
@@ -205,6 +207,7 @@ class Layout:
             raise ValueError(f"{self.name}: {exc}") from None
 
 
+_CRC_BYTES = struct.Struct("<H")
 _SHIFTS: dict[tuple[int, int], list[int]] = {}
 
 
@@ -312,7 +315,7 @@ class Codec:
         data = msg.data
         if len(data) != lay.length:
             raise FrameError("bad_length", f"{lay.name}: {len(data)} bytes, expected {lay.length}")
-        return lay.name, lay.unpack(bytes(data))
+        return lay.name, lay.unpack(data if type(data) is bytes else bytes(data))
 
     # ------------------------------------------------------------------ measurements
     def encode_raw(self, raw) -> list[can.Message]:
