@@ -30,7 +30,8 @@ Every node of a run opens one Zenoh session (the bus's, ``ZenohBus.session``) an
 All publishers are reliable with congestion control BLOCK in lockstep: nothing is dropped, a slow recorder slows
 the run. In realtime the recording topics and the bus use DROP: a recorder that cannot keep up loses samples
 (counted: the end marker's counts against what arrived, in the recording's metadata) instead of stalling the
-plant's 1 ms period through backpressure.
+plant's 1 ms period through backpressure; the batches then go at priority DATA, queued apart from the bus's
+REAL_TIME frames.
 """
 
 from __future__ import annotations
@@ -118,9 +119,13 @@ class RecordingLink:
         self._periods = 0
         if enabled:
             self._ack_sub = session.declare_subscriber(f"{REC}/ack/{role}", callback(lambda s: self._ack.set()))
+            # realtime (drop): the batches queue apart from the bus (priority DATA, not the bus's REAL_TIME) and may
+            # share a transport batch (not express), so that a burst neither delays bus frames nor finds a full
+            # real-time queue and is dropped
             self._pub = session.declare_publisher(
-                f"{BATCH}/{role}", reliability=zenoh.Reliability.RELIABLE, priority=zenoh.Priority.REAL_TIME,
-                express=True, congestion_control=zenoh.CongestionControl.DROP if drop else zenoh.CongestionControl.BLOCK)
+                f"{BATCH}/{role}", reliability=zenoh.Reliability.RELIABLE,
+                priority=zenoh.Priority.DATA if drop else zenoh.Priority.REAL_TIME, express=not drop,
+                congestion_control=zenoh.CongestionControl.DROP if drop else zenoh.CongestionControl.BLOCK)
 
     def publish(self, topic: str, t_ns: int, payload: bytes) -> None:
         """Stage a record; it goes out with a batch (``end_period``, ``flush``, ``finish``)."""
