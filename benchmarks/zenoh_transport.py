@@ -43,7 +43,7 @@ def _session(port: int, listen: bool, transport: str):
 
 def _shm_payload(size: int):
     """A function giving a payload of ``size`` bytes in a new shared-memory buffer (None: no SHM here)."""
-    import zenoh.shm as shm
+    from zenoh import shm
 
     provider = shm.ShmProvider.default_backend(1 << 22)
     policy = shm.BlockOn(shm.GarbageCollect())
