@@ -25,7 +25,9 @@ ends the recording after the samples already received are written, with DIR/summ
 from __future__ import annotations
 
 import collections
+import cProfile
 import json
+import os
 import pathlib
 import signal
 import struct
@@ -43,7 +45,8 @@ from hil.run import topics
 from hil.run.config import RunConfig, write_result
 from hil.run.process import die_with_supervisor, taps_can
 from machine import params
-from machine.can.catalogue import CATALOGUE_PATH, FRAMES, load
+from machine.can.catalogue import CATALOGUE_PATH, FRAMES
+from machine.can.codec import default_codec
 from recordings import channels as C
 from recordings import scene as boom_scene
 from recordings.writer import Recorder
@@ -83,8 +86,9 @@ class RecorderNode:
         # the boom in 3D at 50 Hz from '/loop' (recordings/scene.py)
         self.handles.update(boom_scene.declare(self.rec))
         self.scene = boom_scene.LoopScene(*_machine_and_load(cfg))
-        self.db = load()
-        self._msg_by_id = {m.frame_id: m for m in self.db.messages}
+        # the frames written to '/can/decoded' too, by id: their compiled layouts read them as cantools does
+        self._decode_layouts = {lay.frame_id: lay for lay in default_codec().layouts.values()
+                                if lay.name not in _SKIP_DECODE and not lay.is_extended}
 
         self._id_source = {f.frame_id: ("plant" if f.sender == "Board" else "controller") for f in FRAMES}
         self.streams = {src: collections.deque() for src in SOURCES}
@@ -97,6 +101,8 @@ class RecorderNode:
         self.stop = threading.Event()
         self._supervisor_watch = topics.watch_supervisor(self.session, self.stop.set)
         self.frames = 0
+        self._bus_sn: dict[tuple, int] = {}                    # bus sender -> sequence number of its last sample
+        self.lost_bus_samples = 0
         self.unknown_topics: Counter = Counter()
         self.decode_errors = 0
         # one FIFO for the bus and the recording topics when the bus is under hil/ (one blocking wait), else two
@@ -125,6 +131,7 @@ class RecorderNode:
         now = time.time_ns()
         if key == self.channel:
             if len(data) > 1:                                  # not a frameless (wake-up) sample
+                self._count_bus_sample(sample.source_info)
                 self._take_can(data, now)
             return
         if not key.startswith(self._rec_prefix):
@@ -167,6 +174,19 @@ class RecorderNode:
             self._check_ends()
         self._merge(final=False)
 
+    def _count_bus_sample(self, info) -> None:
+        """Bus samples that never arrived (realtime: the FIFO is a ring, a congested link drops): each sender's
+        samples carry a sequence number counting up by one (``ZenohBus``), so a gap is a loss."""
+        if info is None:
+            return
+        sid = info.source_id
+        who = (str(sid.zid), sid.eid)
+        sn = info.source_sn
+        last = self._bus_sn.get(who)
+        if last is not None and sn > last + 1:
+            self.lost_bus_samples += sn - last - 1
+        self._bus_sn[who] = sn
+
     def _source_of_topic(self, topic: str, payload: bytes) -> str | None:
         src = _TOPIC_SOURCE.get(topic)
         if src is None and topic == "/events":
@@ -190,23 +210,24 @@ class RecorderNode:
         except ValueError:
             self.decode_errors += 1
             return
-        h_raw = self.handles["/can/raw"]
-        h_dec = self.handles["/can/decoded"]
+        lockstep, pack, flag_bits, layouts = self.lockstep, _CAN_RAW.pack, _FLAGS, self._decode_layouts
+        rows, decoded = [], []
         for flags, n, aid, ts, data in frames:
             t = int(round(ts * 1e9))
-            log_t = t if self.lockstep else recv_ns
-            self.rec.write_raw(h_raw, t, _CAN_RAW.pack(_CDR_LE, aid, n, _FLAGS[flags & 63], 0, bytes(data)),
-                               log_time_ns=log_t)
-            self.frames += 1
-            m = self._msg_by_id.get(aid)
-            if m is None or m.name in _SKIP_DECODE:
-                continue
-            try:
-                sig = m.decode(bytes(data), decode_choices=False)
-            except Exception:
+            log_t = t if lockstep else recv_ns
+            rows.append((t, log_t, pack(_CDR_LE, aid, n, flag_bits[flags & 63], 0, data)))
+            lay = layouts.get(aid)
+            if lay is not None:
+                decoded.append((t, log_t, aid, lay, data))
+        self.rec.write_raw_many(self.handles["/can/raw"], rows)
+        self.frames += len(rows)
+        h_dec = self.handles["/can/decoded"]
+        for t, log_t, aid, lay, data in decoded:
+            if len(data) != lay.length:
                 self.decode_errors += 1
                 continue
-            self.rec.write(h_dec, t, {"can_id": aid, "name": m.name, "signals": sig}, log_time_ns=log_t)
+            self.rec.write(h_dec, t, {"can_id": aid, "name": lay.name, "signals": lay.physical(data)},
+                           log_time_ns=log_t)
 
     def _write_topic(self, topic: str, t: int, payload: bytes, recv_ns: int) -> None:
         h = self.handles.get(topic)
@@ -317,6 +338,8 @@ class RecorderNode:
             ran_to_end = {r: self.ran_to_end.get(r, False) for r in producers}
             lost = {t: n - self.received[t] for counts in self.expected.values() for t, n in counts.items()
                     if n > self.received[t]}
+            if self.lost_bus_samples:
+                lost["bus samples"] = self.lost_bus_samples
             # complete: both producers' records all in, and the run went to its end (not cut short by a stop)
             self.rec.metadata("recording_status", {"complete": all(complete.values()) and all(ran_to_end.values()),
                                                    **complete, "ran_to_end": ran_to_end,
@@ -330,7 +353,8 @@ class RecorderNode:
             self.session.close()
         write_result(self.cfg, "recorder", {"path": str(self.path), "messages": self.rec.messages_written,
                                             "can_frames": self.frames, "acked": sorted(self.acked),
-                                            "decode_errors": self.decode_errors})
+                                            "decode_errors": self.decode_errors,
+                                            "lost_bus_samples": self.lost_bus_samples})
 
 
 def _machine_and_load(cfg: RunConfig) -> tuple[dict, float]:
@@ -358,8 +382,16 @@ def main(argv=None) -> int:
 
     for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
         signal.signal(sig, stop)
+    prof_dir = os.environ.get("HIL_PROFILE_DIR")       # developers: cProfile of the writer loop (hil.run.process)
     try:
-        node.run()
+        if prof_dir:
+            prof = cProfile.Profile()
+            try:
+                prof.runcall(node.run)
+            finally:
+                prof.dump_stats(os.path.join(prof_dir, "recorder.prof"))
+        else:
+            node.run()
     except Exception as exc:
         traceback.print_exc()
         print(f"recorder: {type(exc).__name__}: {exc}", file=sys.stderr)

@@ -110,6 +110,34 @@ class Layout:
         self.n = len(self.signals)
         self._simple = all(it[0] == "s" for it in self._items)
         self.scale = {s.name: float(s.scale) for s in self.signals}
+        # physical values as cantools reads them (decode_choices=False): in the DBC's signal order
+        at = {s.name: i for i, s in enumerate(sigs)}
+        self._physical = [(s.name, at[s.name], s.conversion.scale, s.conversion.offset) for s in message.signals]
+        if any(s.conversion.is_float for s in message.signals):
+            raise ValueError(f"{self.name}: only integer signals are supported")
+
+    def physical(self, data) -> dict:
+        """Every signal's physical value (the CRC's raw value included), as cantools'
+        ``decode(data, decode_choices=False)`` gives it, without checking the CRC (a recorder writes what was
+        on the bus)."""
+        v = self.values(data)
+        return {name: v[i] * a + b for name, i, a, b in self._physical}
+
+    def values(self, data) -> list[int]:
+        """Raw values of all signals, the CRC included (start-bit order), without checking the CRC."""
+        vals = self.struct.unpack(data)
+        if self._simple:
+            return list(vals)
+        out: list = []
+        k = 0
+        for it in self._items:
+            if it[0] == "s":
+                out.extend(vals[k:k + it[1]])
+                k += it[1]
+            else:
+                out.extend(_unpack_bits(vals[k], it[1], it[2], it[3]))
+                k += 1
+        return out
 
     def crc(self, data) -> int:
         """The frame's end-to-end CRC over its id and the bytes before the CRC signal."""
@@ -124,8 +152,7 @@ class Layout:
         FrameError('bad_crc') when the end-to-end CRC does not match."""
         vals = self.struct.unpack(data)
         if self.crc_byte is not None:
-            b = self.crc_byte
-            if data[b] | (data[b + 1] << 8) != self.crc(data):
+            if vals[-1] != binascii.crc_hqx(data[:self.crc_byte], self._crc_seed):    # the CRC: the last field
                 raise FrameError("bad_crc", f"{self.name}: end-to-end CRC mismatch")
             vals = vals[:-1]
         if self._simple:
@@ -148,13 +175,16 @@ class Layout:
             raise ValueError(f"{self.name}: need {self.n} values, got {len(values)}")
         if self.crc_byte is not None:
             vals = values.tolist() if hasattr(values, "tolist") else list(values)
-            return self._sealed(self._pack([*vals, 0]))
+            vals.append(0)
+            return self._sealed(self._pack(vals))
         return self._pack(values)
 
     def _sealed(self, data: bytes) -> bytes:
-        crc = self.crc(data)
         b = self.crc_byte
-        return data[:b] + bytes((crc & 0xFF, crc >> 8)) + data[b + 2:]
+        crc = binascii.crc_hqx(data[:b], self._crc_seed)
+        if b + 2 == len(data):                     # the CRC ends the frame (every frame of the catalogue)
+            return data[:b] + _CRC_BYTES.pack(crc)
+        return data[:b] + _CRC_BYTES.pack(crc) + data[b + 2:]
 
     def _pack(self, values) -> bytes:
         if self._simple:
@@ -177,6 +207,7 @@ class Layout:
             raise ValueError(f"{self.name}: {exc}") from None
 
 
+_CRC_BYTES = struct.Struct("<H")
 _SHIFTS: dict[tuple[int, int], list[int]] = {}
 
 
@@ -284,7 +315,7 @@ class Codec:
         data = msg.data
         if len(data) != lay.length:
             raise FrameError("bad_length", f"{lay.name}: {len(data)} bytes, expected {lay.length}")
-        return lay.name, lay.unpack(bytes(data))
+        return lay.name, lay.unpack(data if type(data) is bytes else bytes(data))
 
     # ------------------------------------------------------------------ measurements
     def encode_raw(self, raw) -> list[can.Message]:
