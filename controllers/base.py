@@ -6,8 +6,9 @@ A controller is a ``Controller`` built by the bench with one ``Context``: ``io``
 ``dt_s`` (the I/O period), ``reference`` (the scenario's trajectory: positions and velocities of both
 actuators), ``machine`` (the parameter dict), ``supply``, and the bench's services: ``channel`` (the
 controller's own recorded signals, '/controller/<name>/<channel>'), ``take_step`` (the bench's say on each
-slower control step: controller-timing faults act there), ``supply_manager`` (the thesis's DHPMS controller,
-5.5, as a component) and ``velocity_maps`` (the proportional valves' maps the bench measures on the machine).
+slower control step: controller-timing faults act there), ``slow_task`` (a slower task beside the I/O period,
+``SlowTask``), ``supply_manager`` (the thesis's DHPMS controller, 5.5, as a component) and ``velocity_maps``
+(the proportional valves' maps the bench measures on the machine).
 
 Per I/O period the bench polls the drivers, calls ``period(k)`` (t = k dt_s), then measures on the same
 sensor frame (``hil.meter``); ``close()`` at the end. The bench owns the timing of these calls. For the
@@ -18,8 +19,12 @@ none reported); ``mode_name``, ``records`` and ``counts`` add what the bench's r
 from __future__ import annotations
 
 import math
+import queue
 import re
+import threading
+import time
 from abc import ABC, abstractmethod
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping
 
@@ -178,11 +183,120 @@ class Channel:
         self._write(values)
 
 
+class _Job:
+    """One submitted step of a ``SlowTask``: period ``k``, its time ``t``, the period it is due at, the result."""
+
+    __slots__ = ("k", "t", "snapshot", "due", "done", "ran", "result", "error")
+
+    def __init__(self, k: int, t: float, snapshot: Any, due: int):
+        self.k, self.t, self.snapshot, self.due = k, t, snapshot, due
+        self.done = self.ran = False
+        self.result = self.error = None
+
+
+class SlowTask:
+    """A slower task of a controller beside its 1 ms I/O period, as the thesis's motion control (reference,
+    position control 5.1, valve controller 5.3) ran every 40 ms on the motion controller while its
+    measurements ran every 1 ms (4.4: dSpace DS1103, "Meas. 1 ms, motion control 40 ms").
+
+    Made by ``ctx.slow_task(step)``. In ``period(k)``, when ``starts(k)`` (k a multiple of ``every``), the
+    controller calls ``submit(k, snapshot)`` with copies of the measurements of period k the step needs;
+    ``step(t, snapshot) -> result`` (t = k dt) computes from them alone: it runs beside the later periods,
+    so it touches neither ``io`` nor anything ``period`` changes. ``due(k)``, called in every period after
+    ``submit``, gives the result to apply in period k (None: none). The result of the step of period k is due
+    at period k + ``delay``, ``delay`` = latency / dt periods (0 <= delay <= every; the latency is the
+    machine's control.rates.motion_latency_s unless given).
+
+    The bench runs the step (``Context.threaded``). Inline (lockstep, in-process, ``hil rerun``): computed at
+    ``submit`` and held until period k + delay, so the run is deterministic and applies every result at the
+    period a realtime run aims at. In a worker thread (the realtime controller process): the step runs
+    beside the 1 ms periods, and its result is applied at k + delay or, when it is not ready by then, at the
+    first period after it is, counted as a late step (``late_motion_steps`` in the run's counts). delay 0 is
+    inline in every runner (the step blocks its period, as on one processor).
+
+    Before each step ``ctx.take_step(t)`` decides whether it runs (the bench's controller-timing faults): a
+    skipped step gives no result (nothing is applied at k + delay), a late one (realtime) starts late in the
+    worker. A step that raises raises from ``submit`` (inline) or from the ``due``/``close`` after it
+    (worker). ``compute_s``: the wall time of each step [s].
+    """
+
+    def __init__(self, ctx: "Context", step: Callable[[float, Any], Any], every: int, delay: int, name: str):
+        self.ctx, self.step, self.every, self.delay, self.name = ctx, step, every, delay, name
+        self.threaded = ctx.threaded and delay > 0
+        self.compute_s: list[float] = []
+        self._pending: deque[_Job] = deque()
+        self._error: BaseException | None = None
+        ctx.steps.setdefault("late_motion_steps", 0)
+        self.thread = None
+        if self.threaded:
+            self._jobs: queue.SimpleQueue = queue.SimpleQueue()
+            self.thread = threading.Thread(target=self._work, name=f"{ctx.slug}-{name}", daemon=True)
+            self.thread.start()
+
+    def starts(self, k: int) -> bool:
+        """A step starts at period ``k``."""
+        return k % self.every == 0
+
+    def submit(self, k: int, snapshot: Any) -> None:
+        """The step of period ``k`` on ``snapshot`` (the measurements it needs, copied)."""
+        job = _Job(k, k * self.ctx.dt_s, snapshot, k + self.delay)
+        self._pending.append(job)
+        if self.threaded:
+            self._jobs.put(job)
+            return
+        self._run(job)
+        if job.error is not None:
+            self._pending.pop()
+            raise job.error
+
+    def due(self, k: int):
+        """The result to apply in period ``k``: the newest ready one due by then (None: none)."""
+        out = None
+        pending = self._pending
+        while pending and pending[0].due <= k and pending[0].done:
+            job = pending.popleft()
+            if job.error is not None:
+                raise job.error
+            if job.ran:
+                if k > job.due:
+                    self.ctx.steps["late_motion_steps"] += 1
+                out = job.result
+        return out
+
+    def _run(self, job: _Job) -> None:
+        try:
+            if self.ctx.take_step(job.t):
+                t0 = time.perf_counter()
+                job.result = self.step(job.t, job.snapshot)
+                self.compute_s.append(time.perf_counter() - t0)
+                job.ran = True
+        except Exception as exc:
+            job.error = exc
+        job.snapshot = None
+        job.done = True
+
+    def _work(self) -> None:
+        while (job := self._jobs.get()) is not None:
+            self._run(job)
+
+    def close(self) -> None:
+        """Stop the worker (after the step it runs); a step's error not raised yet by ``due`` raises here."""
+        if self.thread is not None:
+            self._jobs.put(None)
+            self.thread.join()
+            self.thread = None
+        errors = [j.error for j in self._pending if j.error is not None]
+        self._pending.clear()
+        if errors:
+            raise errors[0]
+
+
 @dataclass
 class Context:
     """What the bench builds a controller with (see the module doc). ``name``: the controller as the scenario
     names it; ``slug``: its part of the recorded topics; ``motion_dt_s``: the scenario's motion-control step
-    (run.motion_dt_s) for a controller with a slower loop; ``duration_s``: the run's length."""
+    (run.motion_dt_s) for a controller with a slower loop; ``duration_s``: the run's length; ``threaded``:
+    the bench runs the controller's ``slow_task`` steps in a worker thread (realtime), else inline."""
 
     name: str
     io: Any
@@ -198,6 +312,8 @@ class Context:
     step_hook: Callable[[float], bool] | None = None                 # the bench's timing faults of a step
     maps: Callable[[], Any] | None = None                            # the bench's proportional valve maps
     steps: dict = field(default_factory=lambda: {"motion_steps": 0, "skipped_steps": 0})
+    threaded: bool = False
+    tasks: list = field(default_factory=list)
     _channels: dict = field(default_factory=dict)
 
     @property
@@ -227,6 +343,38 @@ class Context:
         ok = self.step_hook is None or self.step_hook(t)
         self.steps["motion_steps" if ok else "skipped_steps"] += 1
         return ok
+
+    def slow_task(self, step: Callable[[float, Any], Any], every_s: float | None = None,
+                  latency_s: float | None = None, name: str = "motion") -> SlowTask:
+        """A slower task beside the I/O period (``SlowTask``; call in ``__init__``): ``step(t, snapshot) ->
+        result`` every ``every_s`` (default ``motion_dt_s``), its result applied ``latency_s`` later (default
+        the machine's control.rates.motion_latency_s), both whole I/O periods."""
+        every_s = self.motion_dt_s if every_s is None else every_s
+        what = "latency_s" if latency_s is not None else "control.rates.motion_latency_s"
+        latency_s = self.machine["control"]["rates"]["motion_latency_s"] if latency_s is None else latency_s
+        every = int(round(every_s / self.dt_s))
+        if not (every >= 1 and abs(every * self.dt_s - every_s) < 1e-9):
+            raise ControllerError(f"controller {self.name}: slow task {name!r}: every_s must be a whole number of "
+                                  f"I/O periods ({self.dt_s:g} s), got {every_s!r}")
+        delay = int(round(latency_s / self.dt_s)) if math.isfinite(latency_s) else -1
+        if not (0 <= delay <= every and abs(delay * self.dt_s - latency_s) < 1e-9):
+            raise ControllerError(f"controller {self.name}: slow task {name!r}: {what} must be a whole number of "
+                                  f"I/O periods ({self.dt_s:g} s) from 0 to the task's period {every_s:g} s, "
+                                  f"got {latency_s!r}", "motion_latency_s")
+        task = SlowTask(self, step, every, delay, name)
+        self.tasks.append(task)
+        return task
+
+    def close_tasks(self) -> None:
+        """Stop the slow tasks' workers (the bench, at the end of the run)."""
+        errors = []
+        for task in self.tasks:
+            try:
+                task.close()
+            except Exception as exc:
+                errors.append(exc)
+        if errors:
+            raise errors[0]
 
     def supply_manager(self) -> SupplyManager:
         """The thesis's DHPMS controller (5.5) on this run's ``io`` and supply (see ``SupplyManager``)."""
@@ -290,5 +438,6 @@ class Controller(ABC):
         return {}
 
     def counts(self) -> dict[str, int]:
-        """Counters of the run for the bench's result, besides the bench's own (motion_steps, skipped_steps)."""
+        """Counters of the run for the bench's result, besides the bench's own (motion_steps, skipped_steps,
+        late_motion_steps with a ``SlowTask``)."""
         return {}

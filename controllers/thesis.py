@@ -4,14 +4,19 @@ mbc_pres_tank (the MBC variants of 5.3, 6.1.6-6.1.8), emulated_prop (6.1.5), pro
 
 Per I/O period (``period(k)``, t = k dt), on the sensor frame the drivers hold: valve controller signal
 processing (5.3.1); DHPMS controller (5.5) on the measured shaft angle and line pressures with the valve
-controller's supply pressure references and flow estimates; every motion-control step (20 ms, or 40 ms): the
-reference (trajectory after inverse kinematics) -> upper-level position control (5.1) -> valve controller
-(MBC 5.3, emulated proportional 6.1.5 or proportional 5.2) -> valve commands.
+controller's supply pressure references and flow estimates; the motion step's result due in the period
+applied (valve commands, supply pressure references, flow estimates, modes). Every motion-control step (20
+ms, or 40 ms) the motion step, a ``controllers.base.SlowTask`` beside the I/O period (the thesis's motion
+controller, 4.4), on the measurements of its period: the reference (trajectory after inverse kinematics) ->
+upper-level position control (5.1) -> valve controller (MBC 5.3, emulated proportional 6.1.5 or proportional
+5.2) -> valve commands, applied control.rates.motion_latency_s later.
 """
 
 from __future__ import annotations
 
+import copy
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -34,15 +39,38 @@ def lowest_natural_frequency(P: dict, m_load: float = 200.0) -> float:
                for x, y in pts)
 
 
+@dataclass(frozen=True)
+class MotionResult:
+    """What a motion step hands the I/O period: the step's time, the position reference it tracked and the
+    measured positions and velocities it ran on, the position controller's velocity command, the valve controller's output and from it the valve
+    commands (``on``: the 48 DVS valves; ``spool``: the proportional valves), the supply pressure references
+    and flow estimates of the lines, the target and actual modes."""
+
+    t: float
+    x_ref: np.ndarray
+    x: np.ndarray
+    v: np.ndarray
+    v_cst: np.ndarray
+    out: object
+    on: np.ndarray | None
+    spool: np.ndarray | None
+    p_ref: np.ndarray
+    q_est: np.ndarray
+    mode_target: tuple
+    mode_actual: tuple
+
+
 class ThesisController(Controller):
     """Position control, valve controller and DHPMS controller of the thesis on the context's ``io``.
 
-    A subclass names its ``kind`` and, for an MBC, its ``variant`` (5.3). Per motion-control step
-    (``ctx.motion_dt_s``, asked of ``ctx.take_step``): the reference, position control (5.1), the valve
-    controller; per I/O period its signal processing and the DHPMS controller (``ctx.supply_manager``).
-    'proportional' takes the bench's velocity maps of the valves (``ctx.velocity_maps``). ``position``,
-    ``valve_ctl``, ``supply`` (``dhpms`` its algorithm) are its parts, ``out`` the valve controller's last
-    output.
+    A subclass names its ``kind`` and, for an MBC, its ``variant`` (5.3). Per I/O period the valve
+    controller's signal processing, the DHPMS controller (``ctx.supply_manager``) and the motion result due;
+    per motion-control step (``ctx.motion_dt_s``) the motion step (``motion``, a ``ctx.slow_task``) on a
+    snapshot of the period's measurements: the reference, position control (5.1), the valve controller.
+    The MBC's filtered signals (5.3.1) are updated every period on the controller's own ``signals`` and
+    handed to the step as a copy. 'proportional' takes the bench's velocity maps of the valves
+    (``ctx.velocity_maps``). ``position``, ``valve_ctl``, ``supply`` (``dhpms`` its algorithm) are its parts,
+    ``out`` the valve controller's last applied output.
     """
 
     kind = ""
@@ -53,23 +81,28 @@ class ThesisController(Controller):
         P = self.P = ctx.machine
         self.dt = ctx.dt_s
         self.motion_dt = ctx.motion_dt_s
-        self.every = max(1, int(round(self.motion_dt / self.dt)))
         self.reference = ctx.reference
         self.common = ctx.common_supply
         self.supply = ctx.supply_manager()
         self.dhpms = self.supply.dhpms
         omega_min = P["control"]["position"]["omega_min_rad_s"] or lowest_natural_frequency(P)
         self.position = PositionController.from_params(P, omega_min=omega_min, ts=self.motion_dt)
+        self.signals = None
         if self.variant:
             self.valve_ctl = MBCController(P, self.variant, ctx.supply, motion_dt=self.motion_dt)
+            self.signals = {a: self.valve_ctl[a].signals for a in catalogue.ACTUATORS}
         elif self.kind == "emulated_prop":
             self.valve_ctl = EmulatedPropController(P, ctx.supply)
         else:
             self.valve_ctl = ProportionalValveController.from_params(P, ctx.velocity_maps(), self.common)
+        self.motion = ctx.slow_task(self._motion_step)
+        self.every = self.motion.every
         self.p_ref = np.full(2, P["mbc"]["pressure"]["supply_standby_Pa"])
         self.q_est = np.zeros(2)
         self.x_ref = self.reference.position(0.0)
         self.out = None
+        self.applied: MotionResult | None = None
+        self._applied_at = -1
         self._measured = (np.zeros(2), np.zeros(2), np.zeros(2), math.nan)   # x, v, p_line, shaft angle
         self._decisions = 0
 
@@ -89,71 +122,88 @@ class ThesisController(Controller):
         p_line = p[0:2]
         pt = p[6]
         self._measured = (x, v, p_line, angle)
-        if self.kind != "proportional":
-            meas = (ActuatorMeasurement(p_line[0], pt, p[2], p[3], v[0], x[0]),
-                    ActuatorMeasurement(p_line[0] if self.common else p_line[1], pt, p[4], p[5], v[1], x[1]))
-            self.valve_ctl.process(meas, t)
+        if self.signals is not None:
+            s = self.signals
+            s["lift"].update(p_line[0], pt, p[2], p[3], v[0], t)
+            s["tilt"].update(p_line[0] if self.common else p_line[1], pt, p[4], p[5], v[1], t)
         self.supply.period(self.p_ref, self.q_est)
-        if k % self.every == 0 and self.ctx.take_step(t):
+        if self.motion.starts(k):
             self.x_ref = self.reference.position(t)
-            self.v_cst = self.position.step(self.x_ref, x)
-            self.mode_target, self.mode_actual = self._valve_step(self.v_cst, self.x_ref, x, p, t)
+            sig = None if self.signals is None else {a: _frozen(s) for a, s in self.signals.items()}
+            self.motion.submit(k, (self.x_ref, np.array(x, float), np.array(v, float), np.array(p, float), sig))
+        result = self.motion.due(k)
+        if result is not None:
+            self._apply(result, k)
 
-    def _valve_step(self, v_cst, x_ref, x, p, t):
-        io = self.io
+    def _motion_step(self, t: float, snapshot) -> MotionResult:
+        """The motion step (in the bench's worker in realtime): the reference sampled at ``t``, position
+        control (5.1) and the valve controller on the snapshot's measurements; the valve commands."""
+        x_ref, x, v, p, signals = snapshot
+        v_cst = self.position.step(x_ref, x)
+        ctl = self.valve_ctl
         if self.kind == "proportional":
-            out = self.valve_ctl.step(v_cst, p_a=(p[2], p[4]), p_b=(p[3], p[5]))
-            io.prop.set_all(out.spool)
-            self.p_ref = out.pS_ref.copy()
+            out = ctl.step(v_cst, p_a=(p[2], p[4]), p_b=(p[3], p[5]))
             q = out.Q_est
-            self.q_est = np.array([q.sum(), 0.0]) if self.common else q.copy()
-            self.out = out
-            return (0, 0), (0, 0)
+            return MotionResult(t, x_ref, x, v, v_cst, out, None, np.array(out.spool, float), out.pS_ref.copy(),
+                                np.array([q.sum(), 0.0]) if self.common else q.copy(), (0, 0), (0, 0))
         if self.kind == "emulated_prop":
-            out = self.valve_ctl.step(x_ref, x, t)
+            p_line, pt = p[0:2], p[6]
+            ctl.process((ActuatorMeasurement(p_line[0], pt, p[2], p[3], v[0], x[0]),
+                         ActuatorMeasurement(p_line[0] if self.common else p_line[1], pt, p[4], p[5], v[1], x[1])), t)
+            out = ctl.step(x_ref, x, t)
         else:
-            out = self.valve_ctl.step(v_cst, t)
-        self.out = out
+            for a, s in signals.items():
+                ctl[a].signals = s
+            out = ctl.step(v_cst, t)
         on = np.zeros(catalogue.N_DVS, dtype=bool)
         for a, name in enumerate(catalogue.ACTUATORS):
             for d, u in enumerate(out[name].states):
                 for b in range(catalogue.BITS):
                     on[a * 24 + d * 6 + b] = bool((int(u) >> b) & 1)
-        io.valves.set_all(on)
-        self.p_ref = np.array(out.pS_ref_line, float)
-        self.q_est = np.array(out.Q_est_line, float)
         modes = getattr(out["lift"], "mode_target", 0), getattr(out["tilt"], "mode_target", 0)
         actual = getattr(out["lift"], "mode_actual", 0), getattr(out["tilt"], "mode_actual", 0)
-        return modes, actual
+        return MotionResult(t, x_ref, x, v, v_cst, out, on, None, np.array(out.pS_ref_line, float),
+                            np.array(out.Q_est_line, float), modes, actual)
+
+    def _apply(self, r: MotionResult, k: int) -> None:
+        """The motion step's result in period ``k``: the valve commands out, the DHPMS controller's
+        references from the next period, the reported signals."""
+        if r.spool is not None:
+            self.io.prop.set_all(r.spool)
+        else:
+            self.io.valves.set_all(r.on)
+        self.v_cst, self.out, self.p_ref, self.q_est = r.v_cst, r.out, r.p_ref, r.q_est
+        self.mode_target, self.mode_actual = r.mode_target, r.mode_actual
+        self.applied, self._applied_at = r, k
 
     def records(self, k: int) -> dict[str, list]:
-        """'/controller/mbc' every motion-control period once the valve controller has an output (its last
-        one), '/controller/dhpms' after each new DHPMS decision; on the measurements of the last period run."""
+        """'/controller/mbc' in each period a motion step's result is applied (its time, reference,
+        measurements and output), '/controller/dhpms' after each new DHPMS decision (on the measurements of
+        the last period run)."""
         out = {}
-        if k % self.every == 0 and self.out is not None:
-            out["/controller/mbc"] = self._mbc_vector(k * self.dt)
+        if self._applied_at == k:
+            out["/controller/mbc"] = self._mbc_vector(self.applied)
         if self.dhpms.decisions != self._decisions:
             self._decisions = self.dhpms.decisions
             out["/controller/dhpms"] = self._dhpms_vector(k * self.dt)
         return out
 
-    def _mbc_vector(self, t: float) -> list:
-        """'/controller/mbc' fields (recordings.channels.CONTROLLER_MBC_FIELDS) from the valve controller's
-        last output; what a controller does not have is NaN (0 for integers)."""
-        out = self.out
-        x, v = self._measured[:2]
+    def _mbc_vector(self, r: MotionResult) -> list:
+        """'/controller/mbc' fields (recordings.channels.CONTROLLER_MBC_FIELDS) of a motion step's result:
+        't' the time of the measurements it ran on; what a controller does not have is NaN (0 for integers)."""
+        out = r.out
         acts = (out["lift"], out["tilt"]) if not hasattr(out, "spool") else (None, None)
 
         def g(o, name, default=math.nan):
             return float(getattr(o, name, default)) if o is not None else default
 
-        vec = [t]
+        vec = [r.t]
         vec += [int(g(o, "mode_target", 0)) for o in acts] + [int(g(o, "mode_actual", 0)) for o in acts]
-        vec += list(self.x_ref) + [g(o, "v_ref", c) for o, c in zip(acts, self.v_cst)]
-        vec += list(x) + list(v)
+        vec += list(r.x_ref) + [g(o, "v_ref", c) for o, c in zip(acts, r.v_cst)]
+        vec += list(r.x) + list(r.v)
         for o in acts:
             vec += [g(o, "pA_est"), g(o, "pB_est")]
-        vec += list(self.p_ref)
+        vec += list(r.p_ref)
         vec += [math.nan, math.nan]                                     # no flow reference as such (5.3)
         vec += [g(o, "Q_est") for o in acts]
         for o in acts:
@@ -174,6 +224,15 @@ class ThesisController(Controller):
             modes.append(sign * (1 if port == A else 2) if port in (A, B) else 0)
         return [t, *modes, *(np.asarray(d.cmd.mode) > 0), *self.p_ref, *p_line, *self.q_est,
                 *self.q_est, math.nan, angle]
+
+
+def _frozen(signals):
+    """A copy of an actuator's MBC signals (``ActuatorSignals``) for a motion step: what the step reads (the
+    filtered pressures and velocity, the NL-filtered load force) as of now, apart from later updates."""
+    snap = copy.copy(signals)
+    snap.raw = signals.raw.copy()
+    snap.filtered = signals.filtered.copy()
+    return snap
 
 
 class MbcOrig(ThesisController):

@@ -35,11 +35,12 @@ class ControllerStack:
     bool``: asked before each of the controller's slower control steps, False skips it (a controller-host
     timing fault); ``io_period``: the drivers' sampling period [s]; ``declare(topic, fields, units,
     description) -> send(t_ns, values)``: how the run records a controller's own channel (None: not
-    recorded). ``controller`` and ``meter`` are the two halves, ``entry`` the registry's entry.
+    recorded); ``threaded``: the controller's slower tasks (``controllers.base.SlowTask``) run in a worker
+    thread beside the periods (realtime), else inline, each result applied at its fixed period. ``controller`` and ``meter`` are the two halves, ``entry`` the registry's entry.
     """
 
     def __init__(self, spec, P: dict, io, home=None, prop_maps=None, io_period: float | None = None,
-                 step_hook=None, declare=None):
+                 step_hook=None, declare=None, threaded: bool = False):
         self.io = io
         self.dt = float(io_period or P["simulation"]["integration"]["io_period_s"])
         self.traj = trajectory_of(spec, P)
@@ -57,7 +58,7 @@ class ControllerStack:
                            motion_dt_s=spec.motion_dt or P["control"]["rates"]["motion_s"],
                            duration_s=self.duration, slug=self.entry.slug,
                            declare=self._channel if declare is not None else None, step_hook=step_hook,
-                           maps=lambda: prop_maps if prop_maps is not None else velocity_maps(P))
+                           threaded=threaded, maps=lambda: prop_maps if prop_maps is not None else velocity_maps(P))
         self.controller = self.entry.load()(self.ctx)
         hold = getattr(self.traj, "hold_before", 0.0)
         self.meter = Meter(io, P, self.dt, (hold, hold + getattr(self.traj, "period", self.duration)),
@@ -89,4 +90,7 @@ class ControllerStack:
         return {**self.ctx.steps, **self.controller.counts()}
 
     def close(self) -> None:
-        self.controller.close()
+        try:
+            self.controller.close()
+        finally:
+            self.ctx.close_tasks()
