@@ -354,12 +354,12 @@ class Context:
         latency_s = self.machine["control"]["rates"]["motion_latency_s"] if latency_s is None else latency_s
         every = int(round(every_s / self.dt_s))
         if not (every >= 1 and abs(every * self.dt_s - every_s) < 1e-9):
-            raise ControllerError(f"controller {self.name}: slow task {name!r}: every_s must be a whole number of "
-                                  f"I/O periods ({self.dt_s:g} s), got {every_s!r}")
+            raise ControllerError(f"every_s: must be a whole number of I/O periods ({self.dt_s:g} s) (controller "
+                                  f"{self.name}, slow task {name!r}), got {every_s!r}")
         delay = int(round(latency_s / self.dt_s)) if math.isfinite(latency_s) else -1
         if not (0 <= delay <= every and abs(delay * self.dt_s - latency_s) < 1e-9):
-            raise ControllerError(f"controller {self.name}: slow task {name!r}: {what} must be a whole number of "
-                                  f"I/O periods ({self.dt_s:g} s) from 0 to the task's period {every_s:g} s, "
+            raise ControllerError(f"{what}: must be a whole number of I/O periods ({self.dt_s:g} s) from 0 to the "
+                                  f"task's period {every_s:g} s (controller {self.name}, slow task {name!r}), "
                                   f"got {latency_s!r}", "motion_latency_s")
         task = SlowTask(self, step, every, delay, name)
         self.tasks.append(task)

@@ -60,28 +60,32 @@ def test_the_meter_records_the_controllers_signals_beside_its_measurements_and_i
 
 
 @pytest.mark.parametrize("controller", ["mbc_orig", "proportional"])
-def test_the_thesis_controllers_records_are_its_last_motion_step_and_each_new_dhpms_decision(controller):
+def test_the_thesis_controllers_records_are_each_applied_motion_step_and_each_new_dhpms_decision(controller):
     loop = ClosedLoop(RunSpec(controller=controller, load_kg=100.0, duration_s=0.5), P)
     stack = loop.stack
     ctl = stack.controller
+    d = ctl.motion.delay
+    assert d == round(P["control"]["rates"]["motion_latency_s"] / stack.dt) > 0
     layouts = {t: C.STANDARD[t].layout for t in (C.CONTROLLER_MBC, C.CONTROLLER_DHPMS)}
-    mbc_at, dhpms = [], 0
+    rows, mbc_at, dhpms = [], [], 0
     for k in range(stack.n_periods):
-        row = stack.period(k).copy()
+        rows.append(row := stack.period(k).copy())
         loop.board.step()
         loop.board.commit()
         for topic, values in ctl.records(k).items():
             layouts[topic].encode(values)                     # the channel's fields, in order
-            if topic == C.CONTROLLER_MBC:
+            if topic == C.CONTROLLER_MBC:                     # the step of period k - d, applied in period k
                 mbc_at.append(k)
-                assert values[0] == k * stack.dt
-                assert values[5:7] == list(row[LOOP_SLICES["x_ref"]])
-                assert values[9:13] == list(row[LOOP_SLICES["x"]]) + list(row[LOOP_SLICES["v"]])
+                sampled = rows[k - d]
+                assert values[0] == (k - d) * stack.dt
+                assert values[5:7] == list(sampled[LOOP_SLICES["x_ref"]]) == list(row[LOOP_SLICES["x_ref"]])
+                assert values[9:13] == list(sampled[LOOP_SLICES["x"]]) + list(sampled[LOOP_SLICES["v"]])
+                assert list(row[LOOP_SLICES["v_cst"]]) == list(ctl.applied.v_cst)
             else:
                 dhpms += 1
                 assert values[-10:-8] == list(row[LOOP_SLICES["p_ref"]])
                 assert values[-8:-6] == list(row[LOOP_SLICES["p_line"]])
-    assert mbc_at == list(range(0, stack.n_periods, ctl.every))
+    assert mbc_at == list(range(d, stack.n_periods, ctl.every))
     assert 0 < dhpms <= ctl.dhpms.decisions
-    assert stack.counts() == {"motion_steps": len(mbc_at), "skipped_steps": 0}
+    assert stack.counts() == {"motion_steps": len(mbc_at), "skipped_steps": 0, "late_motion_steps": 0}
     assert C.CONTROLLER_DHPMS not in ctl.records(stack.n_periods - 1)   # no new decision since the last call

@@ -35,7 +35,7 @@ R_PA, R_PB, R_V, R_QS, R_QT, R_COST, R_ITER, R_NCAND, R_VERR = range(9)
 N_RESULT = 9
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def state_flows(series, row, p_up, p_down, kv1, kv2, x1, x2, b1, b2, p_atm, dt):
     """Flows of all series states of one DFCU (row) at fixed pressures."""
     qv = np.empty(6)
@@ -54,7 +54,7 @@ def state_flows(series, row, p_up, p_down, kv1, kv2, x1, x2, b1, b2, p_atm, dt):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _insert(best_c, best_i, best_j, c, i, j):
     n = best_c.shape[0]
     if c >= best_c[n - 1]:
@@ -70,7 +70,7 @@ def _insert(best_c, best_i, best_j, c, i, j):
     best_j[k] = j
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _residual(pA, u0, u1, u2, u3, pS, pT, F, AA, AB, kv1, kv2, x1, x2, b1, b2, p_atm, dt):
     pB = (pA * AA - F) / AB
     qPA, _, dPA = dfcu_nb(u0, pS, pA, kv1[0], kv2[0], x1[0], x2[0], b1[0], b2[0], p_atm, dt)
@@ -84,7 +84,7 @@ def _residual(pA, u0, u1, u2, u3, pS, pT, F, AA, AB, kv1, kv2, x1, x2, b1, b2, p
     return g, dg, pB, qA, qB, qPA, qAT, qPB, qBT
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def steady_state(u0, u1, u2, u3, pS, pT, F, pA0, AA, AB, kv1, kv2, x1, x2, b1, b2, p_atm, dt,
                  tol_v, tol_p, max_iter):
     """Steady state (pA, pB, v) of a DVS state; returns (pA, pB, v, qPA, qAT, qPB, qBT, iterations).
@@ -125,7 +125,7 @@ def steady_state(u0, u1, u2, u3, pS, pT, F, pA0, AA, AB, kv1, kv2, x1, x2, b1, b
     return x, pB, v, qPA, qAT, qPB, qBT, it
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def search(pS, pT, pA_ref, pB_ref, F, v_ref, a_on_S, b_on_S, cur, series,
            kv1, kv2, x1, x2, b1, b2, AA, AB, p_atm, dt,
            w_v, w_p, n_best, est_min, est_max, penalty, tol_v, tol_p, max_iter):
@@ -181,7 +181,7 @@ def search(pS, pT, pA_ref, pB_ref, F, v_ref, a_on_S, b_on_S, cur, series,
     return states, res
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def side_candidates(pS, pT, pA_ref, pB_ref, v_ref, a_on_S, b_on_S, series,
                     kv1, kv2, x1, x2, b1, b2, AA, AB, p_atm, dt, w_v, w_p, n_best):
     """Phase 1 alone (for tests and diagnostics): ((iA, jA, cA), (iB, jB, cB)) series indices and costs."""

@@ -49,7 +49,7 @@ def orifice_flow(p1, p2, Kv1, Kv2, x1, x2, b1, b2, p_atm, laminar_dp):
     return np.where(fwd, q, -q)
 
 
-@njit(cache=True, fastmath=False)
+@njit(cache=True, nogil=True, fastmath=False)
 def orifice_nb(p1g, p2g, kv1, kv2, x1, x2, b1, b2, p_atm, dt):
     """Scalar eq. 3 with laminar join: returns (Q, dQ/dp1, dQ/dp2). Gauge pressures in."""
     p1 = p1g + p_atm
@@ -89,7 +89,7 @@ def orifice_nb(p1g, p2g, kv1, kv2, x1, x2, b1, b2, p_atm, dt):
     return -q, -dq * e_d * d1, -dq * e_u * d2
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def dfcu_nb(state, p_up, p_down, kv1, kv2, x1, x2, b1, b2, p_atm, dt):
     """DFCU flow of a 6-bit state (row arrays of 6): (Q, dQ/dp_up, dQ/dp_down)."""
     q = 0.0

@@ -7,7 +7,9 @@ on ``drivers.can_backend.CanLink`` (nothing of the controllers changes; only the
   heartbeat (every ``heartbeat_s`` of simulated time) and ``Sync(k)`` in one transport message, wait for
   the board's next frame; frames are stamped with simulated time, so a rerun sends identical frames;
 * realtime: the stack runs on its own 1 ms timer on the latest frame received, commands are sent at once,
-  the heartbeat every ``heartbeat_s``; period jitter, compute time and overruns are measured.
+  the heartbeat every ``heartbeat_s``; period jitter, compute time and overruns are measured. The controller's
+  slower task (the thesis controllers' motion step, ``controllers.base.SlowTask``) runs in a worker thread
+  beside the 1 ms periods, one SCHED_FIFO priority below them; its compute time and late steps are counted.
 
 The controller stops with a clear error (exit 1) when the board's frames stop for ``frame_timeout_s`` (lockstep:
 and the plant process is gone, or silent for ``stall_limit_s``).
@@ -20,7 +22,9 @@ watchdog puts the machine in its safe state.
 
 from __future__ import annotations
 
+import os
 import sys
+import threading
 import time
 
 import numpy as np
@@ -86,8 +90,10 @@ class ControllerNode(Node):
         self.io_faults = TimingFaults(self.faults, spec.seed, loop="io")
         self.events: list[dict] = []
         self.mode_switches = 0
+        self._timing_lock = threading.Lock()            # the motion hook runs in the slow task's worker
         self.stack = ControllerStack(spec, P, self.io, home=trajectory_of(spec, P)(0.0), io_period=self.dt,
-                                     step_hook=self._motion_hook, declare=self._declare)
+                                     step_hook=self._motion_hook, declare=self._declare,
+                                     threaded=not self.lockstep)
         self.n = self.stack.n_periods
         self.hb_every = max(1, int(round(cfg.heartbeat_s / self.dt)))
         self.loop_layout = C.STANDARD[C.LOOP].layout
@@ -111,14 +117,16 @@ class ControllerNode(Node):
         tf = self.timing_faults
         if not tf.faults:
             return True
-        if not self.lockstep:
-            delay = tf.delay_s(t)
-            if delay > 0.0:
-                time.sleep(delay)
-        return not tf.skip_step(t)
+        with self._timing_lock:
+            delay = 0.0 if self.lockstep else tf.delay_s(t)
+            skip = tf.skip_step(t)
+        if delay > 0.0:
+            time.sleep(delay)
+        return not skip
 
     def _fault_events(self) -> None:
-        evs = self.timing_faults.take_events() + self.io_faults.take_events()
+        with self._timing_lock:
+            evs = self.timing_faults.take_events() + self.io_faults.take_events()
         flt = self.io.link.tx_filter
         if flt is not None:
             evs += flt.take_events()
@@ -166,6 +174,10 @@ class ControllerNode(Node):
                     self._lockstep()
                 else:
                     self.scheduling = realtime_priority(max(0, self.cfg.rt_priority - 10))
+                    self._slow_tasks_below()
+                    # a thread waiting for the GIL has its holder drop it after this interval (default 5 ms):
+                    # the 1 ms period waits at most this long for a Python part of the motion step
+                    sys.setswitchinterval(1e-4)
                     with realtime_loop():
                         self._realtime()
             finally:
@@ -176,6 +188,19 @@ class ControllerNode(Node):
             raise
         finally:
             self.finish()
+
+    def _slow_tasks_below(self) -> None:
+        """The slow tasks' worker threads one SCHED_FIFO priority below the 1 ms loop (when it has SCHED_FIFO):
+        a motion step never preempts a period."""
+        try:
+            if os.sched_getscheduler(0) != os.SCHED_FIFO:
+                return
+            prio = os.sched_getparam(0).sched_priority
+            for task in self.stack.ctx.tasks:
+                if task.thread is not None:
+                    os.sched_setscheduler(task.thread.native_id, os.SCHED_FIFO, os.sched_param(max(1, prio - 1)))
+        except (AttributeError, OSError):
+            return
 
     def _slow_io_start(self) -> None:
         """Board identification and the prime mover drive's status on the Modbus slow I/O, when the board has
@@ -261,6 +286,8 @@ class ControllerNode(Node):
         def p99(x):
             return float(np.percentile(np.abs(x), 99)) if len(x) else None
 
+        steps = [c * 1e6 for task in self.stack.ctx.tasks for c in task.compute_s]
+
         return {
             "status": self.status, "periods": int(self.k), "sim_s": self.k * self.dt,
             "loop_wall_s": getattr(self, "loop_wall_s", None),
@@ -272,7 +299,9 @@ class ControllerNode(Node):
             "timing": {"period_jitter_us_p99": p99(tm["jitter_us"]), "compute_us_p99": p99(tm["compute_us"]),
                        "compute_us_mean": float(np.mean(tm["compute_us"])) if tm["compute_us"] else None,
                        "wait_us_mean": float(np.mean(tm["wait_us"])) if tm["wait_us"] else None,
-                       "wait_us_p99": p99(tm["wait_us"]), "overruns": tm["overruns"]},
+                       "wait_us_p99": p99(tm["wait_us"]), "overruns": tm["overruns"],
+                       "motion_step_us_p50": float(np.median(steps)) if steps else None,
+                       "motion_step_us_p99": p99(steps)},
             "board": getattr(self, "identity", None),
             "slow_io": {"drive": getattr(self, "drive", None), "temperatures_C": getattr(self, "temperatures", None)},
             "events": self.events,
@@ -283,6 +312,11 @@ class ControllerNode(Node):
 
     def finish(self) -> None:
         try:
+            try:
+                self.stack.ctx.close_tasks()             # the worker's last step done before the result
+            except Exception as exc:
+                if self.status == "ok":
+                    self.status = f"{type(exc).__name__}: {exc}"
             write_result(self.cfg, "controller", self.result(), self.session, wrap_up_s(2.0))
             ran_to_end = self.k >= self.n and self.status == "ok"
             if not self.rec.finish(wrap_up_s(10.0 if self.lockstep else 2.0), ran_to_end):
