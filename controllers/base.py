@@ -186,7 +186,7 @@ class Channel:
 class _Job:
     """One submitted step of a ``SlowTask``: period ``k``, its time ``t``, the period it is due at, the result."""
 
-    __slots__ = ("k", "t", "snapshot", "due", "done", "ran", "result", "error")
+    __slots__ = ("done", "due", "error", "k", "ran", "result", "snapshot", "t")
 
     def __init__(self, k: int, t: float, snapshot: Any, due: int):
         self.k, self.t, self.snapshot, self.due = k, t, snapshot, due
@@ -209,7 +209,9 @@ class SlowTask:
 
     The bench runs the step (``Context.threaded``). Inline (lockstep, in-process, ``hil rerun``): computed at
     ``submit`` and held until period k + delay, so the run is deterministic and applies every result at the
-    period a realtime run aims at. In a worker thread (the realtime controller process): the step runs
+    period a realtime run aims at. In a worker thread (the realtime controller process): the bench hands the
+    submitted step to the worker when its period's work is done (``Context.release_tasks``: the step starts
+    while the period's thread sleeps, and takes the GIL from it only between its numba calls); the step runs
     beside the 1 ms periods, and its result is applied at k + delay or, when it is not ready by then, at the
     first period after it is, counted as a late step (``late_motion_steps`` in the run's counts). delay 0 is
     inline in every runner (the step blocks its period, as on one processor).
@@ -220,11 +222,12 @@ class SlowTask:
     (worker). ``compute_s``: the wall time of each step [s].
     """
 
-    def __init__(self, ctx: "Context", step: Callable[[float, Any], Any], every: int, delay: int, name: str):
+    def __init__(self, ctx: Context, step: Callable[[float, Any], Any], every: int, delay: int, name: str):
         self.ctx, self.step, self.every, self.delay, self.name = ctx, step, every, delay, name
         self.threaded = ctx.threaded and delay > 0
         self.compute_s: list[float] = []
         self._pending: deque[_Job] = deque()
+        self._held: list[_Job] = []
         self._error: BaseException | None = None
         ctx.steps.setdefault("late_motion_steps", 0)
         self.thread = None
@@ -242,12 +245,18 @@ class SlowTask:
         job = _Job(k, k * self.ctx.dt_s, snapshot, k + self.delay)
         self._pending.append(job)
         if self.threaded:
-            self._jobs.put(job)
+            self._held.append(job)
             return
         self._run(job)
         if job.error is not None:
             self._pending.pop()
             raise job.error
+
+    def release(self) -> None:
+        """The steps submitted since the last call to the worker (the bench, after its period's work)."""
+        for job in self._held:
+            self._jobs.put(job)
+        self._held.clear()
 
     def due(self, k: int):
         """The result to apply in period ``k``: the newest ready one due by then (None: none)."""
@@ -270,7 +279,7 @@ class SlowTask:
                 job.result = self.step(job.t, job.snapshot)
                 self.compute_s.append(time.perf_counter() - t0)
                 job.ran = True
-        except Exception as exc:
+        except Exception as exc:                # noqa: BLE001 - the step's error raises in the period
             job.error = exc
         job.snapshot = None
         job.done = True
@@ -282,6 +291,7 @@ class SlowTask:
     def close(self) -> None:
         """Stop the worker (after the step it runs); a step's error not raised yet by ``due`` raises here."""
         if self.thread is not None:
+            self.release()
             self._jobs.put(None)
             self.thread.join()
             self.thread = None
@@ -352,11 +362,11 @@ class Context:
         every_s = self.motion_dt_s if every_s is None else every_s
         what = "latency_s" if latency_s is not None else "control.rates.motion_latency_s"
         latency_s = self.machine["control"]["rates"]["motion_latency_s"] if latency_s is None else latency_s
-        every = int(round(every_s / self.dt_s))
+        every = round(every_s / self.dt_s)
         if not (every >= 1 and abs(every * self.dt_s - every_s) < 1e-9):
             raise ControllerError(f"every_s: must be a whole number of I/O periods ({self.dt_s:g} s) (controller "
                                   f"{self.name}, slow task {name!r}), got {every_s!r}")
-        delay = int(round(latency_s / self.dt_s)) if math.isfinite(latency_s) else -1
+        delay = round(latency_s / self.dt_s) if math.isfinite(latency_s) else -1
         if not (0 <= delay <= every and abs(delay * self.dt_s - latency_s) < 1e-9):
             raise ControllerError(f"{what}: must be a whole number of I/O periods ({self.dt_s:g} s) from 0 to the "
                                   f"task's period {every_s:g} s (controller {self.name}, slow task {name!r}), "
@@ -365,13 +375,19 @@ class Context:
         self.tasks.append(task)
         return task
 
+    def release_tasks(self) -> None:
+        """Hand the steps submitted in this period to the slow tasks' workers (the bench, after the period)."""
+        for task in self.tasks:
+            if task.threaded:
+                task.release()
+
     def close_tasks(self) -> None:
         """Stop the slow tasks' workers (the bench, at the end of the run)."""
         errors = []
         for task in self.tasks:
             try:
                 task.close()
-            except Exception as exc:
+            except Exception as exc:            # noqa: BLE001 - every task stopped, then the first error
                 errors.append(exc)
         if errors:
             raise errors[0]

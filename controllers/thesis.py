@@ -42,9 +42,10 @@ def lowest_natural_frequency(P: dict, m_load: float = 200.0) -> float:
 @dataclass(frozen=True)
 class MotionResult:
     """What a motion step hands the I/O period: the step's time, the position reference it tracked and the
-    measured positions and velocities it ran on, the position controller's velocity command, the valve controller's output and from it the valve
-    commands (``on``: the 48 DVS valves; ``spool``: the proportional valves), the supply pressure references
-    and flow estimates of the lines, the target and actual modes."""
+    measured positions and velocities it ran on, the position controller's velocity command, the valve
+    controller's output and from it the valve commands (``on``: the 48 DVS valves; ``spool``: the
+    proportional valves), the supply pressure references and flow estimates of the lines, the target and
+    actual modes."""
 
     t: float
     x_ref: np.ndarray

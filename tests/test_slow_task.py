@@ -86,10 +86,13 @@ def test_in_the_worker_a_result_ready_in_time_is_applied_at_k_plus_d_and_a_late_
     task = ctx.slow_task(step)
     assert task.threaded and task.thread.is_alive()
     task.submit(0, "on time")
+    assert task.due(0) is None and not finished.is_set()                     # held until the period is done
+    ctx.release_tasks()
     finished.wait()
     assert [task.due(k) for k in range(6)] == [None] * 5 + ["on time"]
     finished.clear()
     task.submit(20, "held")
+    ctx.release_tasks()
     assert [task.due(k) for k in range(20, 30)] == [None] * 10               # due at 25, still computing
     release.set()
     finished.wait()

@@ -175,9 +175,6 @@ class ControllerNode(Node):
                 else:
                     self.scheduling = realtime_priority(max(0, self.cfg.rt_priority - 10))
                     self._slow_tasks_below()
-                    # a thread waiting for the GIL has its holder drop it after this interval (default 5 ms):
-                    # the 1 ms period waits at most this long for a Python part of the motion step
-                    sys.setswitchinterval(1e-4)
                     with realtime_loop():
                         self._realtime()
             finally:
@@ -275,6 +272,7 @@ class ControllerNode(Node):
                 tm["overruns"] += 1
             self._publish(k, row)
             self._progress(k)
+            stack.ctx.release_tasks()             # a motion step submitted in this period starts now
         self.k = self.n
         io.link.heartbeat(STOPPING)
 
