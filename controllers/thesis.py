@@ -229,7 +229,7 @@ class ThesisController(Controller):
 
 def _frozen(signals):
     """A copy of an actuator's MBC signals (``ActuatorSignals``) for a motion step: what the step reads (the
-    filtered pressures and velocity, the NL-filtered load force) as of now, apart from later updates."""
+    filtered pressures and velocity, the NL-filtered load force) at the step's period, apart from later updates."""
     snap = copy.copy(signals)
     snap.raw = signals.raw.copy()
     snap.filtered = signals.filtered.copy()

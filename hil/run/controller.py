@@ -272,7 +272,7 @@ class ControllerNode(Node):
                 tm["overruns"] += 1
             self._publish(k, row)
             self._progress(k)
-            stack.ctx.release_tasks()             # a motion step submitted in this period starts now
+            stack.ctx.release_tasks()             # a motion step submitted in this period starts here
         self.k = self.n
         io.link.heartbeat(STOPPING)
 
@@ -312,7 +312,7 @@ class ControllerNode(Node):
         try:
             try:
                 self.stack.ctx.close_tasks()             # the worker's last step done before the result
-            except Exception as exc:
+            except Exception as exc:                     # noqa: BLE001 - a motion step's error is the run's
                 if self.status == "ok":
                     self.status = f"{type(exc).__name__}: {exc}"
             write_result(self.cfg, "controller", self.result(), self.session, wrap_up_s(2.0))
