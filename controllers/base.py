@@ -211,8 +211,8 @@ class SlowTask:
     ``submit`` and held until period k + delay, so the run is deterministic and applies every result at the
     period a realtime run aims at. In a worker thread (the realtime controller process): the bench hands the
     submitted step to the worker when its period's work is done (``Context.release_tasks``: the step starts
-    while the period's thread sleeps, and takes the GIL from it only between its numba calls); the step runs
-    beside the 1 ms periods, and its result is applied at k + delay or, when it is not ready by then, at the
+    while the period's thread sleeps, and a period waking meanwhile waits for the GIL at most one Python
+    stretch of the step between its numba calls, which release it); the step runs beside the 1 ms periods, and its result is applied at k + delay or, when it is not ready by then, at the
     first period after it is, counted as a late step (``late_motion_steps`` in the run's counts). delay 0 is
     inline in every runner (the step blocks its period, as on one processor).
 
@@ -228,7 +228,6 @@ class SlowTask:
         self.compute_s: list[float] = []
         self._pending: deque[_Job] = deque()
         self._held: list[_Job] = []
-        self._error: BaseException | None = None
         ctx.steps.setdefault("late_motion_steps", 0)
         self.thread = None
         if self.threaded:
@@ -411,7 +410,8 @@ class Controller(ABC):
     Declarations (class attributes): ``valves`` the valves it drives ('dvs' or 'proportional'; a controller
     whose valves follow its parameters overrides ``valves_for``), ``dvs_compensator`` True when it needs
     the plant's ideal pressure compensators ahead of the DVS (the emulated proportional valve of 6.1.5),
-    ``params_schema`` its parameters (name -> ``Param``; None: any table, unchecked).
+    ``params_schema`` its parameters (name -> ``Param``; None: any table, unchecked). A slower step beside
+    the I/O period (the thesis's motion control) is a ``ctx.slow_task`` (``SlowTask``).
 
     Reported signals (two actuators, lift and tilt), for the '/loop' record: ``x_ref`` the position
     reference it tracks [m] (None: the scenario's reference at t, which the bench then measures tracking
