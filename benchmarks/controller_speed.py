@@ -36,23 +36,24 @@ def timed_loop(times: list) -> ClosedLoop:
 
 def split_times(controller: str, supply: str) -> tuple[np.ndarray, np.ndarray]:
     """Per period the compute time of a thesis controller's 1 ms path alone (its ``period`` less the motion
-    step run inline in it) and per motion step the step's time [us], over a medium circle in-process."""
+    step run inline in it) and per motion step the step's time [us], over a medium circle in-process: the
+    thread's CPU time, so that what else runs on a shared machine does not count."""
     loop = ClosedLoop(RunSpec(controller=controller, supply=supply, load_kg=100.0, speed="medium"))
     ctl = loop.stack.controller
     period, step = ctl.period, ctl.motion.step
     fast, steps = [], []
 
     def timed_step(t, snapshot):
-        t0 = time.perf_counter()
+        t0 = time.thread_time()
         out = step(t, snapshot)
-        steps.append(time.perf_counter() - t0)
+        steps.append(time.thread_time() - t0)
         return out
 
     def timed_period(k):
         n = len(steps)
-        t0 = time.perf_counter()
+        t0 = time.thread_time()
         period(k)
-        fast.append(time.perf_counter() - t0 - (steps[-1] if len(steps) > n else 0.0))
+        fast.append(time.thread_time() - t0 - (steps[-1] if len(steps) > n else 0.0))
 
     ctl.motion.step, ctl.period = timed_step, timed_period
     loop.run()
@@ -60,12 +61,12 @@ def split_times(controller: str, supply: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 def print_split() -> None:
-    """The 1 ms path and the motion step of the five thesis controllers, p50 / p99 [us]."""
+    """The 1 ms path and the motion step of the five thesis controllers, p50 / p99 of the CPU time [us]."""
     for controller, supply in (("mbc_orig", "independent"), ("mbc_two_act", "common"),
                                ("mbc_pres_tank", "independent"), ("emulated_prop", "independent"),
                                ("proportional", "common")):
         fast, steps = split_times(controller, supply)
-        print(f"{controller:<14} 1 ms path per period p50 {np.median(fast):5.0f} us, p99 {np.percentile(fast, 99):5.0f} "
+        print(f"{controller:<14} CPU: 1 ms path per period p50 {np.median(fast):5.0f} us, p99 {np.percentile(fast, 99):5.0f} "
               f"us; motion step p50 {np.median(steps):5.0f} us, p99 {np.percentile(steps, 99):5.0f} us "
               f"({steps.size} steps)")
 
