@@ -11,6 +11,7 @@ import pytest
 
 from controllers.base import Context, ControllerError, Reference
 from hil.lockstep import ClosedLoop, RunSpec
+from hil.stack import ControllerStack
 from machine import params
 
 P = params.load()
@@ -134,3 +135,28 @@ def test_the_thesis_controllers_valve_commands_follow_each_motion_step_d_periods
         board.commit()
     assert changed and all(k % ctl.every == d for k in changed)       # the DVS switch only d after a step
     assert ctl._applied_at == stack.n_periods - ctl.every + d
+
+
+def test_a_worker_that_is_never_late_gives_the_inline_run_bit_for_bit():
+    spec = RunSpec(controller="mbc_orig", load_kg=100.0, duration_s=1.5)
+
+    def run(threaded):
+        loop = ClosedLoop(spec, P)
+        stack = ControllerStack(spec, P, loop.io, home=loop.traj(0.0), io_period=loop.plant.io_period,
+                                threaded=threaded)
+        task = stack.controller.motion
+        assert task.threaded == threaded
+        rows = []
+        for k in range(stack.n_periods):
+            rows.append(stack.period(k).copy())
+            stack.ctx.release_tasks()
+            while threaded and task._pending and not task._pending[-1].done:   # the worker keeps up
+                threading.Event().wait(1e-4)
+            loop.board.step()
+            loop.board.commit()
+        stack.close()
+        return np.array(rows), stack.counts()
+
+    inline, worker = run(False), run(True)
+    assert np.array_equal(inline[0], worker[0])
+    assert inline[1] == worker[1] == {"motion_steps": 75, "skipped_steps": 0, "late_motion_steps": 0}
