@@ -134,9 +134,9 @@ def full_stack(duration: float | None, realtime: bool = False, record: bool = Tr
 
 
 def _split(ct: dict) -> tuple[float | None, float | None]:
-    """The controller's 1 ms path and its motion step, p99 compute [us], when the controller reports them
-    apart (keys ``io_compute_us_p99`` / ``motion_compute_us_p99`` of its timing); else None."""
-    return ct.get("io_compute_us_p99"), ct.get("motion_compute_us_p99")
+    """The controller's 1 ms path (its period thread's compute) and its motion step in the slow task's worker
+    (wall time), p99 [us], from its timing in controller.json; None where it has none (no slow task)."""
+    return ct.get("compute_us_p99"), ct.get("motion_step_us_p99")
 
 
 def summary_table(rows) -> str:
@@ -261,7 +261,7 @@ def main(argv=None) -> int:
             ("realtime: controller compute p99 per period [us]", f"{comp:.0f}", "<= 300", comp <= 300.0),
             ("  of it the 1 ms path p99 [us]", "n/a" if io_p99 is None else f"{io_p99:.0f}",
              "(motion-step split)", None),
-            ("  of it the 20 ms motion step p99 [us]", "n/a" if motion_p99 is None else f"{motion_p99:.0f}",
+            ("  the motion step beside it, p99 wall [us]", "n/a" if motion_p99 is None else f"{motion_p99:.0f}",
              "(motion-step split)", None)]
         whole = {k: v / tm["sim_s"] for k, v in cpu.items()}
         for role in ("plant", "controller", "recorder"):

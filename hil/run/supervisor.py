@@ -373,6 +373,8 @@ class Supervisor:
                        "overruns": pt.get("overruns", 0),
                        "controller_jitter_us_p99": ct.get("period_jitter_us_p99"),
                        "controller_compute_us_p99": ct.get("compute_us_p99"),
+                       "controller_motion_step_us_p99": ct.get("motion_step_us_p99"),
+                       "late_motion_steps": ctl.get("late_motion_steps"),
                        "controller_overruns": ct.get("overruns", 0),
                        "scheduling": {"plant": plant.get("scheduling"), "controller": ctl.get("scheduling")},
                        "cpu_s": {r: self._result(r).get("cpu_s") for r in ROLES}},
