@@ -8,12 +8,21 @@ both to and from the same line) minimising the predicted supply line pressure er
     |p_err| = | p_ref - p - (dV_est + dV_mode) / C_h |
 
 where dV_est holds the volumes of the strokes still in progress (linear in shaft angle) and the
-actuator flow estimate (from the valve controllers: the feedforward) over the new stroke. The chosen
-modes become port valve windows in shaft angle: the line valve of a pumping stroke opens once the
-chamber is pre-compressed to the line pressure, the suction valve once it is decompressed, and every
-edge is advanced by the valve delay (section 5.5: "correct valve timing ... pre-compression and pressure
-release ... compensate for valve delays"). The windows are what the DHPMS board executes (50 us board
-in the lab, 4.4); this module is a pure algorithm: no I/O.
+actuator flow estimate (from the valve controllers: the feedforward) until the new stroke ends. The
+chosen modes become port valve windows in shaft angle (section 5.5: "correct valve timing ... to optimize
+pre-compression and pressure release times and to compensate for valve delays"). At every dead centre
+the chamber passes from the port of the ending stroke to the port of the next one, and the piston itself
+brings it to the next port's pressure, so that no compressed oil is throttled:
+
+* the pressure must change the way the piston moves after the dead centre (rise after BDC, fall after
+  TDC): the next port opens late, once the chamber is pre-compressed (or decompressed) to its pressure;
+* it must change the other way (fall at BDC: motoring, or transforming from a high line to a low one;
+  rise at TDC): the ending stroke's port closes early, so that the chamber is released (or
+  pre-compressed) by the piston's motion before the dead centre, and the next port opens at it.
+
+Both angles come from eq. 8 and the oil's density law (``plant_rt.fluid``: W = V (1 + p/B) per node) with
+the dead volume and bulk modulus of machine/data; every edge is advanced by the valve delay. The windows
+are what the DHPMS board executes (50 us board in the lab, 4.4); this module is a pure algorithm: no I/O.
 """
 
 from __future__ import annotations
@@ -55,8 +64,16 @@ class DHPMSController:
         if common_supply:
             self.c_h[:] = 2.0 * vline / self.bulk
         self.t_lead = pv["delay_s"] + 0.5 * pv["move_s"]          # valve delay compensation
-        self.decision_lead = math.radians(cfg["decision_lead_deg"])
         self.min_gap = math.radians(cfg["min_gap_deg"])
+        self.pressure_release = bool(cfg["pressure_release"])
+        # a decision comes early enough for the widest timing angle a line can need (at its relief pressure)
+        p_top = P["supply"]["relief"]["crack_Pa"]
+        self.timing_reserve = max(self.transition_angle(p_top, 0.0, "bdc"), self.transition_angle(0.0, p_top, "tdc"))
+        self.decision_lead = math.radians(cfg["decision_lead_deg"]) + self.timing_reserve
+        if self.decision_lead >= TWO_PI / self.n:
+            raise ValueError(f"dhpms_control.decision_lead_deg: {cfg['decision_lead_deg']} deg + the "
+                             f"{math.degrees(self.timing_reserve):.1f} deg of pre-compression at the relief "
+                             f"pressure must stay below the {360 / self.n:.0f} deg between decisions")
         self.phase = TWO_PI * np.arange(self.n) / self.n          # eq. 8 phase shifts
         self.cmd = PortCommand()
         # each piston: (port of the stroke in progress, shaft angle where it started, 'pump'|'suck')
@@ -65,8 +82,11 @@ class DHPMSController:
         self.stroke_start = np.zeros(self.n)
         self.deliver = np.full(self.n, T)                        # port of each piston's delivery stroke
         self.suck = np.full(self.n, T)                           # port of its suction stroke
-        self.t_x = np.zeros(self.n)                               # pre-compression angle after BDC
-        self.t_s = np.zeros(self.n)                               # decompression angle after TDC
+        # per piston and dead centre: the ending port closes `close` before it, the next opens `open` after
+        self.bdc_close = np.zeros(self.n)
+        self.bdc_open = np.zeros(self.n)
+        self.tdc_close = np.zeros(self.n)
+        self.tdc_open = np.zeros(self.n)
         self._last_theta: float | None = None
         self.decisions = 0
         self.last_modes: tuple[int, int] = (T, T)
@@ -78,17 +98,49 @@ class DHPMSController:
         """Shaft angle of piston i's bottom dead centre (eq. 8: sin(theta + phase) = -1)."""
         return (1.5 * math.pi - self.phase[i]) % TWO_PI
 
-    def _precompression_angle(self, dp: float, volume: float) -> float:
-        """Crank angle from a dead centre over which the piston displaces C dp (pressure change dp)."""
-        dv = volume / self.bulk * dp
+    def transition_angle(self, p_from: float, p_to: float, dead_centre: str) -> float:
+        """Crank angle [rad] over which the piston alone takes the closed chamber from p_from (the ending
+        stroke's port) to p_to (the next one's) at a dead centre ('bdc' or 'tdc'), gauge pressures [Pa].
+
+        The chamber holds W = V (1 + p/B) (plant_rt.fluid); at the dead centre its volume is V_dc (V0 + V_disp
+        at BDC, V0 at TDC), and eq. 8 displaces V_disp (1 - cos a)/2 over an angle a either side of it.
+        On either side, the chamber at the dead centre holds the low pressure at BDC (its largest volume)
+        and the high one at TDC, so the volume to displace is V_dc |p_dc - p_away| / (B + p_away).
+        """
+        if dead_centre == "bdc":
+            v_dc, p_dc, p_away = self.v0 + self.v_disp, min(p_from, p_to), max(p_from, p_to)
+        else:
+            v_dc, p_dc, p_away = self.v0, max(p_from, p_to), min(p_from, p_to)
+        dv = v_dc * abs(p_dc - p_away) / (self.bulk + p_away)
         ratio = 1.0 - 2.0 * dv / self.v_disp
         if ratio <= -1.0:
             return math.pi
-        return math.acos(max(-1.0, min(1.0, ratio)))
+        return math.acos(min(1.0, ratio))
+
+    def _edges(self, p_from: float, p_to: float, dead_centre: str) -> tuple[float, float]:
+        """(close before, open after) the dead centre [rad] for the passage from p_from to p_to.
+
+        After BDC the volume falls, after TDC it grows: a change that way is made after the dead centre by
+        opening the next port late (pre-compression, decompression); a change the other way before it, by
+        closing the ending port early (pressure release at BDC, pre-compression at TDC). The two edges
+        are at least ``min_gap`` apart (no cross-flow between ports).
+        """
+        rising = p_to > p_from
+        angle = self.transition_angle(p_from, p_to, dead_centre)
+        after = rising if dead_centre == "bdc" else not rising
+        if after or not self.pressure_release:
+            close, open_ = 0.0, (angle if after else 0.0)
+        else:
+            close, open_ = angle, 0.0
+        if close + open_ < self.min_gap:
+            open_ = self.min_gap - close
+        return close, open_
 
     # ---------------------------------------------------------------- control law
-    def choose(self, p: np.ndarray, p_ref: np.ndarray, q_est: np.ndarray, theta: float, omega: float) -> tuple[int, int]:
-        """Eq. 4 over the seven combinations of Table 4; returns (pumping port, suction port)."""
+    def choose(self, p: np.ndarray, p_ref: np.ndarray, q_est: np.ndarray, theta: float, omega: float,
+               horizon: float | None = None) -> tuple[int, int]:
+        """Eq. 4 over the seven combinations of Table 4; returns (pumping port, suction port). ``horizon``:
+        the shaft angle from ``theta`` to the end of the strokes being decided (default half a turn)."""
         dv_est = np.zeros(2)
         for i in range(self.n):                                    # strokes in progress, linear extrapolation
             port = self.stroke_port[i]
@@ -97,7 +149,7 @@ class DHPMSController:
             done = ((theta - self.stroke_start[i]) % TWO_PI) / math.pi
             remaining = max(0.0, 1.0 - done) * self.v_disp
             dv_est[port] += remaining if self.stroke_kind[i] == "pump" else -remaining
-        t_stroke = math.pi / max(omega, 1e-6)
+        t_stroke = (math.pi if horizon is None else horizon) / max(omega, 1e-6)
         dv_est -= q_est * t_stroke                                 # actuator flow until the stroke ends
         best, best_err = (T, T), math.inf
         for pump, suck in COMBINATIONS:
@@ -130,8 +182,9 @@ class DHPMSController:
             decide_at = (self.bdc(i) - self.decision_lead) % TWO_PI
             if 0.0 < (decide_at - last) % TWO_PI <= swept:
                 pumping, suction = i, (i + self.n // 2) % self.n
+                to_bdc = (self.bdc(i) - theta) % TWO_PI
                 pump, suck = self.choose(np.asarray(p_line, float), np.asarray(p_ref, float),
-                                         np.asarray(q_est, float), theta, omega)
+                                         np.asarray(q_est, float), theta, omega, horizon=to_bdc + math.pi)
                 self._schedule(pumping, pump, "pump", p_line, p_tank, omega)
                 self._schedule(suction, suck, "suck", p_line, p_tank, omega)
                 self.last_modes = (pump, suck)
@@ -143,37 +196,36 @@ class DHPMSController:
         """Plan piston i's stroke that starts at its next dead centre and rewrite its three valve windows.
 
         A piston's revolution is a delivery stroke [BDC, TDC) on port X and a suction stroke [TDC, BDC) on
-        port S. X opens once the chamber is pre-compressed from p_S to p_X (only possible if p_X > p_S: the
-        volume falls), S once it is decompressed from p_X to p_S (only if p_S < p_X); both close at the
-        dead centre; every edge is advanced by the valve delay. X == S keeps that valve open throughout.
+        port S. At BDC the chamber passes from p_S to p_X, at TDC from p_X to p_S (``_edges``); the passage
+        at the coming dead centre uses the new port, the one at the following dead centre the port of
+        the stroke after it as far as it is known (the same as the present one; the next decision
+        rewrites it). Every edge is advanced by the valve delay. X == S keeps that valve open throughout.
         """
         pressure = {A: p_line[0], B: p_line[0] if self.common else p_line[1], T: p_tank}
         bdc = self.bdc(i)
         tdc = (bdc + math.pi) % TWO_PI
         if kind == "pump":
             self.deliver[i] = port
-            dp = pressure[port] - pressure[self.suck[i]]
-            self.t_x[i] = self._precompression_angle(dp, self.v0 + self.v_disp) if dp > 0 else 0.0
             start = bdc
         else:
             self.suck[i] = port
-            dp = pressure[self.deliver[i]] - pressure[port]
-            self.t_s[i] = self._precompression_angle(dp, self.v0) if dp > 0 else 0.0
             start = tdc
+        x, sp = self.deliver[i], self.suck[i]
+        self.bdc_close[i], self.bdc_open[i] = self._edges(pressure[sp], pressure[x], "bdc")
+        self.tdc_close[i], self.tdc_open[i] = self._edges(pressure[x], pressure[sp], "tdc")
         lead = omega * self.t_lead
         m = self.cmd
-        x, sp = self.deliver[i], self.suck[i]
         for j in (A, B, T):
             m.mode[3 * i + j] = 0.0
         if x == sp:
             m.mode[3 * i + x] = 1.0
         else:
             m.mode[3 * i + x] = 2.0
-            m.on[3 * i + x] = (bdc + max(self.t_x[i], self.min_gap) - lead) % TWO_PI
-            m.off[3 * i + x] = (tdc - lead) % TWO_PI
+            m.on[3 * i + x] = (bdc + self.bdc_open[i] - lead) % TWO_PI
+            m.off[3 * i + x] = (tdc - self.tdc_close[i] - lead) % TWO_PI
             m.mode[3 * i + sp] = 2.0
-            m.on[3 * i + sp] = (tdc + max(self.t_s[i], self.min_gap) - lead) % TWO_PI
-            m.off[3 * i + sp] = (bdc - lead) % TWO_PI
+            m.on[3 * i + sp] = (tdc + self.tdc_open[i] - lead) % TWO_PI
+            m.off[3 * i + sp] = (bdc - self.bdc_close[i] - lead) % TWO_PI
         self.stroke_port[i] = port
         self.stroke_kind[i] = kind
         self.stroke_start[i] = start

@@ -65,6 +65,54 @@ def test_holds_a_line_against_a_consumer():
 
 
 def test_common_supply_holds_the_joined_lines():
-    tr, p, _ = run((7e6, 7e6), p0=(4e6, 4e6), common=True, periods=500, leak=(1e-4 / 7e6, 0.0))
-    assert np.abs(tr[-100:, 0] - 7e6).max() <= 0.5 * STROKE_DP * 0.5 + 0.1e6    # twice the capacitance
+    tr, p, ctl = run((7e6, 7e6), p0=(4e6, 4e6), common=True, periods=500, leak=(1e-4 / 7e6, 0.0))
+    # half a stroke on twice the capacitance, and the consumer the controller does not know, which drains
+    # the line over the decision lead (taken before the dead centre for the pre-compression angles)
+    unknown = 1e-4 * ctl.decision_lead / (1000 * math.pi / 30) / (2 * C_H)
+    assert np.abs(tr[-100:, 0] - 7e6).max() <= 0.5 * STROKE_DP * 0.5 + unknown + 0.1e6
     assert np.array_equal(tr[:, 0], tr[:, 1])
+
+
+def motoring(release: bool, revolutions: int = 5, p_line: float = 10e6):
+    """Every piston motoring from line A (held at p_line by a large volume) to the tank; the DHPMS valve
+    loss accounts [J] over ``revolutions`` after two revolutions of settling, and the plant."""
+    from plant_rt.fluid import oil_for_pressure
+    p = Plant(PlantConfig(line_gauge_Pa=p_line, dhpms_losses=False))
+    p.prm[L.P_V_LINE] = 1e3 * P["supply"]["lines"]["volume_m3"]
+    p.s[L.S_W_LINE] = oil_for_pressure(p_line, p.prm[L.P_V_LINE], 0.0, p.prm[L.P_BULK])[0]
+    ctl = DHPMSController(P, common_supply=False)
+    ctl.pressure_release = release
+    # the ports of a passage without release at least the valve movement (3 deg) + 1 deg apart: no cross-flow
+    ctl.min_gap = max(ctl.min_gap, p.prm[L.P_DH_MOVE] * p.s[L.S_OMEGA] + math.radians(1.0))
+    ref = np.array([0.5 * p_line, p_line])                 # A far above its reference: motor from it
+    per_rev = round(60.0 / P["dhpms"]["shaft"]["speed_rpm"] / p.io_period)
+    start = None
+    for k in range((2 + revolutions) * per_rev):
+        if k == 2 * per_rev:
+            start = p.energy()["losses"]
+        s = p.s
+        if ctl.update(s[L.S_THETA], s[L.S_OMEGA], s[L.S_P_LINE:L.S_P_LINE + 2], ref, np.zeros(2), p.u[L.U_TANK]):
+            p.inputs.dhpms_mode, p.inputs.dhpms_on_angle, p.inputs.dhpms_off_angle = ctl.cmd.mode, ctl.cmd.on, ctl.cmd.off
+        p.step()
+    end = p.energy()["losses"]
+    assert ctl.last_modes == (2, 0)                        # pumping to T, suction from A
+    return {k: end[k] - start[k] for k in ("dhpms_valves_A", "dhpms_valves_T", "dhpms_valves_B")}, p
+
+
+def test_pressure_release_saves_the_compressed_oil_of_a_motoring_stroke():
+    # Motoring from A: a chamber fills from A (TDC -> BDC) and empties to the tank (BDC -> TDC). Without
+    # release the tank valve opens at BDC on V0 + V_disp of oil at p_A, and the A valve at TDC on V0 of oil
+    # at p_T: each throttles the oil's compression energy V dp^2 / (2 B), booked at that port. With
+    # release the A valve closes before BDC and the T valve before TDC, and the piston does the change.
+    n_rev = 5
+    plain, plant = motoring(False, n_rev)
+    released, _ = motoring(True, n_rev)
+    bulk = P["fluid"]["oil"]["bulk_modulus_Pa"]
+    dp = 10e6 - plant.u[L.U_TANK]
+    v0 = P["dhpms"]["pistons"]["dead_volume_m3"]
+    per_piston_rev = {"dhpms_valves_T": (v0 + V_DISP) * dp ** 2 / (2 * bulk), "dhpms_valves_A": v0 * dp ** 2 / (2 * bulk)}
+    for place, e in per_piston_rev.items():
+        saved = plain[place] - released[place]
+        expected = 6 * n_rev * e                            # 35 J at T and 28 J at A for 9.7 MPa
+        assert saved == pytest.approx(expected, rel=0.08), place
+    assert plain["dhpms_valves_B"] == released["dhpms_valves_B"] == 0.0
