@@ -66,6 +66,10 @@ class DHPMSController:
         self.t_lead = pv["delay_s"] + 0.5 * pv["move_s"]          # valve delay compensation
         self.min_gap = math.radians(cfg["min_gap_deg"])
         self.pressure_release = bool(cfg["pressure_release"])
+        strokes = cfg["priority_band_strokes"]
+        if not strokes >= 0.0:
+            raise ValueError(f"dhpms_control.priority_band_strokes must be >= 0 (0: eq. 4 alone); got {strokes}")
+        self.band = strokes * self.v_disp / self.c_h[0] if strokes > 0.0 else math.inf
         # a decision comes early enough for the widest timing angle a line can need (at its relief pressure)
         p_top = P["supply"]["relief"]["crack_Pa"]
         self.timing_reserve = max(self.transition_angle(p_top, 0.0, "bdc"), self.transition_angle(0.0, p_top, "tdc"))
@@ -140,7 +144,14 @@ class DHPMSController:
     def choose(self, p: np.ndarray, p_ref: np.ndarray, q_est: np.ndarray, theta: float, omega: float,
                horizon: float | None = None) -> tuple[int, int]:
         """Eq. 4 over the seven combinations of Table 4; returns (pumping port, suction port). ``horizon``:
-        the shaft angle from ``theta`` to the end of the strokes being decided (default half a turn)."""
+        the shaft angle from ``theta`` to the end of the strokes being decided (default half a turn).
+
+        Two lines: eq. 4 first on the predicted errors limited to +-``band`` (``priority_band_strokes``
+        strokes' pressure step), then on the full errors among the combinations that tie. A line within
+        the band of its reference is so held before the strokes go to a line further off (a reference
+        step of 11 MPa is 14 strokes of charging): the norm alone gives every stroke to the line with
+        the largest error, and a line whose reference is below that error is starved meanwhile.
+        """
         dv_est = np.zeros(2)
         for i in range(self.n):                                    # strokes in progress, linear extrapolation
             port = self.stroke_port[i]
@@ -151,7 +162,7 @@ class DHPMSController:
             dv_est[port] += remaining if self.stroke_kind[i] == "pump" else -remaining
         t_stroke = (math.pi if horizon is None else horizon) / max(omega, 1e-6)
         dv_est -= q_est * t_stroke                                 # actuator flow until the stroke ends
-        best, best_err = (T, T), math.inf
+        best, best_cost = (T, T), (math.inf, math.inf)
         for pump, suck in COMBINATIONS:
             dv_mode = np.zeros(2)
             if pump != T:
@@ -161,10 +172,12 @@ class DHPMSController:
             if self.common:
                 total = dv_est.sum() + dv_mode.sum()
                 err = abs(p_ref[0] - p[0] - total / self.c_h[0])
+                cost = (err, err)
             else:
-                err = float(np.linalg.norm(p_ref - p - (dv_est + dv_mode) / self.c_h))
-            if err < best_err - 1e-9:
-                best, best_err = (pump, suck), err
+                e = p_ref - p - (dv_est + dv_mode) / self.c_h
+                cost = (float(np.linalg.norm(np.clip(e, -self.band, self.band))), float(np.linalg.norm(e)))
+            if cost[0] < best_cost[0] - 1.0 or (cost[0] <= best_cost[0] + 1.0 and cost[1] < best_cost[1] - 1.0):
+                best, best_cost = (pump, suck), cost
         return best
 
     def update(self, theta: float, omega: float, p_line: np.ndarray, p_ref: np.ndarray, q_est: np.ndarray,
