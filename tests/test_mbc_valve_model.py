@@ -170,3 +170,18 @@ def test_vacuum_floor_no_nan():
         assert math.isfinite(q)
         assert all(math.isfinite(z) for z in model_nb(v, p1, p2))
     assert np.isfinite(orifice_flow(np.linspace(-1e6, 1e6, 11), 0.0, 1e-8, 1e-8, 0.5, 0.5, 0.3, 0.3, PATM, DT)).all()
+
+
+def test_model_error_scales_the_models_flow_and_leaves_the_plants():
+    # mbc.model_error: Kv x flow_factor x sqrt(fit density / assumed density); eq. 3 is linear in Kv, so a
+    # DFCU's modelled flow scales by the same factor at every pressure, and the plant's valves stay Appendix B
+    Pe = params.load({"mbc.model_error.flow_factor": 0.8, "mbc.model_error.density_kg_m3": 960.0})
+    factor = 0.8 * math.sqrt(870.0 / 960.0)                  # 0.762
+    exact, off = ValveParams.from_params(P, "tilt"), ValveParams.from_params(Pe, "tilt")
+    assert np.allclose(off.kv1, exact.kv1 * factor) and np.allclose(off.kv2, exact.kv2 * factor)
+    q_exact = ValveModel(exact, PATM, DT).flow(0, 63, 9e6, 4e6)
+    q_off = ValveModel(off, PATM, DT).flow(0, 63, 9e6, 4e6)
+    assert q_off == pytest.approx(factor * q_exact, rel=1e-12)
+    assert Pe["valves"] == P["valves"]
+    with pytest.raises(params.ParameterError, match="mbc.model_error.flow_factor"):
+        params.load({"mbc.model_error.flow_factor": 3.0})

@@ -46,6 +46,17 @@ def tank_notch_names(P: dict) -> tuple[str, str]:
     return ("ATs", "BTs") if zero else ("AT", "BT")
 
 
+def model_error_factor(P: dict) -> float:
+    """Factor on the model's Kv1, Kv2 against Appendix B (mbc.toml [model_error], 5.4.2 Fig. 35):
+    ``flow_factor * sqrt(fit_density / density)``; 1.0 is the exact model of the plant's valves."""
+    me = P["mbc"]["model_error"]
+    f, rho, rho_fit = me["flow_factor"], me["density_kg_m3"], me["fit_density_kg_m3"]
+    for name, v in (("flow_factor", f), ("density_kg_m3", rho), ("fit_density_kg_m3", rho_fit)):
+        if not (math.isfinite(v) and v > 0.0):
+            raise ConfigError(f"mbc.model_error.{name} must be a positive number; got {v!r}")
+    return float(f * math.sqrt(rho_fit / rho))
+
+
 @dataclass(frozen=True)
 class ValveParams:
     """Eq. 3 parameters of the four DFCUs of one actuator, rows PA, AT, PB, BT; columns bit 0..5."""
@@ -74,6 +85,9 @@ class ValveParams:
             arr[key.lower()] = np.ascontiguousarray(rows, dtype=np.float64)
         if np.any(arr["kv1"] <= 0) or np.any(arr["kv2"] <= 0):
             raise ConfigError(f"valves.{actuator}: Kv must be positive")
+        factor = model_error_factor(P)
+        arr["kv1"] = arr["kv1"] * factor
+        arr["kv2"] = arr["kv2"] * factor
         if np.any((arr["b1"] < 0) | (arr["b1"] >= 1) | (arr["b2"] < 0) | (arr["b2"] >= 1)):
             raise ConfigError(f"valves.{actuator}: b must be in [0, 1)")
         return cls(arr["kv1"], arr["kv2"], arr["x1"], arr["x2"], arr["b1"], arr["b2"], sets)
