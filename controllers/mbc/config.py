@@ -126,6 +126,7 @@ class MBCConfig:
     nl_increase_rate: float
     nl_high0: float
     nl_low0: float
+    nl_force: bool  # the Appendix A load-force filter (else the linear low-pass force)
     # motion
     v_start: float
     v_stop: float
@@ -166,6 +167,9 @@ class MBCConfig:
                 f"motion step {dt} s not allowed; allowed: {rates['allowed_motion_steps_s']} (mbc.rates)"
             )
         f = m["filters"]
+        if f["load_force_filter"] not in ("nonlinear", "linear"):
+            raise ConfigError(f"mbc.filters.load_force_filter = {f['load_force_filter']!r}: allowed 'nonlinear', "
+                              "'linear'")
         if f["lowpass_discretisation"] != "tustin":
             raise ConfigError("mbc.filters.lowpass_discretisation: only 'tustin' is implemented")
         pr, dp, mc, s = m["pressure"], m["dp"], m["mode_choice"], m["search"]
@@ -193,6 +197,7 @@ class MBCConfig:
             lp_start_at_first=f["lowpass_start_at_first_sample"],
             nl_rate=f["nl_rate"], nl_increase_rate=f["nl_increase_rate"],
             nl_high0=f["nl_initial_high_N"], nl_low0=f["nl_initial_low_N"],
+            nl_force=f["load_force_filter"] == "nonlinear",
             v_start=m["motion"]["v_start_m_s"], v_stop=m["motion"]["v_stop_m_s"],
             lim_ref=lim(tgt, tgt_t, tgt_o, pmax),
             lim_enter=lim(tgt, tgt_t, tgt_o, pmax - margin),

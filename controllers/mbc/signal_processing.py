@@ -132,7 +132,8 @@ SIGNALS = ("pS", "pT", "pA", "pB", "v")
 
 
 class ActuatorSignals:
-    """1 ms signal processing of one actuator: low-pass of pS, pT, pA, pB, v; NL filter of the load force."""
+    """1 ms signal processing of one actuator: low-pass of pS, pT, pA, pB, v; the load force through the NL filter
+    of Appendix A, or from the low-pass pressures (mbc.filters.load_force_filter = "linear", 6.1)."""
 
     def __init__(self, cfg):
         self.cfg = cfg
@@ -150,7 +151,10 @@ class ActuatorSignals:
         self.raw[:] = (pS, pT, pA, pB, v)
         self.filtered = self.lp.update(self.raw)
         self.F_raw = pA * self.cfg.A_A - pB * self.cfg.A_B
-        self.F = self.nl.update(self.F_raw)
+        if self.cfg.nl_force:
+            self.F = self.nl.update(self.F_raw)
+        else:
+            self.F = self.filtered[2] * self.cfg.A_A - self.filtered[3] * self.cfg.A_B
         self.n += 1
         self.t = t
 

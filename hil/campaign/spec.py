@@ -10,6 +10,8 @@ A campaign is a TOML file (built-ins: ``hil/campaigns/*.toml``, ``hil campaign -
     seeds = [0, 1]               # optional: every combination once per run.seed
     reference = true             # with [[faults]]: also the healthy run (no fault) of each combination
 
+    params_files = ["simulation"]   # parameter overlays of every run, before [set]: machine/data/overlays/NAME.toml
+                                 # or a .toml path (relative to this file), each a table of dotted parameter keys
     [set]                        # overrides of every run: scenario field paths as for --set
     "run.duration_s" = 4.0
 
@@ -57,8 +59,8 @@ except ModuleNotFoundError:  # pragma: no cover
 
 RUNNERS = ("inprocess", "bench")
 REPORTS = ("runs", "table7", "simulation", "faults")
-TOP_FIELDS = ("description", "scenario", "runner", "report", "repeats", "seeds", "reference", "set", "matrix",
-              "runs", "faults")
+TOP_FIELDS = ("description", "scenario", "runner", "report", "repeats", "seeds", "reference", "params_files", "set",
+              "matrix", "runs", "faults")
 HEALTHY = "healthy"
 
 
@@ -154,6 +156,30 @@ def _sets_of(table: dict, where: str) -> tuple[str, ...]:
             out.append(f"{key}={_value_text(v)}")
         except TypeError:
             raise CampaignError(f"{where}.{key}: must be a string, number, boolean or array, got {v!r}") from None
+    return tuple(out)
+
+
+def _overlay_sets(raw: Any, folder: Path | None) -> tuple[str, ...]:
+    """``params_files``: each overlay (machine/data/overlays/NAME.toml, or a .toml path relative to the campaign
+    file) as ``params.KEY=VALUE`` overrides, in file order."""
+    if not isinstance(raw, list) or not all(isinstance(x, str) for x in raw):
+        raise CampaignError(f"params_files: must be an array of overlay names or .toml paths, got {raw!r}")
+    overlays = resources.files("machine.data").joinpath("overlays")
+    out = []
+    for name in raw:
+        if name.endswith(".toml"):
+            path = Path(name) if folder is None or Path(name).is_absolute() else folder / name
+        else:
+            path = overlays.joinpath(f"{name}.toml")
+            if not path.is_file():
+                names = sorted(f.name[:-5] for f in overlays.iterdir() if f.name.endswith(".toml"))
+                raise CampaignError(f"params_files: no overlay {name!r}; machine/data/overlays has "
+                                    f"{', '.join(names)}{did_you_mean(name, names)}")
+        try:
+            table = tomllib.loads(path.read_text(encoding="utf-8"))
+        except (OSError, tomllib.TOMLDecodeError) as e:
+            raise CampaignError(f"params_files: {name}: {e}") from None
+        out += [f"params.{s}" for s in _sets_of(table, f"params_files {name}")]
     return tuple(out)
 
 
@@ -347,7 +373,7 @@ def _load(name: str, text: str, folder: Path | None, label: str, cli_sets: tuple
     common = raw.get("set", {})
     if not isinstance(common, dict):
         raise CampaignError(f"set: must be a table [set] of overrides, got {common!r}")
-    common_sets = _sets_of(common, "set")
+    common_sets = _overlay_sets(raw.get("params_files", []), folder) + _sets_of(common, "set")
     selected = _select(_axes(raw), only)
     names = [n for n, _ in selected]
     axes = [es for _, es in selected]
