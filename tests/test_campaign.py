@@ -6,6 +6,8 @@ matrices, --only subsets and --set, and the thesis's simulation study on a part 
 from __future__ import annotations
 
 import json
+import pathlib
+import tomllib
 
 import pytest
 
@@ -222,3 +224,23 @@ def test_the_simulation_study_on_part_of_its_matrix(tmp_path):
     report = (out / "report.md").read_text()
     assert "options `--only load.mass_kg=0 --only trajectory.period_s=10" in report
     assert "| emulated_prop_1pS | 1 |" in report and "| 0.0 % |" in report
+
+
+def test_a_campaign_takes_parameter_overlays_before_its_set(tmp_path):
+    # thesis-simulation: params_files = ["simulation"], the thesis's simulation model (6.1) for every run;
+    # the table7 matrix runs the measured system at its 40 ms motion step (4.4)
+    sim = spec.load("thesis-simulation")
+    overlay = tomllib.loads((pathlib.Path(spec.__file__).parents[2] / "machine/data/overlays/simulation.toml")
+                            .read_text())
+    for p in sim.runs[:3]:
+        assert 'params.supply.tank.gauge_Pa=1000000.0' in p.sets and 'params.mbc.filters.load_force_filter="linear"' in p.sets
+        assert sum(s.startswith("params.valves.") for s in p.sets) == sum(k.startswith("valves.") for k in overlay)
+    assert all("run.motion_dt_s=0.04" in p.sets for p in spec.load("thesis-table7").runs)
+    bad = tmp_path / "bad.toml"
+    bad.write_text('scenario = "circle"\nparams_files = ["simulatoin"]\n')
+    with pytest.raises(spec.CampaignError, match="no overlay 'simulatoin'.*did you mean 'simulation'"):
+        spec.load(str(bad))
+    own = tmp_path / "own.toml"
+    (tmp_path / "tank.toml").write_text('"supply.tank.gauge_Pa" = 2.0e6\n')
+    own.write_text('scenario = "circle"\nparams_files = ["tank.toml"]\n')
+    assert spec.load(str(own)).runs[0].sets[0] == "params.supply.tank.gauge_Pa=2000000.0"

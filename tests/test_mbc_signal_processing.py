@@ -134,3 +134,20 @@ def test_controller_load_force_from_raw_pressures():
     # NL filter output after one sample, from Appendix A with the initial window [-1, 1]
     ref = matlab_nlf([pA * AA - pB * AB], 1e-4, 3e-5)[0, 0]
     assert s.F == pytest.approx(ref)
+
+
+def test_the_linear_load_force_of_the_simulation_model():
+    # mbc.filters.load_force_filter = "linear" (6.1): F = A_A pA - A_B pB of the low-pass filtered pressures
+    from controllers.mbc.config import MBCConfig
+    from controllers.mbc.signal_processing import ActuatorSignals
+    cfg = MBCConfig.from_params(params.load({"mbc.filters.load_force_filter": "linear"}))
+    nl = ActuatorSignals(MBCConfig.from_params(params.load()))
+    lin = ActuatorSignals(cfg)
+    for k in range(200):
+        pa, pb = 8e6 + 1e6 * math.sin(0.05 * k), 3e6
+        lin.update(10e6, 0.3e6, pa, pb, 0.0)
+        nl.update(10e6, 0.3e6, pa, pb, 0.0)
+    assert lin.F == pytest.approx(cfg.A_A * lin.pA - cfg.A_B * lin.pB, rel=1e-12)
+    assert abs(nl.F - lin.F) > 1.0                       # the Appendix A filter gives another force
+    with pytest.raises(ValueError, match="load_force_filter"):
+        MBCConfig.from_params(params.load({"mbc.filters.load_force_filter": "median"}))
