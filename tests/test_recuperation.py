@@ -10,6 +10,8 @@ The plant's own accounts are the truth here: the mean DHPMS-to-line flow of each
 hydraulic energy fed to each line (p Q at the DHPMS ports), recorded after every board step.
 """
 
+import math
+
 import numpy as np
 import pytest
 
@@ -65,7 +67,11 @@ def test_tilt_recuperates_in_ppr_while_the_dhpms_transforms_into_the_lift_line(d
     # the flow meters see the same direction of flow as the plant (7.3 measurement chain)
     measured = r.log["q_line"][ppr].mean(axis=0)
     assert measured[1] < 0.0 < measured[0]
-    assert measured == pytest.approx(q_ppr, rel=0.1)
+    # the meters' flow is a 10 ms window of counted volume: at each edge of a PPr interval the window holds
+    # up to one DHPMS stroke (5 cm^3) of the flow outside it, against the ~1 l/min mean of the motoring line
+    edges = int(np.abs(np.diff(ppr.astype(int))).sum())
+    stroke = math.pi / 4 * 0.02 ** 2 * 0.016
+    assert measured == pytest.approx(q_ppr, rel=0.1, abs=edges * stroke / (ppr.sum() * dt))
 
 
 def test_common_supply_proposes_ppr_but_cannot_use_it():
