@@ -6,6 +6,7 @@ matrices, --only subsets and --set, and the thesis's simulation study on a part 
 from __future__ import annotations
 
 import json
+import math
 import pathlib
 import tomllib
 
@@ -220,7 +221,10 @@ def test_the_simulation_study_on_part_of_its_matrix(tmp_path):
     assert [r["name"] for r in rows] == ["0kg-10s-emulated_prop_1pS", "0kg-10s-mbc_orig_2pS"]
     for r in rows:
         assert "params.dhpms.losses.enabled=false" in r["overrides"]          # 6.2: throttling-only DHPMS
-        assert float(r["E_PM_kJ"]) > float(r["E_IN_kJ"]) > 0.0
+        # the simulation model's tank line is at 1 MPa (App. C): the DHPMS sucks from it, so the lines can get
+        # more than the shaft gives, by at most p_T times the pistons' displacement over the run (30 cm^3/rev)
+        tank = 1e6 * 6 * math.pi / 4 * 0.02 ** 2 * 0.016 * 1000 / 60 * float(r["sim_s"]) / 1e3
+        assert float(r["E_PM_kJ"]) > 0.0 and 0.0 < float(r["E_IN_kJ"]) < float(r["E_PM_kJ"]) + tank
     report = (out / "report.md").read_text()
     assert "options `--only load.mass_kg=0 --only trajectory.period_s=10" in report
     assert "| emulated_prop_1pS | 1 |" in report and "| 0.0 % |" in report
