@@ -6,6 +6,9 @@ matrices, --only subsets and --set, and the thesis's simulation study on a part 
 from __future__ import annotations
 
 import json
+import math
+import pathlib
+import tomllib
 
 import pytest
 
@@ -218,7 +221,30 @@ def test_the_simulation_study_on_part_of_its_matrix(tmp_path):
     assert [r["name"] for r in rows] == ["0kg-10s-emulated_prop_1pS", "0kg-10s-mbc_orig_2pS"]
     for r in rows:
         assert "params.dhpms.losses.enabled=false" in r["overrides"]          # 6.2: throttling-only DHPMS
-        assert float(r["E_PM_kJ"]) > float(r["E_IN_kJ"]) > 0.0
+        # the simulation model's tank line is at 1 MPa (App. C): the DHPMS sucks from it, so the lines can get
+        # more than the shaft gives, by at most p_T times the pistons' displacement over the run (30 cm^3/rev)
+        tank = 1e6 * 6 * math.pi / 4 * 0.02 ** 2 * 0.016 * 1000 / 60 * float(r["sim_s"]) / 1e3
+        assert float(r["E_PM_kJ"]) > 0.0 and 0.0 < float(r["E_IN_kJ"]) < float(r["E_PM_kJ"]) + tank
     report = (out / "report.md").read_text()
     assert "options `--only load.mass_kg=0 --only trajectory.period_s=10" in report
     assert "| emulated_prop_1pS | 1 |" in report and "| 0.0 % |" in report
+
+
+def test_a_campaign_takes_parameter_overlays_before_its_set(tmp_path):
+    # thesis-simulation: params_files = ["simulation"], the thesis's simulation model (6.1) for every run;
+    # the table7 matrix runs the measured system at its 40 ms motion step (4.4)
+    sim = spec.load("thesis-simulation")
+    overlay = tomllib.loads((pathlib.Path(spec.__file__).parents[2] / "machine/data/overlays/simulation.toml")
+                            .read_text())
+    for p in sim.runs[:3]:
+        assert 'params.supply.tank.gauge_Pa=1000000.0' in p.sets and 'params.mbc.filters.load_force_filter="linear"' in p.sets
+        assert sum(s.startswith("params.valves.") for s in p.sets) == sum(k.startswith("valves.") for k in overlay)
+    assert all("run.motion_dt_s=0.04" in p.sets for p in spec.load("thesis-table7").runs)
+    bad = tmp_path / "bad.toml"
+    bad.write_text('scenario = "circle"\nparams_files = ["simulatoin"]\n')
+    with pytest.raises(spec.CampaignError, match="no overlay 'simulatoin'.*did you mean 'simulation'"):
+        spec.load(str(bad))
+    own = tmp_path / "own.toml"
+    (tmp_path / "tank.toml").write_text('"supply.tank.gauge_Pa" = 2.0e6\n')
+    own.write_text('scenario = "circle"\nparams_files = ["tank.toml"]\n')
+    assert spec.load(str(own)).runs[0].sets[0] == "params.supply.tank.gauge_Pa=2000000.0"
