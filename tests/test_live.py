@@ -200,8 +200,9 @@ def test_parameter_set_acts_from_the_recorded_period(live_run):
     assert ev[0]["t_ns"] == k * 1_000_000 and k >= SET_AFTER_S * 1000
     v = np.abs(loop["v_cst"])
     step = math.ceil(k / 20) * 20                       # the first motion-control step (20 ms) from period k
+    d = round(params.load()["control"]["rates"]["motion_latency_s"] / 1e-3)   # its result applied d periods on
     assert v[:k].max() > 2 * LIMIT                       # the circle asked for more before
-    assert v[step:].max() <= LIMIT + 1e-12 and v[step:].max() == pytest.approx(LIMIT)
+    assert v[step + d:].max() <= LIMIT + 1e-12 and v[step + d:].max() == pytest.approx(LIMIT)
     assert summary["live"]["parameter_sets"] == 1 and summary["live"]["parameter_refusals"] == 1
 
 
