@@ -61,6 +61,26 @@ class MotionResult:
     mode_actual: tuple
 
 
+#: the MBC's cost weights a client may change during a run (5.3.2 mode choice, 5.3.3 state search):
+#: live name -> (MBCConfig field, value -> field value); their values at the start are mbc.toml's
+MBC_WEIGHTS = {
+    "mbc.velocity_scale_m_s": ("w_v", lambda s: 1.0 / s ** 2),
+    "mbc.power_scale_W": ("w_p", lambda s: 1.0 / s),
+    "mbc.flow_penalty_Pa": ("flow_penalty", float),
+    "mbc.hysteresis_W": ("hyst_W", float),
+}
+MBC_LIVE_PARAMS = {
+    "mbc.velocity_scale_m_s": Param("number", None, lo=0.0, lo_open=True, hi=0.1, unit="m/s",
+                                    doc="state search: the velocity error worth power_scale_W of cross-flow"),
+    "mbc.power_scale_W": Param("number", None, lo=0.0, lo_open=True, hi=1e4, unit="W",
+                               doc="state search: the cross-flow loss worth velocity_scale_m_s of error"),
+    "mbc.flow_penalty_Pa": Param("number", None, lo=0.0, hi=5e6, unit="Pa",
+                                 doc="mode choice: the DHPMS's flow-proportional loss per supply flow"),
+    "mbc.hysteresis_W": Param("number", None, lo=0.0, hi=1e4, unit="W",
+                              doc="mode choice: a new target mode must be this much cheaper"),
+}
+
+
 class ThesisController(Controller):
     """Position control, valve controller and DHPMS controller of the thesis on the context's ``io``.
 
@@ -103,6 +123,12 @@ class ThesisController(Controller):
             self.valve_ctl = EmulatedPropController(P, ctx.supply)
         else:
             self.valve_ctl = ProportionalValveController.from_params(P, ctx.velocity_maps(), self.common)
+        if self.variant:                    # the MBC's cost weights, live too (machine/data/mbc.toml)
+            self._weights = {"mbc.velocity_scale_m_s": P["mbc"]["search"]["velocity_scale_m_s"],
+                             "mbc.power_scale_W": P["mbc"]["search"]["power_scale_W"],
+                             "mbc.flow_penalty_Pa": P["mbc"]["mode_choice"]["flow_penalty_Pa"],
+                             "mbc.hysteresis_W": P["mbc"]["mode_choice"]["hysteresis_W"]}
+            self.live_params = {**type(self).live_params, **MBC_LIVE_PARAMS}
         self.motion = ctx.slow_task(self._motion_step)
         self.every = self.motion.every
         self.p_ref = np.full(2, P["mbc"]["pressure"]["supply_standby_Pa"])
@@ -116,13 +142,20 @@ class ThesisController(Controller):
 
     def param_value(self, name: str):
         pc = self.position
+        if name in MBC_WEIGHTS:
+            return self._weights[name]
         return {"position.feedforward_gain": pc.kff, "position.damping": self._damping,
                 "position.v_max_m_s": pc.v_max}[name]
 
     def apply_param(self, name: str, value) -> None:
-        """A live parameter of the position control, from its next motion-control step (eq. 1 for the gain)."""
+        """A live parameter of the position control (eq. 1 for the gain) or of the MBC's cost weights, from
+        the next motion-control step."""
         pc = self.position
-        if name == "position.feedforward_gain":
+        if name in MBC_WEIGHTS:
+            self._weights[name] = value
+            field, to_config = MBC_WEIGHTS[name]
+            self.valve_ctl.retune(**{field: to_config(value)})
+        elif name == "position.feedforward_gain":
             pc.kff = value
         elif name == "position.damping":
             self._damping = value

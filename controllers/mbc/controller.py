@@ -18,7 +18,7 @@ Inputs are gauge pressures [Pa], velocity [m/s] positive extending, as the lab t
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from typing import Mapping, Sequence
 
 import numpy as np
@@ -272,6 +272,13 @@ class MBCController:
                         self.variant.name, self.supply)
         self.last = out
         return out
+
+    def retune(self, **changes) -> None:
+        """New values of ``MBCConfig`` fields (the cost weights of the state search and the mode choice,
+        5.3.2-5.3.3) from the next motion step: one new frozen config for every part that holds it."""
+        cfg = self.cfg = replace(self.cfg, **changes)
+        for act in self.acts.values():
+            act.cfg = act.search.cfg = act.target.cfg = act.actual.cfg = cfg
 
     def reset(self):
         """Back to the initial state (filters, hysteresis, modes, valve states)."""
