@@ -11,7 +11,7 @@ from machine import params
 from plant_rt.plant import Plant, PlantConfig
 
 P = params.load()
-V_DISP = math.pi / 4 * 0.02 ** 2 * 0.016
+V_DISP = math.pi / 4 * P["dhpms"]["pistons"]["diameter_m"] ** 2 * P["dhpms"]["pistons"]["stroke_m"]
 C_H = P["supply"]["lines"]["volume_m3"] / P["fluid"]["oil"]["bulk_modulus_Pa"]
 STROKE_DP = V_DISP / C_H                       # 0.76 MPa: one stroke into a line
 

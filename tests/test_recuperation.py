@@ -70,7 +70,8 @@ def test_tilt_recuperates_in_ppr_while_the_dhpms_transforms_into_the_lift_line(d
     # the meters' flow is a 10 ms window of counted volume: at each edge of a PPr interval the window holds
     # up to one DHPMS stroke (5 cm^3) of the flow outside it, against the ~1 l/min mean of the motoring line
     edges = int(np.abs(np.diff(ppr.astype(int))).sum())
-    stroke = math.pi / 4 * 0.02 ** 2 * 0.016
+    pis = P["dhpms"]["pistons"]
+    stroke = math.pi / 4 * pis["diameter_m"] ** 2 * pis["stroke_m"]
     assert measured == pytest.approx(q_ppr, rel=0.1, abs=edges * stroke / (ppr.sum() * dt))
 
 
