@@ -45,12 +45,10 @@ def friction(v, prm):
 
 
 @njit(cache=True, inline="always")
-def dh_flows(p, pa, pb, pt, y0, y1, y2, prm, out):
-    """Flows of a DHPMS chamber at gauge pressure p into ``out``: [from line A, from line B, from tank,
-    piston leak out, relief out]; returns (net inflow, its slope dQ/dp)."""
-    kv = prm[P_KV_PORT]
-    dt = prm[P_DT]
-    gcl = prm[P_DH_LEAK] * prm[P_LOSSES]
+def dh_flows(p, pa, pb, pt, y0, y1, y2, kv, dt, gcl, gpl, rcrack, rgrad):
+    """Flows of a DHPMS chamber at gauge pressure p: (net inflow, its slope dQ/dp, from line A, from line B,
+    from tank, piston leak out, relief out). kv: port flow coefficient, gcl/gpl: closed-port and piston leak
+    conductances (zero without losses), rcrack/rgrad: chamber relief."""
     qa = qb = qt = da = db = dtk = 0.0
     if y0 > 0.0:
         qa, da = sqrt_orifice(pa, p, y0 * kv, dt)
@@ -61,15 +59,13 @@ def dh_flows(p, pa, pb, pt, y0, y1, y2, prm, out):
     qa += gcl * (1.0 - y0) * (pa - p)
     qb += gcl * (1.0 - y1) * (pb - p)
     qt += gcl * (1.0 - y2) * (pt - p)
-    gpl = prm[P_PLEAK] * prm[P_LOSSES]
     ql = gpl * (p - pt)
     dq = -(da + db + dtk) - gcl * (3.0 - y0 - y1 - y2) - gpl
     qr = 0.0
-    if p > prm[P_DH_RCRACK]:
-        qr = prm[P_DH_RGRAD] * (p - prm[P_DH_RCRACK])
-        dq -= prm[P_DH_RGRAD]
-    out[0], out[1], out[2], out[3], out[4] = qa, qb, qt, ql, qr
-    return qa + qb + qt - ql - qr, dq
+    if p > rcrack:
+        qr = rgrad * (p - rcrack)
+        dq -= rgrad
+    return qa + qb + qt - ql - qr, dq, qa, qb, qt, ql, qr
 
 
 @njit(cache=True, inline="always")
@@ -118,11 +114,11 @@ def compensator_step(z0, dp_total, kv_in, h, prm):
 
 
 @njit(cache=True, inline="always")
-def cyl_flows(p, ps, pt, a, c, s, rows, prm, out):
+def cyl_flows(p, ps, pt, a, c, s, rows, prm):
     """Flows of cylinder chamber c (0 A, 1 B) of actuator a at gauge pressure p.
 
-    Writes [q_in, q_out, q_leak_in, q_leak_out, q_anticav, q_relief, p_comp] into ``out`` and returns
-    (net inflow, its slope dQ/dp). q_in comes
+    Returns (net inflow, its slope dQ/dp, q_in, q_out, q_leak_in, q_leak_out, q_anticav, q_relief, p_comp).
+    q_in comes
     from the supply line through the P-side notch (DFCU PA/PB or spool P->A/P->B with its compensator),
     q_out goes to tank through the T-side notch (DFCU AT/BT or spool A->T/B->T), leaks are the spool's
     laminar land leakage (line->chamber, chamber->tank), q_anticav the make-up check valve from tank and
@@ -186,65 +182,96 @@ def cyl_flows(p, ps, pt, a, c, s, rows, prm, out):
     if p > prm[P_C_RCRACK]:
         q_rel = prm[P_C_RGRAD] * (p - prm[P_C_RCRACK])
         dq -= prm[P_C_RGRAD]
-    out[0], out[1], out[2], out[3], out[4], out[5], out[6] = q_in, q_out, ql_in, ql_out, q_ac, q_rel, p_comp
-    return q_in - q_out + ql_in - ql_out + q_ac - q_rel, dq
+    return q_in - q_out + ql_in - ql_out + q_ac - q_rel, dq, q_in, q_out, ql_in, ql_out, q_ac, q_rel, p_comp
 
 
 @njit(cache=True, inline="always")
-def dh_guess(w0, v, h, args, prm, p_old):
+def dh_guess(w0, v, h, pa, pb, pt, y0, y1, y2, kv, bulk, p_old):
     """Start for a DHPMS chamber's Newton: the closed-form backward-Euler pressure with only its most open
     port valve (a quadratic in z = sqrt|dp|, LIBRARY-NOTES: Newton must not start across the square-root
     singularity). A chamber moves by megapascals in one step when a valve opens; p_old is then useless."""
     best = 0.0
     pl = 0.0
-    for j in range(3):
-        g = args[3 + j]
-        if g > best:
-            best = g
-            pl = args[j]
+    if y0 > best:
+        best = y0
+        pl = pa
+    if y1 > best:
+        best = y1
+        pl = pb
+    if y2 > best:
+        best = y2
+        pl = pt
     if best <= 0.0:
         return p_old
-    kv = best * prm[P_KV_PORT]
-    a = v / prm[P_BULK]
-    hk = h * kv
-    excess = w0 - v * (1.0 + pl / prm[P_BULK])
+    kvb = best * kv
+    a = v / bulk
+    hk = h * kvb
+    excess = w0 - v * (1.0 + pl / bulk)
     z = (-hk + math.sqrt(hk * hk + 4.0 * a * abs(excess))) / (2.0 * a)
     return pl + z * z if excess > 0.0 else pl - z * z
 
 
 @njit(cache=True, inline="always")
-def node_flows(kind, p, args, a, c, s, rows, prm, out):
-    if kind == 0:
-        return dh_flows(p, args[0], args[1], args[2], args[3], args[4], args[5], prm, out)
-    return cyl_flows(p, args[0], args[1], a, c, s, rows, prm, out)
-
-
-@njit(cache=True)
-def solve_node(kind, w0, v, k, p_guess, lo, hi, h, args, a, c, s, rows, prm, out):
-    """Backward-Euler oil balance of one chamber: find p with W(p, V) = W0 + h Q(p), neighbours held.
+def solve_dh(w0, v, p_guess, lo, hi, h, pa, pb, pt, y0, y1, y2, kv, dt, gcl, gpl, rcrack, rgrad, bulk, pvap, tol,
+             maxit):
+    """Backward-Euler oil balance of one DHPMS chamber: find p with W(p, V) = W0 + h Q(p), neighbours held.
 
     The residual r(p) = W0 + h Q(p) - W(p) falls monotonically in p, so the root lies between the
     lowest and the highest neighbour/free pressure [lo, hi]; Newton steps that leave the bracket are
     replaced by bisection, and it stops when the residual, scaled by its slope (the Newton correction
     it implies, not the last step taken), is below ``newton_tol_Pa``. If even the vapour
-    floor leaves too little oil, the chamber sits at the floor with a vapour volume. Returns (p, net
-    inflow) with the component flows of that pressure in ``out``.
+    floor leaves too little oil, the chamber sits at the floor with a vapour volume. Returns the net
+    inflow and the component flows (A, B, T, leak, relief) of the pressure found.
     """
-    bulk = prm[P_BULK]
-    pvap = prm[P_PVAP]
-    tol = prm[P_TOL]
+    qn = qa = qb = qt = ql = qr = 0.0
     if lo <= pvap:
         lo = pvap
-        qn, dq = node_flows(kind, pvap, args, a, c, s, rows, prm, out)
-        wv, dw = oil_for_pressure(pvap, v, k, bulk)
+        qn, dq, qa, qb, qt, ql, qr = dh_flows(pvap, pa, pb, pt, y0, y1, y2, kv, dt, gcl, gpl, rcrack, rgrad)
+        wv, dw = oil_for_pressure(pvap, v, 0.0, bulk)
         if w0 + h * qn - wv <= 0.0:
-            return pvap, qn
-    if kind == 0:
-        p_guess = dh_guess(w0, v, h, args, prm, p_guess)
+            return qn, qa, qb, qt, ql, qr
+    p_guess = dh_guess(w0, v, h, pa, pb, pt, y0, y1, y2, kv, bulk, p_guess)
     p = min(max(p_guess, lo), hi)
     qn = 0.0
-    for _ in range(int(prm[P_MAXIT])):
-        qn, dq = node_flows(kind, p, args, a, c, s, rows, prm, out)
+    for _ in range(maxit):
+        qn, dq, qa, qb, qt, ql, qr = dh_flows(p, pa, pb, pt, y0, y1, y2, kv, dt, gcl, gpl, rcrack, rgrad)
+        w, dw = oil_for_pressure(p, v, 0.0, bulk)
+        r = w0 + h * qn - w
+        step = r / (dw - h * dq)
+        if abs(step) < tol:
+            break
+        if r > 0.0:
+            lo = p
+        else:
+            hi = p
+        pn = p + step
+        if pn < lo or pn > hi:
+            pn = 0.5 * (lo + hi)
+        if hi - lo < 1e-9 * (1.0 + abs(p)):
+            qn, dq, qa, qb, qt, ql, qr = dh_flows(pn, pa, pb, pt, y0, y1, y2, kv, dt, gcl, gpl, rcrack, rgrad)
+            return qn, qa, qb, qt, ql, qr
+        p = pn
+    return qn, qa, qb, qt, ql, qr
+
+
+@njit(cache=True, inline="always")
+def solve_cyl(w0, v, k, p_guess, lo, hi, h, ps, pt, a, c, s, rows, prm, bulk, pvap, tol, maxit):
+    """Backward-Euler oil balance of one cylinder chamber (hose compliance k), as :func:`solve_dh`.
+
+    Returns the net inflow and the component flows of ``cyl_flows`` at the pressure found.
+    """
+    qn = q_in = q_out = ql_in = ql_out = q_ac = q_rel = 0.0
+    p_comp = ps
+    if lo <= pvap:
+        lo = pvap
+        qn, dq, q_in, q_out, ql_in, ql_out, q_ac, q_rel, p_comp = cyl_flows(pvap, ps, pt, a, c, s, rows, prm)
+        wv, dw = oil_for_pressure(pvap, v, k, bulk)
+        if w0 + h * qn - wv <= 0.0:
+            return qn, q_in, q_out, ql_in, ql_out, q_ac, q_rel, p_comp
+    p = min(max(p_guess, lo), hi)
+    qn = 0.0
+    for _ in range(maxit):
+        qn, dq, q_in, q_out, ql_in, ql_out, q_ac, q_rel, p_comp = cyl_flows(p, ps, pt, a, c, s, rows, prm)
         w, dw = oil_for_pressure(p, v, k, bulk)
         r = w0 + h * qn - w
         step = r / (dw - h * dq)
@@ -258,10 +285,10 @@ def solve_node(kind, w0, v, k, p_guess, lo, hi, h, args, a, c, s, rows, prm, out
         if pn < lo or pn > hi:
             pn = 0.5 * (lo + hi)
         if hi - lo < 1e-9 * (1.0 + abs(p)):
-            qn, dq = node_flows(kind, pn, args, a, c, s, rows, prm, out)
-            return pn, qn
+            qn, dq, q_in, q_out, ql_in, ql_out, q_ac, q_rel, p_comp = cyl_flows(pn, ps, pt, a, c, s, rows, prm)
+            return qn, q_in, q_out, ql_in, ql_out, q_ac, q_rel, p_comp
         p = pn
-    return p, qn
+    return qn, q_in, q_out, ql_in, ql_out, q_ac, q_rel, p_comp
 
 
 @njit(cache=True, inline="always")
@@ -318,9 +345,16 @@ def advance(s, u, prm, rows, g):
         s[S_MASS] = m_new
     m = s[S_MASS]
 
+    tol = prm[P_TOL]
+    maxit = int(prm[P_MAXIT])
+    kv_port = prm[P_KV_PORT]
+    dt_lam = prm[P_DT]
+    gcl = prm[P_DH_LEAK] * prm[P_LOSSES]
+    gpl = prm[P_PLEAK] * prm[P_LOSSES]
+    dh_rcrack = prm[P_DH_RCRACK]
+    dh_rgrad = prm[P_DH_RGRAD]
     qdh_acc = np.zeros(2)
     qact_acc = np.zeros(2)
-    args = np.zeros(6)
     p_ch_old = np.zeros(N_PIST)
     q_ch = np.zeros((N_PIST, 5))     # from A, from B, from T, leak out, relief out
     p_cyl_old = np.zeros(N_CYL_CH)
@@ -337,6 +371,10 @@ def advance(s, u, prm, rows, g):
     rate_c = prm[P_DV_RCLOSE]
     dh_rate = 1.0 / prm[P_DH_MOVE]
     torque = 0.0
+    # piston positions and moment arms at the step's start: the previous step's end positions, recomputed
+    # only after an end stop (which puts the piston on the stop)
+    x1, j1, x2, j2 = boom.cylinder_positions(g, s[S_Q], s[S_Q + 1])
+    stopped = False
 
     for step in range(nstep):
         # ---------------- 1. shaft ----------------
@@ -438,7 +476,8 @@ def advance(s, u, prm, rows, g):
         # ---------------- 3. boom ----------------
         q1, q2 = s[S_Q], s[S_Q + 1]
         qd1, qd2 = s[S_QD], s[S_QD + 1]
-        x1, j1, x2, j2 = boom.cylinder_positions(g, q1, q2)
+        if stopped:
+            x1, j1, x2, j2 = boom.cylinder_positions(g, q1, q2)
         v1, v2 = j1 * qd1, j2 * qd2
         f1 = s[S_P_CYL + 0] * aa - s[S_P_CYL + 1] * ab
         f2 = s[S_P_CYL + 2] * aa - s[S_P_CYL + 3] * ab
@@ -456,6 +495,7 @@ def advance(s, u, prm, rows, g):
         nq1 = q1 + h * nqd1
         nq2 = q2 + h * nqd2
         nx1, nj1, nx2, nj2 = boom.cylinder_positions(g, nq1, nq2)
+        stopped = False
         # hard end stops: inelastic impulse along the blocked joint, then put the piston on the stop
         for a in range(N_ACT):
             xa = nx1 if a == 0 else nx2
@@ -466,6 +506,7 @@ def advance(s, u, prm, rows, g):
             elif xa > prm[P_CSTROKE + a]:
                 lim = prm[P_CSTROKE + a]
             if lim >= 0.0:
+                stopped = True
                 qda = nqd1 if a == 0 else nqd2
                 into = ja * qda * (xa - lim) > 0.0
                 if into:
@@ -501,6 +542,7 @@ def advance(s, u, prm, rows, g):
         s[S_QD], s[S_QD + 1] = nqd1, nqd2
         dx1 = nx1 - x1
         dx2 = nx2 - x2
+        x1, j1, x2, j2 = nx1, nj1, nx2, nj2
         # friction as applied (linearised about v), times the piston's travel
         s[S_LOSS + L_FRIC + 0] += (ff1 + c1 * (nj1 * nqd1 - v1)) * dx1
         s[S_LOSS + L_FRIC + 1] += (ff2 + c2 * (nj2 * nqd2 - v2)) * dx2
@@ -523,8 +565,9 @@ def advance(s, u, prm, rows, g):
             p_free = pressure_of(w_old, v_new, 0.0, bulk, pvap)
             lo = min(min(pl0, pl1), min(pt, p_free))
             hi = max(max(pl0, pl1), max(pt, p_free))
-            args[0], args[1], args[2], args[3], args[4], args[5] = pl0, pl1, pt, y0, y1, y2
-            p, qn = solve_node(0, w_old, v_new, 0.0, p0, lo, hi, h, args, 0, 0, s, rows, prm, q_ch[i])
+            qn, qa, qb, qt, ql, qr = solve_dh(w_old, v_new, p0, lo, hi, h, pl0, pl1, pt, y0, y1, y2, kv_port, dt_lam,
+                                              gcl, gpl, dh_rcrack, dh_rgrad, bulk, pvap, tol, maxit)
+            q_ch[i, 0], q_ch[i, 1], q_ch[i, 2], q_ch[i, 3], q_ch[i, 4] = qa, qb, qt, ql, qr
             w_new = w_old + h * qn
             s[S_W_CH + i] = w_new
             p_new = pressure_of(w_new, v_new, 0.0, bulk, pvap)
@@ -547,8 +590,10 @@ def advance(s, u, prm, rows, g):
                 p_free = pressure_of(w_old, vol, khose, bulk, pvap)
                 lo = min(min(ps, pt), p_free)
                 hi = max(max(ps, pt), p_free)
-                args[0], args[1] = ps, pt
-                p, qn = solve_node(1, w_old, vol, khose, p0, lo, hi, h, args, a, c, s, rows, prm, q_cy[n])
+                qn, q0, q1_, q2_, q3, q4, q5, q6 = solve_cyl(w_old, vol, khose, p0, lo, hi, h, ps, pt, a, c, s, rows,
+                                                             prm, bulk, pvap, tol, maxit)
+                q_cy[n, 0], q_cy[n, 1], q_cy[n, 2], q_cy[n, 3], q_cy[n, 4], q_cy[n, 5], q_cy[n, 6] = (
+                    q0, q1_, q2_, q3, q4, q5, q6)
                 w_new = w_old + h * qn
                 s[S_W_CYL + n] = w_new
                 p_new = pressure_of(w_new, vol, khose, bulk, pvap)
