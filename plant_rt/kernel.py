@@ -8,7 +8,14 @@ Integration scheme (fixed step h, ``simulation.integration.step_s``), per step:
     implicitly (it is stiff: dF/dv ~ K Fc = 3e6 N s/m), hard end stops as inelastic impulses;
  4. every DHPMS and cylinder chamber: backward Euler of its oil mass with its neighbours (lines, tank)
     held, a scalar monotone equation solved by safeguarded Newton (chambers are the stiff nodes: a
-    DHPMS chamber's time constant through an open port valve is a few microseconds);
+    DHPMS chamber's time constant through an open port valve is a few microseconds). The residual
+    r(p) = W0 + h Q(p) - W(p) falls monotonically in p, so the root lies between the lowest and the
+    highest neighbour/free pressure; Newton steps that leave the bracket are replaced by bisection, and
+    it stops when the residual over its slope (the Newton correction it implies) is below
+    ``newton_tol_Pa``. If even the vapour floor leaves too little oil, the chamber sits at the floor
+    with a vapour volume. The chambers are independent within a step, so their iterations run side by
+    side, one round for every chamber at a time: the processor overlaps their chains of square roots,
+    powers and divisions;
  5. supply lines: explicit mass balance with the flows of step 4 (their time constants are >= 1 ms);
  6. energy: every flow's work booked with the nodes' mid-step pressures, so that the balance closes.
 Mass is conserved exactly: every flow leaves one node's oil and enters another's.
@@ -30,6 +37,25 @@ from plant_rt.orifice import eq3, sqrt_orifice
 from plant_rt.valves import armature_step, coil_step, crossing_time
 
 TWO_PI = 2.0 * math.pi
+# columns of the DHPMS chambers' Newton work array in ``advance``
+NW_W0, NW_V, NW_OLD, NW_Y0, NW_Y1, NW_Y2, NW_DX, NW_P, NW_LO, NW_HI, NW_QN, NW_ACTIVE = range(12)
+NW_SIZE = 12
+CW_W0, CW_V, CW_PS, CW_P, CW_LO, CW_HI, CW_QN, CW_ACTIVE = range(8)
+CW_SIZE = 8
+# offsets of the work arrays in ``advance``'s one buffer
+WK_QDH_ACC = 0
+WK_QACT_ACC = WK_QDH_ACC + 2
+WK_P_CH_OLD = WK_QACT_ACC + 2
+WK_NW = WK_P_CH_OLD + N_PIST
+WK_CW = WK_NW + N_PIST * NW_SIZE
+WK_Q_CH = WK_CW + N_CYL_CH * CW_SIZE
+WK_P_CYL_OLD = WK_Q_CH + N_PIST * 5
+WK_Q_CY = WK_P_CYL_OLD + N_CYL_CH
+WK_Q_ACT = WK_Q_CY + N_CYL_CH * 7
+WK_Q_REL_L = WK_Q_ACT + 2
+WK_Q_LEAK_L = WK_Q_REL_L + 2
+WK_V_PIST = WK_Q_LEAK_L + 2
+WK_SIZE = WK_V_PIST + N_PIST
 
 
 @njit(cache=True, inline="always")
@@ -212,86 +238,6 @@ def dh_guess(w0, v, h, pa, pb, pt, y0, y1, y2, kv, bulk, p_old):
 
 
 @njit(cache=True, inline="always")
-def solve_dh(w0, v, p_guess, lo, hi, h, pa, pb, pt, y0, y1, y2, kv, dt, gcl, gpl, rcrack, rgrad, bulk, pvap, tol,
-             maxit):
-    """Backward-Euler oil balance of one DHPMS chamber: find p with W(p, V) = W0 + h Q(p), neighbours held.
-
-    The residual r(p) = W0 + h Q(p) - W(p) falls monotonically in p, so the root lies between the
-    lowest and the highest neighbour/free pressure [lo, hi]; Newton steps that leave the bracket are
-    replaced by bisection, and it stops when the residual, scaled by its slope (the Newton correction
-    it implies, not the last step taken), is below ``newton_tol_Pa``. If even the vapour
-    floor leaves too little oil, the chamber sits at the floor with a vapour volume. Returns the net
-    inflow and the component flows (A, B, T, leak, relief) of the pressure found.
-    """
-    qn = qa = qb = qt = ql = qr = 0.0
-    if lo <= pvap:
-        lo = pvap
-        qn, dq, qa, qb, qt, ql, qr = dh_flows(pvap, pa, pb, pt, y0, y1, y2, kv, dt, gcl, gpl, rcrack, rgrad)
-        wv, dw = oil_for_pressure(pvap, v, 0.0, bulk)
-        if w0 + h * qn - wv <= 0.0:
-            return qn, qa, qb, qt, ql, qr
-    p_guess = dh_guess(w0, v, h, pa, pb, pt, y0, y1, y2, kv, bulk, p_guess)
-    p = min(max(p_guess, lo), hi)
-    qn = 0.0
-    for _ in range(maxit):
-        qn, dq, qa, qb, qt, ql, qr = dh_flows(p, pa, pb, pt, y0, y1, y2, kv, dt, gcl, gpl, rcrack, rgrad)
-        w, dw = oil_for_pressure(p, v, 0.0, bulk)
-        r = w0 + h * qn - w
-        step = r / (dw - h * dq)
-        if abs(step) < tol:
-            break
-        if r > 0.0:
-            lo = p
-        else:
-            hi = p
-        pn = p + step
-        if pn < lo or pn > hi:
-            pn = 0.5 * (lo + hi)
-        if hi - lo < 1e-9 * (1.0 + abs(p)):
-            qn, dq, qa, qb, qt, ql, qr = dh_flows(pn, pa, pb, pt, y0, y1, y2, kv, dt, gcl, gpl, rcrack, rgrad)
-            return qn, qa, qb, qt, ql, qr
-        p = pn
-    return qn, qa, qb, qt, ql, qr
-
-
-@njit(cache=True, inline="always")
-def solve_cyl(w0, v, k, p_guess, lo, hi, h, ps, pt, a, c, s, rows, prm, bulk, pvap, tol, maxit):
-    """Backward-Euler oil balance of one cylinder chamber (hose compliance k), as :func:`solve_dh`.
-
-    Returns the net inflow and the component flows of ``cyl_flows`` at the pressure found.
-    """
-    qn = q_in = q_out = ql_in = ql_out = q_ac = q_rel = 0.0
-    p_comp = ps
-    if lo <= pvap:
-        lo = pvap
-        qn, dq, q_in, q_out, ql_in, ql_out, q_ac, q_rel, p_comp = cyl_flows(pvap, ps, pt, a, c, s, rows, prm)
-        wv, dw = oil_for_pressure(pvap, v, k, bulk)
-        if w0 + h * qn - wv <= 0.0:
-            return qn, q_in, q_out, ql_in, ql_out, q_ac, q_rel, p_comp
-    p = min(max(p_guess, lo), hi)
-    qn = 0.0
-    for _ in range(maxit):
-        qn, dq, q_in, q_out, ql_in, ql_out, q_ac, q_rel, p_comp = cyl_flows(p, ps, pt, a, c, s, rows, prm)
-        w, dw = oil_for_pressure(p, v, k, bulk)
-        r = w0 + h * qn - w
-        step = r / (dw - h * dq)
-        if abs(step) < tol:
-            break
-        if r > 0.0:
-            lo = p
-        else:
-            hi = p
-        pn = p + step
-        if pn < lo or pn > hi:
-            pn = 0.5 * (lo + hi)
-        if hi - lo < 1e-9 * (1.0 + abs(p)):
-            qn, dq, q_in, q_out, ql_in, ql_out, q_ac, q_rel, p_comp = cyl_flows(pn, ps, pt, a, c, s, rows, prm)
-            return qn, q_in, q_out, ql_in, ql_out, q_ac, q_rel, p_comp
-        p = pn
-    return qn, q_in, q_out, ql_in, ql_out, q_ac, q_rel, p_comp
-
-
-@njit(cache=True, inline="always")
 def piston_volume(theta, i, prm):
     """DHPMS chamber i volume (eq. 8: x = s/2 sin(theta + 2 pi i / N) + s/2, V = V0 + A (s - x)) and dx/dtheta."""
     ph = theta + TWO_PI * i / N_PIST
@@ -353,18 +299,24 @@ def advance(s, u, prm, rows, g):
     gpl = prm[P_PLEAK] * prm[P_LOSSES]
     dh_rcrack = prm[P_DH_RCRACK]
     dh_rgrad = prm[P_DH_RGRAD]
-    qdh_acc = np.zeros(2)
-    qact_acc = np.zeros(2)
-    p_ch_old = np.zeros(N_PIST)
-    q_ch = np.zeros((N_PIST, 5))     # from A, from B, from T, leak out, relief out
-    p_cyl_old = np.zeros(N_CYL_CH)
-    q_cy = np.zeros((N_CYL_CH, 7))   # in, out, leak in, leak out, anticav, relief, p_comp
-    q_act = np.zeros(2)
-    q_rel_l = np.zeros(2)
-    q_leak_l = np.zeros(2)
+    # the period's work arrays: views into one buffer (one allocation per period); nw and cw hold each
+    # chamber's Newton inputs and iterate, q_ch the DHPMS chambers' flows (from A, from B, from T, leak out,
+    # relief out), q_cy the cylinder chambers' (in, out, leak in, leak out, anticav, relief, p_comp)
+    wk = np.zeros(WK_SIZE)
+    qdh_acc = wk[WK_QDH_ACC:WK_QDH_ACC + 2]
+    qact_acc = wk[WK_QACT_ACC:WK_QACT_ACC + 2]
+    p_ch_old = wk[WK_P_CH_OLD:WK_P_CH_OLD + N_PIST]
+    nw = wk[WK_NW:WK_NW + N_PIST * NW_SIZE].reshape((N_PIST, NW_SIZE))
+    cw = wk[WK_CW:WK_CW + N_CYL_CH * CW_SIZE].reshape((N_CYL_CH, CW_SIZE))
+    q_ch = wk[WK_Q_CH:WK_Q_CH + N_PIST * 5].reshape((N_PIST, 5))
+    p_cyl_old = wk[WK_P_CYL_OLD:WK_P_CYL_OLD + N_CYL_CH]
+    q_cy = wk[WK_Q_CY:WK_Q_CY + N_CYL_CH * 7].reshape((N_CYL_CH, 7))
+    q_act = wk[WK_Q_ACT:WK_Q_ACT + 2]
+    q_rel_l = wk[WK_Q_REL_L:WK_Q_REL_L + 2]
+    q_leak_l = wk[WK_Q_LEAK_L:WK_Q_LEAK_L + 2]
     nlines = 1 if common else 2
     decay = math.exp(-h / prm[P_TAU_COIL])
-    v_pist = np.zeros(N_PIST)
+    v_pist = wk[WK_V_PIST:WK_V_PIST + N_PIST]
     for i in range(N_PIST):
         v_pist[i], _ = piston_volume(s[S_THETA], i, prm)
     rate_o = prm[P_DV_ROPEN]
@@ -375,6 +327,15 @@ def advance(s, u, prm, rows, g):
     # only after an end stop (which puts the piston on the stop)
     x1, j1, x2, j2 = boom.cylinder_positions(g, s[S_Q], s[S_Q + 1])
     stopped = False
+    # the DVS valves that can move in this period: a de-energised, closed valve at rest stays so while the
+    # inputs are held
+    live = np.empty(N_DVS, dtype=np.int64)
+    n_live = 0
+    for v in range(N_DVS):
+        if not (u[U_COIL_V + v] == 0.0 and s[S_COIL_I + v] == 0.0 and s[S_DV_TIMER + v] <= 0.0
+                and s[S_DV_Y + v] == 0.0 and u[U_STUCK + v] < 0.0):
+            live[n_live] = v
+            n_live += 1
 
     for step in range(nstep):
         # ---------------- 1. shaft ----------------
@@ -395,7 +356,8 @@ def advance(s, u, prm, rows, g):
         thm = th1 % TWO_PI
 
         # ---------------- 2. valve actuation ----------------
-        for v in range(N_DVS):
+        for k_live in range(n_live):
+            v = live[k_live]
             if (u[U_COIL_V + v] == 0.0 and s[S_COIL_I + v] == 0.0 and s[S_DV_TIMER + v] <= 0.0
                     and s[S_DV_Y + v] == 0.0 and u[U_STUCK + v] < 0.0):
                 continue                                    # closed, de-energised, at rest
@@ -565,9 +527,63 @@ def advance(s, u, prm, rows, g):
             p_free = pressure_of(w_old, v_new, 0.0, bulk, pvap)
             lo = min(min(pl0, pl1), min(pt, p_free))
             hi = max(max(pl0, pl1), max(pt, p_free))
-            qn, qa, qb, qt, ql, qr = solve_dh(w_old, v_new, p0, lo, hi, h, pl0, pl1, pt, y0, y1, y2, kv_port, dt_lam,
-                                              gcl, gpl, dh_rcrack, dh_rgrad, bulk, pvap, tol, maxit)
-            q_ch[i, 0], q_ch[i, 1], q_ch[i, 2], q_ch[i, 3], q_ch[i, 4] = qa, qb, qt, ql, qr
+            nw[i, NW_W0], nw[i, NW_V], nw[i, NW_OLD] = w_old, v_new, v_old
+            nw[i, NW_Y0], nw[i, NW_Y1], nw[i, NW_Y2], nw[i, NW_DX] = y0, y1, y2, dxdth
+            nw[i, NW_QN] = 0.0
+            nw[i, NW_ACTIVE] = 1.0
+            if lo <= pvap:
+                lo = pvap
+                qn, dq, qa, qb, qt, ql, qr = dh_flows(pvap, pl0, pl1, pt, y0, y1, y2, kv_port, dt_lam, gcl, gpl,
+                                                      dh_rcrack, dh_rgrad)
+                q_ch[i, 0], q_ch[i, 1], q_ch[i, 2], q_ch[i, 3], q_ch[i, 4] = qa, qb, qt, ql, qr
+                nw[i, NW_QN] = qn
+                wv, dw = oil_for_pressure(pvap, v_new, 0.0, bulk)
+                if w_old + h * qn - wv <= 0.0:
+                    nw[i, NW_ACTIVE] = 0.0
+                    continue
+            p_guess = dh_guess(w_old, v_new, h, pl0, pl1, pt, y0, y1, y2, kv_port, bulk, p0)
+            nw[i, NW_P] = min(max(p_guess, lo), hi)
+            nw[i, NW_LO], nw[i, NW_HI] = lo, hi
+            nw[i, NW_QN] = 0.0
+        # the six Newton iterations side by side, one round each: the chambers are independent (their
+        # neighbours are held), so the processor overlaps their chains of square roots and divisions
+        for _ in range(maxit):
+            running = False
+            for i in range(N_PIST):
+                if nw[i, NW_ACTIVE] == 0.0:
+                    continue
+                running = True
+                p, lo, hi = nw[i, NW_P], nw[i, NW_LO], nw[i, NW_HI]
+                wc0, v_new = nw[i, NW_W0], nw[i, NW_V]
+                y0, y1, y2 = nw[i, NW_Y0], nw[i, NW_Y1], nw[i, NW_Y2]
+                qn, dq, qa, qb, qt, ql, qr = dh_flows(p, pl0, pl1, pt, y0, y1, y2, kv_port, dt_lam, gcl, gpl,
+                                                      dh_rcrack, dh_rgrad)
+                w, dw = oil_for_pressure(p, v_new, 0.0, bulk)
+                r = wc0 + h * qn - w
+                step_p = r / (dw - h * dq)
+                if abs(step_p) < tol:
+                    nw[i, NW_ACTIVE] = 0.0
+                else:
+                    if r > 0.0:
+                        lo = p
+                    else:
+                        hi = p
+                    pn = p + step_p
+                    if pn < lo or pn > hi:
+                        pn = 0.5 * (lo + hi)
+                    if hi - lo < 1e-9 * (1.0 + abs(p)):
+                        qn, dq, qa, qb, qt, ql, qr = dh_flows(pn, pl0, pl1, pt, y0, y1, y2, kv_port, dt_lam, gcl,
+                                                              gpl, dh_rcrack, dh_rgrad)
+                        nw[i, NW_ACTIVE] = 0.0
+                    else:
+                        nw[i, NW_P], nw[i, NW_LO], nw[i, NW_HI] = pn, lo, hi
+                nw[i, NW_QN] = qn
+                q_ch[i, 0], q_ch[i, 1], q_ch[i, 2], q_ch[i, 3], q_ch[i, 4] = qa, qb, qt, ql, qr
+            if not running:
+                break
+        for i in range(N_PIST):
+            w_old, v_new, v_old, dxdth, qn = nw[i, NW_W0], nw[i, NW_V], nw[i, NW_OLD], nw[i, NW_DX], nw[i, NW_QN]
+            p0 = p_ch_old[i]
             w_new = w_old + h * qn
             s[S_W_CH + i] = w_new
             p_new = pressure_of(w_new, v_new, 0.0, bulk, pvap)
@@ -590,16 +606,65 @@ def advance(s, u, prm, rows, g):
                 p_free = pressure_of(w_old, vol, khose, bulk, pvap)
                 lo = min(min(ps, pt), p_free)
                 hi = max(max(ps, pt), p_free)
-                qn, q0, q1_, q2_, q3, q4, q5, q6 = solve_cyl(w_old, vol, khose, p0, lo, hi, h, ps, pt, a, c, s, rows,
-                                                             prm, bulk, pvap, tol, maxit)
+                cw[n, CW_W0], cw[n, CW_V], cw[n, CW_PS] = w_old, vol, ps
+                cw[n, CW_QN] = 0.0
+                cw[n, CW_ACTIVE] = 1.0
+                if lo <= pvap:
+                    lo = pvap
+                    qn, dq, q0, q1_, q2_, q3, q4, q5, q6 = cyl_flows(pvap, ps, pt, a, c, s, rows, prm)
+                    q_cy[n, 0], q_cy[n, 1], q_cy[n, 2], q_cy[n, 3], q_cy[n, 4], q_cy[n, 5], q_cy[n, 6] = (
+                        q0, q1_, q2_, q3, q4, q5, q6)
+                    cw[n, CW_QN] = qn
+                    wv, dw = oil_for_pressure(pvap, vol, khose, bulk)
+                    if w_old + h * qn - wv <= 0.0:
+                        cw[n, CW_ACTIVE] = 0.0
+                        continue
+                cw[n, CW_P] = min(max(p0, lo), hi)
+                cw[n, CW_LO], cw[n, CW_HI] = lo, hi
+                cw[n, CW_QN] = 0.0
+        # the four Newton iterations side by side, as the DHPMS chambers'
+        for _ in range(maxit):
+            running = False
+            for n in range(N_CYL_CH):
+                if cw[n, CW_ACTIVE] == 0.0:
+                    continue
+                running = True
+                a = n // 2
+                c = n - 2 * a
+                p, lo, hi = cw[n, CW_P], cw[n, CW_LO], cw[n, CW_HI]
+                wc0, vol, ps = cw[n, CW_W0], cw[n, CW_V], cw[n, CW_PS]
+                qn, dq, q0, q1_, q2_, q3, q4, q5, q6 = cyl_flows(p, ps, pt, a, c, s, rows, prm)
+                w, dw = oil_for_pressure(p, vol, khose, bulk)
+                r = wc0 + h * qn - w
+                step_p = r / (dw - h * dq)
+                if abs(step_p) < tol:
+                    cw[n, CW_ACTIVE] = 0.0
+                else:
+                    if r > 0.0:
+                        lo = p
+                    else:
+                        hi = p
+                    pn = p + step_p
+                    if pn < lo or pn > hi:
+                        pn = 0.5 * (lo + hi)
+                    if hi - lo < 1e-9 * (1.0 + abs(p)):
+                        qn, dq, q0, q1_, q2_, q3, q4, q5, q6 = cyl_flows(pn, ps, pt, a, c, s, rows, prm)
+                        cw[n, CW_ACTIVE] = 0.0
+                    else:
+                        cw[n, CW_P], cw[n, CW_LO], cw[n, CW_HI] = pn, lo, hi
+                cw[n, CW_QN] = qn
                 q_cy[n, 0], q_cy[n, 1], q_cy[n, 2], q_cy[n, 3], q_cy[n, 4], q_cy[n, 5], q_cy[n, 6] = (
                     q0, q1_, q2_, q3, q4, q5, q6)
-                w_new = w_old + h * qn
-                s[S_W_CYL + n] = w_new
-                p_new = pressure_of(w_new, vol, khose, bulk, pvap)
-                s[S_P_CYL + n] = p_new
-                if p_new <= pvap:
-                    s[S_CAV + n] += h
+            if not running:
+                break
+        for n in range(N_CYL_CH):
+            w_old, vol, qn = cw[n, CW_W0], cw[n, CW_V], cw[n, CW_QN]
+            w_new = w_old + h * qn
+            s[S_W_CYL + n] = w_new
+            p_new = pressure_of(w_new, vol, khose, bulk, pvap)
+            s[S_P_CYL + n] = p_new
+            if p_new <= pvap:
+                s[S_CAV + n] += h
 
         # ---------------- 6. supply lines ----------------
         pl_old0 = s[S_P_LINE]
