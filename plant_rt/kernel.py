@@ -8,7 +8,14 @@ Integration scheme (fixed step h, ``simulation.integration.step_s``), per step:
     implicitly (it is stiff: dF/dv ~ K Fc = 3e6 N s/m), hard end stops as inelastic impulses;
  4. every DHPMS and cylinder chamber: backward Euler of its oil mass with its neighbours (lines, tank)
     held, a scalar monotone equation solved by safeguarded Newton (chambers are the stiff nodes: a
-    DHPMS chamber's time constant through an open port valve is a few microseconds);
+    DHPMS chamber's time constant through an open port valve is a few microseconds). The residual
+    r(p) = W0 + h Q(p) - W(p) falls monotonically in p, so the root lies between the lowest and the
+    highest neighbour/free pressure; Newton steps that leave the bracket are replaced by bisection, and
+    it stops when the residual over its slope (the Newton correction it implies) is below
+    ``newton_tol_Pa``. If even the vapour floor leaves too little oil, the chamber sits at the floor
+    with a vapour volume. The chambers are independent within a step, so their iterations run side by
+    side, one round for every chamber at a time: the processor overlaps their chains of square roots,
+    powers and divisions;
  5. supply lines: explicit mass balance with the flows of step 4 (their time constants are >= 1 ms);
  6. energy: every flow's work booked with the nodes' mid-step pressures, so that the balance closes.
 Mass is conserved exactly: every flow leaves one node's oil and enters another's.
@@ -30,6 +37,25 @@ from plant_rt.orifice import eq3, sqrt_orifice
 from plant_rt.valves import armature_step, coil_step, crossing_time
 
 TWO_PI = 2.0 * math.pi
+# columns of the DHPMS chambers' Newton work array in ``advance``
+NW_W0, NW_V, NW_OLD, NW_Y0, NW_Y1, NW_Y2, NW_DX, NW_P, NW_LO, NW_HI, NW_QN, NW_ACTIVE = range(12)
+NW_SIZE = 12
+CW_W0, CW_V, CW_PS, CW_P, CW_LO, CW_HI, CW_QN, CW_ACTIVE = range(8)
+CW_SIZE = 8
+# offsets of the work arrays in ``advance``'s one buffer
+WK_QDH_ACC = 0
+WK_QACT_ACC = WK_QDH_ACC + 2
+WK_P_CH_OLD = WK_QACT_ACC + 2
+WK_NW = WK_P_CH_OLD + N_PIST
+WK_CW = WK_NW + N_PIST * NW_SIZE
+WK_Q_CH = WK_CW + N_CYL_CH * CW_SIZE
+WK_P_CYL_OLD = WK_Q_CH + N_PIST * 5
+WK_Q_CY = WK_P_CYL_OLD + N_CYL_CH
+WK_Q_ACT = WK_Q_CY + N_CYL_CH * 7
+WK_Q_REL_L = WK_Q_ACT + 2
+WK_Q_LEAK_L = WK_Q_REL_L + 2
+WK_V_PIST = WK_Q_LEAK_L + 2
+WK_SIZE = WK_V_PIST + N_PIST
 
 
 @njit(cache=True, inline="always")
@@ -45,12 +71,10 @@ def friction(v, prm):
 
 
 @njit(cache=True, inline="always")
-def dh_flows(p, pa, pb, pt, y0, y1, y2, prm, out):
-    """Flows of a DHPMS chamber at gauge pressure p into ``out``: [from line A, from line B, from tank,
-    piston leak out, relief out]; returns (net inflow, its slope dQ/dp)."""
-    kv = prm[P_KV_PORT]
-    dt = prm[P_DT]
-    gcl = prm[P_DH_LEAK] * prm[P_LOSSES]
+def dh_flows(p, pa, pb, pt, y0, y1, y2, kv, dt, gcl, gpl, rcrack, rgrad):
+    """Flows of a DHPMS chamber at gauge pressure p: (net inflow, its slope dQ/dp, from line A, from line B,
+    from tank, piston leak out, relief out). kv: port flow coefficient, gcl/gpl: closed-port and piston leak
+    conductances (zero without losses), rcrack/rgrad: chamber relief."""
     qa = qb = qt = da = db = dtk = 0.0
     if y0 > 0.0:
         qa, da = sqrt_orifice(pa, p, y0 * kv, dt)
@@ -61,15 +85,13 @@ def dh_flows(p, pa, pb, pt, y0, y1, y2, prm, out):
     qa += gcl * (1.0 - y0) * (pa - p)
     qb += gcl * (1.0 - y1) * (pb - p)
     qt += gcl * (1.0 - y2) * (pt - p)
-    gpl = prm[P_PLEAK] * prm[P_LOSSES]
     ql = gpl * (p - pt)
     dq = -(da + db + dtk) - gcl * (3.0 - y0 - y1 - y2) - gpl
     qr = 0.0
-    if p > prm[P_DH_RCRACK]:
-        qr = prm[P_DH_RGRAD] * (p - prm[P_DH_RCRACK])
-        dq -= prm[P_DH_RGRAD]
-    out[0], out[1], out[2], out[3], out[4] = qa, qb, qt, ql, qr
-    return qa + qb + qt - ql - qr, dq
+    if p > rcrack:
+        qr = rgrad * (p - rcrack)
+        dq -= rgrad
+    return qa + qb + qt - ql - qr, dq, qa, qb, qt, ql, qr
 
 
 @njit(cache=True, inline="always")
@@ -118,11 +140,11 @@ def compensator_step(z0, dp_total, kv_in, h, prm):
 
 
 @njit(cache=True, inline="always")
-def cyl_flows(p, ps, pt, a, c, s, rows, prm, out):
+def cyl_flows(p, ps, pt, a, c, s, rows, prm):
     """Flows of cylinder chamber c (0 A, 1 B) of actuator a at gauge pressure p.
 
-    Writes [q_in, q_out, q_leak_in, q_leak_out, q_anticav, q_relief, p_comp] into ``out`` and returns
-    (net inflow, its slope dQ/dp). q_in comes
+    Returns (net inflow, its slope dQ/dp, q_in, q_out, q_leak_in, q_leak_out, q_anticav, q_relief, p_comp).
+    q_in comes
     from the supply line through the P-side notch (DFCU PA/PB or spool P->A/P->B with its compensator),
     q_out goes to tank through the T-side notch (DFCU AT/BT or spool A->T/B->T), leaks are the spool's
     laminar land leakage (line->chamber, chamber->tank), q_anticav the make-up check valve from tank and
@@ -186,82 +208,33 @@ def cyl_flows(p, ps, pt, a, c, s, rows, prm, out):
     if p > prm[P_C_RCRACK]:
         q_rel = prm[P_C_RGRAD] * (p - prm[P_C_RCRACK])
         dq -= prm[P_C_RGRAD]
-    out[0], out[1], out[2], out[3], out[4], out[5], out[6] = q_in, q_out, ql_in, ql_out, q_ac, q_rel, p_comp
-    return q_in - q_out + ql_in - ql_out + q_ac - q_rel, dq
+    return q_in - q_out + ql_in - ql_out + q_ac - q_rel, dq, q_in, q_out, ql_in, ql_out, q_ac, q_rel, p_comp
 
 
 @njit(cache=True, inline="always")
-def dh_guess(w0, v, h, args, prm, p_old):
+def dh_guess(w0, v, h, pa, pb, pt, y0, y1, y2, kv, bulk, p_old):
     """Start for a DHPMS chamber's Newton: the closed-form backward-Euler pressure with only its most open
     port valve (a quadratic in z = sqrt|dp|, LIBRARY-NOTES: Newton must not start across the square-root
     singularity). A chamber moves by megapascals in one step when a valve opens; p_old is then useless."""
     best = 0.0
     pl = 0.0
-    for j in range(3):
-        g = args[3 + j]
-        if g > best:
-            best = g
-            pl = args[j]
+    if y0 > best:
+        best = y0
+        pl = pa
+    if y1 > best:
+        best = y1
+        pl = pb
+    if y2 > best:
+        best = y2
+        pl = pt
     if best <= 0.0:
         return p_old
-    kv = best * prm[P_KV_PORT]
-    a = v / prm[P_BULK]
-    hk = h * kv
-    excess = w0 - v * (1.0 + pl / prm[P_BULK])
+    kvb = best * kv
+    a = v / bulk
+    hk = h * kvb
+    excess = w0 - v * (1.0 + pl / bulk)
     z = (-hk + math.sqrt(hk * hk + 4.0 * a * abs(excess))) / (2.0 * a)
     return pl + z * z if excess > 0.0 else pl - z * z
-
-
-@njit(cache=True, inline="always")
-def node_flows(kind, p, args, a, c, s, rows, prm, out):
-    if kind == 0:
-        return dh_flows(p, args[0], args[1], args[2], args[3], args[4], args[5], prm, out)
-    return cyl_flows(p, args[0], args[1], a, c, s, rows, prm, out)
-
-
-@njit(cache=True)
-def solve_node(kind, w0, v, k, p_guess, lo, hi, h, args, a, c, s, rows, prm, out):
-    """Backward-Euler oil balance of one chamber: find p with W(p, V) = W0 + h Q(p), neighbours held.
-
-    The residual r(p) = W0 + h Q(p) - W(p) falls monotonically in p, so the root lies between the
-    lowest and the highest neighbour/free pressure [lo, hi]; Newton steps that leave the bracket are
-    replaced by bisection, and it stops when the residual, scaled by its slope (the Newton correction
-    it implies, not the last step taken), is below ``newton_tol_Pa``. If even the vapour
-    floor leaves too little oil, the chamber sits at the floor with a vapour volume. Returns (p, net
-    inflow) with the component flows of that pressure in ``out``.
-    """
-    bulk = prm[P_BULK]
-    pvap = prm[P_PVAP]
-    tol = prm[P_TOL]
-    if lo <= pvap:
-        lo = pvap
-        qn, dq = node_flows(kind, pvap, args, a, c, s, rows, prm, out)
-        wv, dw = oil_for_pressure(pvap, v, k, bulk)
-        if w0 + h * qn - wv <= 0.0:
-            return pvap, qn
-    if kind == 0:
-        p_guess = dh_guess(w0, v, h, args, prm, p_guess)
-    p = min(max(p_guess, lo), hi)
-    qn = 0.0
-    for _ in range(int(prm[P_MAXIT])):
-        qn, dq = node_flows(kind, p, args, a, c, s, rows, prm, out)
-        w, dw = oil_for_pressure(p, v, k, bulk)
-        r = w0 + h * qn - w
-        step = r / (dw - h * dq)
-        if abs(step) < tol:
-            break
-        if r > 0.0:
-            lo = p
-        else:
-            hi = p
-        pn = p + step
-        if pn < lo or pn > hi:
-            pn = 0.5 * (lo + hi)
-        if hi - lo < 1e-9 * (1.0 + abs(p)):
-            qn, dq = node_flows(kind, pn, args, a, c, s, rows, prm, out)
-            return pn, qn
-        p = pn
-    return p, qn
 
 
 @njit(cache=True, inline="always")
@@ -318,25 +291,51 @@ def advance(s, u, prm, rows, g):
         s[S_MASS] = m_new
     m = s[S_MASS]
 
-    qdh_acc = np.zeros(2)
-    qact_acc = np.zeros(2)
-    args = np.zeros(6)
-    p_ch_old = np.zeros(N_PIST)
-    q_ch = np.zeros((N_PIST, 5))     # from A, from B, from T, leak out, relief out
-    p_cyl_old = np.zeros(N_CYL_CH)
-    q_cy = np.zeros((N_CYL_CH, 7))   # in, out, leak in, leak out, anticav, relief, p_comp
-    q_act = np.zeros(2)
-    q_rel_l = np.zeros(2)
-    q_leak_l = np.zeros(2)
+    tol = prm[P_TOL]
+    maxit = int(prm[P_MAXIT])
+    kv_port = prm[P_KV_PORT]
+    dt_lam = prm[P_DT]
+    gcl = prm[P_DH_LEAK] * prm[P_LOSSES]
+    gpl = prm[P_PLEAK] * prm[P_LOSSES]
+    dh_rcrack = prm[P_DH_RCRACK]
+    dh_rgrad = prm[P_DH_RGRAD]
+    # the period's work arrays: views into one buffer (one allocation per period); nw and cw hold each
+    # chamber's Newton inputs and iterate, q_ch the DHPMS chambers' flows (from A, from B, from T, leak out,
+    # relief out), q_cy the cylinder chambers' (in, out, leak in, leak out, anticav, relief, p_comp)
+    wk = np.zeros(WK_SIZE)
+    qdh_acc = wk[WK_QDH_ACC:WK_QDH_ACC + 2]
+    qact_acc = wk[WK_QACT_ACC:WK_QACT_ACC + 2]
+    p_ch_old = wk[WK_P_CH_OLD:WK_P_CH_OLD + N_PIST]
+    nw = wk[WK_NW:WK_NW + N_PIST * NW_SIZE].reshape((N_PIST, NW_SIZE))
+    cw = wk[WK_CW:WK_CW + N_CYL_CH * CW_SIZE].reshape((N_CYL_CH, CW_SIZE))
+    q_ch = wk[WK_Q_CH:WK_Q_CH + N_PIST * 5].reshape((N_PIST, 5))
+    p_cyl_old = wk[WK_P_CYL_OLD:WK_P_CYL_OLD + N_CYL_CH]
+    q_cy = wk[WK_Q_CY:WK_Q_CY + N_CYL_CH * 7].reshape((N_CYL_CH, 7))
+    q_act = wk[WK_Q_ACT:WK_Q_ACT + 2]
+    q_rel_l = wk[WK_Q_REL_L:WK_Q_REL_L + 2]
+    q_leak_l = wk[WK_Q_LEAK_L:WK_Q_LEAK_L + 2]
     nlines = 1 if common else 2
     decay = math.exp(-h / prm[P_TAU_COIL])
-    v_pist = np.zeros(N_PIST)
+    v_pist = wk[WK_V_PIST:WK_V_PIST + N_PIST]
     for i in range(N_PIST):
         v_pist[i], _ = piston_volume(s[S_THETA], i, prm)
     rate_o = prm[P_DV_ROPEN]
     rate_c = prm[P_DV_RCLOSE]
     dh_rate = 1.0 / prm[P_DH_MOVE]
     torque = 0.0
+    # piston positions and moment arms at the step's start: the previous step's end positions, recomputed
+    # only after an end stop (which puts the piston on the stop)
+    x1, j1, x2, j2 = boom.cylinder_positions(g, s[S_Q], s[S_Q + 1])
+    stopped = False
+    # the DVS valves that can move in this period: a de-energised, closed valve at rest stays so while the
+    # inputs are held
+    live = np.empty(N_DVS, dtype=np.int64)
+    n_live = 0
+    for v in range(N_DVS):
+        if not (u[U_COIL_V + v] == 0.0 and s[S_COIL_I + v] == 0.0 and s[S_DV_TIMER + v] <= 0.0
+                and s[S_DV_Y + v] == 0.0 and u[U_STUCK + v] < 0.0):
+            live[n_live] = v
+            n_live += 1
 
     for step in range(nstep):
         # ---------------- 1. shaft ----------------
@@ -357,7 +356,8 @@ def advance(s, u, prm, rows, g):
         thm = th1 % TWO_PI
 
         # ---------------- 2. valve actuation ----------------
-        for v in range(N_DVS):
+        for k_live in range(n_live):
+            v = live[k_live]
             if (u[U_COIL_V + v] == 0.0 and s[S_COIL_I + v] == 0.0 and s[S_DV_TIMER + v] <= 0.0
                     and s[S_DV_Y + v] == 0.0 and u[U_STUCK + v] < 0.0):
                 continue                                    # closed, de-energised, at rest
@@ -438,7 +438,8 @@ def advance(s, u, prm, rows, g):
         # ---------------- 3. boom ----------------
         q1, q2 = s[S_Q], s[S_Q + 1]
         qd1, qd2 = s[S_QD], s[S_QD + 1]
-        x1, j1, x2, j2 = boom.cylinder_positions(g, q1, q2)
+        if stopped:
+            x1, j1, x2, j2 = boom.cylinder_positions(g, q1, q2)
         v1, v2 = j1 * qd1, j2 * qd2
         f1 = s[S_P_CYL + 0] * aa - s[S_P_CYL + 1] * ab
         f2 = s[S_P_CYL + 2] * aa - s[S_P_CYL + 3] * ab
@@ -456,6 +457,7 @@ def advance(s, u, prm, rows, g):
         nq1 = q1 + h * nqd1
         nq2 = q2 + h * nqd2
         nx1, nj1, nx2, nj2 = boom.cylinder_positions(g, nq1, nq2)
+        stopped = False
         # hard end stops: inelastic impulse along the blocked joint, then put the piston on the stop
         for a in range(N_ACT):
             xa = nx1 if a == 0 else nx2
@@ -466,6 +468,7 @@ def advance(s, u, prm, rows, g):
             elif xa > prm[P_CSTROKE + a]:
                 lim = prm[P_CSTROKE + a]
             if lim >= 0.0:
+                stopped = True
                 qda = nqd1 if a == 0 else nqd2
                 into = ja * qda * (xa - lim) > 0.0
                 if into:
@@ -501,6 +504,7 @@ def advance(s, u, prm, rows, g):
         s[S_QD], s[S_QD + 1] = nqd1, nqd2
         dx1 = nx1 - x1
         dx2 = nx2 - x2
+        x1, j1, x2, j2 = nx1, nj1, nx2, nj2
         # friction as applied (linearised about v), times the piston's travel
         s[S_LOSS + L_FRIC + 0] += (ff1 + c1 * (nj1 * nqd1 - v1)) * dx1
         s[S_LOSS + L_FRIC + 1] += (ff2 + c2 * (nj2 * nqd2 - v2)) * dx2
@@ -523,8 +527,63 @@ def advance(s, u, prm, rows, g):
             p_free = pressure_of(w_old, v_new, 0.0, bulk, pvap)
             lo = min(min(pl0, pl1), min(pt, p_free))
             hi = max(max(pl0, pl1), max(pt, p_free))
-            args[0], args[1], args[2], args[3], args[4], args[5] = pl0, pl1, pt, y0, y1, y2
-            p, qn = solve_node(0, w_old, v_new, 0.0, p0, lo, hi, h, args, 0, 0, s, rows, prm, q_ch[i])
+            nw[i, NW_W0], nw[i, NW_V], nw[i, NW_OLD] = w_old, v_new, v_old
+            nw[i, NW_Y0], nw[i, NW_Y1], nw[i, NW_Y2], nw[i, NW_DX] = y0, y1, y2, dxdth
+            nw[i, NW_QN] = 0.0
+            nw[i, NW_ACTIVE] = 1.0
+            if lo <= pvap:
+                lo = pvap
+                qn, dq, qa, qb, qt, ql, qr = dh_flows(pvap, pl0, pl1, pt, y0, y1, y2, kv_port, dt_lam, gcl, gpl,
+                                                      dh_rcrack, dh_rgrad)
+                q_ch[i, 0], q_ch[i, 1], q_ch[i, 2], q_ch[i, 3], q_ch[i, 4] = qa, qb, qt, ql, qr
+                nw[i, NW_QN] = qn
+                wv, dw = oil_for_pressure(pvap, v_new, 0.0, bulk)
+                if w_old + h * qn - wv <= 0.0:
+                    nw[i, NW_ACTIVE] = 0.0
+                    continue
+            p_guess = dh_guess(w_old, v_new, h, pl0, pl1, pt, y0, y1, y2, kv_port, bulk, p0)
+            nw[i, NW_P] = min(max(p_guess, lo), hi)
+            nw[i, NW_LO], nw[i, NW_HI] = lo, hi
+            nw[i, NW_QN] = 0.0
+        # the six Newton iterations side by side, one round each: the chambers are independent (their
+        # neighbours are held), so the processor overlaps their chains of square roots and divisions
+        for _ in range(maxit):
+            running = False
+            for i in range(N_PIST):
+                if nw[i, NW_ACTIVE] == 0.0:
+                    continue
+                running = True
+                p, lo, hi = nw[i, NW_P], nw[i, NW_LO], nw[i, NW_HI]
+                wc0, v_new = nw[i, NW_W0], nw[i, NW_V]
+                y0, y1, y2 = nw[i, NW_Y0], nw[i, NW_Y1], nw[i, NW_Y2]
+                qn, dq, qa, qb, qt, ql, qr = dh_flows(p, pl0, pl1, pt, y0, y1, y2, kv_port, dt_lam, gcl, gpl,
+                                                      dh_rcrack, dh_rgrad)
+                w, dw = oil_for_pressure(p, v_new, 0.0, bulk)
+                r = wc0 + h * qn - w
+                step_p = r / (dw - h * dq)
+                if abs(step_p) < tol:
+                    nw[i, NW_ACTIVE] = 0.0
+                else:
+                    if r > 0.0:
+                        lo = p
+                    else:
+                        hi = p
+                    pn = p + step_p
+                    if pn < lo or pn > hi:
+                        pn = 0.5 * (lo + hi)
+                    if hi - lo < 1e-9 * (1.0 + abs(p)):
+                        qn, dq, qa, qb, qt, ql, qr = dh_flows(pn, pl0, pl1, pt, y0, y1, y2, kv_port, dt_lam, gcl,
+                                                              gpl, dh_rcrack, dh_rgrad)
+                        nw[i, NW_ACTIVE] = 0.0
+                    else:
+                        nw[i, NW_P], nw[i, NW_LO], nw[i, NW_HI] = pn, lo, hi
+                nw[i, NW_QN] = qn
+                q_ch[i, 0], q_ch[i, 1], q_ch[i, 2], q_ch[i, 3], q_ch[i, 4] = qa, qb, qt, ql, qr
+            if not running:
+                break
+        for i in range(N_PIST):
+            w_old, v_new, v_old, dxdth, qn = nw[i, NW_W0], nw[i, NW_V], nw[i, NW_OLD], nw[i, NW_DX], nw[i, NW_QN]
+            p0 = p_ch_old[i]
             w_new = w_old + h * qn
             s[S_W_CH + i] = w_new
             p_new = pressure_of(w_new, v_new, 0.0, bulk, pvap)
@@ -547,14 +606,65 @@ def advance(s, u, prm, rows, g):
                 p_free = pressure_of(w_old, vol, khose, bulk, pvap)
                 lo = min(min(ps, pt), p_free)
                 hi = max(max(ps, pt), p_free)
-                args[0], args[1] = ps, pt
-                p, qn = solve_node(1, w_old, vol, khose, p0, lo, hi, h, args, a, c, s, rows, prm, q_cy[n])
-                w_new = w_old + h * qn
-                s[S_W_CYL + n] = w_new
-                p_new = pressure_of(w_new, vol, khose, bulk, pvap)
-                s[S_P_CYL + n] = p_new
-                if p_new <= pvap:
-                    s[S_CAV + n] += h
+                cw[n, CW_W0], cw[n, CW_V], cw[n, CW_PS] = w_old, vol, ps
+                cw[n, CW_QN] = 0.0
+                cw[n, CW_ACTIVE] = 1.0
+                if lo <= pvap:
+                    lo = pvap
+                    qn, dq, q0, q1_, q2_, q3, q4, q5, q6 = cyl_flows(pvap, ps, pt, a, c, s, rows, prm)
+                    q_cy[n, 0], q_cy[n, 1], q_cy[n, 2], q_cy[n, 3], q_cy[n, 4], q_cy[n, 5], q_cy[n, 6] = (
+                        q0, q1_, q2_, q3, q4, q5, q6)
+                    cw[n, CW_QN] = qn
+                    wv, dw = oil_for_pressure(pvap, vol, khose, bulk)
+                    if w_old + h * qn - wv <= 0.0:
+                        cw[n, CW_ACTIVE] = 0.0
+                        continue
+                cw[n, CW_P] = min(max(p0, lo), hi)
+                cw[n, CW_LO], cw[n, CW_HI] = lo, hi
+                cw[n, CW_QN] = 0.0
+        # the four Newton iterations side by side, as the DHPMS chambers'
+        for _ in range(maxit):
+            running = False
+            for n in range(N_CYL_CH):
+                if cw[n, CW_ACTIVE] == 0.0:
+                    continue
+                running = True
+                a = n // 2
+                c = n - 2 * a
+                p, lo, hi = cw[n, CW_P], cw[n, CW_LO], cw[n, CW_HI]
+                wc0, vol, ps = cw[n, CW_W0], cw[n, CW_V], cw[n, CW_PS]
+                qn, dq, q0, q1_, q2_, q3, q4, q5, q6 = cyl_flows(p, ps, pt, a, c, s, rows, prm)
+                w, dw = oil_for_pressure(p, vol, khose, bulk)
+                r = wc0 + h * qn - w
+                step_p = r / (dw - h * dq)
+                if abs(step_p) < tol:
+                    cw[n, CW_ACTIVE] = 0.0
+                else:
+                    if r > 0.0:
+                        lo = p
+                    else:
+                        hi = p
+                    pn = p + step_p
+                    if pn < lo or pn > hi:
+                        pn = 0.5 * (lo + hi)
+                    if hi - lo < 1e-9 * (1.0 + abs(p)):
+                        qn, dq, q0, q1_, q2_, q3, q4, q5, q6 = cyl_flows(pn, ps, pt, a, c, s, rows, prm)
+                        cw[n, CW_ACTIVE] = 0.0
+                    else:
+                        cw[n, CW_P], cw[n, CW_LO], cw[n, CW_HI] = pn, lo, hi
+                cw[n, CW_QN] = qn
+                q_cy[n, 0], q_cy[n, 1], q_cy[n, 2], q_cy[n, 3], q_cy[n, 4], q_cy[n, 5], q_cy[n, 6] = (
+                    q0, q1_, q2_, q3, q4, q5, q6)
+            if not running:
+                break
+        for n in range(N_CYL_CH):
+            w_old, vol, qn = cw[n, CW_W0], cw[n, CW_V], cw[n, CW_QN]
+            w_new = w_old + h * qn
+            s[S_W_CYL + n] = w_new
+            p_new = pressure_of(w_new, vol, khose, bulk, pvap)
+            s[S_P_CYL + n] = p_new
+            if p_new <= pvap:
+                s[S_CAV + n] += h
 
         # ---------------- 6. supply lines ----------------
         pl_old0 = s[S_P_LINE]
