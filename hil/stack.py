@@ -14,7 +14,7 @@ from __future__ import annotations
 from controllers import registry
 from controllers.base import Context, ControllerError, Reference
 from controllers.trajectory import Circle
-from hil.calibration import velocity_maps
+from hil.valve_maps import velocity_maps
 from hil.meter import Meter
 from recordings.schemas import PackedLayout, SchemaError
 
@@ -31,7 +31,7 @@ class ControllerStack:
     ``spec``: a ``hil.lockstep.RunSpec`` (controller and its parameters, supply, motion rate, trajectory);
     ``io``: the drivers; ``home``: the cylinder positions the pull-wire encoders are referenced to (the start
     pose, as the lab references them once; None: the reference's start); ``prop_maps``: the proportional
-    valves' velocity maps (None: ``hil.calibration.velocity_maps`` when a controller asks); ``step_hook(t) ->
+    valves' velocity maps (None: ``hil.valve_maps.velocity_maps`` when a controller asks); ``step_hook(t) ->
     bool``: asked before each of the controller's slower control steps, False skips it (a controller-host
     timing fault); ``io_period``: the drivers' sampling period [s]; ``declare(topic, fields, units,
     description) -> send(t_ns, values)``: how the run records a controller's own channel (None: not

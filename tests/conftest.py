@@ -29,7 +29,7 @@ def bus_pair(channel: str):
 
 @pytest.fixture(scope="session", autouse=True)
 def _session_calibration_cache(tmp_path_factory):
-    """The proportional valves' calibration cache (hil/calibration.py) in a fresh directory per session:
+    """The proportional valves' calibration cache (hil/valve_maps.py) in a fresh directory per session:
     no maps from ~/.cache or an earlier run hide a failure, and the processes the tests start (inheriting
     the environment) measure once per session instead of once each."""
     old = os.environ.get("HIL_CACHE_DIR")

@@ -1,4 +1,4 @@
-"""The disk cache of the proportional valves' velocity maps (hil/calibration.py): a miss measures and writes
+"""The disk cache of the proportional valves' velocity maps (hil/valve_maps.py): a miss measures and writes
 one file, a hit in a new process loads it without measuring, any parameter change misses, a corrupt file is
 ignored and replaced, ``HIL_CACHE_DIR=off`` writes nothing. One test checks a real cached map against a fresh
 measurement for the default parameters (~10 s)."""
@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from hil import calibration as cal
+from hil import valve_maps as cal
 from machine import params
 
 

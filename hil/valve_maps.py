@@ -49,7 +49,7 @@ log = logging.getLogger(__name__)
 # that changes the numbers. Old files are then simply never read again.
 CALIBRATION_VERSION = 1
 _ROOT = Path(__file__).resolve().parents[1]
-_CODE = ("hil/calibration.py", "machine", "plant_rt", "drivers", "controllers/dhpms.py")
+_CODE = ("hil/valve_maps.py", "machine", "plant_rt", "drivers", "controllers/dhpms.py")
 
 
 @functools.lru_cache(maxsize=1)
@@ -187,7 +187,7 @@ def _load(path: Path, key: str, P: dict) -> tuple | None:
 def _store(path: Path, key: str, maps: tuple, measure_s: float) -> None:
     """Write atomically: a temp file in the same directory, then ``os.replace``. Failures only warn."""
     doc = {
-        "what": "proportional valves' command-to-velocity maps, measured in situ (hil/calibration.py)",
+        "what": "proportional valves' command-to-velocity maps, measured in situ (hil/valve_maps.py)",
         "key": key,
         "calibration_version": CALIBRATION_VERSION,
         "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
