@@ -17,7 +17,9 @@ the ``--set`` it comes from, the field path and what is allowed.
     [run]        seed, time, duration_s, motion_dt_s
     [plant]      tank_gauge_Pa
     [bench]      watchdog_ms, heartbeat_ms, frame_timeout_s
-    [params]     dotted overrides of machine/data ("mbc.dp.target_Pa" = 1.6e6)
+    [params]     dotted overrides of machine/data ("mbc.dp.target_Pa" = 1.6e6); or params = "FILE" / ["FILE", ...]:
+                 parameter overlay files (machine.params.read_overlay, e.g. from hil calibrate), relative to
+                 the file, applied right after it
     [[faults]]   kind, target, at_s, until_s, ... (plain tables; kinds are checked by a caller's hook)
     [[checks]]   name, metric | signal + reduce (+ from_s, to_s, from_fault), max, min (hil.verdict)
 """
@@ -389,18 +391,44 @@ def _set_layer(text: str) -> _Layer:
     return _check_layer({parts[0]: {".".join(parts[1:]): value}}, prefix)
 
 
+def overlay_layer(path: str | os.PathLike, prefix: str = "--params ") -> _Layer:
+    """A parameter overlay file (``machine.params.read_overlay``) as a layer of [params] overrides."""
+    try:
+        flat = params.read_overlay(path)
+    except params.ParameterError as e:
+        raise ScenarioError(f"{prefix}{e}") from None
+    return _Layer(prefix, {"params": flat})
+
+
+def _overlay_files(src: _Source, raw: dict) -> list[_Layer]:
+    """``params = "FILE"`` or ``params = ["FILE", ...]`` of a scenario file: its overlay files (relative to the
+    file; later files win), taken out of ``raw``. A ``[params]`` table stays in ``raw``."""
+    given = raw.get("params")
+    if isinstance(given, dict) or given is None:
+        return []
+    files = [given] if isinstance(given, str) else given
+    if not isinstance(files, list) or not files or not all(isinstance(f, str) and f for f in files):
+        raise ScenarioError(f"{src.prefix}params: must be a table of dotted parameter keys, an overlay file name "
+                            f"or an array of them, got {given!r}")
+    del raw["params"]
+    base = Path(str(_builtin_dir())) if src.builtin else src.path.parent
+    return [overlay_layer(base / f, f"{src.prefix}params: ") for f in files]
+
+
 def _chain(src: _Source, seen: tuple[_Source, ...]) -> list[_Layer]:
-    """The layers of ``src`` and everything it extends, lowest priority first."""
+    """The layers of ``src`` and everything it extends, lowest priority first (a file's overlay files right
+    after it)."""
     raw = src.read()
+    overlays = _overlay_files(src, raw)
     layer = _check_layer(raw, src.prefix)
     ref = layer.data.pop("extends", None)
     if ref is None:
-        return [layer]
+        return [layer, *overlays]
     parent = src.resolve(ref)
     if any(parent.key == s.key for s in seen):
         path = " -> ".join(s.label for s in (*seen, parent))
         raise ScenarioError(f"{src.prefix}extends: cycle {path}")
-    return _chain(parent, (*seen, parent)) + [layer]
+    return _chain(parent, (*seen, parent)) + [layer, *overlays]
 
 
 # ---------------------------------------------------------------------------------------------- resolution
@@ -503,8 +531,9 @@ def _check_params(overrides: dict, prefix_of: Callable[[str], str]) -> None:
 
 
 def load(source: str | os.PathLike = DEFAULT, sets: Sequence[str] = (),
-         validate_fault: FaultHook | None = None) -> "Scenario":
-    """Read a scenario (built-in name or .toml path), resolve its extends chain, apply ``sets`` and check it.
+         validate_fault: FaultHook | None = None, param_files: Sequence[str | os.PathLike] = ()) -> "Scenario":
+    """Read a scenario (built-in name or .toml path), resolve its extends chain, apply the parameter overlay
+    files ``param_files`` (``--params``), then ``sets``, and check it.
 
     ``validate_fault(fault, "faults[i]")`` is called on each resolved fault when given; it raises
     (ScenarioError, or a ValueError whose message names the path) for a kind or target it does not know.
@@ -512,6 +541,7 @@ def load(source: str | os.PathLike = DEFAULT, sets: Sequence[str] = (),
     src = _source_of(source)
     layers = _chain(_Source(builtin=DEFAULT), (_Source(builtin=DEFAULT),))
     layers += _chain(src, (src,))
+    layers += [overlay_layer(f) for f in param_files]
     layers += [_set_layer(s) for s in sets]
     data = _resolve(layers, validate_fault)
     name = src.builtin or src.path.stem

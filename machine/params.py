@@ -15,6 +15,7 @@ import copy
 import difflib
 import functools
 import math
+import os
 from importlib import resources
 from typing import Any, Iterable, Mapping
 
@@ -152,7 +153,8 @@ def set_dotted(tree: dict, key: str, value: Any) -> None:
         if not isinstance(node, dict) or part not in node:
             where = ".".join(parts[:depth]) or "<top>"
             allowed = ", ".join(sorted(node)) if isinstance(node, dict) else "(not a table)"
-            raise ParameterError(f"unknown parameter '{key}': '{part}' is not in {where}; allowed: {allowed}")
+            hint = did_you_mean(part, node) if isinstance(node, dict) else ""
+            raise ParameterError(f"unknown parameter '{key}': '{part}' is not in {where}{hint}; allowed: {allowed}")
         if depth < len(parts) - 1:
             node = node[part]
     old = node[parts[-1]]
@@ -192,3 +194,32 @@ def _in_range(key: str, value: float) -> float:
     if not lo <= value <= hi:
         raise ParameterError(f"parameter '{key}' = {value!r} is out of range: {what}, {lo:g} .. {hi:g}")
     return value
+
+
+def read_overlay(path: str | os.PathLike) -> dict:
+    """A parameter overlay file: TOML of dotted keys (``"dhpms.losses.friction_torque_Nm" = 0.9``, or the same
+    keys as nested tables), as flat dotted overrides for ``load``. Every key must exist in the parameter files
+    and every value must have its type and lie in its range; the error names the file, the key and what is
+    allowed. ``hil calibrate`` writes these files; ``hil run --params``, scenarios and campaigns apply them."""
+    where = f"parameter overlay {path}"
+    try:
+        with open(path, "rb") as fh:
+            raw = tomllib.load(fh)
+    except OSError as e:
+        raise ParameterError(f"{where}: cannot read: {e.strerror or e}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ParameterError(f"{where}: TOML syntax error: {e}") from None
+    try:
+        flat = flatten(raw)
+        check_overrides(flat)
+    except ParameterError as e:
+        raise ParameterError(f"{where}: {e}") from None
+    return flat
+
+
+def check_overrides(overrides: Mapping[str, Any]) -> None:
+    """Refuse an unknown dotted key (naming the closest key and the keys beside it) or a value out of type or
+    range (naming the range)."""
+    tree = load()
+    for key, value in overrides.items():
+        set_dotted(tree, key, value)

@@ -25,6 +25,9 @@ def arguments(ap) -> None:
     ap.add_argument("--executor", default="local", help="local (default) or dask://HOST:PORT")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a scenario field in every run, after the campaign's own overrides")
+    ap.add_argument("--params", action="append", default=[], metavar="FILE",
+                    help="a parameter overlay file (dotted machine/data keys, e.g. from hil calibrate) on every run, "
+                         "after the campaign's own params; repeat for more")
     ap.add_argument("--only", action="append", default=[], metavar="AXIS=VALUE,...",
                     help="run only these values of an axis, e.g. load.mass_kg=0,150,300 or system=prop_1pS "
                          "(repeat for other axes; --dry-run shows the runs)")
@@ -44,7 +47,7 @@ def command(a) -> int:
         return 0
     if not a.campaign:
         raise spec.CampaignError("name a campaign (hil campaign --list) or a campaign file")
-    c = spec.load(a.campaign, a.set, a.only)
+    c = spec.load(a.campaign, a.set, a.only, a.params)
     if a.dry_run:
         for p in c.runs:
             faults = " ".join(fault_text(f) for f in p.faults)

@@ -9,6 +9,8 @@ A campaign is a TOML file (built-ins: ``hil/campaigns/*.toml``, ``hil campaign -
     repeats = 1                  # runs per combination (lockstep is deterministic: a repeat reproduces)
     seeds = [0, 1]               # optional: every combination once per run.seed
     reference = true             # with [[faults]]: also the healthy run (no fault) of each combination
+    params = ["fit.toml"]        # parameter overlay files (machine.params.read_overlay; relative to this file,
+                                 # later wins) on every run, under [set]; e.g. hil calibrate's overlay
 
     [set]                        # overrides of every run: scenario field paths as for --set
     "run.duration_s" = 4.0
@@ -31,7 +33,8 @@ Every combination is a run: its overrides and faults on the base scenario, resol
 anything runs (a bad field, value or fault is exit 2 with one line naming it). ``load`` also takes the
 command line's ``--set`` (overrides of every run, after the file's) and ``--only AXIS=VALUE,...`` (a subset of
 an axis: a field axis by its path and values, a named axis by its path and names, ``runs``, ``faults`` and
-``seeds`` by their names); a subset's runs keep the ids they have in the whole campaign.
+``seeds`` by their names; a subset's runs keep the ids they have in the whole campaign) and ``param_files``
+(``--params``: overlay files after the file's ``params``).
 """
 
 from __future__ import annotations
@@ -48,7 +51,7 @@ from hil import scenario as scn_mod
 from hil import verdict
 from hil.campaign.runner import run_id, run_key
 from machine import faults as F
-from machine.params import ParameterError, did_you_mean, flatten
+from machine.params import ParameterError, did_you_mean, flatten, read_overlay
 
 try:  # Python >= 3.11
     import tomllib
@@ -57,8 +60,8 @@ except ModuleNotFoundError:  # pragma: no cover
 
 RUNNERS = ("inprocess", "bench")
 REPORTS = ("runs", "table7", "simulation", "faults")
-TOP_FIELDS = ("description", "scenario", "runner", "report", "repeats", "seeds", "reference", "set", "matrix",
-              "runs", "faults")
+TOP_FIELDS = ("description", "scenario", "runner", "report", "repeats", "seeds", "reference", "params", "set",
+              "matrix", "runs", "faults")
 HEALTHY = "healthy"
 
 
@@ -307,19 +310,34 @@ def _read(source: str | os.PathLike) -> tuple[str, str, Path | None]:
         raise CampaignError(f"campaign {path}: cannot read: {e.strerror or e}") from None
 
 
-def load(source: str | os.PathLike, sets: Sequence[str] = (), only: Sequence[str] = ()) -> Campaign:
+def load(source: str | os.PathLike, sets: Sequence[str] = (), only: Sequence[str] = (),
+         param_files: Sequence[str | os.PathLike] = ()) -> Campaign:
     """Read a campaign (built-in name or .toml path), expand it into runs and check every run's scenario;
-    ``sets`` are overrides of every run (``--set``), ``only`` subsets of axes (``--only``)."""
+    ``sets`` are overrides of every run (``--set``), ``only`` subsets of axes (``--only``), ``param_files``
+    parameter overlay files on every run (``--params``, after the file's own ``params``)."""
     name, text, folder = _read(source)
     label = f"{name} (built-in)" if folder is None else str(source)
     try:
-        return _load(name, text, folder, label, tuple(sets), list(only))
+        return _load(name, text, folder, label, tuple(sets), list(only), tuple(param_files))
     except ParameterError as e:
         raise CampaignError(f"campaign {label}: {e}") from None
 
 
+def _overlay_sets(raw: Any, folder: Path | None, cli_files: tuple) -> tuple[str, ...]:
+    """The ``params.KEY=VALUE`` overrides of the overlay files: the file's ``params``, then ``--params``."""
+    files = [] if raw is None else [raw] if isinstance(raw, str) else raw
+    if not isinstance(files, list) or not all(isinstance(f, str) and f for f in files):
+        raise CampaignError(f"params: must be an overlay file name or an array of them, got {raw!r}")
+    base = folder if folder is not None else Path(str(_builtin_dir()))
+    paths = [base / f for f in files] + [Path(f) for f in cli_files]
+    out = []
+    for path in paths:
+        out += [f"params.{k}={_value_text(v)}" for k, v in read_overlay(path).items()]
+    return tuple(out)
+
+
 def _load(name: str, text: str, folder: Path | None, label: str, cli_sets: tuple[str, ...],
-          only: list[str]) -> Campaign:
+          only: list[str], cli_files: tuple = ()) -> Campaign:
     try:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
@@ -347,7 +365,8 @@ def _load(name: str, text: str, folder: Path | None, label: str, cli_sets: tuple
     common = raw.get("set", {})
     if not isinstance(common, dict):
         raise CampaignError(f"set: must be a table [set] of overrides, got {common!r}")
-    common_sets = _sets_of(common, "set")
+    overlay_sets = _overlay_sets(raw.get("params"), folder, cli_files)
+    common_sets = overlay_sets + _sets_of(common, "set")
     selected = _select(_axes(raw), only)
     names = [n for n, _ in selected]
     axes = [es for _, es in selected]
@@ -382,7 +401,8 @@ def _load(name: str, text: str, folder: Path | None, label: str, cli_sets: tuple
         realtime = scn.data["run"]["time"] == "realtime"
         runs.append(RunPlan(run_id(run_name, key), run_name, sets, faults, repeat, group, realtime, scn.dumps(),
                             tuple(zip(names, (e.label for e in combo)))))
-    options = tuple(f"--set {s}" for s in cli_sets) + tuple(f"--only {o}" for o in only)
+    options = (tuple(f"--params {f}" for f in cli_files) + tuple(f"--set {s}" for s in cli_sets)
+               + tuple(f"--only {o}" for o in only))
     return Campaign(name, label, description, base, runner, report, runs, text, options)
 
 

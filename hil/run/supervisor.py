@@ -448,6 +448,9 @@ def arguments(ap) -> None:
     ap.add_argument("--out", help="run directory (default runs/<scenario>-<time>)")
     ap.add_argument("--realtime", action="store_true", help="pace the plant by the clock (default: lockstep)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a scenario field")
+    ap.add_argument("--params", action="append", default=[], metavar="FILE",
+                    help="a parameter overlay file (TOML of dotted machine/data keys, e.g. from hil calibrate), "
+                         "after the scenario's [params] and before --set; repeat for more (later wins)")
     ap.add_argument("--fault", action="append", default=[], metavar="SPEC", help="add a fault (hil faults)")
     ap.add_argument("--no-record", action="store_true", help="no recorder process (no run.mcap)")
     ap.add_argument("--no-modbus", action="store_true", help="no Modbus TCP slow I/O")
@@ -485,16 +488,17 @@ def stop_on_signals():
             signal.signal(sig, handler)
 
 
-def resolve_scenario(source, sets=(), faults=(), controller: str | None = None, record: bool = True):
+def resolve_scenario(source, sets=(), faults=(), controller: str | None = None, record: bool = True,
+                     param_files=()):
     """The scenario of a run, checked before anything starts: a built-in name, a TOML file or a resolved
-    ``Scenario``; ``sets`` (``--set``), ``faults`` (``--fault`` specs) and ``controller`` (``system.controller``,
+    ``Scenario``; ``param_files`` (``--params`` overlays), ``sets`` (``--set``), ``faults`` (``--fault`` specs) and ``controller`` (``system.controller``,
     last) on it; its run (duration, faults) and its checks (the faults they name, ``record`` for signals).
     Raises ``ParameterError`` (exit 2) naming the field."""
     if isinstance(source, scn_mod.Scenario):
         scn = source
     else:
         sets = [*sets, *([f"system.controller={json.dumps(controller)}"] if controller is not None else [])]
-        scn = scn_mod.load(source, sets, validate_fault=validate)
+        scn = scn_mod.load(source, sets, validate_fault=validate, param_files=param_files)
     if faults:
         scn = _with_cli_faults(scn, faults)
     scn.run_spec(params.load(scn.params_overrides()))
@@ -517,7 +521,7 @@ def _write_junit(path: str | None, out: pathlib.Path, name: str) -> None:
 def command(a) -> int:
     """``hil run``: 0 success, 1 a run failure, 2 a bad scenario or option (``ParameterError``, one line),
     4 (``hil.verdict.EXIT_CHECK_FAILED``) a check failed, 5 (EXIT_STOPPED) stopped by a signal."""
-    scn = resolve_scenario(a.scenario, a.set, a.fault, record=not a.no_record)
+    scn = resolve_scenario(a.scenario, a.set, a.fault, record=not a.no_record, param_files=a.params)
     if a.junit and pathlib.Path(a.junit).is_dir():
         raise ParameterError(f"--junit {a.junit}: is a directory; give a file name such as junit.xml")
     out = pathlib.Path(a.out) if a.out else default_out_dir(scn.name)
