@@ -181,6 +181,8 @@ COMMANDS = {c.name: c for c in (
             *_in("hil.replay")),
     Command("campaign", "a matrix of runs in parallel (local or Dask), e.g. the thesis's Table 7: results.csv "
             "and report.md", *_in("hil.campaign.cli")),
+    Command("calibrate", "fit open parameters (with bounds) to measured figures over campaign runs, e.g. the "
+            "DHPMS losses to Table 7: fitted values, residuals, a parameter overlay file", *_in("hil.calibrate.cli")),
     Command("plot", "figures of a recording (thesis Fig. 52-53: tracking, modes, DFCUs, pressures, flows, "
             "powers)", *_in("recordings.plot")),
     Command("inspect", "what a recording holds: channels, counts, events, faults, summary",

@@ -1,0 +1,149 @@
+"""What ``hil calibrate`` writes: the parameter overlay file, calibration.md, and the fidelity page (the bench
+against the thesis's Table 7 per cell, per set, the headline savings of Tables 8-10 and the simulation study's).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from hil.calibrate.calfile import TABLE7_SYSTEMS, Calibration
+from hil.calibrate.fit import FitResult
+from hil.campaign.report import reductions
+from machine import params
+
+
+def sig(v: float, digits: int = 3) -> float:
+    """``v`` to ``digits`` significant digits: the fitted values as written (their standard errors are larger)."""
+    return float(f"{v:.{digits}g}") if v != 0 and math.isfinite(v) else v
+
+
+def write_overlay(path: Path, cal: Calibration, fit: FitResult | None, values: dict[str, float], command: str) -> None:
+    """The parameter overlay: one dotted key per fitted parameter, with its standard error and bounds."""
+    lines = [f"# Parameter overlay written by `{command}` (calibration {cal.source}).",
+             f"# Fit set: {_sel(cal.fit)}; validation set: {_sel(cal.validate) or 'none'}. Apply it with",
+             "# `hil run --params FILE`, a scenario's `params = \"FILE\"` or a campaign's `params = [\"FILE\"]`."]
+    for k, v in values.items():
+        if fit is not None:
+            lo, hi = fit.bounds[k]
+            lines.append(f"# {k}: start {fit.start[k]:.6g}, standard error {fit.stderr[k]:.2g}, bounds [{lo:g}, {hi:g}]"
+                         + (" (at a bound)" if fit.at_bound[k] else ""))
+        lines.append(f'"{k}" = {v!r}')
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+
+
+def _sel(selector: dict) -> str:
+    return ", ".join(f"{k} = {'/'.join(v)}" for k, v in selector.items())
+
+
+def errors(cal: Calibration, figures: dict[tuple, dict[str, float]], cases: list[tuple]) -> dict[tuple, dict[str, float]]:
+    """Relative errors [%] of the bench's figures against the measured, per case and figure."""
+    return {c: {f: 100 * (figures[c][f] - cal.measured[c][f]) / cal.measured[c][f] for f in cal.figures}
+            for c in cases}
+
+
+def rms(errs: dict[tuple, dict[str, float]], figure: str) -> float:
+    xs = [e[figure] for e in errs.values()]
+    return float(np.sqrt(np.mean(np.square(xs)))) if xs else math.nan
+
+
+def _case_text(cal: Calibration, c: tuple) -> str:
+    return " ".join(str(v) for v in c)
+
+
+def fit_markdown(cal: Calibration, fit: FitResult | None, values: dict[str, float]) -> list[str]:
+    lines = []
+    if fit is None:
+        lines += ["No fit (--no-fit): the parameters at their start values.", "",
+                  "| parameter | value |", "|---|---|"] + [f"| `{k}` | {v:.6g} |" for k, v in values.items()]
+        return lines
+    lines += [f"Least squares (scipy trf, bounds) over {len(fit.residuals_model)} fit cases x {len(cal.figures)} "
+              f"figures: cost (half the sum of squared relative errors) {fit.cost_start:.4g} at the start, "
+              f"{fit.cost:.4g} fitted; {fit.nfev} residual evaluations, {fit.evaluations} campaign evaluations; "
+              f"{fit.message}", "",
+              "| parameter | start | fitted | standard error | bounds | cost change for +10 % |",
+              "|---|---|---|---|---|---|"]
+    for k in fit.keys:
+        lo, hi = fit.bounds[k]
+        lines.append(f"| `{k}` | {fit.start[k]:.4g} | {values[k]:.4g}{' (at bound)' if fit.at_bound[k] else ''} | "
+                     f"{fit.stderr[k]:.2g} | [{lo:g}, {hi:g}] | {100 * fit.cost_change_10pct[k]:+.1f} % |")
+    if len(fit.keys) > 1:
+        lines += ["", "Correlation of the fitted values: " + "; ".join(
+            f"{a.rsplit('.', 1)[-1]} / {b.rsplit('.', 1)[-1]} {fit.correlation[i, j]:+.2f}"
+            for i, a in enumerate(fit.keys) for j, b in enumerate(fit.keys) if j > i)]
+    return lines
+
+
+def residual_markdown(cal: Calibration, figures: dict, fit_cases: list, val_cases: list) -> list[str]:
+    lines = []
+    for title, cases in (("fit set", fit_cases), ("validation set", val_cases)):
+        if not cases:
+            continue
+        errs = errors(cal, figures, cases)
+        lines += ["", f"### {title}: {_sel(cal.fit if title == 'fit set' else cal.validate)}, {len(cases)} cases", "",
+                  "| case | " + " | ".join(f"{f} bench / measured [kJ] | error" for f in cal.figures) + " |",
+                  "|---|" + "---|---|" * len(cal.figures)]
+        for c in cases:
+            lines.append(f"| {_case_text(cal, c)} | " + " | ".join(
+                f"{figures[c][f]:.2f} / {cal.measured[c][f]:.2f} | {errs[c][f]:+.1f} %" for f in cal.figures) + " |")
+        lines.append("| **RMS** | " + " | ".join(f" | **{rms(errs, f):.1f} %**" for f in cal.figures) + " |")
+    return lines
+
+
+def table7(cal: Calibration, figures: dict[tuple, dict[str, float]]) -> dict:
+    """The bench's figures as a Table-7-shaped dict (hil.campaign.report.reductions takes it)."""
+    systems = {v: k for k, v in TABLE7_SYSTEMS.items()}
+    idx = {k: cal.cases.index(k) for k in cal.cases}
+    out: dict = {}
+    for c, f in figures.items():
+        sys_ = systems.get((c[idx["system.controller"]], c[idx["system.supply"]]))
+        if sys_ is None:
+            continue
+        out.setdefault(c[idx["trajectory.speed"]], {}).setdefault(c[idx["trajectory.direction"]], {}).setdefault(
+            c[idx["load.mass_kg"]], {})[sys_] = [f["E_PM"], f["E_IN"], f["E_OUT"]]
+    return out
+
+
+def savings_markdown(cal: Calibration, figures: dict, simulation_both: float | None) -> list[str]:
+    """Tables 8-10's grand averages (the headline savings) of the bench next to the thesis's."""
+    bench = reductions(table7(cal, figures))
+    thesis = reductions(params.load()["thesis_results"])
+    head = params.load()["thesis_results"]["headline"]
+    n = len(bench["both"])
+    lines = ["", f"## Headline savings of E_PM over all {n} cases (Tables 8-10 grand averages)", "",
+             "| saving | bench | thesis | bench - thesis |", "|---|---|---|---|"]
+    for k, text, printed in (("metering", "independent metering (Table 8: DVS against proportional, both supplies)",
+                              head["independent_metering_pct"]),
+                             ("supply", "independent supply pressures (Table 9: 2 pS against 1 pS, both valves)",
+                              head["independent_supply_pct"]),
+                             ("both", "both (Table 10: DVS 2 pS against proportional 1 pS)", head["both_pct"])):
+        b, t = bench["average"][k], thesis["average"][k]
+        lines.append(f"| {text} | {b:.1f} % | {t:.1f} % (printed {printed:g} %) | {b - t:+.1f} points |")
+    if simulation_both is not None:
+        s = head["simulation_both_pct"]
+        lines.append(f"| simulation study 6.1.9, both (MBC_Orig 2 pS against emulated proportional 1 pS, totals) | "
+                     f"{simulation_both:.1f} % | {s:g} % | {simulation_both - s:+.1f} points |")
+    return lines
+
+
+def by_system(cal: Calibration, figures: dict, cases: list) -> list[str]:
+    """Mean error per system and E_PM - E_IN (the losses upstream of the valves) per system, bench / measured."""
+    if "system.controller" not in cal.cases or "E_IN" not in cal.figures or "E_PM" not in cal.figures:
+        return []
+    systems = {v: k for k, v in TABLE7_SYSTEMS.items()}
+    ic, isup = cal.cases.index("system.controller"), cal.cases.index("system.supply")
+    groups: dict = {}
+    for c in cases:
+        groups.setdefault(systems.get((c[ic], c[isup]), f"{c[ic]} {c[isup]}"), []).append(c)
+    lines = ["", "| system | cases | mean E_PM error | mean E_IN error | E_PM - E_IN bench / measured [kJ] |",
+             "|---|---|---|---|---|"]
+    for s, cs in groups.items():
+        e = errors(cal, figures, cs)
+        dl = np.mean([figures[c]["E_PM"] - figures[c]["E_IN"] for c in cs])
+        dm = np.mean([cal.measured[c]["E_PM"] - cal.measured[c]["E_IN"] for c in cs])
+        lines.append(f"| {s} | {len(cs)} | {np.mean([x['E_PM'] for x in e.values()]):+.1f} % | "
+                     f"{np.mean([x['E_IN'] for x in e.values()]):+.1f} % | {dl:.2f} / {dm:.2f} |")
+    return lines
