@@ -122,11 +122,11 @@ def test_fit_recovers_a_rerun_parameter_by_finite_differences(tmp_path):
 
 
 @pytest.mark.parametrize("body, match", [
-    (f'[parameters."dhpms.losses.friction_torqe_Nm"]\nbounds = [0.0, 1.0]\n', "did you mean 'friction_torque_Nm'"),
-    (f'[parameters."dhpms.shaft.speed_rpm"]\nbounds = [0.0, 5000.0]\n', r"leaves the parameter's range: .*0 \.\. 2000"),
+    ('[parameters."dhpms.losses.friction_torqe_Nm"]\nbounds = [0.0, 1.0]\n', "did you mean 'friction_torque_Nm'"),
+    ('[parameters."dhpms.shaft.speed_rpm"]\nbounds = [0.0, 5000.0]\n', r"leaves the parameter's range: .*0 \.\. 2000"),
     (f'[parameters."{FRICTION}"]\nbounds = [0.0, 1.0]\nstart = 2.0\n', r"start: must be a number within bounds"),
     (f'[parameters."{FRICTION}"]\nbonds = [0.0, 1.0]\n', "did you mean 'bounds'"),
-    (f'[parameters."dhpms.losses.enabled"]\nbounds = [0.0, 1.0]\n', "a fitted parameter is a number"),
+    ('[parameters."dhpms.losses.enabled"]\nbounds = [0.0, 1.0]\n', "a fitted parameter is a number"),
 ])
 def test_bad_parameters_are_refused_naming_the_field(tmp_path, body, match):
     _campaign(tmp_path)
@@ -151,3 +151,18 @@ def test_builtin_thesis_calibration_reads_table7():
     assert len(cal.fit_cases()) == len(cal.validation_cases()) == 36
     fast_cw_0_dvs_1ps = ("fast", "cw", "0", "mbc_orig", "common")
     assert cal.measured[fast_cw_0_dvs_1ps]["E_PM"] == 14.03          # thesis Table 7
+
+
+def test_command_writes_an_overlay_that_runs_apply(linear_problem, capsys):
+    from hil import cli, scenario
+
+    d = linear_problem
+    cal = _calfile(d, LINEAR_PARAMS)
+    overlay = d / "fitted.toml"
+    assert cli.main(["calibrate", str(cal), "--out", str(d / "out"), "--write", str(overlay), "-q"]) == 0
+    values = params.read_overlay(overlay)
+    assert values[FRICTION] == pytest.approx(0.7, rel=5e-3) and values[PRESSURE] == pytest.approx(0.08, rel=5e-3)
+    text = (d / "out" / "calibration.md").read_text()
+    assert "### fit set" in text and "### validation set" in text and "standard error" in text
+    s = scenario.load("circle", param_files=[overlay])
+    assert params.load(s.params_overrides())["dhpms"]["losses"]["friction_torque_Nm"] == values[FRICTION]

@@ -8,7 +8,7 @@ A calibration file is TOML (built-ins: ``hil/calibrations/*.toml``)::
     figures = ["E_PM", "E_IN"]       # the figures in the cost: relative errors per case and figure
     bench = "measured"               # measured: from the bench's sensors (as the thesis measured) | plant
     cases = ["trajectory.speed", "trajectory.direction", "load.mass_kg", "system.controller", "system.supply"]
-    max_evaluations = 6              # least_squares' max_nfev
+    max_evaluations = 6              # with rerun parameters: least_squares' max_nfev (each a campaign evaluation)
     params = ["base.toml"]           # optional overlay files under every run (relative to this file)
 
     [fit]                            # the fit set: case selectors, scenario field path -> values
@@ -96,7 +96,7 @@ class Calibration:
         return [c for c in self.measured if self.selects(self.fit, c)]
 
     def validation_cases(self) -> list[tuple]:
-        return [c for c in self.measured if self.selects(self.validate, c)]
+        return [c for c in self.measured if self.validate and self.selects(self.validate, c)]
 
 
 def norm(v: Any) -> str:

@@ -11,7 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.calibrate import calfile, fit as fit_mod, report
+from hil.calibrate import calfile, report
+from hil.calibrate import fit as fit_mod
 from hil.campaign import executors, spec
 
 

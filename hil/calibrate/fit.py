@@ -228,7 +228,8 @@ class Fitter:
         r_start = self.residuals(self.start, "start")
         sol = least_squares(lambda z: self.residuals(self.theta(z), "step"), z0,
                             jac=lambda z: self.jac_theta(self.theta(z)) * (self.hi - self.lo),
-                            bounds=(0.0, 1.0), method="trf", max_nfev=self.cal.max_evaluations, x_scale="jac")
+                            bounds=(0.0, 1.0), method="trf", x_scale="jac",
+                            max_nfev=self.cal.max_evaluations if self.rerun else 100)
         theta = self.theta(sol.x)
         r = self.residuals(theta)
         J = self.jac_theta(theta)

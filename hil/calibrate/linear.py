@@ -11,7 +11,7 @@ first two parts, over ``k_p``. E_IN and E_OUT (line and cylinder side) do not de
 from __future__ import annotations
 
 import math
-from typing import Callable
+from collections.abc import Callable
 
 from machine.params import ParameterError
 

@@ -129,6 +129,12 @@ def savings_markdown(cal: Calibration, figures: dict, simulation_both: float | N
     return lines
 
 
+def ratio(figures: dict, cases: list) -> float:
+    """E_IN / E_PM over ``cases``: the share of the shaft's energy that reaches the supply lines (the DHPMS's
+    efficiency over the runs, idle included; its total efficiency pumping is 70-85 %, 4.1, 6.2)."""
+    return sum(figures[c]["E_IN"] for c in cases) / sum(figures[c]["E_PM"] for c in cases)
+
+
 def by_system(cal: Calibration, figures: dict, cases: list) -> list[str]:
     """Mean error per system and E_PM - E_IN (the losses upstream of the valves) per system, bench / measured."""
     if "system.controller" not in cal.cases or "E_IN" not in cal.figures or "E_PM" not in cal.figures:
@@ -138,12 +144,13 @@ def by_system(cal: Calibration, figures: dict, cases: list) -> list[str]:
     groups: dict = {}
     for c in cases:
         groups.setdefault(systems.get((c[ic], c[isup]), f"{c[ic]} {c[isup]}"), []).append(c)
-    lines = ["", "| system | cases | mean E_PM error | mean E_IN error | E_PM - E_IN bench / measured [kJ] |",
-             "|---|---|---|---|---|"]
+    lines = ["", "| system | cases | mean E_PM error | mean E_IN error | E_PM - E_IN bench / measured [kJ] | "
+             "E_IN / E_PM bench / measured |", "|---|---|---|---|---|---|"]
     for s, cs in groups.items():
         e = errors(cal, figures, cs)
         dl = np.mean([figures[c]["E_PM"] - figures[c]["E_IN"] for c in cs])
         dm = np.mean([cal.measured[c]["E_PM"] - cal.measured[c]["E_IN"] for c in cs])
         lines.append(f"| {s} | {len(cs)} | {np.mean([x['E_PM'] for x in e.values()]):+.1f} % | "
-                     f"{np.mean([x['E_IN'] for x in e.values()]):+.1f} % | {dl:.2f} / {dm:.2f} |")
+                     f"{np.mean([x['E_IN'] for x in e.values()]):+.1f} % | {dl:.2f} / {dm:.2f} | "
+                     f"{100 * ratio(figures, cs):.0f} % / {100 * ratio(cal.measured, cs):.0f} % |")
     return lines
