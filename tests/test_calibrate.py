@@ -93,7 +93,8 @@ def test_validation_figures_never_move_the_fit(linear_problem):
     d = linear_problem
     fits = []
     for scale in (1.0, 1.5):
-        rows = list(csv.DictReader(open(d / "measured.csv")))
+        with open(d / "measured.csv", newline="") as fh:
+            rows = list(csv.DictReader(fh))
         for r in rows:
             if r["trajectory.direction"] == "ccw":
                 r["E_PM_kJ"] = str(float(r["E_PM_kJ"]) * scale)
@@ -166,3 +167,10 @@ def test_command_writes_an_overlay_that_runs_apply(linear_problem, capsys):
     assert "### fit set" in text and "### validation set" in text and "standard error" in text
     s = scenario.load("circle", param_files=[overlay])
     assert params.load(s.params_overrides())["dhpms"]["losses"]["friction_torque_Nm"] == values[FRICTION]
+
+
+def test_loss_figure_is_the_shaft_energy_not_delivered_to_the_lines():
+    cal = calfile.load("thesis")
+    assert cal.figures == ("E_LOSS",) and cal.shown == ("E_LOSS", "E_PM", "E_IN")
+    m = cal.measured[("slow", "ccw", "200", "proportional", "independent")]
+    assert m["E_LOSS"] == pytest.approx(22.56 - 12.46)                  # thesis Table 7

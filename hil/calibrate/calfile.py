@@ -5,7 +5,8 @@ A calibration file is TOML (built-ins: ``hil/calibrations/*.toml``)::
     description = "..."
     campaign = "thesis-table7"       # the campaign whose runs give the bench's figures (built-in or path)
     measured = "thesis-table7"       # the thesis's Table 7 (machine/data/thesis_results.toml), or a CSV path
-    figures = ["E_PM", "E_IN"]       # the figures in the cost: relative errors per case and figure
+    figures = ["E_PM", "E_IN"]       # the figures in the cost: relative errors per case and figure; E_LOSS is
+                                     # E_PM - E_IN (the DHPMS and the lines: the shaft's energy not delivered)
     bench = "measured"               # measured: from the bench's sensors (as the thesis measured) | plant
     cases = ["trajectory.speed", "trajectory.direction", "load.mass_kg", "system.controller", "system.supply"]
     max_evaluations = 6              # with rerun parameters: least_squares' max_nfev (each a campaign evaluation)
@@ -21,7 +22,8 @@ A calibration file is TOML (built-ins: ``hil/calibrations/*.toml``)::
     start = 1.12                     # optional: default the parameter file's value
     step = 0.2                       # rerun parameters: the finite-difference step, relative to the value
 
-A measured CSV has one row per case: the ``cases`` columns (scenario field paths) and ``FIGURE_kJ`` per figure.
+A measured CSV has one row per case: the ``cases`` columns (scenario field paths) and ``FIGURE_kJ`` per figure
+(E_LOSS from E_PM_kJ and E_IN_kJ). The reports show E_PM, E_IN and E_LOSS where measured, fitted or not.
 A case is the tuple of its ``cases`` field values; the campaign's runs of one case (repeats, seeds) are averaged.
 """
 
@@ -46,7 +48,8 @@ except ModuleNotFoundError:  # pragma: no cover
 TOP_FIELDS = ("description", "campaign", "measured", "figures", "bench", "cases", "max_evaluations", "params",
               "fit", "validate", "parameters", "simulation")
 PARAM_FIELDS = ("bounds", "start", "step")
-FIGURES = ("E_PM", "E_IN", "E_OUT")
+FIGURES = ("E_PM", "E_IN", "E_OUT", "E_LOSS")      # E_LOSS = E_PM - E_IN: the losses upstream of the valves
+SHOWN = ("E_PM", "E_IN", "E_LOSS")
 BENCH = ("measured", "plant")
 BUILTIN_MEASURED = ("thesis-table7",)
 DEFAULT_CASES = ("trajectory.speed", "trajectory.direction", "load.mass_kg", "system.controller", "system.supply")
@@ -87,6 +90,12 @@ class Calibration:
     param_files: tuple[str, ...] = ()
     simulation: dict = field(default_factory=dict)
     text: str = ""
+
+    @property
+    def shown(self) -> tuple[str, ...]:
+        """The figures the reports show: those in the cost, then E_PM, E_IN, E_LOSS where measured."""
+        have = set(next(iter(self.measured.values()))) if self.measured else set()
+        return tuple(dict.fromkeys([*self.figures, *(f for f in SHOWN if f in have)]))
 
     def selects(self, selector: dict[str, tuple[str, ...]], case: tuple) -> bool:
         """Whether ``case`` matches every field of ``selector``."""
@@ -145,7 +154,8 @@ def table7_measured(cases: tuple[str, ...]) -> dict[tuple, dict[str, float]]:
                     ctrl, supply = TABLE7_SYSTEMS[sys_]
                     values = {"trajectory.speed": speed, "trajectory.direction": d, "load.mass_kg": norm(load),
                               "system.controller": ctrl, "system.supply": supply}
-                    out[tuple(values[k] for k in cases)] = {"E_PM": e_pm, "E_IN": e_in, "E_OUT": e_out}
+                    out[tuple(values[k] for k in cases)] = {"E_PM": e_pm, "E_IN": e_in, "E_OUT": e_out,
+                                                            "E_LOSS": e_pm - e_in}
     return out
 
 
@@ -156,7 +166,8 @@ def csv_measured(path: Path, cases: tuple[str, ...], figures: tuple[str, ...]) -
             rows = list(csv.DictReader(fh))
     except OSError as e:
         raise CalibrationError(f"measured {path}: cannot read: {e.strerror or e}") from None
-    cols = [*cases, *(f"{f}_kJ" for f in figures)]
+    stored = sorted({g for f in figures for g in (("E_PM", "E_IN") if f == "E_LOSS" else (f,))})
+    cols = [*cases, *(f"{f}_kJ" for f in stored)]
     have = list(rows[0]) if rows else []
     for c in cols:
         if c not in have:
@@ -168,7 +179,9 @@ def csv_measured(path: Path, cases: tuple[str, ...], figures: tuple[str, ...]) -
         if key in out:
             raise CalibrationError(f"measured {path}: line {i}: case {key} twice")
         try:
-            out[key] = {f: float(r[f"{f}_kJ"]) for f in figures}
+            out[key] = {f: float(r[f"{f}_kJ"]) for f in stored}
+            if "E_PM" in out[key] and "E_IN" in out[key]:
+                out[key]["E_LOSS"] = out[key]["E_PM"] - out[key]["E_IN"]
         except ValueError:
             raise CalibrationError(f"measured {path}: line {i}: a figure is not a number") from None
         if not all(math.isfinite(v) and v > 0 for v in out[key].values()):
@@ -301,6 +314,6 @@ def _load(name: str, text: str, folder: Path, label: str) -> Calibration:
         raise CalibrationError(f"[fit]: {len(fc)} cases for {len(parameters)} parameters; need at least as many")
     both = set(fc) & set(vc)
     if both:
-        raise CalibrationError(f"[fit] and [validate] share {len(both)} cases, e.g. {sorted(both)[0]}: "
+        raise CalibrationError(f"[fit] and [validate] share {len(both)} cases, e.g. {min(both)}: "
                                f"validation cases must stay out of the fit")
     return cal

@@ -90,8 +90,8 @@ def command(a) -> int:
     overlay = Path(a.write) if a.write else out / "params.toml"
     report.write_overlay(overlay, cal, result, values, cmd)
     lines = [f"# Calibration {cal.source}: `{cmd}`", "", cal.description, "",
-             f"Campaign {cal.campaign}, measured {cal.measured_source}, figures {', '.join(cal.figures)} "
-             f"({cal.bench}); the runs in {out / 'campaign'}. Overlay: {overlay}.", ""]
+             (f"Campaign {cal.campaign}, measured {cal.measured_source}, figures {', '.join(cal.figures)} "
+              f"({cal.bench}); the runs in {out / 'campaign'}. Overlay: {overlay}."), ""]
     lines += report.fit_markdown(cal, result, values)
     lines += ["", f"## Residuals at the fitted values ({how})"]
     lines += report.residual_markdown(cal, final, fit_cases, val_cases)
@@ -110,12 +110,12 @@ def write_fidelity(path: Path, cmd: str, cal, result, values, figures, fit_cases
     ve = report.errors(cal, figures, val_cases)
     lines = [f"# Bench fidelity against the thesis's measurements: `{cmd}`", "",
              f"{cal.description}; the bench's figures: {how}.", "",
-             "| set | cases | " + " | ".join(f"{f} RMS error" for f in cal.figures) + " |",
-             "|---|---|" + "---|" * len(cal.figures),
+             "| set | cases | " + " | ".join(f"{f} RMS error" for f in cal.shown) + " |",
+             "|---|---|" + "---|" * len(cal.shown),
              f"| fit: {report._sel(cal.fit)} | {len(fit_cases)} | " + " | ".join(
-                 f"{report.rms(fe, f):.1f} %" for f in cal.figures) + " |",
+                 f"{report.rms(fe, f):.1f} %" for f in cal.shown) + " |",
              f"| validation: {report._sel(cal.validate)} | {len(val_cases)} | " + " | ".join(
-                 f"{report.rms(ve, f):.1f} %" for f in cal.figures) + " |"]
+                 f"{report.rms(ve, f):.1f} %" for f in cal.shown) + " |"]
     lines += report.savings_markdown(cal, figures, sim)
     lines += ["", "## Fitted parameters", ""] + report.fit_markdown(cal, result, values)
     lines += ["", "## Per system: mean errors and the losses upstream of the valves"]

@@ -120,15 +120,21 @@ class Bench:
                 s = json.loads((self.out / "campaign" / "runs" / r["id"] / "summary.json").read_text())
                 P = params.load(tomllib.loads(plan.scenario_toml).get("params", {}))
                 dacc.setdefault(case, []).append({k: LINEAR[k](s, P) for k in self.linear})
-        figures = {c: {f: float(np.mean([x[f] for x in xs])) for f in ("E_PM", "E_IN", "E_OUT")}
+        figures = {c: _with_loss({f: float(np.mean([x[f] for x in xs])) for f in ("E_PM", "E_IN", "E_OUT")})
                    for c, xs in acc.items()}
-        derivs = {c: {k: {f: float(np.mean([x[k].get(f, 0.0) for x in xs])) for f in ("E_PM", "E_IN", "E_OUT")}
-                      for k in self.linear} for c, xs in dacc.items()}
+        derivs = {c: {k: _with_loss({f: float(np.mean([x[k].get(f, 0.0) for x in xs]))
+                                     for f in ("E_PM", "E_IN", "E_OUT")}) for k in self.linear}
+                  for c, xs in dacc.items()}
         ev = Evaluation(dict(values), figures, derivs, len(rows))
         if not self.quiet:
             print(f"hil calibrate: evaluation {self.evaluations} done in {time.perf_counter() - t0:.0f} s",
                   file=self.stream, flush=True)
         return ev
+
+
+def _with_loss(fig: dict[str, float]) -> dict[str, float]:
+    """The figures with E_LOSS = E_PM - E_IN (the shaft's energy not delivered to the supply lines)."""
+    return {**fig, "E_LOSS": fig["E_PM"] - fig["E_IN"]}
 
 
 def _field(scn: dict, path: str):

@@ -41,7 +41,7 @@ def _sel(selector: dict) -> str:
 
 def errors(cal: Calibration, figures: dict[tuple, dict[str, float]], cases: list[tuple]) -> dict[tuple, dict[str, float]]:
     """Relative errors [%] of the bench's figures against the measured, per case and figure."""
-    return {c: {f: 100 * (figures[c][f] - cal.measured[c][f]) / cal.measured[c][f] for f in cal.figures}
+    return {c: {f: 100 * (figures[c][f] - cal.measured[c][f]) / cal.measured[c][f] for f in cal.shown}
             for c in cases}
 
 
@@ -60,10 +60,10 @@ def fit_markdown(cal: Calibration, fit: FitResult | None, values: dict[str, floa
         lines += ["No fit (--no-fit): the parameters at their start values.", "",
                   "| parameter | value |", "|---|---|"] + [f"| `{k}` | {v:.6g} |" for k, v in values.items()]
         return lines
-    lines += [f"Least squares (scipy trf, bounds) over {len(fit.residuals_model)} fit cases x {len(cal.figures)} "
-              f"figures: cost (half the sum of squared relative errors) {fit.cost_start:.4g} at the start, "
-              f"{fit.cost:.4g} fitted; {fit.nfev} residual evaluations, {fit.evaluations} campaign evaluations; "
-              f"{fit.message}", "",
+    lines += [(f"Least squares (scipy trf, bounds) over {len(fit.residuals_model)} fit cases x {len(cal.figures)} "
+               f"figures: cost (half the sum of squared relative errors) {fit.cost_start:.4g} at the start, "
+               f"{fit.cost:.4g} fitted; {fit.nfev} residual evaluations, {fit.evaluations} campaign evaluations; "
+               f"{fit.message}"), "",
               "| parameter | start | fitted | standard error | bounds | cost change for +10 % |",
               "|---|---|---|---|---|---|"]
     for k in fit.keys:
@@ -84,12 +84,12 @@ def residual_markdown(cal: Calibration, figures: dict, fit_cases: list, val_case
             continue
         errs = errors(cal, figures, cases)
         lines += ["", f"### {title}: {_sel(cal.fit if title == 'fit set' else cal.validate)}, {len(cases)} cases", "",
-                  "| case | " + " | ".join(f"{f} bench / measured [kJ] | error" for f in cal.figures) + " |",
-                  "|---|" + "---|---|" * len(cal.figures)]
+                  "| case | " + " | ".join(f"{f} bench / measured [kJ] | error" for f in cal.shown) + " |",
+                  "|---|" + "---|---|" * len(cal.shown)]
         for c in cases:
             lines.append(f"| {_case_text(cal, c)} | " + " | ".join(
-                f"{figures[c][f]:.2f} / {cal.measured[c][f]:.2f} | {errs[c][f]:+.1f} %" for f in cal.figures) + " |")
-        lines.append("| **RMS** | " + " | ".join(f" | **{rms(errs, f):.1f} %**" for f in cal.figures) + " |")
+                f"{figures[c][f]:.2f} / {cal.measured[c][f]:.2f} | {errs[c][f]:+.1f} %" for f in cal.shown) + " |")
+        lines.append("| **RMS** | " + " | ".join(f" | **{rms(errs, f):.1f} %**" for f in cal.shown) + " |")
     return lines
 
 
@@ -137,15 +137,15 @@ def ratio(figures: dict, cases: list) -> float:
 
 def by_system(cal: Calibration, figures: dict, cases: list) -> list[str]:
     """Mean error per system and E_PM - E_IN (the losses upstream of the valves) per system, bench / measured."""
-    if "system.controller" not in cal.cases or "E_IN" not in cal.figures or "E_PM" not in cal.figures:
+    if "system.controller" not in cal.cases or "E_IN" not in cal.shown or "E_PM" not in cal.shown:
         return []
     systems = {v: k for k, v in TABLE7_SYSTEMS.items()}
     ic, isup = cal.cases.index("system.controller"), cal.cases.index("system.supply")
     groups: dict = {}
     for c in cases:
         groups.setdefault(systems.get((c[ic], c[isup]), f"{c[ic]} {c[isup]}"), []).append(c)
-    lines = ["", "| system | cases | mean E_PM error | mean E_IN error | E_PM - E_IN bench / measured [kJ] | "
-             "E_IN / E_PM bench / measured |", "|---|---|---|---|---|---|"]
+    lines = ["", ("| system | cases | mean E_PM error | mean E_IN error | E_PM - E_IN bench / measured [kJ] | "
+                  "E_IN / E_PM bench / measured |"), "|---|---|---|---|---|---|"]
     for s, cs in groups.items():
         e = errors(cal, figures, cs)
         dl = np.mean([figures[c]["E_PM"] - figures[c]["E_IN"] for c in cs])
