@@ -59,7 +59,7 @@ def test_scenario_overlay_error_names_the_scenario_and_the_file(tmp_path):
 
 def test_campaign_applies_its_overlay_files_to_every_run(tmp_path):
     _write(tmp_path / "ov.toml", f'"{KEY}" = 0.7\n')
-    c = _write(tmp_path / "c.toml", 'scenario = "circle"\nparams = ["ov.toml"]\n[matrix]\n"load.mass_kg" = [0, 100]\n')
+    c = _write(tmp_path / "c.toml", 'scenario = "circle"\nparams_files = ["ov.toml"]\n[matrix]\n"load.mass_kg" = [0, 100]\n')
     runs = spec.load(c).runs
     assert len(runs) == 2
     assert all(scn.tomllib.loads(r.scenario_toml)["params"][KEY] == 0.7 for r in runs)
@@ -69,6 +69,6 @@ def test_campaign_applies_its_overlay_files_to_every_run(tmp_path):
 
 
 def test_campaign_refuses_a_bad_overlay_entry(tmp_path):
-    c = _write(tmp_path / "c.toml", 'scenario = "circle"\nparams = [1]\n')
-    with pytest.raises(spec.CampaignError, match="params: must be an overlay file name"):
+    c = _write(tmp_path / "c.toml", 'scenario = "circle"\nparams_files = [1]\n')
+    with pytest.raises(spec.CampaignError, match="params_files: must be an array of overlay names"):
         spec.load(c)

@@ -46,6 +46,17 @@ def tank_notch_names(P: dict) -> tuple[str, str]:
     return ("ATs", "BTs") if zero else ("AT", "BT")
 
 
+def model_error_factor(P: dict) -> float:
+    """Factor on the model's Kv1, Kv2 against Appendix B (mbc.toml [model_error], 5.4.2 Fig. 35):
+    ``flow_factor * sqrt(fit_density / density)``; 1.0 is the exact model of the plant's valves."""
+    me = P["mbc"]["model_error"]
+    f, rho, rho_fit = me["flow_factor"], me["density_kg_m3"], me["fit_density_kg_m3"]
+    for name, v in (("flow_factor", f), ("density_kg_m3", rho), ("fit_density_kg_m3", rho_fit)):
+        if not (math.isfinite(v) and v > 0.0):
+            raise ConfigError(f"mbc.model_error.{name} must be a positive number; got {v!r}")
+    return float(f * math.sqrt(rho_fit / rho))
+
+
 @dataclass(frozen=True)
 class ValveParams:
     """Eq. 3 parameters of the four DFCUs of one actuator, rows PA, AT, PB, BT; columns bit 0..5."""
@@ -74,6 +85,9 @@ class ValveParams:
             arr[key.lower()] = np.ascontiguousarray(rows, dtype=np.float64)
         if np.any(arr["kv1"] <= 0) or np.any(arr["kv2"] <= 0):
             raise ConfigError(f"valves.{actuator}: Kv must be positive")
+        factor = model_error_factor(P)
+        arr["kv1"] = arr["kv1"] * factor
+        arr["kv2"] = arr["kv2"] * factor
         if np.any((arr["b1"] < 0) | (arr["b1"] >= 1) | (arr["b2"] < 0) | (arr["b2"] >= 1)):
             raise ConfigError(f"valves.{actuator}: b must be in [0, 1)")
         return cls(arr["kv1"], arr["kv2"], arr["x1"], arr["x2"], arr["b1"], arr["b2"], sets)
@@ -112,6 +126,7 @@ class MBCConfig:
     nl_increase_rate: float
     nl_high0: float
     nl_low0: float
+    nl_force: bool  # the Appendix A load-force filter (else the linear low-pass force)
     # motion
     v_start: float
     v_stop: float
@@ -152,6 +167,9 @@ class MBCConfig:
                 f"motion step {dt} s not allowed; allowed: {rates['allowed_motion_steps_s']} (mbc.rates)"
             )
         f = m["filters"]
+        if f["load_force_filter"] not in ("nonlinear", "linear"):
+            raise ConfigError(f"mbc.filters.load_force_filter = {f['load_force_filter']!r}: allowed 'nonlinear', "
+                              "'linear'")
         if f["lowpass_discretisation"] != "tustin":
             raise ConfigError("mbc.filters.lowpass_discretisation: only 'tustin' is implemented")
         pr, dp, mc, s = m["pressure"], m["dp"], m["mode_choice"], m["search"]
@@ -179,6 +197,7 @@ class MBCConfig:
             lp_start_at_first=f["lowpass_start_at_first_sample"],
             nl_rate=f["nl_rate"], nl_increase_rate=f["nl_increase_rate"],
             nl_high0=f["nl_initial_high_N"], nl_low0=f["nl_initial_low_N"],
+            nl_force=f["load_force_filter"] == "nonlinear",
             v_start=m["motion"]["v_start_m_s"], v_stop=m["motion"]["v_stop_m_s"],
             lim_ref=lim(tgt, tgt_t, tgt_o, pmax),
             lim_enter=lim(tgt, tgt_t, tgt_o, pmax - margin),

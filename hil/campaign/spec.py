@@ -9,9 +9,9 @@ A campaign is a TOML file (built-ins: ``hil/campaigns/*.toml``, ``hil campaign -
     repeats = 1                  # runs per combination (lockstep is deterministic: a repeat reproduces)
     seeds = [0, 1]               # optional: every combination once per run.seed
     reference = true             # with [[faults]]: also the healthy run (no fault) of each combination
-    params = ["fit.toml"]        # parameter overlay files (machine.params.read_overlay; relative to this file,
-                                 # later wins) on every run, under [set]; e.g. hil calibrate's overlay
 
+    params_files = ["simulation"]   # parameter overlays of every run, before [set]: machine/data/overlays/NAME.toml
+                                 # or a .toml path (relative to this file), each a table of dotted parameter keys
     [set]                        # overrides of every run: scenario field paths as for --set
     "run.duration_s" = 4.0
 
@@ -34,7 +34,7 @@ anything runs (a bad field, value or fault is exit 2 with one line naming it). `
 command line's ``--set`` (overrides of every run, after the file's) and ``--only AXIS=VALUE,...`` (a subset of
 an axis: a field axis by its path and values, a named axis by its path and names, ``runs``, ``faults`` and
 ``seeds`` by their names; a subset's runs keep the ids they have in the whole campaign) and ``param_files``
-(``--params``: overlay files after the file's ``params``).
+(``--params``: overlay files after the file's ``params_files``, e.g. ``hil calibrate``'s).
 """
 
 from __future__ import annotations
@@ -60,7 +60,7 @@ except ModuleNotFoundError:  # pragma: no cover
 
 RUNNERS = ("inprocess", "bench")
 REPORTS = ("runs", "table7", "simulation", "faults")
-TOP_FIELDS = ("description", "scenario", "runner", "report", "repeats", "seeds", "reference", "params", "set",
+TOP_FIELDS = ("description", "scenario", "runner", "report", "repeats", "seeds", "reference", "params_files", "set",
               "matrix", "runs", "faults")
 HEALTHY = "healthy"
 
@@ -157,6 +157,30 @@ def _sets_of(table: dict, where: str) -> tuple[str, ...]:
             out.append(f"{key}={_value_text(v)}")
         except TypeError:
             raise CampaignError(f"{where}.{key}: must be a string, number, boolean or array, got {v!r}") from None
+    return tuple(out)
+
+
+def _overlay_sets(raw: Any, folder: Path | None, cli_files: tuple = ()) -> tuple[str, ...]:
+    """``params_files`` (each machine/data/overlays/NAME.toml, or a .toml path relative to the campaign file),
+    then ``cli_files`` (``--params`` paths): every overlay's keys and values checked
+    (``machine.params.read_overlay``), as ``params.KEY=VALUE`` overrides in file order."""
+    if not isinstance(raw, list) or not all(isinstance(x, str) for x in raw):
+        raise CampaignError(f"params_files: must be an array of overlay names or .toml paths, got {raw!r}")
+    overlays = resources.files("machine.data").joinpath("overlays")
+    paths = []
+    for name in raw:
+        if name.endswith(".toml"):
+            paths.append(Path(name) if folder is None or Path(name).is_absolute() else folder / name)
+        else:
+            path = overlays.joinpath(f"{name}.toml")
+            if not path.is_file():
+                names = sorted(f.name[:-5] for f in overlays.iterdir() if f.name.endswith(".toml"))
+                raise CampaignError(f"params_files: no overlay {name!r}; machine/data/overlays has "
+                                    f"{', '.join(names)}{did_you_mean(name, names)}")
+            paths.append(path)
+    out = []
+    for path in [*paths, *(Path(f) for f in cli_files)]:
+        out += [f"params.{k}={_value_text(v)}" for k, v in read_overlay(path).items()]
     return tuple(out)
 
 
@@ -323,19 +347,6 @@ def load(source: str | os.PathLike, sets: Sequence[str] = (), only: Sequence[str
         raise CampaignError(f"campaign {label}: {e}") from None
 
 
-def _overlay_sets(raw: Any, folder: Path | None, cli_files: tuple) -> tuple[str, ...]:
-    """The ``params.KEY=VALUE`` overrides of the overlay files: the file's ``params``, then ``--params``."""
-    files = [] if raw is None else [raw] if isinstance(raw, str) else raw
-    if not isinstance(files, list) or not all(isinstance(f, str) and f for f in files):
-        raise CampaignError(f"params: must be an overlay file name or an array of them, got {raw!r}")
-    base = folder if folder is not None else Path(str(_builtin_dir()))
-    paths = [base / f for f in files] + [Path(f) for f in cli_files]
-    out = []
-    for path in paths:
-        out += [f"params.{k}={_value_text(v)}" for k, v in read_overlay(path).items()]
-    return tuple(out)
-
-
 def _load(name: str, text: str, folder: Path | None, label: str, cli_sets: tuple[str, ...],
           only: list[str], cli_files: tuple = ()) -> Campaign:
     try:
@@ -365,8 +376,7 @@ def _load(name: str, text: str, folder: Path | None, label: str, cli_sets: tuple
     common = raw.get("set", {})
     if not isinstance(common, dict):
         raise CampaignError(f"set: must be a table [set] of overrides, got {common!r}")
-    overlay_sets = _overlay_sets(raw.get("params"), folder, cli_files)
-    common_sets = overlay_sets + _sets_of(common, "set")
+    common_sets = _overlay_sets(raw.get("params_files", []), folder, cli_files) + _sets_of(common, "set")
     selected = _select(_axes(raw), only)
     names = [n for n, _ in selected]
     axes = [es for _, es in selected]
