@@ -34,7 +34,7 @@ def arguments(ap) -> None:
 
 
 def _command_line(a) -> str:
-    parts = ["hil calibrate", a.calibration] + (["--out", a.out] if a.out else []) + \
+    parts = ["hil", "calibrate", a.calibration] + (["--out", a.out] if a.out else []) + \
         (["--write", a.write] if a.write else []) + (["-j", str(a.jobs)] if a.jobs != 1 else []) + \
         (["--no-fit"] if a.no_fit else []) + (["--fidelity", a.fidelity] if a.fidelity else [])
     return " ".join(shlex.quote(p) for p in parts)
@@ -74,7 +74,8 @@ def command(a) -> int:
             values = {p.key: p.start for p in cal.parameters}
         else:
             result = fitter.run()
-            values = {k: report.sig(v) for k, v in result.values.items()}
+            values = {k: result.bounds[k][0 if v - result.bounds[k][0] < result.bounds[k][1] - v else 1]
+                      if result.at_bound[k] else report.sig(v) for k, v in result.values.items()}
         theta = np.array([values[k] for k in fitter.keys])
         if fitter.rerun:
             final = bench.evaluate(values, fit_cases + val_cases, "fitted values, fit and validation sets").figures

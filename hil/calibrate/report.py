@@ -24,7 +24,7 @@ def write_overlay(path: Path, cal: Calibration, fit: FitResult | None, values: d
     """The parameter overlay: one dotted key per fitted parameter, with its standard error and bounds."""
     lines = [f"# Parameter overlay written by `{command}` (calibration {cal.source}).",
              f"# Fit set: {_sel(cal.fit)}; validation set: {_sel(cal.validate) or 'none'}. Apply it with",
-             "# `hil run --params FILE`, a scenario's `params = \"FILE\"` or a campaign's `params = [\"FILE\"]`."]
+             "# `hil run --params FILE`, a scenario's `params = \"FILE\"` or a campaign's `params_files = [\"FILE\"]`."]
     for k, v in values.items():
         if fit is not None:
             lo, hi = fit.bounds[k]
@@ -113,7 +113,8 @@ def savings_markdown(cal: Calibration, figures: dict, simulation_both: float | N
     thesis = reductions(params.load()["thesis_results"])
     head = params.load()["thesis_results"]["headline"]
     n = len(bench["both"])
-    lines = ["", f"## Headline savings of E_PM over all {n} cases (Tables 8-10 grand averages)", "",
+    lines = ["", f"## Headline savings of E_PM: Tables 8-10's grand averages over the {n} cases of both directions "
+             f"({2 * n} comparisons in Tables 8 and 9, {n} in Table 10)", "",
              "| saving | bench | thesis | bench - thesis |", "|---|---|---|---|"]
     for k, text, printed in (("metering", "independent metering (Table 8: DVS against proportional, both supplies)",
                               head["independent_metering_pct"]),
