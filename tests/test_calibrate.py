@@ -174,3 +174,12 @@ def test_loss_figure_is_the_shaft_energy_not_delivered_to_the_lines():
     assert cal.figures == ("E_LOSS",) and cal.shown == ("E_LOSS", "E_PM", "E_IN")
     m = cal.measured[("slow", "ccw", "200", "proportional", "independent")]
     assert m["E_LOSS"] == pytest.approx(22.56 - 12.46)                  # thesis Table 7
+
+
+def test_every_run_names_every_open_parameter_value(linear_problem):
+    """A run's key is its resolved scenario: a value equal to the parameter file's is named all the same, so a
+    run made before the file changed is not taken for one at the values."""
+    cal = calfile.load(_calfile(linear_problem, LINEAR_PARAMS))
+    file_value = params.load()["dhpms"]["losses"]["friction_torque_Nm"]
+    sets = Bench(cal, linear_problem / "out", quiet=True).sets({FRICTION: file_value, PRESSURE: 0.08})
+    assert f"params.{FRICTION}={file_value!r}" in sets and f"params.{PRESSURE}=0.08" in sets

@@ -55,13 +55,13 @@ class Bench:
         self.linear = [p.key for p in cal.parameters if p.key in LINEAR]
 
     def overlay(self, values: dict[str, float]) -> dict:
-        """The parameter overrides of the runs: the calibration's overlay files, then those of ``values`` that
-        differ from the parameter files (a run at the files' values is the campaign's own run, shared with it)."""
+        """The parameter overrides of the runs: the calibration's overlay files, then every value of ``values``,
+        also one equal to the parameter file's: a run's key is its resolved scenario, so a run made before the
+        files changed is never taken for one at the values."""
         out = {}
         for f in self.cal.param_files:
             out.update(params.read_overlay(f))
-        files = params.flatten(params.load(out))
-        out.update({k: v for k, v in values.items() if files.get(k) != v})
+        out.update(values)
         return out
 
     def sets(self, values: dict[str, float]) -> list[str]:

@@ -113,8 +113,8 @@ def savings_markdown(cal: Calibration, figures: dict, simulation_both: float | N
     thesis = reductions(params.load()["thesis_results"])
     head = params.load()["thesis_results"]["headline"]
     n = len(bench["both"])
-    lines = ["", f"## Headline savings of E_PM: Tables 8-10's grand averages over the {n} cases of both directions "
-             f"({2 * n} comparisons in Tables 8 and 9, {n} in Table 10)", "",
+    lines = ["", (f"## Headline savings of E_PM: Tables 8-10's grand averages over the {n} cases of both directions "
+                  f"({2 * n} comparisons in Tables 8 and 9, {n} in Table 10)"), "",
              "| saving | bench | thesis | bench - thesis |", "|---|---|---|---|"]
     for k, text, printed in (("metering", "independent metering (Table 8: DVS against proportional, both supplies)",
                               head["independent_metering_pct"]),
