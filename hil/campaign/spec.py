@@ -33,7 +33,8 @@ Every combination is a run: its overrides and faults on the base scenario, resol
 anything runs (a bad field, value or fault is exit 2 with one line naming it). ``load`` also takes the
 command line's ``--set`` (overrides of every run, after the file's) and ``--only AXIS=VALUE,...`` (a subset of
 an axis: a field axis by its path and values, a named axis by its path and names, ``runs``, ``faults`` and
-``seeds`` by their names); a subset's runs keep the ids they have in the whole campaign.
+``seeds`` by their names; a subset's runs keep the ids they have in the whole campaign) and ``param_files``
+(``--params``: overlay files after the file's ``params_files``, e.g. ``hil calibrate``'s).
 """
 
 from __future__ import annotations
@@ -50,7 +51,7 @@ from hil import scenario as scn_mod
 from hil import verdict
 from hil.campaign.runner import run_id, run_key
 from machine import faults as F
-from machine.params import ParameterError, did_you_mean, flatten
+from machine.params import ParameterError, did_you_mean, flatten, read_overlay
 
 try:  # Python >= 3.11
     import tomllib
@@ -159,27 +160,27 @@ def _sets_of(table: dict, where: str) -> tuple[str, ...]:
     return tuple(out)
 
 
-def _overlay_sets(raw: Any, folder: Path | None) -> tuple[str, ...]:
-    """``params_files``: each overlay (machine/data/overlays/NAME.toml, or a .toml path relative to the campaign
-    file) as ``params.KEY=VALUE`` overrides, in file order."""
+def _overlay_sets(raw: Any, folder: Path | None, cli_files: tuple = ()) -> tuple[str, ...]:
+    """``params_files`` (each machine/data/overlays/NAME.toml, or a .toml path relative to the campaign file),
+    then ``cli_files`` (``--params`` paths): every overlay's keys and values checked
+    (``machine.params.read_overlay``), as ``params.KEY=VALUE`` overrides in file order."""
     if not isinstance(raw, list) or not all(isinstance(x, str) for x in raw):
         raise CampaignError(f"params_files: must be an array of overlay names or .toml paths, got {raw!r}")
     overlays = resources.files("machine.data").joinpath("overlays")
-    out = []
+    paths = []
     for name in raw:
         if name.endswith(".toml"):
-            path = Path(name) if folder is None or Path(name).is_absolute() else folder / name
+            paths.append(Path(name) if folder is None or Path(name).is_absolute() else folder / name)
         else:
             path = overlays.joinpath(f"{name}.toml")
             if not path.is_file():
                 names = sorted(f.name[:-5] for f in overlays.iterdir() if f.name.endswith(".toml"))
                 raise CampaignError(f"params_files: no overlay {name!r}; machine/data/overlays has "
                                     f"{', '.join(names)}{did_you_mean(name, names)}")
-        try:
-            table = tomllib.loads(path.read_text(encoding="utf-8"))
-        except (OSError, tomllib.TOMLDecodeError) as e:
-            raise CampaignError(f"params_files: {name}: {e}") from None
-        out += [f"params.{s}" for s in _sets_of(table, f"params_files {name}")]
+            paths.append(path)
+    out = []
+    for path in [*paths, *(Path(f) for f in cli_files)]:
+        out += [f"params.{k}={_value_text(v)}" for k, v in read_overlay(path).items()]
     return tuple(out)
 
 
@@ -333,19 +334,21 @@ def _read(source: str | os.PathLike) -> tuple[str, str, Path | None]:
         raise CampaignError(f"campaign {path}: cannot read: {e.strerror or e}") from None
 
 
-def load(source: str | os.PathLike, sets: Sequence[str] = (), only: Sequence[str] = ()) -> Campaign:
+def load(source: str | os.PathLike, sets: Sequence[str] = (), only: Sequence[str] = (),
+         param_files: Sequence[str | os.PathLike] = ()) -> Campaign:
     """Read a campaign (built-in name or .toml path), expand it into runs and check every run's scenario;
-    ``sets`` are overrides of every run (``--set``), ``only`` subsets of axes (``--only``)."""
+    ``sets`` are overrides of every run (``--set``), ``only`` subsets of axes (``--only``), ``param_files``
+    parameter overlay files on every run (``--params``, after the file's own ``params``)."""
     name, text, folder = _read(source)
     label = f"{name} (built-in)" if folder is None else str(source)
     try:
-        return _load(name, text, folder, label, tuple(sets), list(only))
+        return _load(name, text, folder, label, tuple(sets), list(only), tuple(param_files))
     except ParameterError as e:
         raise CampaignError(f"campaign {label}: {e}") from None
 
 
 def _load(name: str, text: str, folder: Path | None, label: str, cli_sets: tuple[str, ...],
-          only: list[str]) -> Campaign:
+          only: list[str], cli_files: tuple = ()) -> Campaign:
     try:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
@@ -373,7 +376,7 @@ def _load(name: str, text: str, folder: Path | None, label: str, cli_sets: tuple
     common = raw.get("set", {})
     if not isinstance(common, dict):
         raise CampaignError(f"set: must be a table [set] of overrides, got {common!r}")
-    common_sets = _overlay_sets(raw.get("params_files", []), folder) + _sets_of(common, "set")
+    common_sets = _overlay_sets(raw.get("params_files", []), folder, cli_files) + _sets_of(common, "set")
     selected = _select(_axes(raw), only)
     names = [n for n, _ in selected]
     axes = [es for _, es in selected]
@@ -408,7 +411,8 @@ def _load(name: str, text: str, folder: Path | None, label: str, cli_sets: tuple
         realtime = scn.data["run"]["time"] == "realtime"
         runs.append(RunPlan(run_id(run_name, key), run_name, sets, faults, repeat, group, realtime, scn.dumps(),
                             tuple(zip(names, (e.label for e in combo)))))
-    options = tuple(f"--set {s}" for s in cli_sets) + tuple(f"--only {o}" for o in only)
+    options = (tuple(f"--params {f}" for f in cli_files) + tuple(f"--set {s}" for s in cli_sets)
+               + tuple(f"--only {o}" for o in only))
     return Campaign(name, label, description, base, runner, report, runs, text, options)
 
 
