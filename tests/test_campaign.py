@@ -5,6 +5,7 @@ matrices, --only subsets and --set, and the thesis's simulation study on a part 
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import pathlib
@@ -17,6 +18,7 @@ from hil import scenario as S
 from hil.campaign import spec
 from hil.campaign.results import COLUMNS, read_csv
 from machine import faults as F
+from machine import params
 from recordings.reader import Reader
 
 TINY = """
@@ -196,6 +198,20 @@ def test_set_overrides_every_run_and_changes_its_id():
     zero = spec.load("thesis-table7", sets=["run.command_delay_periods=0"])
     assert len(zero.runs) == 72 and not {p.id for p in zero.runs} & whole
     assert all("command_delay_periods = 0" in p.scenario_toml for p in zero.runs)
+
+
+def test_an_edited_machine_data_file_makes_every_run_a_new_one(monkeypatch):
+    whole = {p.id for p in spec.load("thesis-table7").runs}
+    load = params.load
+
+    def edited(*args, **kwargs):                       # machine/data/dhpms.toml with another friction
+        P = copy.deepcopy(load(*args, **kwargs))
+        P["dhpms"]["losses"]["pressure_friction"] *= 1.01
+        return P
+
+    monkeypatch.setattr(params, "load", edited)
+    again = {p.id for p in spec.load("thesis-table7").runs}
+    assert len(again) == 72 and not again & whole
 
 
 @pytest.mark.parametrize("args, where", [

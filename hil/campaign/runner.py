@@ -27,11 +27,14 @@ from machine import layout as L
 from machine import params
 
 
-def run_key(scenario_data: dict, runner: str, repeat: int) -> str:
-    """What decides a run's figures, hashed: the resolved scenario, the controller's identity (its version and
-    source hash: a changed controller is a new run), the runner and the repeat."""
+def run_key(scenario_data: dict, runner: str, repeat: int, machine: dict) -> str:
+    """What decides a run's figures, hashed: the resolved scenario, the machine's resolved parameters
+    (``machine``: machine/data with the run's overlays and overrides, so an edited data file is a new run),
+    the controller's identity (its version and source hash: a changed controller is a new run), the runner
+    and the repeat."""
     ident = registry.identity(registry.resolve(scenario_data["system"]["controller"]), scenario_data["controller"])
-    key = json.dumps({"scenario": scenario_data, "controller": {k: ident[k] for k in ("version", "source_hash")},
+    key = json.dumps({"scenario": scenario_data, "machine": machine,
+                      "controller": {k: ident[k] for k in ("version", "source_hash")},
                       "runner": runner, "repeat": repeat}, sort_keys=True, default=str)
     return hashlib.sha1(key.encode()).hexdigest()[:8]
 

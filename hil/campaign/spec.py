@@ -51,6 +51,7 @@ from hil import scenario as scn_mod
 from hil import verdict
 from hil.campaign.runner import run_id, run_key
 from machine import faults as F
+from machine import params
 from machine.params import ParameterError, did_you_mean, flatten, read_overlay
 
 try:  # Python >= 3.11
@@ -404,7 +405,7 @@ def _load(name: str, text: str, folder: Path | None, label: str, cli_sets: tuple
             raise CampaignError(f"run {run_name}: run.time = realtime needs runner = \"bench\"")
         verdict.check_run(scn.data["checks"], len(parsed), True, f"run {run_name}: ")
         scn.name = run_name
-        key = run_key(scn.data, runner, repeat)
+        key = run_key(scn.data, runner, repeat, params.load(scn.params_overrides()))
         if key in seen:
             raise CampaignError(f"runs {seen[key]} and {run_name} are the same run (same resolved scenario)")
         seen[key] = run_name
