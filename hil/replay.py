@@ -194,14 +194,15 @@ def _replay(a, reader: Reader) -> int:
     out = sys.stdout
     source = FileSource(reader, sel)
     pub = ZenohPublisher(bus, rebase=a.rebase, can_layout=can_layout)
-    live = None
-    publish = pub
+    live, publish = None, pub
     if a.live is not None:
         live, serve = serve_recording(reader, a.live)
 
-        def publish(batch):
+        def publish_and_serve(batch):
             pub(batch)
             serve(batch)
+
+        publish = publish_and_serve
 
         print(f"hil replay: live on ws://{live.host}:{live.port} (Foxglove WebSocket; docs/live.md)", file=out,
               flush=True)
