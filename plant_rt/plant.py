@@ -291,6 +291,12 @@ class Plant:
         return {"x": np.array([x1, x2]), "v": np.array([j1 * s[L.S_QD], j2 * s[L.S_QD + 1]]),
                 "pA": s[[L.S_P_CYL, L.S_P_CYL + 2]].copy(), "pB": s[[L.S_P_CYL + 1, L.S_P_CYL + 3]].copy()}
 
+    def piston_positions(self) -> tuple[float, float]:
+        """Piston positions x [m] of the lift and tilt cylinders (what the encoders measure, 4.4)."""
+        s = self.s
+        x1, _, x2, _ = boom.cylinder_positions(self.geometry, s[L.S_Q], s[L.S_Q + 1])
+        return x1, x2
+
     def tip(self) -> tuple[float, float]:
         return boom.tip_position(self.geometry, self.s[L.S_Q], self.s[L.S_Q + 1])
 

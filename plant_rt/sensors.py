@@ -29,6 +29,7 @@ import math
 from dataclasses import dataclass, fields, replace
 from types import MappingProxyType
 
+import numba
 import numpy as np
 
 from machine import layout as L
@@ -69,14 +70,26 @@ class SensorFault:
 # ---- the board ---------------------------------------------------------------------------------------------
 #: analogue channels in one vector: the linear ones (pressures, torque, coil currents), then the PT100s
 ANALOG_NAMES = PRESSURE_NAMES + (TORQUE_NAME,) + COIL_NAMES + TEMPERATURE_NAMES
+_NA, _NCNT = len(ANALOG_NAMES), len(COUNTER_NAMES)
 _NP, _NC = len(PRESSURE_NAMES), len(COIL_NAMES)
 _TQ = _NP                           # torque index in the analogue vector
 _CO = slice(_NP + 1, _NP + 1 + _NC)  # coil currents
 _NLIN = _NP + 1 + _NC               # channels coded linearly
 _TE = slice(_NLIN, _NLIN + len(TEMPERATURE_NAMES))
 _ENC, _FLOW, _SHAFT = slice(0, 2), slice(2, 4), 4
-_ARRAY_FIELDS = ("pressure_code", "encoder_count", "encoder_edge_us", "flow_count", "flow_edge_us",
-                 "temperature_code", "coil_code")
+
+# Rows of the analogue matrix (one column per channel of ANALOG_NAMES): faults, filter state, this sample's
+# noise and spikes, and the linear coding (its rows are used for the first _NLIN channels only).
+(_A_GAIN, _A_BIAS, _A_SIG, _A_DRIFT, _A_DOFF, _A_STUCK, _A_DROP, _A_FA, _A_FB, _A_FC, _A_Y, _A_U, _A_OUT,
+ _A_NOISE, _A_SPIKE, _A_TRUTH, _A_SCALE, _A_OFFSET, _A_VLO, _A_VHI, _A_ADC_LO, _A_INV_LSB, _A_NMAX, _A_CODE_OFF,
+ _A_DROP_CODE, _A_CODES) = range(26)
+# Rows of the counter matrix (one column per counter of COUNTER_NAMES).
+(_C_GAIN, _C_BIAS, _C_SIG, _C_DRIFT, _C_DOFF, _C_FROZEN, _C_INV_RES, _C_PHASE, _C_DIR, _C_X0, _C_M, _C_Z,
+ _C_ZNEW, _C_LEVEL, _C_NEW, _C_CHANGED, _C_COUNT, _C_LOST, _C_NOISE, _C_SPIKE) = range(20)
+# The integer state: edge times of the counters, then the reference pulse's latched count and time.
+_E_INDEX_COUNT, _E_INDEX_US = _NCNT, _NCNT + 1
+# What one sample does (flags of the compiled steps).
+_FIRST, _A_DRIFTING, _C_DRIFTING, _SPIKES = 1, 2, 4, 8
 
 
 class SensorBoard:
@@ -98,7 +111,9 @@ class SensorBoard:
         rng_analog, rng_counter, rng_phase = (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(3))
         self._rng_a, self._rng_c = rng_analog, rng_counter
         pr, tq, tp, cc, adc = ds["pressure"], ds["torque"], ds["temperature"], ds["coil_current"], ds["adc"]
-        na = len(ANALOG_NAMES)
+        na, nc = _NA, _NCNT
+        self._A = A = np.zeros((26, na))
+        self._C = C = np.zeros((20, nc))
         self._tau = np.empty(na)
         self._sigma = np.empty(na)
         for sl, tau, sig in ((slice(0, _NP), pr["time_constant_s"], pr["noise_sigma_Pa"]),
@@ -118,51 +133,44 @@ class SensorBoard:
         spec += [(tq["output_V_at_nominal"] / tq["nominal_Nm"], 0.0, *tq["output_limits_V"], adc["range_V"][0],
                   n_adc / (adc["range_V"][1] - adc["range_V"][0]), n_adc - 1, n_adc // 2 if adc["signed"] else 0)]
         spec += [(1.0, 0.0, -big, big, i_lo, n_coil / (i_hi - i_lo), n_coil - 1, 0)] * _NC
-        (self._scale, self._offset, self._v_lo, self._v_hi, self._adc_lo, self._inv_lsb, self._n_max,
-         self._code_off) = (np.array(col, dtype=float) for col in zip(*spec))
+        A[_A_SCALE:_A_CODE_OFF + 1, :_NLIN] = np.array(spec, dtype=float).T
         # no signal: 0 at every linear converter's input; an open PT100 reads full scale
-        self._drop_code = (np.minimum(np.maximum(np.rint(-self._adc_lo * self._inv_lsb), 0.0), self._n_max)
-                           - self._code_off)
+        A[_A_DROP_CODE, :_NLIN] = (np.minimum(np.maximum(np.rint(-A[_A_ADC_LO, :_NLIN] * A[_A_INV_LSB, :_NLIN]), 0.0),
+                                              A[_A_NMAX, :_NLIN]) - A[_A_CODE_OFF, :_NLIN])
         self._drop_temp_code = float(2 ** tp["code_bits"] - 1)
-        self._oil = np.asarray(tp["oil_C"], dtype=float)
+        A[_A_TRUTH, _TE] = tp["oil_C"]
         en, fl, sp = ds["encoder"], ds["flow"], ds["speed"]
         self.encoder_resolution_m = en["drum_circumference_m"] / (en["pulses_per_rev"] * en["edges_per_pulse"])
         self.flow_resolution_m3 = fl["pulse_volume_m3"] / fl["edges_per_pulse"]
         self.shaft_resolution_rad = 2.0 * math.pi / (sp["pulses_per_rev"] * sp["edges_per_pulse"])
-        self._inv_res = 1.0 / np.array([self.encoder_resolution_m] * 2 + [self.flow_resolution_m3] * 2
+        C[_C_INV_RES] = 1.0 / np.array([self.encoder_resolution_m] * 2 + [self.flow_resolution_m3] * 2
                                        + [self.shaft_resolution_rad])
-        self._phase = rng_phase.random(len(COUNTER_NAMES))    # where each counter starts inside its first count
+        C[_C_PHASE] = rng_phase.random(nc)          # where each counter starts inside its first count
         self._csigma = np.array([en["noise_sigma_m"]] * 2 + [fl["noise_sigma_m3_s"]] * 2 + [sp["noise_sigma_rad_s"]])
-        self._enc_dir = np.asarray(en["direction"], dtype=float)
+        C[_C_DIR, _ENC] = en["direction"]
         self._index_angle = float(sp["index_angle_rad"])
         self._temp_period = float(tp["update_period_s"])
-        # fault arrays (healthy), per vector
-        self._a_gain, self._a_bias = np.ones(na), np.zeros(na)
-        self._a_extra, self._a_stuck = np.zeros(na), np.zeros(na, dtype=bool)
-        nc = len(COUNTER_NAMES)
-        self._c_gain, self._c_bias = np.ones(nc), np.zeros(nc)
-        self._c_extra, self._c_stuck = np.zeros(nc), np.zeros(nc, dtype=bool)
-        self._a_drift, self._a_doff, self._a_drop = np.zeros(na), np.zeros(na), np.zeros(na, dtype=bool)
-        self._c_drift, self._c_doff, self._c_drop = np.zeros(nc), np.zeros(nc), np.zeros(nc, dtype=bool)
+        # fault rows (healthy)
+        A[_A_GAIN] = 1.0
+        C[_C_GAIN] = 1.0
+        self._a_extra, self._c_extra = np.zeros(na), np.zeros(nc)
+        self._c_stuck, self._c_drop = np.zeros(nc, dtype=bool), np.zeros(nc, dtype=bool)
         self._c_miss = np.zeros(nc)
         self._spikes: dict[str, list] = {}      # name -> [analogue?, index, amplitude, every_s, probability, next_t]
         self._fault_rngs: dict[str, np.random.Generator] = {}
         self._refresh()
-        # state
-        self._y = self._u = None            # analogue sensor outputs and inputs
+        # state: the matrices' state rows, the counters' edge times and reference pulse, the frame's codes
         self._dt = None                     # the period the filter coefficients are for
-        self._codes = None                  # last linear codes (held when stuck)
+        self._filters: dict[float, tuple] = {}
+        self._E = np.full(nc + 2, -1, dtype=np.int64)
+        self._E[_E_INDEX_COUNT] = 0
+        self._theta = np.zeros(1)           # the shaft angle at the last sample
+        self._codes_out = np.zeros(1 + nc, dtype=np.int64)    # torque code, masked counts
+        self._pressure_out = np.zeros(_NP, dtype=np.int16)
+        self._coil_out = np.zeros(_NC, dtype=np.uint16)
         self._temp_code = None
+        self._temp_out = None
         self._temp_next = None
-        self._x0 = None                     # cylinder positions at power-up
-        self._m = np.zeros(nc)              # counter measurands since power-up (counting direction)
-        self._z = None                      # m * inv_res + phase at the last sample
-        self._count = np.zeros(nc)          # counts (integers held as floats: exact below 2^53)
-        self._lost = np.zeros(nc)           # counts missed (stuck, dropout, missed counts)
-        self._edge_us = np.full(nc, -1, dtype=np.int64)
-        self._theta_prev = None
-        self._index_count = 0
-        self._index_us = -1
         self._t = None
         self._seq = -1
         self._frame = None
@@ -217,15 +225,17 @@ class SensorBoard:
     def _set(self, name: str, f: SensorFault) -> None:
         analog = name in ANALOG_NAMES
         if analog:
-            i = ANALOG_NAMES.index(name)
-            self._a_gain[i], self._a_bias[i], self._a_extra[i], self._a_stuck[i] = f.gain, f.bias, f.noise, f.stuck
-            drift, doff, self._a_drop[i] = self._a_drift, self._a_doff, f.dropout
+            i, M, r = ANALOG_NAMES.index(name), self._A, _A_GAIN
+            self._a_extra[i] = f.noise
+            M[_A_STUCK, i], M[_A_DROP, i] = f.stuck, f.dropout
         else:
-            i = COUNTER_NAMES.index(name)
-            self._c_gain[i], self._c_bias[i], self._c_extra[i], self._c_stuck[i] = f.gain, f.bias, f.noise, f.stuck
-            drift, doff, self._c_drop[i], self._c_miss[i] = self._c_drift, self._c_doff, f.dropout, f.missed_counts
-        if drift[i] != f.drift:
-            drift[i], doff[i] = f.drift, 0.0
+            i, M, r = COUNTER_NAMES.index(name), self._C, _C_GAIN
+            self._c_extra[i], self._c_stuck[i], self._c_drop[i], self._c_miss[i] = f.noise, f.stuck, f.dropout, \
+                f.missed_counts
+        gain, bias, _, drift, doff = r, r + 1, r + 2, r + 3, r + 4     # the same first rows in both matrices
+        M[gain, i], M[bias, i] = f.gain, f.bias
+        if M[drift, i] != f.drift:
+            M[drift, i], M[doff, i] = f.drift, 0.0
         old = self._spikes.get(name)
         spec = [analog, i, f.spike, f.spike_every_s, f.spike_probability]
         if f.spike == 0.0 or (f.spike_every_s == 0.0 and f.spike_probability == 0.0):
@@ -235,19 +245,21 @@ class SensorBoard:
         self._refresh()
 
     def _refresh(self) -> None:
-        self._a_sig = np.sqrt(self._sigma ** 2 + self._a_extra ** 2)
-        self._c_sig = np.sqrt(self._csigma ** 2 + self._c_extra ** 2)
-        self._a_any_stuck = bool(self._a_stuck.any())
-        self._c_frozen = self._c_stuck | self._c_drop
-        self._c_any_frozen = bool(self._c_frozen.any())
-        self._a_any_drift = bool(self._a_drift.any())
-        self._c_any_drift = bool(self._c_drift.any())
-        self._a_any_drop = bool(self._a_drop.any())
+        A, C = self._A, self._C
+        A[_A_SIG] = np.sqrt(self._sigma ** 2 + self._a_extra ** 2)
+        C[_C_SIG] = np.sqrt(self._csigma ** 2 + self._c_extra ** 2)
+        C[_C_FROZEN] = self._c_stuck | self._c_drop
+        self._a_any_stuck = bool(A[_A_STUCK].any())
+        self._a_any_drop = bool(A[_A_DROP].any())
         self._c_any_miss = bool(self._c_miss.any())
+        self._flags = ((_A_DRIFTING if A[_A_DRIFT].any() else 0) | (_C_DRIFTING if C[_C_DRIFT].any() else 0)
+                       | (_SPIKES if self._spikes else 0))
 
-    def _spike_values(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        """This sample's spikes on the analogue and counter vectors."""
-        a, c = np.zeros(len(ANALOG_NAMES)), np.zeros(len(COUNTER_NAMES))
+    def _spike_values(self, t: float) -> None:
+        """This sample's spikes, into the spike rows of the analogue and counter matrices."""
+        a, c = self._A[_A_SPIKE], self._C[_C_SPIKE]
+        a[:] = 0.0
+        c[:] = 0.0
         for name, sp in self._spikes.items():
             analog, i, amp, every, prob, nxt = sp
             if every > 0.0:
@@ -261,167 +273,99 @@ class SensorBoard:
                 fire = self._fault_rng(name).random() < prob
             if fire:
                 (a if analog else c)[i] += amp
-        return a, c
 
     # ------------------------------------------------------------------ sampling
     def sample(self, plant) -> RawFrame:
         """The raw frame at the end of the period the plant has just completed.
 
         Reads only the plant's public truth: ``plant.t``, ``plant.s`` / ``plant.u`` by ``machine.layout``
-        and ``plant.cylinders()``. Sampling twice at the same time returns the same frame.
+        and ``plant.piston_positions()``. Sampling twice at the same time returns the same frame.
+
+        The channel arithmetic runs compiled (``_sample_analog``, ``_sample_counters``, ``_count_edges``) on
+        the board's matrices; the random draws stay here, on the numpy Generators, in a fixed order.
         """
         t = float(plant.t)
-        if self._t is not None and t == self._t:
+        if t == self._t:
             return self._frame
         first = self._t is None
         dt = 0.0 if first else t - self._t
         t0 = t if first else self._t
-        s, u = plant.s, plant.u
         self._seq += 1
-
-        # ---- analogue: truth -> gain/bias -> first-order lag -> noise -----------------------------------
-        truth = np.empty(len(ANALOG_NAMES))
-        truth[0:2] = s[L.S_P_LINE:L.S_P_LINE + 2]
-        truth[2:6] = s[L.S_P_CYL:L.S_P_CYL + 4]
-        truth[6] = u[L.U_TANK]
-        truth[_TQ] = s[L.S_TORQUE]
-        truth[_CO] = s[L.S_COIL_I:L.S_COIL_I + L.N_DVS]
-        truth[_TE] = self._oil
-        x_in = self._a_gain * truth + self._a_bias
-        if self._a_any_drift:
-            self._a_doff += self._a_drift * dt
-            x_in = x_in + self._a_doff
-        spike_a = spike_c = None
-        if self._spikes:
-            spike_a, spike_c = self._spike_values(t)
-        if first:
-            self._y = x_in.copy()                       # sensors powered up long ago: settled
-        elif dt > 0.0:
-            if dt != self._dt:
-                # exact response of tau y' = x - y to an input moving linearly over the period
-                tau = self._tau
-                with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-                    a = np.where(tau > 0.0, np.exp(-dt / np.where(tau > 0.0, tau, 1.0)), 0.0)
-                self._fa, self._fb, self._fc = a, 1.0 - a, (a * dt - tau * (1.0 - a)) / dt
-                self._dt = dt
-            self._y = self._fa * self._y + self._fb * x_in + self._fc * (x_in - self._u)
-        self._u = x_in
-        y = self._y + self._a_sig * self._rng_a.standard_normal(len(ANALOG_NAMES))
-        if spike_a is not None:
-            y = y + spike_a
-
-        # ---- linear channels -> output voltage (limits) -> converter codes -------------------------------
-        volts = np.minimum(np.maximum(self._offset + self._scale * y[:_NLIN], self._v_lo), self._v_hi)
-        codes = np.minimum(np.maximum(np.rint((volts - self._adc_lo) * self._inv_lsb), 0.0), self._n_max) - self._code_off
-        if self._a_any_stuck and self._codes is not None:
-            codes = np.where(self._a_stuck[:_NLIN], self._codes, codes)
-        self._codes = codes
-        if self._a_any_drop:
-            codes = np.where(self._a_drop[:_NLIN], self._drop_code, codes)
+        A, C = self._A, self._C
+        flags = self._flags | (_FIRST if first else 0)
+        if not first and dt > 0.0 and dt != self._dt:
+            self._filter(dt)
+        if flags & _SPIKES:
+            self._spike_values(t)
+        self._rng_a.standard_normal(out=A[_A_NOISE])
+        self._rng_c.standard_normal(out=C[_C_NOISE])
+        s = plant.s
+        x1, x2 = plant.piston_positions()
+        _sample_analog(s, plant.u, A, flags, dt, self._pressure_out, self._coil_out, self._codes_out)
+        if self._c_any_miss and not first:
+            if _sample_counters(s, C, flags, dt, x1, x2, self._theta):
+                self._miss_counts()
+            _count_edges(s, C, self._E, self._codes_out, t0, dt, self._theta, self._index_angle, self._mask)
+        else:
+            _sample_and_count(s, C, self._E, self._codes_out, flags, t0, dt, x1, x2, self._theta,
+                              self._index_angle, self._mask)
 
         # ---- PT100s: a converter result every update period ----------------------------------------------
         if self._temp_next is None or t >= self._temp_next - 1e-9:
             tp = self.datasheet["temperature"]
-            r = self.pt100_resistance(y[_TE])
+            r = self.pt100_resistance(A[_A_OUT, _TE])
             n = 2 ** tp["code_bits"]
             code = np.clip(np.rint(r / tp["reference_ohm"] * n), 0, n - 1)
             if self._a_any_stuck and self._temp_code is not None:
-                code = np.where(self._a_stuck[_TE], self._temp_code, code)
+                code = np.where(A[_A_STUCK, _TE] != 0.0, self._temp_code, code)
             if self._a_any_drop:
-                code = np.where(self._a_drop[_TE], self._drop_temp_code, code)
+                code = np.where(A[_A_DROP, _TE] != 0.0, self._drop_temp_code, code)
             self._temp_code = code
+            self._temp_out = code.astype(np.uint16)             # shared by the frames until the next result
+            self._temp_out.setflags(write=False)
             self._temp_next = t + self._temp_period if self._temp_next is None else self._temp_next + self._temp_period
 
-        # ---- counters: encoders (position), flow meters and speed pick-up (integrated rates) -------------
-        noise = self._c_sig * self._rng_c.standard_normal(len(COUNTER_NAMES))
-        g, b = self._c_gain, self._c_bias
-        if self._c_any_drift:
-            self._c_doff += self._c_drift * dt
-            b = b + self._c_doff
-        if spike_c is not None:
-            noise = noise + spike_c
-        x = plant.cylinders()["x"]
-        if self._x0 is None:
-            self._x0 = np.array(x, dtype=float)
-        m = self._m
-        m[_ENC] = self._enc_dir * (g[_ENC] * (x - self._x0) + b[_ENC] + noise[_ENC])
-        m[_FLOW] += (g[_FLOW] * s[L.S_QL_DH:L.S_QL_DH + L.N_LINES] + b[_FLOW] + noise[_FLOW]) * dt
-        theta = float(s[L.S_THETA])
-        if self._theta_prev is None:
-            self._theta_prev = theta
-        m[_SHAFT] += g[_SHAFT] * (theta - self._theta_prev) + (b[_SHAFT] + noise[_SHAFT]) * dt
-        z_prev = self._z
-        self._advance(m * self._inv_res + self._phase, t0, dt)
-        if z_prev is not None:
-            self._reference_pulse(self._theta_prev, theta, float(z_prev[_SHAFT]), float(self._z[_SHAFT]), t0, dt)
-        self._theta_prev = theta
-
         self._t = t
-        mask = self._mask
-        cnt = self._count.astype(np.int64) & mask
+        out, E = self._codes_out, self._E
+        enc, flow, pc, coil = (out[1:3].astype(np.uint32), out[3:5].astype(np.uint32), self._pressure_out.copy(),
+                               self._coil_out.copy())
+        enc_us, flow_us = E[_ENC].copy(), E[_FLOW].copy()
+        for a in (enc, flow, pc, coil, enc_us, flow_us):
+            a.setflags(write=False)
         frame = RawFrame(
-            seq=self._seq, t_us=int(round(t * 1e6)),
-            pressure_code=codes[:_NP].astype(np.int16),
-            encoder_count=cnt[_ENC].astype(np.uint32), encoder_edge_us=self._edge_us[_ENC].copy(),
-            flow_count=cnt[_FLOW].astype(np.uint32), flow_edge_us=self._edge_us[_FLOW].copy(),
-            torque_code=int(codes[_TQ]),
-            shaft_count=int(cnt[_SHAFT]), shaft_edge_us=int(self._edge_us[_SHAFT]),
-            shaft_index_count=self._index_count & mask, shaft_index_us=self._index_us,
-            temperature_code=self._temp_code.astype(np.uint16), coil_code=codes[_CO].astype(np.uint16))
-        for name in _ARRAY_FIELDS:
-            getattr(frame, name).setflags(write=False)
+            seq=self._seq, t_us=int(round(t * 1e6)), pressure_code=pc,
+            encoder_count=enc, encoder_edge_us=enc_us, flow_count=flow, flow_edge_us=flow_us,
+            torque_code=int(out[0]), shaft_count=int(out[5]), shaft_edge_us=int(E[_SHAFT]),
+            shaft_index_count=int(E[_E_INDEX_COUNT]) & self._mask, shaft_index_us=int(E[_E_INDEX_US]),
+            temperature_code=self._temp_out, coil_code=coil)
         self._frame = frame
         return frame
 
-    def _advance(self, z: np.ndarray, t0: float, dt: float) -> None:
-        """Counts floor(z) of the new counter positions; the time of each counter's last edge, with the
-        motion over the period taken as linear. A stuck or dropped-out counter does not count, and a counter
-        with missed counts loses each edge with its probability: what is missed is lost."""
-        level = np.floor(z)
-        if self._z is None:
-            self._z = z
-            self._count = level + self._lost
-            return
-        if self._c_any_frozen:
-            frozen = self._c_frozen
-            self._lost = np.where(frozen, self._count - level, self._lost)
-            new = level + self._lost
-            changed = (new != self._count) & ~frozen
-        else:
-            new = level + self._lost
-            changed = new != self._count
-        if self._c_any_miss and changed.any():
-            for i in np.nonzero(changed & (self._c_miss > 0.0))[0]:
-                d = new[i] - self._count[i]
-                k = float(self._fault_rng(COUNTER_NAMES[i]).binomial(int(abs(d)), self._c_miss[i]))
-                k = math.copysign(k, d)
-                self._lost[i] -= k
-                new[i] -= k
-                changed[i] = new[i] != self._count[i]
-        if changed.any():
-            dz = z - self._z
-            boundary = np.where(dz > 0.0, level, level + 1.0)     # the last integer the counter crossed
-            frac = np.divide(boundary - self._z, dz, out=np.ones_like(dz), where=dz != 0.0)
-            frac = np.minimum(np.maximum(frac, 0.0), 1.0)
-            t_edge = np.rint((t0 + frac * dt) * 1e6).astype(np.int64)
-            self._edge_us = np.where(changed, t_edge, self._edge_us)
-            self._count = np.where(changed, new, self._count)
-        self._z = z
+    def _filter(self, dt: float) -> None:
+        """The first-order lags' coefficients for a period dt: the exact response of tau y' = x - y to an input
+        moving linearly over the period (first-order hold), kept per period length."""
+        coef = self._filters.get(dt)
+        if coef is None:
+            tau = self._tau
+            with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+                a = np.where(tau > 0.0, np.exp(-dt / np.where(tau > 0.0, tau, 1.0)), 0.0)
+            if len(self._filters) >= 64:            # periods of a varying length: keep the recent ones
+                self._filters.clear()
+            coef = self._filters[dt] = np.stack((a, 1.0 - a, (a * dt - tau * (1.0 - a)) / dt))
+        self._A[_A_FA:_A_FC + 1] = coef
+        self._dt = dt
 
-    def _reference_pulse(self, th0: float, th1: float, z0: float, z1: float, t0: float, dt: float) -> None:
-        """Latch the count when the true shaft angle passes the reference mark (index_angle + 2 pi k)."""
-        if self._c_frozen[_SHAFT]:
-            return
-        two_pi = 2.0 * math.pi
-        k0 = math.floor((th0 - self._index_angle) / two_pi)
-        k1 = math.floor((th1 - self._index_angle) / two_pi)
-        if k1 == k0:
-            return
-        mark = self._index_angle + two_pi * (k1 if k1 > k0 else k0)
-        frac = min(1.0, max(0.0, (mark - th0) / (th1 - th0)))
-        z = z0 + frac * (z1 - z0)
-        self._index_count = int(math.floor(z) + self._lost[_SHAFT])
-        self._index_us = int(round((t0 + frac * dt) * 1e6))
+    def _miss_counts(self) -> None:
+        """Counters with missed counts lose each new edge with their probability: what is missed is lost."""
+        C = self._C
+        new, count, lost, changed = C[_C_NEW], C[_C_COUNT], C[_C_LOST], C[_C_CHANGED]
+        for i in np.nonzero((changed != 0.0) & (self._c_miss > 0.0))[0]:
+            d = new[i] - count[i]
+            k = float(self._fault_rng(COUNTER_NAMES[i]).binomial(int(abs(d)), self._c_miss[i]))
+            k = math.copysign(k, d)
+            lost[i] -= k
+            new[i] -= k
+            changed[i] = new[i] != count[i]
 
     def pt100_resistance(self, celsius):
         """IEC 60751 (Callendar-Van Dusen) resistance of the PT100 at ``celsius``."""
@@ -430,3 +374,147 @@ class SensorBoard:
         r = 1.0 + tp["A"] * T + tp["B"] * T ** 2
         r = r + np.where(T < 0.0, tp["C"] * (T - 100.0) * T ** 3, 0.0)
         return tp["R0_ohm"] * r
+
+
+# ---- the compiled steps of a sample (numpy's element-wise arithmetic, in the same order) -------------------
+@numba.njit(cache=True)
+def _clip(x, lo, hi):
+    """np.minimum(np.maximum(x, lo), hi) (NaN stays NaN)."""
+    if x < lo:
+        x = lo
+    if x > hi:
+        x = hi
+    return x
+
+
+@numba.njit(cache=True)
+def _sample_analog(s, u, A, flags, dt, pressure_out, coil_out, codes_out):
+    """Analogue channels: truth -> gain/bias (+ drift) -> first-order lag -> noise (+ spike) -> the linear
+    channels' output voltage (limits) and converter code (held when stuck, the no-signal code at dropout)."""
+    first = flags & _FIRST
+    for i in range(_NP):
+        A[_A_TRUTH, i] = s[L.S_P_LINE + i] if i < 2 else (s[L.S_P_CYL + i - 2] if i < 6 else u[L.U_TANK])
+    A[_A_TRUTH, _TQ] = s[L.S_TORQUE]
+    for i in range(_NC):
+        A[_A_TRUTH, _TQ + 1 + i] = s[L.S_COIL_I + i]
+    for i in range(A.shape[1]):
+        x = A[_A_GAIN, i] * A[_A_TRUTH, i] + A[_A_BIAS, i]
+        if flags & _A_DRIFTING:
+            A[_A_DOFF, i] += A[_A_DRIFT, i] * dt
+            x = x + A[_A_DOFF, i]
+        if first:
+            A[_A_Y, i] = x
+        elif dt > 0.0:
+            A[_A_Y, i] = A[_A_FA, i] * A[_A_Y, i] + A[_A_FB, i] * x + A[_A_FC, i] * (x - A[_A_U, i])
+        A[_A_U, i] = x
+        y = A[_A_Y, i] + A[_A_SIG, i] * A[_A_NOISE, i]
+        if flags & _SPIKES:
+            y = y + A[_A_SPIKE, i]
+        A[_A_OUT, i] = y
+        if i >= _NLIN:
+            continue
+        volts = _clip(A[_A_OFFSET, i] + A[_A_SCALE, i] * y, A[_A_VLO, i], A[_A_VHI, i])
+        code = _clip(np.rint((volts - A[_A_ADC_LO, i]) * A[_A_INV_LSB, i]), 0.0, A[_A_NMAX, i]) - A[_A_CODE_OFF, i]
+        if not first and A[_A_STUCK, i] != 0.0:
+            code = A[_A_CODES, i]
+        A[_A_CODES, i] = code
+        if A[_A_DROP, i] != 0.0:
+            code = A[_A_DROP_CODE, i]
+        if i < _NP:
+            pressure_out[i] = np.int16(code)
+        elif i == _TQ:
+            codes_out[0] = np.int64(code)
+        else:
+            coil_out[i - _TQ - 1] = np.uint16(code)
+
+
+@numba.njit(cache=True)
+def _sample_counters(s, C, flags, dt, x1, x2, theta_prev):
+    """Counter measurands since power-up (encoders: position; flow meters and speed pick-up: integrated rates,
+    with gain/bias, drift, noise and spikes), their positions z in counts and the counts they reach (a frozen
+    counter loses what it does not count). Returns whether any count changes."""
+    first = flags & _FIRST
+    theta = s[L.S_THETA]
+    if first:
+        C[_C_X0, 0], C[_C_X0, 1] = x1, x2
+        theta_prev[0] = theta
+    any_changed = False
+    for i in range(C.shape[1]):
+        noise = C[_C_SIG, i] * C[_C_NOISE, i]
+        if flags & _SPIKES:
+            noise = noise + C[_C_SPIKE, i]
+        g, b = C[_C_GAIN, i], C[_C_BIAS, i]
+        if flags & _C_DRIFTING:
+            C[_C_DOFF, i] += C[_C_DRIFT, i] * dt
+            b = b + C[_C_DOFF, i]
+        if i < 2:
+            C[_C_M, i] = C[_C_DIR, i] * (g * ((x1 if i == 0 else x2) - C[_C_X0, i]) + b + noise)
+        elif i < 4:
+            C[_C_M, i] += (g * s[L.S_QL_DH + i - 2] + b + noise) * dt
+        else:
+            C[_C_M, i] += g * (theta - theta_prev[0]) + (b + noise) * dt
+        z = C[_C_M, i] * C[_C_INV_RES, i] + C[_C_PHASE, i]
+        level = np.floor(z)
+        C[_C_LEVEL, i] = level
+        if first:
+            C[_C_Z, i] = z
+            C[_C_COUNT, i] = level + C[_C_LOST, i]
+            continue
+        frozen = C[_C_FROZEN, i] != 0.0
+        if frozen:
+            C[_C_LOST, i] = C[_C_COUNT, i] - level
+        new = level + C[_C_LOST, i]
+        C[_C_NEW, i] = new
+        changed = new != C[_C_COUNT, i] and not frozen
+        C[_C_CHANGED, i] = 1.0 if changed else 0.0
+        any_changed |= changed
+        C[_C_ZNEW, i] = z
+    return any_changed
+
+
+@numba.njit(cache=True)
+def _count_edges(s, C, E, codes_out, t0, dt, theta_prev, index_angle, mask):
+    """The new counts, the 1 us time of each counter's last edge (the motion over the period taken as linear),
+    the shaft's reference pulse (the count latched where the true angle passes the mark) and the masked
+    counter registers."""
+    theta = s[L.S_THETA]
+    z_shaft0 = C[_C_Z, _SHAFT]
+    for i in range(C.shape[1]):
+        z, z_old = C[_C_ZNEW, i], C[_C_Z, i]
+        if C[_C_CHANGED, i] != 0.0:
+            dz = z - z_old
+            level = C[_C_LEVEL, i]
+            boundary = level if dz > 0.0 else level + 1.0       # the last integer the counter crossed
+            frac = (boundary - z_old) / dz if dz != 0.0 else 1.0
+            frac = _clip(frac, 0.0, 1.0)
+            E[i] = np.int64(np.rint((t0 + frac * dt) * 1e6))
+            C[_C_COUNT, i] = C[_C_NEW, i]
+        C[_C_Z, i] = z
+    if C[_C_FROZEN, _SHAFT] == 0.0:
+        th0, th1 = theta_prev[0], theta
+        two_pi = 2.0 * np.pi
+        k0 = np.floor((th0 - index_angle) / two_pi)
+        k1 = np.floor((th1 - index_angle) / two_pi)
+        if k1 != k0:
+            mark = index_angle + two_pi * (k1 if k1 > k0 else k0)
+            frac = (mark - th0) / (th1 - th0)
+            frac = frac if frac > 0.0 else 0.0                  # min(1.0, max(0.0, frac)), Python's order
+            frac = frac if frac < 1.0 else 1.0
+            z = z_shaft0 + frac * (C[_C_Z, _SHAFT] - z_shaft0)
+            E[_E_INDEX_COUNT] = np.int64(np.floor(z) + C[_C_LOST, _SHAFT])
+            E[_E_INDEX_US] = np.int64(np.rint((t0 + frac * dt) * 1e6))
+    theta_prev[0] = theta
+    for i in range(C.shape[1]):
+        codes_out[1 + i] = np.int64(C[_C_COUNT, i]) & mask
+
+
+@numba.njit(cache=True)
+def _sample_and_count(s, C, E, codes_out, flags, t0, dt, x1, x2, theta_prev, index_angle, mask):
+    """``_sample_counters`` then ``_count_edges`` (no missed-count draws in between); on the first sample the
+    counters only take their positions."""
+    _sample_counters(s, C, flags, dt, x1, x2, theta_prev)
+    if flags & _FIRST:
+        for i in range(C.shape[1]):
+            codes_out[1 + i] = np.int64(C[_C_COUNT, i]) & mask
+        return
+    _count_edges(s, C, E, codes_out, t0, dt, theta_prev, index_angle, mask)

@@ -192,8 +192,9 @@ class Mover:
     def t(self):
         return float(self.s[L.S_T])
 
-    def cylinders(self):
-        return {"x": np.array([0.3, 0.2]) + self.v * self.t}
+    def piston_positions(self):
+        x = np.array([0.3, 0.2]) + self.v * self.t
+        return float(x[0]), float(x[1])
 
 
 @pytest.mark.parametrize("v", [0.5e-3, 3e-3, 0.02, 0.4])

@@ -24,7 +24,7 @@ Q_PA = LSB_V * 25e6 / 10.0                  # one code in Pa: 250 bar over 10 V 
 
 
 class StubPlant:
-    """Just what the board reads: t, s, u (machine.layout) and cylinders()['x']."""
+    """Just what the board reads: t, s, u (machine.layout) and piston_positions()."""
 
     def __init__(self):
         self.s = np.zeros(L.N_STATE)
@@ -35,8 +35,8 @@ class StubPlant:
     def t(self):
         return float(self.s[L.S_T])
 
-    def cylinders(self):
-        return {"x": self.x.copy()}
+    def piston_positions(self):
+        return float(self.x[0]), float(self.x[1])
 
     def tick(self, dt=T):
         self.s[L.S_T] += dt
