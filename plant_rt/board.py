@@ -27,6 +27,7 @@ class MockIOBoard:
         self.commands = ActuatorCommands()
         self.latch_outputs = False
         self._latched = None
+        self._coil_voltage = plant.u[L.U_COIL_V:L.U_COIL_V + L.N_DVS]      # the kernel input the drivers set
         plant.dhpms_idle()
         self.commands.dhpms_mode[:] = plant.u[L.U_DH_MODE:L.U_DH_MODE + L.N_DHV]
         self.raw = sensors.sample(plant) if sensors is not None else None
@@ -67,7 +68,7 @@ class MockIOBoard:
 
     def step(self):
         """Advance one I/O period; returns the raw sensor frame sampled at its end."""
-        self.plant.inputs.coil_voltage = self.coils.voltages()
+        self.coils.voltages(out=self._coil_voltage)
         self.plant.step()
         if self.sensors is not None:
             self.raw = self.sensors.sample(self.plant)

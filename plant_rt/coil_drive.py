@@ -8,6 +8,7 @@ where they happen: ``no_boost`` (the hold voltage only: the valve never pulls in
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 
@@ -30,11 +31,30 @@ class CoilDriveStage:
         self.periods_on[~on] = 0
         self.on = on.copy()
 
-    def voltages(self) -> np.ndarray:
-        """Coil voltages for the coming I/O period; advances the boost timers by one period."""
-        boosting = self.on & (self.periods_on < self.boost_periods)
-        v = np.where(boosting, self.boost_V, np.where(self.on, self.hold_V, 0.0))
-        v = np.where(self.on & self.no_boost, self.hold_V, v)
-        v = np.where(self.on & ~boosting & self.hold_lost, 0.0, v)
-        self.periods_on[self.on] += 1
-        return v
+    def voltages(self, out: np.ndarray | None = None) -> np.ndarray:
+        """Coil voltages for the coming I/O period (into ``out`` if given); advances the boost timers by one
+        period."""
+        if out is None:
+            out = np.empty(self.on.size)
+        _drive(self.on, self.periods_on, self.no_boost, self.hold_lost, self.boost_periods,
+               float(self.boost_V), float(self.hold_V), out)
+        return out
+
+
+@numba.njit(cache=True)
+def _drive(on, periods_on, no_boost, hold_lost, boost_periods, boost_V, hold_V, out):
+    """Per driver: off 0 V; on, the boost for its first boost_periods, then the hold voltage; no_boost holds
+    from the start, hold_lost gives 0 V after the boost."""
+    for i in range(on.size):
+        if not on[i]:
+            out[i] = 0.0
+            continue
+        boosting = periods_on[i] < boost_periods
+        if no_boost[i]:
+            v = hold_V
+        else:
+            v = boost_V if boosting else hold_V
+        if not boosting and hold_lost[i]:
+            v = 0.0
+        out[i] = v
+        periods_on[i] += 1
