@@ -5,6 +5,7 @@ needed; the real plant is used in tests/test_drivers.py.
 """
 
 import math
+from dataclasses import fields
 
 import numpy as np
 import pytest
@@ -309,6 +310,52 @@ def test_a_stuck_encoder_loses_the_counts_it_missed():
     c3 = run(100)
     missed = round(v * 0.1 / res)                                 # 100 ms of travel never counted
     assert abs(c3 - (round(v * 0.3 / res) - missed)) <= 1
+
+
+class FixedLoss:
+    """A fault generator whose binomial draw loses none (or all) of a counter's new edges."""
+
+    def __init__(self, lose_all):
+        self.lose_all, self.calls = lose_all, 0
+
+    def binomial(self, n, p):
+        self.calls += 1
+        return n if self.lose_all else 0
+
+
+def moving_frames(board, n=400):
+    """Frames of a plant whose cylinders, flows and shaft all move (the shaft passes its reference mark)."""
+    plant = StubPlant()
+    frames = [board.sample(plant)]
+    for _ in range(n):
+        plant.tick()
+        plant.x = np.array([0.30 + 0.05 * plant.t, 0.20 - 0.03 * plant.t])
+        plant.s[L.S_QL_DH:L.S_QL_DH + 2] = (2e-4, -1e-4)
+        plant.s[L.S_THETA] += 157.0 * T
+        frames.append(board.sample(plant))
+    return frames
+
+
+def same_frames(fa, fb):
+    return all(all(np.array_equal(getattr(a, k.name), getattr(b, k.name)) for k in fields(RawFrame))
+               for a, b in zip(fa, fb))
+
+
+@pytest.mark.parametrize("lose_all", [False, True])
+def test_missed_counts_lose_exactly_the_edges_drawn(lose_all):
+    # no edge lost: the healthy board's frames; every edge lost: the encoder reads as if stuck
+    ref, board = SensorBoard(P, seed=8), SensorBoard(P, seed=8)
+    ref.inject("encoder.lift", stuck=lose_all)
+    rngs = {}
+    for name in ("encoder.lift", "flow.line.A", "speed.shaft") if not lose_all else ("encoder.lift",):
+        board.inject(name, missed_counts=0.5)
+        board.set_fault_rng(name, rngs.setdefault(name, FixedLoss(lose_all)))
+    fa, fb = moving_frames(ref), moving_frames(board)
+    assert all(r.calls > 50 for r in rngs.values())
+    assert same_frames(fa, fb)
+    assert fb[-1].shaft_index_us > 0                                  # the shaft passed its reference mark
+    moved = fb[-1].encoder_count[0] - fb[0].encoder_count[0]
+    assert moved == 0 if lose_all else abs(moved - 0.05 * 400 * T / 20e-6) <= 1   # 20 um per count
 
 
 def test_encoder_bias_and_gain_act_on_the_position():
