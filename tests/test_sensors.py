@@ -354,7 +354,7 @@ def test_missed_counts_lose_exactly_the_edges_drawn(lose_all):
     assert all(r.calls > 50 for r in rngs.values())
     assert same_frames(fa, fb)
     assert fb[-1].shaft_index_us > 0                                  # the shaft passed its reference mark
-    moved = fb[-1].encoder_count[0] - fb[0].encoder_count[0]
+    moved = int(fb[-1].encoder_count[0]) - int(fb[0].encoder_count[0])
     assert moved == 0 if lose_all else abs(moved - 0.05 * 400 * T / 20e-6) <= 1   # 20 um per count
 
 
