@@ -15,7 +15,8 @@ Faults are injected per named sensor (``SENSOR_NAMES``) with ``inject(name, bias
 noise=..., drift=..., spike=..., dropout=..., missed_counts=...)`` (``SensorFault``); ``SENSOR_UNITS`` says
 what each acts on. Noise comes from numpy Generators spawned from the seed (analogue channels, counters,
 counter phases), and every channel draws its sample whether or not it is used: a run is reproducible, and an
-injected fault does not change the noise of the other sensors. Random faults (spikes with a probability,
+injected fault does not change the noise of the other sensors. The noise of ``NOISE_BLOCK`` periods is drawn
+at once (the same draws in the same order as period by period). Random faults (spikes with a probability,
 missed counts) draw from a generator of their own sensor (``set_fault_rng``; by default spawned from the seed
 for that sensor), so that they too leave every other sensor's samples unchanged.
 
@@ -81,13 +82,15 @@ _ENC, _FLOW, _SHAFT = slice(0, 2), slice(2, 4), 4
 # Rows of the analogue matrix (one column per channel of ANALOG_NAMES): faults, filter state, this sample's
 # noise and spikes, and the linear coding (its rows are used for the first _NLIN channels only).
 (_A_GAIN, _A_BIAS, _A_SIG, _A_DRIFT, _A_DOFF, _A_STUCK, _A_DROP, _A_FA, _A_FB, _A_FC, _A_Y, _A_U, _A_OUT,
- _A_NOISE, _A_SPIKE, _A_TRUTH, _A_SCALE, _A_OFFSET, _A_VLO, _A_VHI, _A_ADC_LO, _A_INV_LSB, _A_NMAX, _A_CODE_OFF,
- _A_DROP_CODE, _A_CODES) = range(26)
+ _A_SPIKE, _A_TRUTH, _A_SCALE, _A_OFFSET, _A_VLO, _A_VHI, _A_ADC_LO, _A_INV_LSB, _A_NMAX, _A_CODE_OFF,
+ _A_DROP_CODE, _A_CODES) = range(25)
 # Rows of the counter matrix (one column per counter of COUNTER_NAMES).
 (_C_GAIN, _C_BIAS, _C_SIG, _C_DRIFT, _C_DOFF, _C_FROZEN, _C_INV_RES, _C_PHASE, _C_DIR, _C_X0, _C_M, _C_Z,
- _C_ZNEW, _C_LEVEL, _C_NEW, _C_CHANGED, _C_COUNT, _C_LOST, _C_NOISE, _C_SPIKE) = range(20)
+ _C_ZNEW, _C_LEVEL, _C_NEW, _C_CHANGED, _C_COUNT, _C_LOST, _C_SPIKE) = range(19)
 # The integer state: edge times of the counters, then the reference pulse's latched count and time.
 _E_INDEX_COUNT, _E_INDEX_US = _NCNT, _NCNT + 1
+#: periods of noise drawn at once: the same draws in the same order as one period at a time
+NOISE_BLOCK = 64
 # What one sample does (flags of the compiled steps).
 _FIRST, _A_DRIFTING, _C_DRIFTING, _SPIKES = 1, 2, 4, 8
 
@@ -99,8 +102,9 @@ class SensorBoard:
     ``seed`` makes the noise and the counters' initial phases reproducible. ``datasheet`` is the sensors
     table as a lab's calibration sheet: what the drivers decode with (faults do not change it).
 
-    Internally all analogue channels form one vector (``ANALOG_NAMES``) and all counters another
-    (``COUNTER_NAMES``), so that a sample costs a few vector operations.
+    Internally all analogue channels are the columns of one matrix (``ANALOG_NAMES``) and all counters of
+    another (``COUNTER_NAMES``), whose rows hold the per-channel constants, fault values and state; a sample
+    runs compiled over them, with the random draws on the numpy Generators (a period costs a few us).
     """
 
     def __init__(self, P: dict, seed: int = 0):
@@ -110,10 +114,12 @@ class SensorBoard:
         self._mask = (1 << bits) - 1
         rng_analog, rng_counter, rng_phase = (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(3))
         self._rng_a, self._rng_c = rng_analog, rng_counter
+        self._noise_a, self._noise_c = np.empty((NOISE_BLOCK, _NA)), np.empty((NOISE_BLOCK, _NCNT))
+        self._k_noise = NOISE_BLOCK                 # the row of the noise blocks this sample takes
         pr, tq, tp, cc, adc = ds["pressure"], ds["torque"], ds["temperature"], ds["coil_current"], ds["adc"]
         na, nc = _NA, _NCNT
-        self._A = A = np.zeros((26, na))
-        self._C = C = np.zeros((20, nc))
+        self._A = A = np.zeros((25, na))
+        self._C = C = np.zeros((19, nc))
         self._tau = np.empty(na)
         self._sigma = np.empty(na)
         for sl, tau, sig in ((slice(0, _NP), pr["time_constant_s"], pr["noise_sigma_Pa"]),
@@ -297,18 +303,23 @@ class SensorBoard:
             self._filter(dt)
         if flags & _SPIKES:
             self._spike_values(t)
-        self._rng_a.standard_normal(out=A[_A_NOISE])
-        self._rng_c.standard_normal(out=C[_C_NOISE])
+        k = self._k_noise
+        if k == NOISE_BLOCK:
+            self._rng_a.standard_normal(out=self._noise_a)
+            self._rng_c.standard_normal(out=self._noise_c)
+            k = 0
+        self._k_noise = k + 1
         s = plant.s
         x1, x2 = plant.piston_positions()
-        _sample_analog(s, plant.u, A, flags, dt, self._pressure_out, self._coil_out, self._codes_out)
+        _sample_analog(s, plant.u, A, self._noise_a, k, flags, dt, self._pressure_out, self._coil_out,
+                       self._codes_out)
         if self._c_any_miss and not first:
-            if _sample_counters(s, C, flags, dt, x1, x2, self._theta):
+            if _sample_counters(s, C, self._noise_c, k, flags, dt, x1, x2, self._theta):
                 self._miss_counts()
             _count_edges(s, C, self._E, self._codes_out, t0, dt, self._theta, self._index_angle, self._mask)
         else:
-            _sample_and_count(s, C, self._E, self._codes_out, flags, t0, dt, x1, x2, self._theta,
-                              self._index_angle, self._mask)
+            _sample_and_count(s, C, self._noise_c, k, self._E, self._codes_out, flags, t0, dt, x1, x2,
+                              self._theta, self._index_angle, self._mask)
 
         # ---- PT100s: a converter result every update period ----------------------------------------------
         if self._temp_next is None or t >= self._temp_next - 1e-9:
@@ -388,7 +399,7 @@ def _clip(x, lo, hi):
 
 
 @numba.njit(cache=True)
-def _sample_analog(s, u, A, flags, dt, pressure_out, coil_out, codes_out):
+def _sample_analog(s, u, A, noise, k, flags, dt, pressure_out, coil_out, codes_out):
     """Analogue channels: truth -> gain/bias (+ drift) -> first-order lag -> noise (+ spike) -> the linear
     channels' output voltage (limits) and converter code (held when stuck, the no-signal code at dropout)."""
     first = flags & _FIRST
@@ -407,7 +418,7 @@ def _sample_analog(s, u, A, flags, dt, pressure_out, coil_out, codes_out):
         elif dt > 0.0:
             A[_A_Y, i] = A[_A_FA, i] * A[_A_Y, i] + A[_A_FB, i] * x + A[_A_FC, i] * (x - A[_A_U, i])
         A[_A_U, i] = x
-        y = A[_A_Y, i] + A[_A_SIG, i] * A[_A_NOISE, i]
+        y = A[_A_Y, i] + A[_A_SIG, i] * noise[k, i]
         if flags & _SPIKES:
             y = y + A[_A_SPIKE, i]
         A[_A_OUT, i] = y
@@ -429,7 +440,7 @@ def _sample_analog(s, u, A, flags, dt, pressure_out, coil_out, codes_out):
 
 
 @numba.njit(cache=True)
-def _sample_counters(s, C, flags, dt, x1, x2, theta_prev):
+def _sample_counters(s, C, noise_c, k, flags, dt, x1, x2, theta_prev):
     """Counter measurands since power-up (encoders: position; flow meters and speed pick-up: integrated rates,
     with gain/bias, drift, noise and spikes), their positions z in counts and the counts they reach (a frozen
     counter loses what it does not count). Returns whether any count changes."""
@@ -440,7 +451,7 @@ def _sample_counters(s, C, flags, dt, x1, x2, theta_prev):
         theta_prev[0] = theta
     any_changed = False
     for i in range(C.shape[1]):
-        noise = C[_C_SIG, i] * C[_C_NOISE, i]
+        noise = C[_C_SIG, i] * noise_c[k, i]
         if flags & _SPIKES:
             noise = noise + C[_C_SPIKE, i]
         g, b = C[_C_GAIN, i], C[_C_BIAS, i]
@@ -509,10 +520,10 @@ def _count_edges(s, C, E, codes_out, t0, dt, theta_prev, index_angle, mask):
 
 
 @numba.njit(cache=True)
-def _sample_and_count(s, C, E, codes_out, flags, t0, dt, x1, x2, theta_prev, index_angle, mask):
+def _sample_and_count(s, C, noise_c, k, E, codes_out, flags, t0, dt, x1, x2, theta_prev, index_angle, mask):
     """``_sample_counters`` then ``_count_edges`` (no missed-count draws in between); on the first sample the
     counters only take their positions."""
-    _sample_counters(s, C, flags, dt, x1, x2, theta_prev)
+    _sample_counters(s, C, noise_c, k, flags, dt, x1, x2, theta_prev)
     if flags & _FIRST:
         for i in range(C.shape[1]):
             codes_out[1 + i] = np.int64(C[_C_COUNT, i]) & mask
