@@ -80,15 +80,23 @@ _TE = slice(_NLIN, _NLIN + len(TEMPERATURE_NAMES))
 _ENC, _FLOW, _SHAFT = slice(0, 2), slice(2, 4), 4
 
 # Rows of the analogue matrix (one column per channel of ANALOG_NAMES): faults, filter state, this sample's
-# noise and spikes, and the linear coding (its rows are used for the first _NLIN channels only).
+# spikes, and the linear coding (its rows are used for the first _NLIN channels only).
 (_A_GAIN, _A_BIAS, _A_SIG, _A_DRIFT, _A_DOFF, _A_STUCK, _A_DROP, _A_FA, _A_FB, _A_FC, _A_Y, _A_U, _A_OUT,
  _A_SPIKE, _A_TRUTH, _A_SCALE, _A_OFFSET, _A_VLO, _A_VHI, _A_ADC_LO, _A_INV_LSB, _A_NMAX, _A_CODE_OFF,
  _A_DROP_CODE, _A_CODES) = range(25)
 # Rows of the counter matrix (one column per counter of COUNTER_NAMES).
 (_C_GAIN, _C_BIAS, _C_SIG, _C_DRIFT, _C_DOFF, _C_FROZEN, _C_INV_RES, _C_PHASE, _C_DIR, _C_X0, _C_M, _C_Z,
  _C_ZNEW, _C_LEVEL, _C_NEW, _C_CHANGED, _C_COUNT, _C_LOST, _C_SPIKE) = range(19)
-# The integer state: edge times of the counters, then the reference pulse's latched count and time.
-_E_INDEX_COUNT, _E_INDEX_US = _NCNT, _NCNT + 1
+# The integer state and outputs: edge times of the counters, the reference pulse's latched count and time, the
+# torque code; they open the frame buffer, followed by the counter registers and the coil and pressure codes.
+_E_INDEX_COUNT, _E_INDEX_US, _E_TORQUE = _NCNT, _NCNT + 1, _NCNT + 2
+_FRAME_LAYOUT = (("int", np.int64, _NCNT + 3), ("counts", np.uint32, _NCNT), ("coil", np.uint16, _NC),
+                 ("pressure", np.int16, _NP))
+_OFFSET = dict(zip([n for n, _, _ in _FRAME_LAYOUT],
+                   np.cumsum([0] + [np.dtype(d).itemsize * k for _, d, k in _FRAME_LAYOUT[:-1]]).tolist()))
+_FRAME_BYTES = sum(np.dtype(d).itemsize * k for _, d, k in _FRAME_LAYOUT)
+_OFF_ENC_US, _OFF_FLOW_US = _OFFSET["int"], _OFFSET["int"] + 16
+_OFF_ENC, _OFF_FLOW = _OFFSET["counts"], _OFFSET["counts"] + 8
 #: periods of noise drawn at once: the same draws in the same order as one period at a time
 NOISE_BLOCK = 64
 # What one sample does (flags of the compiled steps).
@@ -168,12 +176,13 @@ class SensorBoard:
         # state: the matrices' state rows, the counters' edge times and reference pulse, the frame's codes
         self._dt = None                     # the period the filter coefficients are for
         self._filters: dict[float, tuple] = {}
-        self._E = np.full(nc + 2, -1, dtype=np.int64)
+        # the frame buffer: each frame's arrays are read-only views of a bytes copy of it
+        self._frame_buf = buf = np.zeros(_FRAME_BYTES, dtype=np.uint8)
+        self._E, self._counts, self._coil_out, self._pressure_out = (
+            buf[_OFFSET[n]:_OFFSET[n] + np.dtype(d).itemsize * k].view(d) for n, d, k in _FRAME_LAYOUT)
+        self._E[:_NCNT + 2] = -1
         self._E[_E_INDEX_COUNT] = 0
         self._theta = np.zeros(1)           # the shaft angle at the last sample
-        self._codes_out = np.zeros(1 + nc, dtype=np.int64)    # torque code, masked counts
-        self._pressure_out = np.zeros(_NP, dtype=np.int16)
-        self._coil_out = np.zeros(_NC, dtype=np.uint16)
         self._temp_code = None
         self._temp_out = None
         self._temp_next = None
@@ -311,14 +320,13 @@ class SensorBoard:
         self._k_noise = k + 1
         s = plant.s
         x1, x2 = plant.piston_positions()
-        _sample_analog(s, plant.u, A, self._noise_a, k, flags, dt, self._pressure_out, self._coil_out,
-                       self._codes_out)
+        _sample_analog(s, plant.u, A, self._noise_a, k, flags, dt, self._pressure_out, self._coil_out, self._E)
         if self._c_any_miss and not first:
             if _sample_counters(s, C, self._noise_c, k, flags, dt, x1, x2, self._theta):
                 self._miss_counts()
-            _count_edges(s, C, self._E, self._codes_out, t0, dt, self._theta, self._index_angle, self._mask)
+            _count_edges(s, C, self._E, self._counts, t0, dt, self._theta, self._index_angle, self._mask)
         else:
-            _sample_and_count(s, C, self._noise_c, k, self._E, self._codes_out, flags, t0, dt, x1, x2,
+            _sample_and_count(s, C, self._noise_c, k, self._E, self._counts, flags, t0, dt, x1, x2,
                               self._theta, self._index_angle, self._mask)
 
         # ---- PT100s: a converter result every update period ----------------------------------------------
@@ -337,18 +345,14 @@ class SensorBoard:
             self._temp_next = t + self._temp_period if self._temp_next is None else self._temp_next + self._temp_period
 
         self._t = t
-        out, E = self._codes_out, self._E
-        enc, flow, pc, coil = (out[1:3].astype(np.uint32), out[3:5].astype(np.uint32), self._pressure_out.copy(),
-                               self._coil_out.copy())
-        enc_us, flow_us = E[_ENC].copy(), E[_FLOW].copy()
-        for a in (enc, flow, pc, coil, enc_us, flow_us):
-            a.setflags(write=False)
+        E, by, fb = self._E, self._frame_buf.tobytes(), np.frombuffer
         frame = RawFrame(
-            seq=self._seq, t_us=int(round(t * 1e6)), pressure_code=pc,
-            encoder_count=enc, encoder_edge_us=enc_us, flow_count=flow, flow_edge_us=flow_us,
-            torque_code=int(out[0]), shaft_count=int(out[5]), shaft_edge_us=int(E[_SHAFT]),
+            seq=self._seq, t_us=int(round(t * 1e6)), pressure_code=fb(by, np.int16, _NP, _OFFSET["pressure"]),
+            encoder_count=fb(by, np.uint32, 2, _OFF_ENC), encoder_edge_us=fb(by, np.int64, 2, _OFF_ENC_US),
+            flow_count=fb(by, np.uint32, 2, _OFF_FLOW), flow_edge_us=fb(by, np.int64, 2, _OFF_FLOW_US),
+            torque_code=int(E[_E_TORQUE]), shaft_count=int(self._counts[_SHAFT]), shaft_edge_us=int(E[_SHAFT]),
             shaft_index_count=int(E[_E_INDEX_COUNT]) & self._mask, shaft_index_us=int(E[_E_INDEX_US]),
-            temperature_code=self._temp_out, coil_code=coil)
+            temperature_code=self._temp_out, coil_code=fb(by, np.uint16, _NC, _OFFSET["coil"]))
         self._frame = frame
         return frame
 
@@ -399,7 +403,7 @@ def _clip(x, lo, hi):
 
 
 @numba.njit(cache=True)
-def _sample_analog(s, u, A, noise, k, flags, dt, pressure_out, coil_out, codes_out):
+def _sample_analog(s, u, A, noise, k, flags, dt, pressure_out, coil_out, E):
     """Analogue channels: truth -> gain/bias (+ drift) -> first-order lag -> noise (+ spike) -> the linear
     channels' output voltage (limits) and converter code (held when stuck, the no-signal code at dropout)."""
     first = flags & _FIRST
@@ -434,7 +438,7 @@ def _sample_analog(s, u, A, noise, k, flags, dt, pressure_out, coil_out, codes_o
         if i < _NP:
             pressure_out[i] = np.int16(code)
         elif i == _TQ:
-            codes_out[0] = np.int64(code)
+            E[_E_TORQUE] = np.int64(code)
         else:
             coil_out[i - _TQ - 1] = np.uint16(code)
 
@@ -484,7 +488,7 @@ def _sample_counters(s, C, noise_c, k, flags, dt, x1, x2, theta_prev):
 
 
 @numba.njit(cache=True)
-def _count_edges(s, C, E, codes_out, t0, dt, theta_prev, index_angle, mask):
+def _count_edges(s, C, E, counts, t0, dt, theta_prev, index_angle, mask):
     """The new counts, the 1 us time of each counter's last edge (the motion over the period taken as linear),
     the shaft's reference pulse (the count latched where the true angle passes the mark) and the masked
     counter registers."""
@@ -516,16 +520,16 @@ def _count_edges(s, C, E, codes_out, t0, dt, theta_prev, index_angle, mask):
             E[_E_INDEX_US] = np.int64(np.rint((t0 + frac * dt) * 1e6))
     theta_prev[0] = theta
     for i in range(C.shape[1]):
-        codes_out[1 + i] = np.int64(C[_C_COUNT, i]) & mask
+        counts[i] = np.uint32(np.int64(C[_C_COUNT, i]) & mask)
 
 
 @numba.njit(cache=True)
-def _sample_and_count(s, C, noise_c, k, E, codes_out, flags, t0, dt, x1, x2, theta_prev, index_angle, mask):
+def _sample_and_count(s, C, noise_c, k, E, counts, flags, t0, dt, x1, x2, theta_prev, index_angle, mask):
     """``_sample_counters`` then ``_count_edges`` (no missed-count draws in between); on the first sample the
     counters only take their positions."""
     _sample_counters(s, C, noise_c, k, flags, dt, x1, x2, theta_prev)
     if flags & _FIRST:
         for i in range(C.shape[1]):
-            codes_out[1 + i] = np.int64(C[_C_COUNT, i]) & mask
+            counts[i] = np.uint32(np.int64(C[_C_COUNT, i]) & mask)
         return
-    _count_edges(s, C, E, codes_out, t0, dt, theta_prev, index_angle, mask)
+    _count_edges(s, C, E, counts, t0, dt, theta_prev, index_angle, mask)
