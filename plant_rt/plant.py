@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from machine import boom, catalogue, params
@@ -293,9 +294,7 @@ class Plant:
 
     def piston_positions(self) -> tuple[float, float]:
         """Piston positions x [m] of the lift and tilt cylinders (what the encoders measure, 4.4)."""
-        s = self.s
-        x1, _, x2, _ = boom.cylinder_positions(self.geometry, s[L.S_Q], s[L.S_Q + 1])
-        return x1, x2
+        return _piston_positions(self.geometry, self.s)
 
     def tip(self) -> tuple[float, float]:
         return boom.tip_position(self.geometry, self.s[L.S_Q], self.s[L.S_Q + 1])
@@ -350,3 +349,9 @@ def coil_times(coil: dict) -> tuple[float, float]:
     i_fb = -coil["flyback_V"] / r
     t_drop = -tau * math.log((coil["i_drop_A"] - i_fb) / (i_hold - i_fb))
     return t_pull, t_drop
+
+
+@numba.njit(cache=True)
+def _piston_positions(g, s):
+    x1, _, x2, _ = boom.cylinder_positions(g, s[L.S_Q], s[L.S_Q + 1])
+    return x1, x2

@@ -90,11 +90,11 @@ _ENC, _FLOW, _SHAFT = slice(0, 2), slice(2, 4), 4
 # The integer state and outputs: edge times of the counters, the reference pulse's latched count and time, the
 # torque code; they open the frame buffer, followed by the counter registers and the coil and pressure codes.
 _E_INDEX_COUNT, _E_INDEX_US, _E_TORQUE = _NCNT, _NCNT + 1, _NCNT + 2
-_FRAME_LAYOUT = (("int", np.int64, _NCNT + 3), ("counts", np.uint32, _NCNT), ("coil", np.uint16, _NC),
-                 ("pressure", np.int16, _NP))
+_I64, _U32, _U16, _I16 = (np.dtype(d) for d in (np.int64, np.uint32, np.uint16, np.int16))
+_FRAME_LAYOUT = (("int", _I64, _NCNT + 3), ("counts", _U32, _NCNT), ("coil", _U16, _NC), ("pressure", _I16, _NP))
 _OFFSET = dict(zip([n for n, _, _ in _FRAME_LAYOUT],
-                   np.cumsum([0] + [np.dtype(d).itemsize * k for _, d, k in _FRAME_LAYOUT[:-1]]).tolist()))
-_FRAME_BYTES = sum(np.dtype(d).itemsize * k for _, d, k in _FRAME_LAYOUT)
+                   np.cumsum([0] + [d.itemsize * k for _, d, k in _FRAME_LAYOUT[:-1]]).tolist()))
+_FRAME_BYTES = sum(d.itemsize * k for _, d, k in _FRAME_LAYOUT)
 _OFF_ENC_US, _OFF_FLOW_US = _OFFSET["int"], _OFFSET["int"] + 16
 _OFF_ENC, _OFF_FLOW = _OFFSET["counts"], _OFFSET["counts"] + 8
 #: periods of noise drawn at once: the same draws in the same order as one period at a time
@@ -179,7 +179,7 @@ class SensorBoard:
         # the frame buffer: each frame's arrays are read-only views of a bytes copy of it
         self._frame_buf = buf = np.zeros(_FRAME_BYTES, dtype=np.uint8)
         self._E, self._counts, self._coil_out, self._pressure_out = (
-            buf[_OFFSET[n]:_OFFSET[n] + np.dtype(d).itemsize * k].view(d) for n, d, k in _FRAME_LAYOUT)
+            buf[_OFFSET[n]:_OFFSET[n] + d.itemsize * k].view(d) for n, d, k in _FRAME_LAYOUT)
         self._E[:_NCNT + 2] = -1
         self._E[_E_INDEX_COUNT] = 0
         self._theta = np.zeros(1)           # the shaft angle at the last sample
@@ -345,14 +345,14 @@ class SensorBoard:
             self._temp_next = t + self._temp_period if self._temp_next is None else self._temp_next + self._temp_period
 
         self._t = t
-        E, by, fb = self._E, self._frame_buf.tobytes(), np.frombuffer
+        E, by, fb = self._E.tolist(), self._frame_buf.tobytes(), np.frombuffer
         frame = RawFrame(
-            seq=self._seq, t_us=int(round(t * 1e6)), pressure_code=fb(by, np.int16, _NP, _OFFSET["pressure"]),
-            encoder_count=fb(by, np.uint32, 2, _OFF_ENC), encoder_edge_us=fb(by, np.int64, 2, _OFF_ENC_US),
-            flow_count=fb(by, np.uint32, 2, _OFF_FLOW), flow_edge_us=fb(by, np.int64, 2, _OFF_FLOW_US),
-            torque_code=int(E[_E_TORQUE]), shaft_count=int(self._counts[_SHAFT]), shaft_edge_us=int(E[_SHAFT]),
-            shaft_index_count=int(E[_E_INDEX_COUNT]) & self._mask, shaft_index_us=int(E[_E_INDEX_US]),
-            temperature_code=self._temp_out, coil_code=fb(by, np.uint16, _NC, _OFFSET["coil"]))
+            seq=self._seq, t_us=int(round(t * 1e6)), pressure_code=fb(by, _I16, _NP, _OFFSET["pressure"]),
+            encoder_count=fb(by, _U32, 2, _OFF_ENC), encoder_edge_us=fb(by, _I64, 2, _OFF_ENC_US),
+            flow_count=fb(by, _U32, 2, _OFF_FLOW), flow_edge_us=fb(by, _I64, 2, _OFF_FLOW_US),
+            torque_code=E[_E_TORQUE], shaft_count=int(self._counts[_SHAFT]), shaft_edge_us=E[_SHAFT],
+            shaft_index_count=E[_E_INDEX_COUNT] & self._mask, shaft_index_us=E[_E_INDEX_US],
+            temperature_code=self._temp_out, coil_code=fb(by, _U16, _NC, _OFFSET["coil"]))
         self._frame = frame
         return frame
 
