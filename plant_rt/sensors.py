@@ -334,7 +334,7 @@ class SensorBoard:
             tp = self.datasheet["temperature"]
             r = self.pt100_resistance(A[_A_OUT, _TE])
             n = 2 ** tp["code_bits"]
-            code = np.clip(np.rint(r / tp["reference_ohm"] * n), 0, n - 1)
+            code = np.minimum(np.maximum(np.rint(r / tp["reference_ohm"] * n), 0.0), n - 1.0)
             if self._a_any_stuck and self._temp_code is not None:
                 code = np.where(A[_A_STUCK, _TE] != 0.0, self._temp_code, code)
             if self._a_any_drop:
@@ -387,7 +387,9 @@ class SensorBoard:
         tp = self.datasheet["temperature"]
         T = np.asarray(celsius, dtype=float)
         r = 1.0 + tp["A"] * T + tp["B"] * T ** 2
-        r = r + np.where(T < 0.0, tp["C"] * (T - 100.0) * T ** 3, 0.0)
+        below = T < 0.0
+        if below.any():                                     # the C term exists below 0 degC only
+            r = r + np.where(below, tp["C"] * (T - 100.0) * T ** 3, 0.0)
         return tp["R0_ohm"] * r
 
 
