@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from machine import boom, catalogue, params
@@ -291,6 +292,10 @@ class Plant:
         return {"x": np.array([x1, x2]), "v": np.array([j1 * s[L.S_QD], j2 * s[L.S_QD + 1]]),
                 "pA": s[[L.S_P_CYL, L.S_P_CYL + 2]].copy(), "pB": s[[L.S_P_CYL + 1, L.S_P_CYL + 3]].copy()}
 
+    def piston_positions(self) -> tuple[float, float]:
+        """Piston positions x [m] of the lift and tilt cylinders (what the encoders measure, 4.4)."""
+        return _piston_positions(self.geometry, self.s)
+
     def tip(self) -> tuple[float, float]:
         return boom.tip_position(self.geometry, self.s[L.S_Q], self.s[L.S_Q + 1])
 
@@ -344,3 +349,9 @@ def coil_times(coil: dict) -> tuple[float, float]:
     i_fb = -coil["flyback_V"] / r
     t_drop = -tau * math.log((coil["i_drop_A"] - i_fb) / (i_hold - i_fb))
     return t_pull, t_drop
+
+
+@numba.njit(cache=True)
+def _piston_positions(g, s):
+    x1, _, x2, _ = boom.cylinder_positions(g, s[L.S_Q], s[L.S_Q + 1])
+    return x1, x2
