@@ -34,7 +34,8 @@ def arguments(ap) -> None:
 
 
 def _command_line(a) -> str:
-    parts = ["hil", "calibrate", a.calibration] + (["--out", a.out] if a.out else []) + \
+    """The command that gives these figures (the run directory ``--out`` and ``-q`` change none of them)."""
+    parts = ["hil", "calibrate", a.calibration] + \
         (["--write", a.write] if a.write else []) + (["-j", str(a.jobs)] if a.jobs != 1 else []) + \
         (["--no-fit"] if a.no_fit else []) + (["--fidelity", a.fidelity] if a.fidelity else [])
     return " ".join(shlex.quote(p) for p in parts)
