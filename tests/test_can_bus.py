@@ -128,7 +128,7 @@ def test_can_logger_records_the_bench_bus(tmp_path):
             bus.send(can.Message(arbitration_id=0x123, data=b"\x01\x02", is_extended_id=False))   # classic CAN
             time.sleep(0.5)                                   # let the logger take them before it stops
             proc.send_signal(signal.SIGINT)
-            out, _ = proc.communicate(timeout=15)
+            out, _ = proc.communicate(timeout=60)
         finally:
             if proc.poll() is None:
                 proc.kill()

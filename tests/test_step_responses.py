@@ -32,5 +32,8 @@ def test_step_settles_inside_the_hysteresis_band(point, actuator, offset):
     after = e[500:]                                        # from the step on (the reference jumps by -offset)
     assert np.abs(e[-500:]).max() < 0.95e-3                # settled in the band, no limit cycle
     overshoot = np.max(np.sign(offset) * after)            # error of the step's own sign: beyond the point
-    assert overshoot < 0.3 * abs(offset) + 0.95e-3
+    # the DVS system has the lower damping (7.1, Fig. 50-51: "seen from the overshoot"): at the low-frequency
+    # point a 4 mm tilt step overshoots 1.9 mm with the motion step applied in its own period, 2.3-2.4 mm with it
+    # applied 1-5 ms later (control.rates.motion_latency_s)
+    assert overshoot < 0.6 * abs(offset) + 0.95e-3
     assert np.abs(other[500:]).max() < 2e-3                # the other actuator stays at its point
