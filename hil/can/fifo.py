@@ -49,7 +49,8 @@ class SampleFifo:
                                                allowed_origin=origin if origin is not None else zenoh.Locality.ANY)
         self._deadline = None
         self.closed = False
-        threading.Thread(target=self._waker, name=f"zenoh-fifo-waker {key}", daemon=True).start()
+        self._waker_thread = threading.Thread(target=self._waker, name=f"zenoh-fifo-waker {key}", daemon=True)
+        self._waker_thread.start()
 
     def _is_wake(self, sample) -> bool:
         p = sample.payload
@@ -114,6 +115,8 @@ class SampleFifo:
             return
         self.closed = True
         self.wake()
+        if threading.current_thread() is not self._waker_thread:   # no put of the waker's while the session closes
+            self._waker_thread.join(1.0)
         try:
             self._sub.undeclare()
         except Exception:                                     # pragma: no cover
