@@ -5,6 +5,7 @@ its end; a run directory belongs to one run at a time."""
 
 from __future__ import annotations
 
+import _thread
 import json
 import os
 import signal
@@ -14,7 +15,8 @@ import time
 import pytest
 from bench_runs import HIL, processes_of, start_run, wait_for_progress
 
-from hil.run.supervisor import EXIT_STOPPED, RunDirError, claim_run_dir
+from hil import scenario
+from hil.run.supervisor import EXIT_STOPPED, RunDirError, Stopped, Supervisor, claim_run_dir
 from recordings.reader import Reader
 
 
@@ -85,3 +87,20 @@ def test_a_run_directory_belongs_to_one_run(tmp_path):
         claim_run_dir(out)
     claim_run_dir(out, force=True).close()
     assert not (out / "summary.json").exists()
+
+
+def test_a_run_stopped_in_process_gives_the_callers_signal_handlers_back(tmp_path):
+    # an ignored SIGINT left behind would be inherited by every process the caller starts afterwards
+    before = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
+
+    def interrupt(t, total):                           # Ctrl-C in the caller's main thread, mid-run
+        if t > 0.0:
+            _thread.interrupt_main()
+
+    sup = Supervisor(scenario.load("circle", ["run.duration_s=5"]), tmp_path / "run", record=False, modbus=False,
+                     progress=interrupt)
+    with pytest.raises(Stopped):
+        sup.run()
+    assert json.loads((tmp_path / "run" / "summary.json").read_text())["stopped_by"] == "SIGINT"
+    assert {sig: signal.getsignal(sig) for sig in before} == before
+

@@ -228,6 +228,7 @@ class Supervisor:
         cfg = self.cfg
         wall0 = time.perf_counter()
         failure = stopped = None
+        held = {}
         try:
             self._open_hub()
             if cfg.extra.get("live"):
@@ -250,7 +251,7 @@ class Supervisor:
         except (KeyboardInterrupt, Stopped) as exc:
             stopped = str(exc) if isinstance(exc, Stopped) else "SIGINT"
             failure = f"stopped by {stopped}"
-            _hold_signals()                                   # the stop itself runs to its end
+            held = _hold_signals()                            # the stop itself runs to its end
         finally:
             for role in ("controller", "plant", "live"):
                 self._stop(role)
@@ -268,6 +269,8 @@ class Supervisor:
             if self.hub is not None:
                 self.hub.close()
             self._lock.close()
+            for sig, handler in held.items():
+                signal.signal(sig, handler)
         if stopped:
             raise Stopped(stopped)
         if failure:
@@ -503,11 +506,12 @@ def _raise_stopped(signum, frame):
     raise Stopped(signal.Signals(signum).name)
 
 
-def _hold_signals() -> None:
+def _hold_signals() -> dict:
     """Once a stop has begun, further stop signals wait: the processes are stopped in order and the summary and
-    the recording are written (SIGKILL still ends everything; the run's processes then stop on their own)."""
-    for sig in STOP_SIGNALS:
-        signal.signal(sig, signal.SIG_IGN)
+    the recording are written (SIGKILL still ends everything; the run's processes then stop on their own).
+    Returns the handlers it replaced, which the stop puts back when it is done (an ignored SIGINT would be
+    inherited by every process the caller starts afterwards)."""
+    return {sig: signal.signal(sig, signal.SIG_IGN) for sig in STOP_SIGNALS}
 
 
 @contextlib.contextmanager
