@@ -110,13 +110,19 @@ def test_two_processes_exchange_fd_frames_with_timestamps_and_no_self_reception(
         assert rep["stats"]["rx_frames"] == len(LENGTHS) + 1 and rep["stats"]["tx_frames"] == len(LENGTHS)
 
 
+def _sigint_default():
+    """Ctrl-C as a terminal gives it, also where the suite runs with SIGINT ignored (a background job of a
+    non-interactive shell): a Python started with SIGINT ignored has no KeyboardInterrupt."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def test_can_logger_records_the_bench_bus(tmp_path):
     e = ep()
     log = tmp_path / "bus.blf"
     with can.Bus(interface="zenoh", channel="hil/test-log", listen=e) as bus:
         proc = subprocess.Popen([PY, "-m", "can.logger", "-i", "zenoh", "-c", "hil/test-log", "-f", str(log),
                                  "--bus-kwargs", f"connect={e}"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                text=True)
+                                text=True, preexec_fn=_sigint_default)
         try:
             assert bus.wait_for_peers(15.0), "can.logger did not join the bus"
             sent = []

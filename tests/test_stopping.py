@@ -91,6 +91,7 @@ def test_a_run_directory_belongs_to_one_run(tmp_path):
 
 def test_a_run_stopped_in_process_gives_the_callers_signal_handlers_back(tmp_path):
     # an ignored SIGINT left behind would be inherited by every process the caller starts afterwards
+    outer = signal.signal(signal.SIGINT, signal.default_int_handler)   # also where the suite runs with it ignored
     before = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
 
     def interrupt(t, total):                           # Ctrl-C in the caller's main thread, mid-run
@@ -99,8 +100,12 @@ def test_a_run_stopped_in_process_gives_the_callers_signal_handlers_back(tmp_pat
 
     sup = Supervisor(scenario.load("circle", ["run.duration_s=5"]), tmp_path / "run", record=False, modbus=False,
                      progress=interrupt)
-    with pytest.raises(Stopped):
-        sup.run()
+    try:
+        with pytest.raises(Stopped):
+            sup.run()
+    finally:
+        after = {sig: signal.getsignal(sig) for sig in before}
+        signal.signal(signal.SIGINT, outer)
     assert json.loads((tmp_path / "run" / "summary.json").read_text())["stopped_by"] == "SIGINT"
-    assert {sig: signal.getsignal(sig) for sig in before} == before
+    assert after == before
 
