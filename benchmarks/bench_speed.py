@@ -66,8 +66,10 @@ class CpuSampler:
         self._stop.set()
         self._thread.join()
 
-    def _pids(self) -> dict[str, int]:
-        out = {}
+    def _pids(self) -> dict[str, list[int]]:
+        """Each role's processes: the process started as ``hil.run.ROLE`` and any it forked (the controller's
+        motion worker has its command line)."""
+        out: dict[str, list[int]] = {}
         for pid in os.listdir("/proc"):
             if not pid.isdigit():
                 continue
@@ -78,23 +80,25 @@ class CpuSampler:
             if any(self.key in c for c in cmd):
                 for role in ("plant", "controller", "recorder"):
                     if f"hil.run.{role}".encode() in cmd:
-                        out[role] = int(pid)
+                        out.setdefault(role, []).append(int(pid))
         return out
 
     def _loop(self) -> None:
         import time
 
-        pids: dict[str, int] = {}
         while not self._stop.wait(self.every_s):
-            if len(pids) < 3:
-                pids = self._pids()
             cpu = {}
-            for role, pid in pids.items():
-                try:
-                    f = pathlib.Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-                except OSError:
-                    continue
-                cpu[role] = (int(f[11]) + int(f[12])) / self._tick
+            for role, pids in self._pids().items():
+                total, seen = 0.0, False
+                for pid in pids:
+                    try:
+                        f = pathlib.Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+                    except OSError:
+                        continue
+                    total += (int(f[11]) + int(f[12])) / self._tick
+                    seen = True
+                if seen:
+                    cpu[role] = total
             if cpu:
                 self.samples.append((time.monotonic(), cpu))
 

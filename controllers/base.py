@@ -31,6 +31,7 @@ from typing import Any, Callable, Mapping
 import numpy as np
 
 from controllers.dhpms import DHPMSController
+from controllers.slow_worker import WorkerProcess
 from machine import params as machine_params
 
 VALVES = ("dvs", "proportional")
@@ -207,19 +208,23 @@ class SlowTask:
     at period k + ``delay``, ``delay`` = latency / dt periods (0 <= delay <= every; the latency is the
     machine's control.rates.motion_latency_s unless given).
 
-    The bench runs the step (``Context.threaded``). Inline (lockstep, in-process, ``hil rerun``): computed at
-    ``submit`` and held until period k + delay, so the run is deterministic and applies every result at the
-    period a realtime run aims at. In a worker thread (the realtime controller process): the bench hands the
-    submitted step to the worker when its period's work is done (``Context.release_tasks``: the step starts
-    while the period's thread sleeps, and a period waking meanwhile waits for the GIL at most one Python
-    stretch of the step between its numba calls, which release it); the step runs beside the 1 ms periods, and its result is applied at k + delay or, when it is not ready by then, at the
-    first period after it is, counted as a late step (``late_motion_steps`` in the run's counts). delay 0 is
-    inline in every runner (the step blocks its period, as on one processor).
+    The bench runs the step (``Context.threaded``, ``Context.worker``). Inline (lockstep, in-process, ``hil
+    rerun``): computed at ``submit`` and held until period k + delay, so the run is deterministic and applies
+    every result at the period a realtime run aims at. Beside the periods (the realtime controller process):
+    the bench hands the submitted step to the worker when its period's work is done (``Context.release_tasks``);
+    its result is applied at k + delay or, when it is not ready by then, at the first period after it is,
+    counted as a late step (``late_motion_steps`` in the run's counts). The worker is a process
+    (``controllers.slow_worker``, the default: it shares no interpreter lock with the 1 ms loop; it is forked
+    by ``Context.start_tasks`` and from then on holds the step's state, and ``Context.forward`` repeats there
+    the calls the step depends on, such as live parameters) or a thread (the GIL is shared: a period waking
+    during a step waits for the Python stretches of the step). delay 0 is inline in every runner (the step
+    blocks its period, as on one processor).
 
-    Before each step ``ctx.take_step(t)`` decides whether it runs (the bench's controller-timing faults): a
+    Before each step ``ctx.plan_step(t)`` decides whether it runs (the bench's controller-timing faults): a
     skipped step gives no result (nothing is applied at k + delay), a late one (realtime) starts late in the
     worker. A step that raises raises from ``submit`` (inline) or from the ``due``/``close`` after it
-    (worker). ``compute_s``: the wall time of each step [s].
+    (worker; from a process with the worker's traceback as a note). ``compute_s``: the wall time of each
+    step [s].
     """
 
     def __init__(self, ctx: Context, step: Callable[[float, Any], Any], every: int, delay: int, name: str):
@@ -230,10 +235,17 @@ class SlowTask:
         self._held: list[_Job] = []
         ctx.steps.setdefault("late_motion_steps", 0)
         self.thread = None
-        if self.threaded:
+        self.process: WorkerProcess | None = None
+        self.in_process = self.threaded and ctx.worker == "process"
+        if self.threaded and not self.in_process:
             self._jobs: queue.SimpleQueue = queue.SimpleQueue()
             self.thread = threading.Thread(target=self._work, name=f"{ctx.slug}-{name}", daemon=True)
             self.thread.start()
+
+    def start(self) -> None:
+        """Fork the worker process (the bench, once the controller is built; else at the first step)."""
+        if self.in_process and self.process is None:
+            self.process = WorkerProcess(self.step, self.name)
 
     def starts(self, k: int) -> bool:
         """A step starts at period ``k``."""
@@ -253,14 +265,55 @@ class SlowTask:
 
     def release(self) -> None:
         """The steps submitted since the last call to the worker (the bench, after its period's work)."""
-        for job in self._held:
-            self._jobs.put(job)
+        if self.in_process:
+            self.start()
+            for job in self._held:
+                ok, delay = self.ctx.plan_step(job.t)
+                if ok:
+                    self.process.submit(job.k, job.t, job.snapshot, delay)
+                else:
+                    job.done = True
+                job.snapshot = None
+        else:
+            for job in self._held:
+                self._jobs.put(job)
         self._held.clear()
+
+    def settle(self, timeout_s: float = 10.0) -> bool:
+        """Wait until every step handed to the worker is done (benches and tests that keep the worker on time);
+        False if one is still running after ``timeout_s``."""
+        end = time.monotonic() + timeout_s
+        while any(not j.done for j in self._pending if j not in self._held):
+            if time.monotonic() > end:
+                return False
+            if self.process is not None:
+                self._collect(self.process.results())
+            time.sleep(1e-4)
+        return True
+
+    def forward(self, method: str, *args) -> None:
+        """``method(*args)`` of the step's owner (the controller) in the worker process too."""
+        if self.process is not None:
+            self.process.call(method, *args)
+
+    def _collect(self, results) -> None:
+        jobs = {job.k: job for job in self._pending}
+        for k, result, compute_s, error in results:
+            job = jobs.get(k)
+            if job is None:
+                continue
+            if error is None:
+                job.result, job.ran = result, True
+                self.compute_s.append(compute_s)
+            job.error = error
+            job.done = True
 
     def due(self, k: int):
         """The result to apply in period ``k``: the newest ready one due by then (None: none)."""
         out = None
         pending = self._pending
+        if self.process is not None and pending and pending[0].due <= k and not pending[0].done:
+            self._collect(self.process.results())
         while pending and pending[0].due <= k and pending[0].done:
             job = pending.popleft()
             if job.error is not None:
@@ -294,6 +347,10 @@ class SlowTask:
             self._jobs.put(None)
             self.thread.join()
             self.thread = None
+        if self.in_process and (self.process is not None or self._held):
+            self.release()
+            self._collect(self.process.close())
+            self.process = None
         errors = [j.error for j in self._pending if j.error is not None]
         self._pending.clear()
         if errors:
@@ -319,9 +376,11 @@ class Context:
     slug: str = "controller"
     declare: Callable[..., Callable[[Any], None]] | None = None      # the bench's recording of channels
     step_hook: Callable[[float], bool] | None = None                 # the bench's timing faults of a step
+    step_delay: Callable[[float], float] | None = None               # realtime: how late a step starts [s]
     maps: Callable[[], Any] | None = None                            # the bench's proportional valve maps
     steps: dict = field(default_factory=lambda: {"motion_steps": 0, "skipped_steps": 0})
     threaded: bool = False
+    worker: str = "process"                                          # threaded: "process" or "thread"
     tasks: list = field(default_factory=list)
     _channels: dict = field(default_factory=dict)
 
@@ -349,9 +408,17 @@ class Context:
         """Ask before each step of a slower control loop (e.g. every ``motion_dt_s``) due at ``t`` [s]: False
         when a controller-timing fault skips it (skipped_step); in realtime a late_step or timing_jitter
         fault delays it here. Counted in the run's result (motion_steps, skipped_steps)."""
+        ok, delay = self.plan_step(t)
+        if delay > 0.0:
+            time.sleep(delay)
+        return ok
+
+    def plan_step(self, t: float) -> tuple[bool, float]:
+        """``take_step`` without the wait: whether the step at ``t`` runs and how late it starts [s] (counted)."""
         ok = self.step_hook is None or self.step_hook(t)
         self.steps["motion_steps" if ok else "skipped_steps"] += 1
-        return ok
+        delay = self.step_delay(t) if ok and self.step_delay is not None else 0.0
+        return ok, delay
 
     def slow_task(self, step: Callable[[float, Any], Any], every_s: float | None = None,
                   latency_s: float | None = None, name: str = "motion") -> SlowTask:
@@ -373,6 +440,19 @@ class Context:
         task = SlowTask(self, step, every, delay, name)
         self.tasks.append(task)
         return task
+
+    def start_tasks(self) -> None:
+        """Fork the slow tasks' worker processes (the bench, once the controller is built, before its loop)."""
+        if self.worker not in ("process", "thread"):
+            raise ControllerError(f"worker: must be 'process' or 'thread', got {self.worker!r}")
+        for task in self.tasks:
+            task.start()
+
+    def forward(self, method: str, *args) -> None:
+        """The controller's ``method(*args)``, just called in the bench's process, also in the slow tasks'
+        worker processes, which hold the steps' copy of the controller (no-op inline and in threads)."""
+        for task in self.tasks:
+            task.forward(method, *args)
 
     def release_tasks(self) -> None:
         """Hand the steps submitted in this period to the slow tasks' workers (the bench, after the period)."""
@@ -477,6 +557,9 @@ class Controller(ABC):
         except ValueError as e:
             raise ControllerError(f"{name}: {e}", name) from None
         self.apply_param(name, value)
+        forward = getattr(self.ctx, "forward", None)        # the worker process's copy too (a bench Context)
+        if forward is not None:
+            forward("apply_param", name, value)
         return value
 
     def apply_param(self, name: str, value: Any) -> None:

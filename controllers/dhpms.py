@@ -79,6 +79,7 @@ class DHPMSController:
                              f"{math.degrees(self.timing_reserve):.1f} deg of pre-compression at the relief "
                              f"pressure must stay below the {360 / self.n:.0f} deg between decisions")
         self.phase = TWO_PI * np.arange(self.n) / self.n          # eq. 8 phase shifts
+        self.decide_at = [(self.bdc(i) - self.decision_lead) % TWO_PI for i in range(self.n)]
         self.cmd = PortCommand()
         # each piston: (port of the stroke in progress, shaft angle where it started, 'pump'|'suck')
         self.stroke_port = np.full(self.n, T)
@@ -152,30 +153,47 @@ class DHPMSController:
         step of 11 MPa is 14 strokes of charging): the norm alone gives every stroke to the line with
         the largest error, and a line whose reference is below that error is starved meanwhile.
         """
-        dv_est = np.zeros(2)
-        for i in range(self.n):                                    # strokes in progress, linear extrapolation
+        dv0 = dv1 = 0.0
+        v_disp, n = self.v_disp, self.n
+        for i in range(n):                                         # strokes in progress, linear extrapolation
             port = self.stroke_port[i]
             if port == T:
                 continue
             done = ((theta - self.stroke_start[i]) % TWO_PI) / math.pi
-            remaining = max(0.0, 1.0 - done) * self.v_disp
-            dv_est[port] += remaining if self.stroke_kind[i] == "pump" else -remaining
+            remaining = max(0.0, 1.0 - done) * v_disp
+            if self.stroke_kind[i] != "pump":
+                remaining = -remaining
+            if port == A:
+                dv0 += remaining
+            else:
+                dv1 += remaining
         t_stroke = (math.pi if horizon is None else horizon) / max(omega, 1e-6)
-        dv_est -= q_est * t_stroke                                 # actuator flow until the stroke ends
+        dv0 -= float(q_est[0]) * t_stroke                          # actuator flow until the stroke ends
+        dv1 -= float(q_est[1]) * t_stroke
+        c0, c1 = float(self.c_h[0]), float(self.c_h[1])
+        r0 = float(p_ref[0]) - float(p[0])
+        r1 = float(p_ref[1]) - float(p[1])
+        band = self.band
         best, best_cost = (T, T), (math.inf, math.inf)
         for pump, suck in COMBINATIONS:
-            dv_mode = np.zeros(2)
-            if pump != T:
-                dv_mode[pump] += self.v_disp
-            if suck != T:
-                dv_mode[suck] -= self.v_disp
+            m0 = m1 = 0.0
+            if pump == A:
+                m0 += v_disp
+            elif pump == B:
+                m1 += v_disp
+            if suck == A:
+                m0 -= v_disp
+            elif suck == B:
+                m1 -= v_disp
             if self.common:
-                total = dv_est.sum() + dv_mode.sum()
-                err = abs(p_ref[0] - p[0] - total / self.c_h[0])
+                err = abs(r0 - (dv0 + dv1 + m0 + m1) / c0)
                 cost = (err, err)
             else:
-                e = p_ref - p - (dv_est + dv_mode) / self.c_h
-                cost = (float(np.linalg.norm(np.clip(e, -self.band, self.band))), float(np.linalg.norm(e)))
+                e0 = r0 - (dv0 + m0) / c0
+                e1 = r1 - (dv1 + m1) / c1
+                b0 = min(max(e0, -band), band)
+                b1 = min(max(e1, -band), band)
+                cost = (math.sqrt(b0 * b0 + b1 * b1), math.sqrt(e0 * e0 + e1 * e1))
             if cost[0] < best_cost[0] - 1.0 or (cost[0] <= best_cost[0] + 1.0 and cost[1] < best_cost[1] - 1.0):
                 best, best_cost = (pump, suck), cost
         return best
@@ -191,13 +209,11 @@ class DHPMSController:
             return False
         changed = False
         swept = (theta - last) % TWO_PI
-        for i in range(self.n):
-            decide_at = (self.bdc(i) - self.decision_lead) % TWO_PI
+        for i, decide_at in enumerate(self.decide_at):
             if 0.0 < (decide_at - last) % TWO_PI <= swept:
                 pumping, suction = i, (i + self.n // 2) % self.n
                 to_bdc = (self.bdc(i) - theta) % TWO_PI
-                pump, suck = self.choose(np.asarray(p_line, float), np.asarray(p_ref, float),
-                                         np.asarray(q_est, float), theta, omega, horizon=to_bdc + math.pi)
+                pump, suck = self.choose(p_line, p_ref, q_est, theta, omega, horizon=to_bdc + math.pi)
                 self._schedule(pumping, pump, "pump", p_line, p_tank, omega)
                 self._schedule(suction, suck, "suck", p_line, p_tank, omega)
                 self.last_modes = (pump, suck)

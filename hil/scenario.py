@@ -53,6 +53,7 @@ except ModuleNotFoundError:  # pragma: no cover
 
 DEFAULT = "circle"
 MOTION_DTS = (0.02, 0.04)       # thesis 5.3: motion control every 20 ms (simulation) or 40 ms (measurements)
+MOTION_WORKERS = ("process", "thread")     # realtime: where the controller's slower tasks run (controllers.base.SlowTask)
 TIME_MODES = ("lockstep", "realtime")
 COMMAND_DELAYS = (0, 1)         # I/O periods between a sensor sample and the commands computed from it acting
 KINDS = ("circle", "steps", "trapezoid")
@@ -159,7 +160,7 @@ def _schema() -> dict[str, dict[str, _Field]]:
                 "command_delay_periods": _Field(_choice(COMMAND_DELAYS))},
         "plant": {"tank_gauge_Pa": _Field(_number(0.0, MAX_TANK_GAUGE_PA), optional=True)},
         "bench": {"watchdog_ms": _Field(_number(2.0, 10000.0)), "heartbeat_ms": _Field(_number(1.0, 10000.0)),
-                  "frame_timeout_s": _Field(_number(0.05, 600.0))},
+                  "frame_timeout_s": _Field(_number(0.05, 600.0)), "motion_worker": _Field(_choice(MOTION_WORKERS))},
     }
 
 

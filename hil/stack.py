@@ -36,11 +36,14 @@ class ControllerStack:
     timing fault); ``io_period``: the drivers' sampling period [s]; ``declare(topic, fields, units,
     description) -> send(t_ns, values)``: how the run records a controller's own channel (None: not
     recorded); ``threaded``: the controller's slower tasks (``controllers.base.SlowTask``) run in a worker
-    thread beside the periods (realtime), else inline, each result applied at its fixed period. ``controller`` and ``meter`` are the two halves, ``entry`` the registry's entry.
+    beside the periods (realtime), else inline, each result applied at its fixed period; ``worker``: that
+    worker, a "process" (forked by ``ctx.start_tasks()``) or a "thread"; ``step_delay(t) -> s``: how late
+    a slower step starts (realtime timing faults), waited in the worker. ``controller`` and ``meter`` are the two halves, ``entry`` the registry's entry.
     """
 
     def __init__(self, spec, P: dict, io, home=None, prop_maps=None, io_period: float | None = None,
-                 step_hook=None, declare=None, threaded: bool = False):
+                 step_hook=None, declare=None, threaded: bool = False, worker: str = "process",
+                 step_delay=None):
         self.io = io
         self.dt = float(io_period or P["simulation"]["integration"]["io_period_s"])
         self.traj = trajectory_of(spec, P)
@@ -58,7 +61,7 @@ class ControllerStack:
                            motion_dt_s=spec.motion_dt or P["control"]["rates"]["motion_s"],
                            duration_s=self.duration, slug=self.entry.slug,
                            declare=self._channel if declare is not None else None, step_hook=step_hook,
-                           threaded=threaded, maps=lambda: prop_maps if prop_maps is not None else velocity_maps(P))
+                           threaded=threaded, worker=worker, step_delay=step_delay, maps=lambda: prop_maps if prop_maps is not None else velocity_maps(P))
         self.controller = self.entry.load()(self.ctx)
         hold = getattr(self.traj, "hold_before", 0.0)
         self.meter = Meter(io, P, self.dt, (hold, hold + getattr(self.traj, "period", self.duration)),

@@ -36,6 +36,7 @@ class RunConfig:
     startup_timeout_s: float = 180.0      # a cold numba cache compiles the plant for ~40-60 s
     safe_run_s: float = 0.5               # after a watchdog trip the plant keeps running this long in safe state
     rt_priority: int = 50                 # realtime: SCHED_FIFO priority of the plant (controller: 10 less), 0: off
+    motion_worker: str = "process"        # realtime: the controller's slower tasks in a forked "process" or a "thread"
     scenario_text: str = ""               # the same scenario, carried along for a process on another machine
     links: str = "direct"                 # direct: peers that find each other through the hub (gossip) and
     #                                       link plant <-> controller directly; hub: clients routed by the hub
@@ -96,10 +97,11 @@ def realtime_priority(priority: int) -> str:
 
 
 def cpu_seconds() -> float:
-    """CPU time this process has used (user + system, all threads): the cost of a run that does not depend
-    on what else the machine is doing."""
+    """CPU time this process has used (user + system, all threads, and its children waited for: the
+    controller's motion worker process): the cost of a run that does not depend on what else the machine is
+    doing."""
     t = os.times()
-    return t.user + t.system
+    return t.user + t.system + t.children_user + t.children_system
 
 
 def write_result(cfg: RunConfig, role: str, result: dict, session=None, deliver_s: float = 2.0) -> None:

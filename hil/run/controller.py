@@ -8,7 +8,7 @@ on ``drivers.can_backend.CanLink`` (nothing of the controllers changes; only the
   the board's next frame; frames are stamped with simulated time, so a rerun sends identical frames;
 * realtime: the stack runs on its own 1 ms timer on the latest frame received, commands are sent at once,
   the heartbeat every ``heartbeat_s``; period jitter, compute time and overruns are measured. The controller's
-  slower task (the thesis controllers' motion step, ``controllers.base.SlowTask``) runs in a worker thread
+  slower task (the thesis controllers' motion step, ``controllers.base.SlowTask``) runs in a worker process
   beside the 1 ms periods, one SCHED_FIFO priority below them; its compute time and late steps are counted.
 
 The controller stops with a clear error (exit 1) when the board's frames stop for ``frame_timeout_s`` (lockstep:
@@ -92,10 +92,11 @@ class ControllerNode(Node):
         self.io_faults = TimingFaults(self.faults, spec.seed, loop="io")
         self.events: list[dict] = []
         self.mode_switches = 0
-        self._timing_lock = threading.Lock()            # the motion hook runs in the slow task's worker
+        self._timing_lock = threading.Lock()            # the motion hook runs in the slow task's worker thread
+        self._step_delay = 0.0
         self.stack = ControllerStack(spec, P, self.io, home=trajectory_of(spec, P)(0.0), io_period=self.dt,
-                                     step_hook=self._motion_hook, declare=self._declare,
-                                     threaded=not self.lockstep)
+                                     step_hook=self._motion_hook, step_delay=lambda t: self._step_delay,
+                                     declare=self._declare, threaded=not self.lockstep, worker=cfg.motion_worker)
         if cfg.record:                                     # '/sensors': the frame the controller saw, every period
             self.stack.meter.sensors = meter.SensorFrame(self.io)
         self.n = self.stack.n_periods
@@ -120,15 +121,14 @@ class ControllerNode(Node):
         return lambda t_ns, values: self.rec.publish(topic, self._stamp(self.k), layout.encode(values))
 
     def _motion_hook(self, t: float) -> bool:
-        """Controller-host timing faults of the motion-control step: skipped (both modes), late (realtime)."""
+        """Controller-host timing faults of the motion-control step: skipped (both modes), late (realtime: the
+        delay ``step_delay`` gives right after, waited where the step runs)."""
         tf = self.timing_faults
         if not tf.faults:
             return True
         with self._timing_lock:
-            delay = 0.0 if self.lockstep else tf.delay_s(t)
+            self._step_delay = 0.0 if self.lockstep else tf.delay_s(t)
             skip = tf.skip_step(t)
-        if delay > 0.0:
-            time.sleep(delay)
         return not skip
 
     def _fault_events(self) -> None:
@@ -193,6 +193,7 @@ class ControllerNode(Node):
                     self._lockstep()
                 else:
                     self.scheduling = realtime_priority(max(0, self.cfg.rt_priority - 10))
+                    self.stack.ctx.start_tasks()
                     self._slow_tasks_below()
                     with realtime_loop():
                         self._realtime()
@@ -206,15 +207,17 @@ class ControllerNode(Node):
             self.finish()
 
     def _slow_tasks_below(self) -> None:
-        """The slow tasks' worker threads one SCHED_FIFO priority below the 1 ms loop (when it has SCHED_FIFO):
-        a motion step never preempts a period."""
+        """The slow tasks' workers (processes or threads) one SCHED_FIFO priority below the 1 ms loop (when it
+        has SCHED_FIFO): a motion step never preempts a period."""
         try:
             if os.sched_getscheduler(0) != os.SCHED_FIFO:
                 return
             prio = os.sched_getparam(0).sched_priority
             for task in self.stack.ctx.tasks:
-                if task.thread is not None:
-                    os.sched_setscheduler(task.thread.native_id, os.SCHED_FIFO, os.sched_param(max(1, prio - 1)))
+                worker = task.thread.native_id if task.thread is not None else \
+                    task.process.pid if task.process is not None else None
+                if worker is not None:
+                    os.sched_setscheduler(worker, os.SCHED_FIFO, os.sched_param(max(1, prio - 1)))
         except (AttributeError, OSError):
             return
 

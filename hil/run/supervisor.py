@@ -151,7 +151,7 @@ class Supervisor:
                              endpoint=endpoint, time=time_mode, record=record,
                              modbus_port=0 if modbus else None,
                              watchdog_s=bench["watchdog_ms"] / 1e3, heartbeat_s=bench["heartbeat_ms"] / 1e3,
-                             frame_timeout_s=bench["frame_timeout_s"],
+                             frame_timeout_s=bench["frame_timeout_s"], motion_worker=bench["motion_worker"],
                              controller_admission="first_heartbeat" if "controller" in self.external else "announced",
                              duration_s=float(spec.duration_s or spec.trajectory.duration),
                              io_period_s=float(P["simulation"]["integration"]["io_period_s"]),
