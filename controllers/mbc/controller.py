@@ -86,8 +86,13 @@ class ActuatorOutput:
     def states(self) -> tuple[int, int, int, int]:
         return (self.uPA, self.uAT, self.uPB, self.uBT)
 
+    def __reduce__(self):
+        """Pickled by its fields in order (a motion step's result crosses to the I/O period's process)."""
+        return (ActuatorOutput, tuple(getattr(self, f) for f in _FIELDS))
+
 
 _NUMERIC = tuple(f.name for f in fields(ActuatorOutput) if not f.name.endswith("_name"))
+_FIELDS = tuple(f.name for f in fields(ActuatorOutput))
 
 
 @dataclass(frozen=True)
@@ -102,6 +107,9 @@ class MBCOutput:
 
     def __getitem__(self, name: str) -> ActuatorOutput:
         return getattr(self, name)
+
+    def __reduce__(self):
+        return (MBCOutput, (self.t, self.lift, self.tilt, self.pS_ref_line, self.Q_est_line, self.variant, self.supply))
 
     def to_record(self) -> dict:
         """Flat {name: number} for a recorder: 't', 'lift.uPA', ..., 'line.pS_ref_A', ..."""

@@ -11,6 +11,8 @@
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 
@@ -131,6 +133,18 @@ class VelocityHysteresis:
 SIGNALS = ("pS", "pT", "pA", "pB", "v")
 
 
+class SignalValues(NamedTuple):
+    """An actuator's processed signals at one instant: what a motion step reads of them (5.3.1), a plain tuple
+    that a worker process receives cheaply."""
+
+    pS: float
+    pT: float
+    pA: float
+    pB: float
+    v: float
+    F: float
+
+
 class ActuatorSignals:
     """1 ms signal processing of one actuator: low-pass of pS, pT, pA, pB, v; the load force through the NL filter
     of Appendix A, or from the low-pass pressures (mbc.filters.load_force_filter = "linear", 6.1)."""
@@ -157,6 +171,11 @@ class ActuatorSignals:
             self.F = self.filtered[2] * self.cfg.A_A - self.filtered[3] * self.cfg.A_B
         self.n += 1
         self.t = t
+
+    def values(self) -> SignalValues:
+        """The signals now, apart from later updates (a motion step's snapshot)."""
+        f = self.filtered
+        return SignalValues(float(f[0]), float(f[1]), float(f[2]), float(f[3]), float(f[4]), float(self.F))
 
     @property
     def pS(self):
