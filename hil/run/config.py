@@ -22,9 +22,9 @@ class RunConfig:
     channel: str = "hil/can0"
     time: str = "lockstep"
     record: bool = True
-    # where '/can/raw' comes from: "nodes" (lockstep default: the plant and the controller put every sample they
-    # send into their recording batches, so the recorder does not receive the 1 kHz bus) or "bus" (the recorder
-    # subscribes to the bus: realtime, and every frame of anyone, e.g. a replay being re-recorded)
+    # where '/can/raw' comes from: "nodes" (the plant and the controller put every sample they send into their
+    # recording batches, so the recorder does not receive the 1 kHz bus) or "bus" (the recorder subscribes to
+    # the bus: every frame of anyone, e.g. a process started by hand (--external) or a replay being re-recorded)
     record_can: str = "nodes"
     modbus_port: int | None = None        # the plant's Modbus TCP server (None: none; 0: a port the OS picks, the
     #                                       plant announces it on hil/service/modbus/<port>)

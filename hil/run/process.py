@@ -142,11 +142,12 @@ class Node:
 
 
 def taps_can(cfg: RunConfig) -> bool:
-    """Whether the nodes record the CAN samples they send (``RunConfig.record_can``; lockstep only: in realtime
-    the recorder takes the bus itself, with the time of reception)."""
+    """Whether the nodes record the CAN samples they send (``RunConfig.record_can``): they go with the node's
+    records of the period, and the recorder does not receive the 1 kHz bus (in realtime their log time is the
+    batch's arrival, at most a period after the bus's)."""
     if cfg.record_can not in ("nodes", "bus"):
         raise ValueError(f"record_can must be 'nodes' or 'bus', got {cfg.record_can!r}")
-    return cfg.record_can == "nodes" and cfg.time == "lockstep"
+    return cfg.record_can == "nodes"
 
 
 def node_main(role: str, make, argv=None) -> int:

@@ -149,6 +149,9 @@ class Supervisor:
         self.cfg = RunConfig(out_dir=str(self.out), scenario_path=str(self.out / "scenario.toml"),
                              scenario_text=(self.out / "scenario.toml").read_text(),
                              endpoint=endpoint, time=time_mode, record=record,
+                             # realtime with a process started by hand: the recorder takes its frames off the
+                             # bus (lockstep: the plant records what it received in its stream)
+                             record_can="bus" if self.external and time_mode == "realtime" else "nodes",
                              modbus_port=0 if modbus else None,
                              watchdog_s=bench["watchdog_ms"] / 1e3, heartbeat_s=bench["heartbeat_ms"] / 1e3,
                              frame_timeout_s=bench["frame_timeout_s"], motion_worker=bench["motion_worker"],
