@@ -28,6 +28,8 @@ class SecondOrderLowPass:
         a0 = K * K + 2.0 * zeta * wn * K + wn * wn
         self.b = np.array([wn * wn, 2.0 * wn * wn, wn * wn]) / a0
         self.a = np.array([1.0, (2.0 * wn * wn - 2.0 * K * K) / a0, (K * K - 2.0 * zeta * wn * K + wn * wn) / a0])
+        self._b = tuple(float(v) for v in self.b)
+        self._a = (float(self.a[1]), float(self.a[2]))
         self.n = n
         self.start_at_first = start_at_first
         self.z1 = np.zeros(n)
@@ -47,19 +49,39 @@ class SecondOrderLowPass:
         self.started = True
 
     def update(self, x) -> np.ndarray:
-        x = np.asarray(x, dtype=float).reshape(self.n)
         if not self.started:
+            x = np.asarray(x, dtype=float).reshape(self.n)
             if self.start_at_first:
                 self.reset(x)
                 return self.y.copy()
             self.started = True
-        b0, b1, b2 = self.b
-        _, a1, a2 = self.a
-        y = b0 * x + self.z1
-        self.z1 = b1 * x - a1 * y + self.z2
-        self.z2 = b2 * x - a2 * y
-        self.y = y
-        return y.copy()
+        # per signal in floats (the 1 ms path: 5 signals are faster as floats than as small arrays; the same
+        # IEEE operations in the same order as the vector form)
+        b0, b1, b2 = self._b
+        a1, a2 = self._a
+        xs = x if type(x) is list else np.asarray(x, dtype=float).reshape(self.n).tolist()
+        z1, z2 = self._z1, self._z2
+        y = [b0 * xi + z1i for xi, z1i in zip(xs, z1)]
+        self._z1 = [b1 * xi - a1 * yi + z2i for xi, yi, z2i in zip(xs, y, z2)]
+        self._z2 = [b2 * xi - a2 * yi for xi, yi in zip(xs, y)]
+        self.y = out = np.array(y)
+        return out
+
+    @property
+    def z1(self) -> np.ndarray:
+        return np.array(self._z1)
+
+    @z1.setter
+    def z1(self, v) -> None:
+        self._z1 = np.asarray(v, dtype=float).reshape(self.n).tolist()
+
+    @property
+    def z2(self) -> np.ndarray:
+        return np.array(self._z2)
+
+    @z2.setter
+    def z2(self, v) -> None:
+        self._z2 = np.asarray(v, dtype=float).reshape(self.n).tolist()
 
 
 class NonlinearLoadForceFilter:
@@ -162,9 +184,10 @@ class ActuatorSignals:
         self.t = float("nan")
 
     def update(self, pS, pT, pA, pB, v, t=float("nan")):
-        self.raw[:] = (pS, pT, pA, pB, v)
-        self.filtered = self.lp.update(self.raw)
-        self.F_raw = pA * self.cfg.A_A - pB * self.cfg.A_B
+        x = [float(pS), float(pT), float(pA), float(pB), float(v)]
+        self.raw[:] = x
+        self.filtered = self.lp.update(x)
+        self.F_raw = x[2] * self.cfg.A_A - x[3] * self.cfg.A_B
         if self.cfg.nl_force:
             self.F = self.nl.update(self.F_raw)
         else:
