@@ -82,11 +82,12 @@ class DHPMSController:
         self.decide_at = [(self.bdc(i) - self.decision_lead) % TWO_PI for i in range(self.n)]
         self.cmd = PortCommand()
         # each piston: (port of the stroke in progress, shaft angle where it started, 'pump'|'suck')
-        self.stroke_port = np.full(self.n, T)
-        self.stroke_kind = np.array(["pump" if i % 2 else "suck" for i in range(self.n)], dtype=object)
-        self.stroke_start = np.zeros(self.n)
-        self.deliver = np.full(self.n, T)                        # port of each piston's delivery stroke
-        self.suck = np.full(self.n, T)                           # port of its suction stroke
+        # (lists: read and written per decision in scalars)
+        self.stroke_port = [T] * self.n
+        self.stroke_kind = ["pump" if i % 2 else "suck" for i in range(self.n)]
+        self.stroke_start = [0.0] * self.n
+        self.deliver = [T] * self.n                              # port of each piston's delivery stroke
+        self.suck = [T] * self.n                                 # port of its suction stroke
         # per piston and dead centre: the ending port closes `close` before it, the next opens `open` after
         self.bdc_close = np.zeros(self.n)
         self.bdc_open = np.zeros(self.n)
@@ -230,7 +231,8 @@ class DHPMSController:
         the stroke after it as far as it is known (the same as the present one; the next decision
         rewrites it). Every edge is advanced by the valve delay. X == S keeps that valve open throughout.
         """
-        pressure = {A: p_line[0], B: p_line[0] if self.common else p_line[1], T: p_tank}
+        p_a = float(p_line[0])
+        pressure = (p_a, p_a if self.common else float(p_line[1]), float(p_tank))    # indexed by A, B, T
         bdc = self.bdc(i)
         tdc = (bdc + math.pi) % TWO_PI
         if kind == "pump":

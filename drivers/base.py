@@ -481,9 +481,9 @@ class DHPMSPortDrive:
         off = np.zeros(self.n) if off is None else np.asarray(off, dtype=float).reshape(-1)
         if not (mode.size == on.size == off.size == self.n):
             raise ValueError(f"need {self.n} modes and window angles")
-        if not np.all(np.isin(mode, (self.CLOSED, self.OPEN, self.WINDOW))):
+        if not ((mode == self.CLOSED) | (mode == self.OPEN) | (mode == self.WINDOW)).all():
             raise ValueError(f"modes must be {self.CLOSED} closed, {self.OPEN} open or {self.WINDOW} window; got {mode}")
-        if not (np.all(np.isfinite(on)) and np.all(np.isfinite(off))):
+        if not (np.isfinite(on).all() and np.isfinite(off).all()):
             raise ValueError("window angles must be finite")
         cmd = self._cmd
         cmd.dhpms_mode, cmd.dhpms_on, cmd.dhpms_off = mode.copy(), on % TWO_PI, off % TWO_PI

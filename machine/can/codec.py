@@ -362,9 +362,9 @@ class Codec:
         off = np.asarray(off, dtype=float).reshape(-1)
         if not (mode.size == on.size == off.size == N_PORT_VALVES):
             raise ValueError(f"need {N_PORT_VALVES} modes and window angles")
-        if not np.all(np.isin(mode, (0.0, 1.0, 2.0))):
+        if not ((mode == 0.0) | (mode == 1.0) | (mode == 2.0)).all():
             raise ValueError(f"modes must be 0, 1 or 2; got {mode}")
-        if not (np.all(np.isfinite(on)) and np.all(np.isfinite(off))):
+        if not (np.isfinite(on).all() and np.isfinite(off).all()):
             raise ValueError("window angles must be finite")
         m = mode.astype(np.int64)
         a_on, a_off = self.angle_code(on), self.angle_code(off)
