@@ -17,11 +17,10 @@ from __future__ import annotations
 
 import itertools
 import json
-import threading
 
 import zenoh
 
-from hil.run import topics
+from hil.live.request import Requests
 from machine import faults as F
 
 FAULT = "hil/live/fault"
@@ -88,23 +87,10 @@ class FaultService:
 
     def __init__(self, session, timeout_s: float = 2.0):
         self.timeout_s = timeout_s
-        self._ids = itertools.count(1)
-        self._waiting: dict[int, list] = {}
-        self._pub = session.declare_publisher(START, reliability=zenoh.Reliability.RELIABLE,
-                                              congestion_control=zenoh.CongestionControl.BLOCK)
-        self._sub = session.declare_subscriber(ACK, topics.callback(self._on_ack))
+        self._requests = Requests(session, session.declare_publisher(
+            START, reliability=zenoh.Reliability.RELIABLE, congestion_control=zenoh.CongestionControl.BLOCK), ACK)
         self.started: list[dict] = []
         self.refused = 0
-
-    def _on_ack(self, sample) -> None:
-        try:
-            ans = json.loads(sample.payload.to_bytes())
-        except ValueError:
-            return
-        w = self._waiting.get(ans.get("id"))
-        if w is not None:
-            w.append(ans)
-            w[0].set()
 
     def start(self, request: dict) -> dict:
         """The service call: the fault started (index, at_s, until_s), or ValueError with the reason."""
@@ -114,17 +100,10 @@ class FaultService:
         except F.FaultError as exc:
             self.refused += 1
             raise ValueError(str(exc)) from None
-        i = next(self._ids)
-        got = threading.Event()
-        self._waiting[i] = [got]
-        try:
-            self._pub.put(json.dumps({"id": i, "fault": text, "duration_s": duration}))
-            if not got.wait(self.timeout_s):
-                self.refused += 1
-                raise ValueError(f"the plant did not answer within {self.timeout_s:g} s")
-            ans = self._waiting[i][1]
-        finally:
-            self._waiting.pop(i, None)
+        ans = self._requests.ask({"fault": text, "duration_s": duration}, self.timeout_s)
+        if ans is None:
+            self.refused += 1
+            raise ValueError(f"the plant did not answer within {self.timeout_s:g} s")
         if not ans.get("ok"):
             self.refused += 1
             raise ValueError(ans.get("reason") or "refused")

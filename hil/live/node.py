@@ -16,12 +16,10 @@ from __future__ import annotations
 
 import json
 import pathlib
-import signal
 import sys
 import tempfile
 import threading
 import time
-import traceback
 from collections import Counter
 
 from hil import scenario as scn_mod
@@ -33,7 +31,7 @@ from hil.live.server import LiveServer, schema_of
 from hil.live.steer import ParamBridge
 from hil.run import topics
 from hil.run.config import RunConfig, cpu_seconds, write_result
-from hil.run.process import die_with_supervisor
+from hil.run.process import cooperative_main
 from machine import params
 from recordings import channels as C
 from recordings import scene as boom_scene
@@ -168,33 +166,13 @@ class LiveNode:
             self.session.close()
 
 
+def _stop(node: "LiveNode") -> None:
+    node.stop.set()
+    node.fifo.wake()
+
+
 def main(argv=None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    if len(argv) != 1:
-        print("usage: python -m hil.live.node DIR/run.json", file=sys.stderr)
-        return 2
-    die_with_supervisor()
-    cfg = RunConfig.load(argv[0])
-    try:
-        node = LiveNode(cfg)
-    except Exception as exc:
-        traceback.print_exc()
-        print(f"live: {type(exc).__name__}: {exc}", file=sys.stderr)
-        return 1
-
-    def stop(signum, frame):
-        node.stop.set()
-        node.fifo.wake()
-
-    for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
-        signal.signal(sig, stop)
-    try:
-        node.run()
-    except Exception as exc:
-        traceback.print_exc()
-        print(f"live: {type(exc).__name__}: {exc}", file=sys.stderr)
-        return 1
-    return 0
+    return cooperative_main("live", LiveNode, _stop, argv)
 
 
 if __name__ == "__main__":

@@ -18,13 +18,13 @@ parameter's range) changes nothing and is answered with the reason.
 from __future__ import annotations
 
 import dataclasses
-import itertools
 import json
 import threading
 
 import zenoh
 
 from controllers.base import ControllerError, Param
+from hil.live.request import Requests
 from hil.run import topics
 
 PARAM = "hil/live/param"
@@ -99,11 +99,8 @@ class ParamBridge:
     def __init__(self, session, timeout_s: float = 2.0):
         self.session, self.timeout_s = session, timeout_s
         self._decl: dict[str, dict] = {}
-        self._ids = itertools.count(1)
-        self._waiting: dict[int, tuple[threading.Event, list]] = {}
-        self._pub = session.declare_publisher(SET, reliability=zenoh.Reliability.RELIABLE,
-                                              congestion_control=zenoh.CongestionControl.BLOCK)
-        self._sub = session.declare_subscriber(ACK, topics.callback(self._on_ack))
+        self._requests = Requests(session, session.declare_publisher(
+            SET, reliability=zenoh.Reliability.RELIABLE, congestion_control=zenoh.CongestionControl.BLOCK), ACK)
         self.sets = self.refused = 0
         self.answered = False
 
@@ -125,16 +122,6 @@ class ParamBridge:
     def values(self) -> dict:
         return {n: d["value"] for n, d in self._decl.items()}
 
-    def _on_ack(self, sample) -> None:
-        try:
-            ans = json.loads(sample.payload.to_bytes())
-        except ValueError:
-            return
-        w = self._waiting.get(ans.get("id"))
-        if w is not None:
-            w[1].append(ans)
-            w[0].set()
-
     def set(self, name: str, value) -> tuple[bool, object, str]:
         """(applied, the value it has now, the reason of a refusal)."""
         if not self._decl:
@@ -150,17 +137,10 @@ class ParamBridge:
         except ValueError as exc:
             self.refused += 1
             return False, d["value"], f"{name}: {exc}"
-        i = next(self._ids)
-        got = threading.Event()
-        self._waiting[i] = (got, [])
-        try:
-            self._pub.put(json.dumps({"id": i, "name": name, "value": value}))
-            if not got.wait(self.timeout_s):
-                self.refused += 1
-                return False, d["value"], f"{name}: the controller did not answer within {self.timeout_s:g} s"
-            ans = self._waiting[i][1][0]
-        finally:
-            self._waiting.pop(i, None)
+        ans = self._requests.ask({"name": name, "value": value}, self.timeout_s)
+        if ans is None:
+            self.refused += 1
+            return False, d["value"], f"{name}: the controller did not answer within {self.timeout_s:g} s"
         if not ans.get("ok"):
             self.refused += 1
             return False, d["value"], ans.get("reason", "refused")

@@ -150,6 +150,47 @@ def taps_can(cfg: RunConfig) -> bool:
     return cfg.record_can == "nodes"
 
 
+def _run(role: str, node) -> None:
+    """``node.run()``; with ``HIL_PROFILE_DIR=DIR`` (developers) under cProfile, written to DIR/<role>.prof."""
+    prof_dir = os.environ.get("HIL_PROFILE_DIR")
+    if not prof_dir:
+        node.run()
+        return
+    prof = cProfile.Profile()
+    try:
+        prof.runcall(node.run)
+    finally:
+        prof.dump_stats(os.path.join(prof_dir, f"{role}.prof"))
+
+
+def cooperative_main(role: str, make, stop, argv=None) -> int:
+    """``python -m <module> DIR/run.json`` of a node that ends its own loop (the recorder, the live server):
+    SIGTERM, SIGINT and SIGHUP call ``stop(node)``, and ``node.run()`` returns once it has closed what it
+    writes. 0 done, 1 failed (the reason on the last stderr line), 2 bad usage. ``HIL_PROFILE_DIR=DIR``
+    writes a cProfile of the loop to DIR/<role>.prof."""
+    argv = sys.argv[1:] if argv is None else argv
+    if len(argv) != 1:
+        print(f"usage: python -m {make.__module__} DIR/run.json", file=sys.stderr)
+        return 2
+    die_with_supervisor()
+    cfg = RunConfig.load(argv[0])
+    try:
+        node = make(cfg)
+    except Exception as exc:
+        traceback.print_exc()
+        print(f"{role}: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
+    for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+        signal.signal(sig, lambda signum, frame: stop(node))
+    try:
+        _run(role, node)
+    except Exception as exc:
+        traceback.print_exc()
+        print(f"{role}: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
 def node_main(role: str, make, argv=None) -> int:
     """``python -m hil.run.<role> DIR/run.json``: 0 done, 1 failed (the reason on the last stderr line),
     2 bad usage, 130 stopped by a signal (the supervisor's SIGTERM, or its death). ``HIL_PROFILE_DIR=DIR`` writes a cProfile of the run to
@@ -164,16 +205,7 @@ def node_main(role: str, make, argv=None) -> int:
     cfg = RunConfig.load(argv[0])
     try:
         node = make(cfg)
-        prof_dir = os.environ.get("HIL_PROFILE_DIR")
-        if prof_dir:                                     # developers: cProfile of the node's loop
-
-            prof = cProfile.Profile()
-            try:
-                prof.runcall(node.run)
-            finally:
-                prof.dump_stats(os.path.join(prof_dir, f"{role}.prof"))
-        else:
-            node.run()
+        _run(role, node)
     except Stop as exc:
         print(f"{role}: stopped by {exc}", file=sys.stderr)
         return 130

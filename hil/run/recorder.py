@@ -25,16 +25,11 @@ ends the recording after the samples already received are written, with DIR/summ
 from __future__ import annotations
 
 import collections
-import cProfile
 import json
-import os
 import pathlib
-import signal
 import struct
-import sys
 import threading
 import time
-import traceback
 from collections import Counter
 
 from hil import scenario as scn_mod
@@ -43,7 +38,7 @@ from hil.can.fifo import SampleFifo
 from hil.can.zenoh_bus import unpack_frames
 from hil.run import topics
 from hil.run.config import RunConfig, write_result
-from hil.run.process import die_with_supervisor, taps_can
+from hil.run.process import cooperative_main, taps_can
 from machine import params
 from machine.can.catalogue import CATALOGUE_PATH, FRAMES
 from machine.can.codec import default_codec
@@ -364,39 +359,7 @@ def _machine_and_load(cfg: RunConfig) -> tuple[dict, float]:
 
 
 def main(argv=None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    if len(argv) != 1:
-        print("usage: python -m hil.run.recorder DIR/run.json", file=sys.stderr)
-        return 2
-    die_with_supervisor()
-    cfg = RunConfig.load(argv[0])
-    try:
-        node = RecorderNode(cfg)
-    except Exception as exc:
-        traceback.print_exc()
-        print(f"recorder: {type(exc).__name__}: {exc}", file=sys.stderr)
-        return 1
-
-    def stop(signum, frame):
-        node.stop.set()
-
-    for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
-        signal.signal(sig, stop)
-    prof_dir = os.environ.get("HIL_PROFILE_DIR")       # developers: cProfile of the writer loop (hil.run.process)
-    try:
-        if prof_dir:
-            prof = cProfile.Profile()
-            try:
-                prof.runcall(node.run)
-            finally:
-                prof.dump_stats(os.path.join(prof_dir, "recorder.prof"))
-        else:
-            node.run()
-    except Exception as exc:
-        traceback.print_exc()
-        print(f"recorder: {type(exc).__name__}: {exc}", file=sys.stderr)
-        return 1
-    return 0
+    return cooperative_main("recorder", RecorderNode, lambda node: node.stop.set(), argv)
 
 
 if __name__ == "__main__":
