@@ -244,7 +244,8 @@ def test_replay_is_served_live(live_run):
 
 def test_fault_started_from_the_client_in_a_realtime_run(tmp_path):
     """A realtime run: the client's fault service starts a load change now (recorded as the plant's fault_start,
-    its mass in the plant from then on); a bus fault and a bad parameter are refused with the reason."""
+    its mass in the plant from then on, and in the run's faults table); a bus fault and a bad parameter are
+    refused with the reason."""
     port = _free_port()
     out = tmp_path / "run"
     sup = Supervisor(scenario.load("circle", ["run.duration_s=4"]), out, realtime=True, modbus=False,
@@ -274,6 +275,9 @@ def test_fault_started_from_the_client_in_a_realtime_run(tmp_path):
     assert ev["fault_end"]["t_s"] == pytest.approx(ans["until_s"], abs=2e-3)
     assert done["summary"]["live"]["faults_started"][0]["index"] == ans["index"]
     assert done["summary"]["live"]["fault_refusals"] == 2
+    row, = [f for f in done["summary"]["faults"] if f["index"] == ans["index"]]       # in the run's faults table
+    assert row["kind"] == "load_change" and row["started_by"] == "live"
+    assert row["started_s"] == pytest.approx(ans["at_s"], abs=2e-3) and row["ended_s"] == pytest.approx(ans["until_s"], abs=2e-3)
 
 
 def test_live_port_taken_is_refused_before_the_run(tmp_path):

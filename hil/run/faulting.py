@@ -100,12 +100,15 @@ def tracking_effects(faults, log: dict, dt: float) -> list[dict]:
     return out
 
 
-def merge(faults, plant_rows, controller_rows, netem_stats) -> list[dict]:
-    """summary.json 'faults': one row per fault with what it did."""
+def merge(faults, plant_rows, controller_rows, netem_stats, live_started=()) -> list[dict]:
+    """summary.json 'faults': one row per fault with what it did: the scenario's, then those started during the
+    run from a live client (``live_started``: the plant's rows of them, "started_by": "live")."""
     by = {}
     for f in faults:
         by[f.index] = {"index": f.index, "kind": f.kind, "target": f.target, "at_s": f.at_s, "until_s": f.until_s,
                        "where": f.where, "params": dict(f.params)}
+    for r in live_started or []:
+        by.setdefault(r["index"], {**r, "where": "plant", "started_by": "live"})
     for rows in (plant_rows, controller_rows, netem_stats):
         for r in rows or []:
             if r.get("index") in by:

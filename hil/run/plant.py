@@ -402,6 +402,7 @@ class PlantNode(Node):
                        "overruns": tm["overruns"]},
             "events": self.events,
             "fault_windows": self.windows.finish(self.truth.relief_events, self.cb.watchdog_trips),
+            "live_faults": self.live_faults.started if self.live_faults is not None else [],
             "netem": self.cb.tx_filter.stats() if self.cb.tx_filter is not None else [],
             "controller": {**self.controller_info,
                            **({"frames": dict(self.controller_frames)} if self.foreign_controller else {})},

@@ -359,7 +359,8 @@ class Supervisor:
         if foreign is not None:
             tracking = plant.get("tracking_truth", {})
         faults = faulting.merge(faulting.scenario_faults(self.scn), plant.get("fault_windows"),
-                                ctl.get("fault_effects"), (plant.get("netem") or []) + (ctl.get("netem") or []))
+                                ctl.get("fault_effects"), (plant.get("netem") or []) + (ctl.get("netem") or []),
+                                plant.get("live_faults"))
         return {
             "status": "stopped" if stopped else ("ok" if failure is None else "failed"),
             "failure": failure,
