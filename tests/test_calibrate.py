@@ -183,3 +183,18 @@ def test_every_run_names_every_open_parameter_value(linear_problem):
     file_value = params.load()["dhpms"]["losses"]["friction_torque_Nm"]
     sets = Bench(cal, linear_problem / "out", quiet=True).sets({FRICTION: file_value, PRESSURE: 0.08})
     assert f"params.{FRICTION}={file_value!r}" in sets and f"params.{PRESSURE}=0.08" in sets
+
+
+def test_parity_plot_shows_every_case_of_both_sets_by_system(tmp_path):
+    from matplotlib.image import imread
+
+    from hil.calibrate import plot
+
+    cal = calfile.load("thesis")
+    fit, val = sorted(cal.fit_cases()), sorted(cal.validation_cases())
+    figures = {c: {f: v * 1.1 for f, v in cal.measured[c].items()} for c in fit + val}    # the bench 10 % high
+    assert plot.system_of(cal, ("fast", "cw", "0", "proportional", "common")) == "prop_1pS"
+    assert {plot.system_of(cal, c) for c in fit} == {"prop_1pS", "prop_2pS", "dvs_1pS", "dvs_2pS"}
+    png = plot.parity_plot(tmp_path / "p.png", cal, figures, fit, val, "test")
+    img = imread(png)
+    assert img.shape[1] > 2 * img.shape[0] and img.std() > 0.05      # three panels side by side, drawn on

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.calibrate import calfile, report
+from hil.calibrate import calfile, plot, report
 from hil.calibrate import fit as fit_mod
 from hil.campaign import executors, spec
 
@@ -99,6 +99,7 @@ def command(a) -> int:
     lines += report.residual_markdown(cal, final, fit_cases, val_cases)
     text = "\n".join(lines) + "\n"
     (out / "calibration.md").write_text(text, encoding="utf-8")
+    plot.parity_plot(out / "calibration.png", cal, final, fit_cases, val_cases, f"{cal.name}: bench against measured")
     print(text)
     if a.fidelity:
         write_fidelity(Path(a.fidelity), cmd, cal, result, values, final, fit_cases, val_cases, sim, how)
@@ -118,6 +119,9 @@ def write_fidelity(path: Path, cmd: str, cal, result, values, figures, fit_cases
                  f"{report.rms(fe, f):.1f} %" for f in cal.shown) + " |",
              f"| validation: {report._sel(cal.validate)} | {len(val_cases)} | " + " | ".join(
                  f"{report.rms(ve, f):.1f} %" for f in cal.shown) + " |"]
+    image = plot.parity_plot(path.with_suffix(".png"), cal, figures, fit_cases, val_cases,
+                             "bench against measured per case: fit set (circles), validation set (triangles)")
+    lines += ["", f"![bench against measured per case, the ±5 % band]({image.name})"]
     lines += report.savings_markdown(cal, figures, sim)
     lines += ["", "## Fitted parameters", ""] + report.fit_markdown(cal, result, values)
     lines += ["", "## Per system: mean errors and the losses upstream of the valves"]
