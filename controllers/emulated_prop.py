@@ -16,10 +16,11 @@ pressure compensator that holds ``compensator_dp`` over the meter-in notch (PA e
 retracting), so the flow of a row depends only on the row: the rows are ordered by Kv1 dp^x1 of the
 Appendix B valves at that dp (nominal direction, no choking: the compensator sets the dp, not the
 absolute level). The tank notches use the set the tank-line rule picks (supply.toml [tank]).
+The supply reference is load-sensing: the inflow chamber pressure + the compensator dp (1, Fig. 2: the
+highest load pressure plus the offset that keeps the dp over the main spools; 3, Fig. 17: the compensator
+of that actuator fully open), clipped to [supply_min, supply_max], standby when both inlets are closed.
 Choices of the project (mbc.toml [emulated_prop]): u = floor(K e) (Simulink's default integer rounding;
-|e| < 1/K keeps a notch closed); the supply reference is load-sensing, inflow-chamber pressure +
-compensator dp + ls_margin, clipped to [supply_min, supply_max] (standby when both inlets are closed);
-the flow estimate is the meter-in row's flow at the compensator dp.
+|e| < 1/K keeps a notch closed); the flow estimate is the meter-in row's flow at the compensator dp.
 """
 
 from __future__ import annotations
@@ -105,7 +106,6 @@ class EmulatedPropController:
             raise ValueError("mbc.emulated_prop.rounding must be 'floor' or 'round'")
         self._round = math.floor if e["rounding"] == "floor" else (lambda z: math.floor(z + 0.5))
         self.dp = float(e["compensator_dp_Pa"])
-        self.ls_margin = float(e["ls_margin_Pa"])
         self.pS_min, self.pS_max = pr["supply_min_Pa"], pr["supply_max_Pa"]
         self.pS_standby = pr["supply_standby_Pa"]
         self.gains = {a: np.array([e[f"{a}_K_{d}"] for d in DFCUS], dtype=float) for a in ACTUATORS}
@@ -148,7 +148,7 @@ class EmulatedPropController:
         if p_load is None:
             pS_ref = self.pS_standby
         else:
-            pS_ref = min(max(p_load + self.dp + self.ls_margin, self.pS_min), self.pS_max)
+            pS_ref = min(max(p_load + self.dp, self.pS_min), self.pS_max)
         return EmulatedPropActuatorOutput(*u, *c, e, pS_ref, q)
 
     def step(self, x_ref, x, t: float = float("nan")) -> EmulatedPropOutput:

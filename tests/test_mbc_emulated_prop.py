@@ -79,16 +79,26 @@ def test_full_error_saturates_all_open():
 
 
 def test_ls_supply_reference_and_flow_estimate():
+    """The LS supply reference is the inflow chamber pressure plus the compensator dp and no more (1, Fig. 2:
+    "the supply pressure being the highest load pressure plus a certain offset", the offset that keeps the dp
+    over the main spools; 3, Fig. 17: the compensator "is fully open (= no throttle) if the pressure level is
+    correctly set for the actuator"): on its own line the inflow notch sees the compensator's dp unthrottled."""
     c = EmulatedPropController(P, supply="common")
     pr = P["mbc"]["pressure"]
     c.process([(5e6, 0.0, 6e6, 2e6, 0.0), (5e6, 0.0, 3e6, 4e6, 0.0)], 0.0)
     o = c.step((0.45, 0.25), (0.4, 0.3))  # lift extends (inflow A), tilt retracts (inflow B)
-    dp, margin = E["compensator_dp_Pa"], E["ls_margin_Pa"]
-    assert o.lift.pS_ref == pytest.approx(6e6 + dp + margin)
-    assert o.tilt.pS_ref == pytest.approx(4e6 + dp + margin)
+    dp = E["compensator_dp_Pa"]
+    assert o.lift.pS_ref == pytest.approx(6e6 + dp)
+    assert o.tilt.pS_ref == pytest.approx(4e6 + dp)
     assert o.pS_ref_line == (o.lift.pS_ref, o.lift.pS_ref)  # highest wins on one line
     order, q = ordered("lift", "PA")
     assert o.lift.Q_est == pytest.approx(q[order[o.lift.cPA]], rel=1e-12)
     assert o.Q_est_line == (pytest.approx(o.lift.Q_est + o.tilt.Q_est), 0.0)
     o = c.step((0.4, 0.3), (0.4, 0.3))  # no error: closed, standby
     assert o.lift.states == (0, 0, 0, 0) and o.lift.pS_ref == pr["supply_standby_Pa"]
+    c = EmulatedPropController(P, supply="independent")
+    c.process([(5e6, 0.0, 12.5e6, 2e6, 0.0), (5e6, 0.0, 0.2e6, 0.1e6, 0.0)], 0.0)
+    o = c.step((0.45, 0.35), (0.4, 0.3))  # both extend: a load near the limit, a light one near the floor
+    assert o.lift.pS_ref == pytest.approx(min(12.5e6 + dp, pr["supply_max_Pa"]))
+    assert o.tilt.pS_ref == pytest.approx(max(0.2e6 + dp, pr["supply_min_Pa"]))
+    assert o.pS_ref_line == (o.lift.pS_ref, o.tilt.pS_ref)
