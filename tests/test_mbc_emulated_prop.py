@@ -102,3 +102,33 @@ def test_ls_supply_reference_and_flow_estimate():
     assert o.lift.pS_ref == pytest.approx(min(12.5e6 + dp, pr["supply_max_Pa"]))
     assert o.tilt.pS_ref == pytest.approx(max(0.2e6 + dp, pr["supply_min_Pa"]))
     assert o.pS_ref_line == (o.lift.pS_ref, o.tilt.pS_ref)
+
+
+def test_circle_tracking_is_the_lag_of_eq9():
+    """Eq. 9 has no velocity feedforward: to move at v the inflow notch needs the row r whose flow (at the
+    compensator dp) is v * A_inflow, which it gets only at the error r/K. The circle's largest error (medium
+    circle, 100 kg, 2 pS) therefore lies below that ramp lag at the reference's peak velocity (+1 row for
+    the truncation), and close to it (the reference's velocity varies, so the loop never quite settles on a
+    ramp): tens of millimetres with Table 5's gains, by hand from the flow-ordered table."""
+    from hil.lockstep import ClosedLoop, RunSpec
+    from hil.stack import trajectory_of
+
+    spec = RunSpec(controller="emulated_prop", supply="independent", load_kg=100.0, speed="medium", hold_s=0.5)
+    r = ClosedLoop(spec, P).run()
+    traj = trajectory_of(spec, P)
+    t = np.arange(0.0, traj.duration, 1e-3)
+    x_ref = np.array([traj(ti) for ti in t])
+    v_ref = np.gradient(x_ref, 1e-3, axis=0)
+    c = EmulatedPropController(P)
+    cyl = P["cylinders"]["common"]
+    A_A = math.pi * cyl["bore_m"] ** 2 / 4
+    A_B = A_A - math.pi * cyl["rod_m"] ** 2 / 4
+    for a, act in enumerate(("lift", "tilt")):
+        _, flows = c.tables[act]
+        K = c.gains[act]
+        e = r.log["x_ref"][:, a] - r.log["x"][:, a]
+        for notch, v, area, e_max in ((0, v_ref[:, a].max(), A_A, e.max()), (2, -v_ref[:, a].min(), A_B, -e.min())):
+            row = int(np.searchsorted(flows[notch], v * area))
+            lag = row / K[notch]
+            assert 0.02 < lag < 0.3, (act, notch, lag)
+            assert 0.6 * lag < e_max <= (row + 1) / K[notch], (act, notch, e_max, lag)
