@@ -183,3 +183,39 @@ def test_every_run_names_every_open_parameter_value(linear_problem):
     file_value = params.load()["dhpms"]["losses"]["friction_torque_Nm"]
     sets = Bench(cal, linear_problem / "out", quiet=True).sets({FRICTION: file_value, PRESSURE: 0.08})
     assert f"params.{FRICTION}={file_value!r}" in sets and f"params.{PRESSURE}=0.08" in sets
+
+
+def test_builtin_prop_calibration_fits_the_proportional_cells_cw_and_validates_ccw():
+    cal = calfile.load("thesis-prop")
+    fit, val = cal.fit_cases(), cal.validation_cases()
+    assert len(fit) == len(val) == 18                  # 3 speeds x 3 loads x 1 pS / 2 pS, per direction
+    ic, idir = cal.cases.index("system.controller"), cal.cases.index("trajectory.direction")
+    assert {c[ic] for c in fit + val} == {"proportional"}
+    assert {c[idir] for c in fit} == {"cw"} and {c[idir] for c in val} == {"ccw"}
+    assert cal.figures == ("E_IN",)
+    for p in cal.parameters:                           # every bound within the key's declared range
+        lo, hi, what = params.range_of(p.key)
+        assert what == "its declared range" and lo <= p.lo < p.hi <= hi
+    bounds = {p.key: (p.lo, p.hi) for p in cal.parameters}
+    # the LS margin's least value leaves the compensator its largest setting plus 0.8 MPa (hoses, DHPMS ripple)
+    assert bounds["control.proportional.ls_margin_Pa"][0] >= bounds["proportional.compensator.dp_set_Pa"][1] + 0.8e6
+
+
+def test_load_sensitivity_is_the_mean_heavy_minus_light_difference_per_system():
+    from hil.calibrate import report
+
+    cases = [(s, d, m, "proportional", "common") for s in ("fast",) for d in ("cw", "ccw") for m in ("0", "200")]
+    cases.append(("slow", "cw", "0", "proportional", "common"))          # no 200 kg partner: left out
+    measured = {c: {"E_IN": e_in, "E_PM": e_pm} for c, e_in, e_pm in
+                zip(cases, (10.0, 14.0, 12.0, 14.0, 11.0), (20.0, 26.0, 22.0, 26.0, 21.0))}
+    bench = {c: {"E_IN": e_in, "E_PM": e_pm} for c, e_in, e_pm in
+             zip(cases, (9.0, 15.0, 11.0, 15.0, 99.0), (18.0, 28.0, 20.0, 26.0, 99.0))}
+    cal = calfile.Calibration("t", "t", "", "c", "m", measured, ("E_IN",), "measured", calfile.DEFAULT_CASES,
+                              {}, {}, [])
+    sens = report.load_sensitivity(cal, bench, cases)
+    s = sens["prop_1pS"]
+    assert s["loads"] == ("0", "200") and s["pairs"] == 2
+    assert s["E_IN"] == pytest.approx(((15 - 9 + 15 - 11) / 2, (14 - 10 + 14 - 12) / 2))     # (5, 3)
+    assert s["E_PM"] == pytest.approx(((28 - 18 + 26 - 20) / 2, (26 - 20 + 26 - 22) / 2))   # (8, 5)
+    text = "\n".join(report.load_sensitivity_markdown(cal, bench, cases))
+    assert "| prop_1pS | 2 | 5.00 / 3.00 | 1.67 | 8.00 / 5.00 | 1.60 |" in text

@@ -122,6 +122,7 @@ def write_fidelity(path: Path, cmd: str, cal, result, values, figures, fit_cases
     lines += ["", "## Fitted parameters", ""] + report.fit_markdown(cal, result, values)
     lines += ["", "## Per system: mean errors and the losses upstream of the valves"]
     lines += report.by_system(cal, figures, fit_cases + val_cases)
+    lines += report.load_sensitivity_markdown(cal, figures, fit_cases + val_cases)
     lines += ["", "## Per cell"] + report.residual_markdown(cal, figures, fit_cases, val_cases)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")

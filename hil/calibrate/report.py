@@ -155,3 +155,54 @@ def by_system(cal: Calibration, figures: dict, cases: list) -> list[str]:
                      f"{np.mean([x['E_IN'] for x in e.values()]):+.1f} % | {dl:.2f} / {dm:.2f} | "
                      f"{100 * ratio(figures, cs):.0f} % / {100 * ratio(cal.measured, cs):.0f} % |")
     return lines
+
+
+def load_sensitivity(cal: Calibration, figures: dict, cases: list) -> dict[str, dict]:
+    """Per system: the mean over speeds and directions of E(heaviest load) - E(lightest load) [kJ] for E_IN and
+    E_PM, bench and measured: how fast the energies grow with the load (the boom geometry's load pressure per
+    kg, 7.3). A case counts where the same speed and direction has both loads. Returns per system
+    ``{"loads": (light, heavy), "pairs": n, "E_IN": (bench, measured), "E_PM": (bench, measured)}``."""
+    need = ("load.mass_kg", "system.controller", "system.supply")
+    if not all(k in cal.cases for k in need) or not {"E_IN", "E_PM"} <= set(cal.shown):
+        return {}
+    systems = {v: k for k, v in TABLE7_SYSTEMS.items()}
+    il, ic, isup = (cal.cases.index(k) for k in need)
+    loads = sorted({c[il] for c in cases}, key=float)
+    if len(loads) < 2:
+        return {}
+    light, heavy = loads[0], loads[-1]
+    by_case = set(cases)
+    diffs: dict[str, list] = {}
+    for c in cases:
+        if c[il] != light:
+            continue
+        h = c[:il] + (heavy,) + c[il + 1:]
+        if h not in by_case:
+            continue
+        s = systems.get((c[ic], c[isup]), f"{c[ic]} {c[isup]}")
+        diffs.setdefault(s, []).append({f: (figures[h][f] - figures[c][f], cal.measured[h][f] - cal.measured[c][f])
+                                        for f in ("E_IN", "E_PM")})
+    return {s: {"loads": (light, heavy), "pairs": len(ds),
+                **{f: (float(np.mean([d[f][0] for d in ds])), float(np.mean([d[f][1] for d in ds])))
+                   for f in ("E_IN", "E_PM")}} for s, ds in diffs.items()}
+
+
+def load_sensitivity_markdown(cal: Calibration, figures: dict, cases: list) -> list[str]:
+    """The table of ``load_sensitivity``: the differences bench / measured and their ratio."""
+    sens = load_sensitivity(cal, figures, cases)
+    if not sens:
+        return []
+    light, heavy = next(iter(sens.values()))["loads"]
+    lines = ["", "## Load sensitivity per system", "", (f"Mean over the speeds and directions of E({heavy} kg) - E({light} kg): how fast the energies grow "
+                  f"with the load on the bench and in the thesis's measurements (the boom geometry's load pressure "
+                  f"per kg; the valves' and the DHPMS's settings add to every load alike)."), "",
+             (f"| system | pairs | E_IN({heavy} kg) - E_IN({light} kg) bench / measured [kJ] | bench / measured | "
+              f"E_PM({heavy} kg) - E_PM({light} kg) bench / measured [kJ] | bench / measured |"),
+             "|---|---|---|---|---|---|"]
+    for s, v in sens.items():
+        cells = []
+        for f in ("E_IN", "E_PM"):
+            b, m = v[f]
+            cells.append(f"{b:.2f} / {m:.2f} | {b / m:.2f}" if m != 0 else f"{b:.2f} / {m:.2f} | -")
+        lines.append(f"| {s} | {v['pairs']} | " + " | ".join(cells) + " |")
+    return lines
