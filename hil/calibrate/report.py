@@ -193,9 +193,12 @@ def load_sensitivity_markdown(cal: Calibration, figures: dict, cases: list) -> l
     if not sens:
         return []
     light, heavy = next(iter(sens.values()))["loads"]
-    lines = ["", "## Load sensitivity per system", "", (f"Mean over the speeds and directions of E({heavy} kg) - E({light} kg): how fast the energies grow "
-                  f"with the load on the bench and in the thesis's measurements (the boom geometry's load pressure "
-                  f"per kg; the valves' and the DHPMS's settings add to every load alike)."), "",
+    lines = ["", "## Load sensitivity per system", "",
+             (f"Mean over the speeds and directions of E({heavy} kg) - E({light} kg): how fast the energies grow "
+              f"with the load on the bench and in the thesis's measurements. E_IN's follows the load pressure per "
+              f"kg (the boom geometry) and how each valve system meets it; the proportional valves' LS margin "
+              f"and compensator setting add to every load alike (hil/calibrations/thesis-prop.toml), the DHPMS's "
+              f"pressure-dependent friction adds to E_PM's."), "",
              (f"| system | pairs | E_IN({heavy} kg) - E_IN({light} kg) bench / measured [kJ] | bench / measured | "
               f"E_PM({heavy} kg) - E_PM({light} kg) bench / measured [kJ] | bench / measured |"),
              "|---|---|---|---|---|---|"]
