@@ -38,7 +38,8 @@ class Kinematics:
 
 @dataclass
 class Circle:
-    """Circular tip path at constant peripheral velocity (6.1.9), CW or CCW, starting at start_angle."""
+    """Circular tip path at constant peripheral velocity (6.1.9), the thesis's CW or CCW (7.3; in the tip frame
+    the senses machine/data/boom.toml [circle] thesis_cw_sense gives), starting at start_angle."""
 
     kin: Kinematics
     centre: tuple[float, float]
@@ -48,6 +49,7 @@ class Circle:
     start_angle: float = 0.0
     hold_before: float = 1.0
     hold_after: float = 1.0
+    sense: float = -1.0           # the tip frame's sense of the thesis's CW: -1 clockwise, +1 counter-clockwise
 
     @classmethod
     def from_params(cls, P: dict, speed: str = "medium", direction: str = "cw", period: float | None = None,
@@ -57,8 +59,11 @@ class Circle:
         if direction not in DIRECTIONS:
             raise ValueError(f"trajectory.direction must be one of {', '.join(DIRECTIONS)}; got {direction!r}")
         c = P["boom"]["circle"]
+        senses = {"cw": -1.0, "ccw": 1.0}
+        if c["thesis_cw_sense"] not in senses:
+            raise ValueError(f"boom.circle.thesis_cw_sense must be 'cw' or 'ccw'; got {c['thesis_cw_sense']!r}")
         return cls(Kinematics(P), tuple(c["centre_m"]), c["radius_m"], period or c[f"{speed}_period_s"], direction,
-                   math.radians(c["start_angle_deg"]), hold_before, hold_after)
+                   math.radians(c["start_angle_deg"]), hold_before, hold_after, senses[c["thesis_cw_sense"]])
 
     @property
     def duration(self) -> float:
@@ -66,7 +71,7 @@ class Circle:
 
     def tip(self, t: float) -> tuple[float, float]:
         s = min(max(t - self.hold_before, 0.0), self.period) / self.period
-        sign = -1.0 if self.direction == "cw" else 1.0
+        sign = self.sense if self.direction == "cw" else -self.sense
         a = self.start_angle + sign * 2.0 * math.pi * s
         return self.centre[0] + self.radius * math.cos(a), self.centre[1] + self.radius * math.sin(a)
 

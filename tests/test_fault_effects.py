@@ -24,7 +24,7 @@ MOVING = 1.0                     # the reference starts moving after the 1 s hol
 
 
 @functools.lru_cache(maxsize=None)
-def run(faults: tuple[str, ...] = (), direction: str = "cw", duration: float = 4.0):
+def run(faults: tuple[str, ...] = (), direction: str = "ccw", duration: float = 4.0):
     scn = S.load("circle", ["load.mass_kg=100", f"run.duration_s={duration}", f'trajectory.direction="{direction}"'])
     loop = ClosedLoop(scn.run_spec(P), P, faults=[F.parse_cli(f, i) for i, f in enumerate(faults)])
     return loop, loop.run()
@@ -54,10 +54,10 @@ def test_a_stuck_open_at_valve_costs_the_chamber_pressure_and_energy():
     window = after(healthy, 1.5)
     assert stuck.log["pA"][window, 0].mean() < healthy.log["pA"][window, 0].mean() - 0.1e6
     assert stuck.energy["E_PM"] > healthy.energy["E_PM"]
-    # CCW the tilt's A chamber is supplied while it moves: with AT.5 open the cross-flow P->A->T at supply
+    # CW the tilt's A chamber is supplied while it moves: with AT.5 open the cross-flow P->A->T at supply
     # pressure costs a large part of the DHPMS's work, and the tilt loses its track
-    _, healthy_ccw = run(direction="ccw")
-    _, tilt = run(("valve_stuck_open:tilt.AT.5@1",), "ccw")
+    _, healthy_ccw = run(direction="cw")
+    _, tilt = run(("valve_stuck_open:tilt.AT.5@1",), "cw")
     assert tilt.energy["E_PM"] > 1.3 * healthy_ccw.energy["E_PM"]
     assert tilt.energy["E_IN"] > 1.5 * healthy_ccw.energy["E_IN"]          # the extra work leaves through the line
     assert tilt.tracking()["tilt_rms_mm"] > 2 * healthy_ccw.tracking()["tilt_rms_mm"]

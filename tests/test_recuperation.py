@@ -22,9 +22,9 @@ from machine import params
 
 P = params.load()
 PPR = MBC_ORIG.number("PPr")
-# 200 kg (the heaviest load of Table 7) on the medium CCW circle: the tilt starts retracting under the
+# 200 kg (the heaviest load of Table 7) on the medium CW circle: the tilt starts retracting under the
 # compression of plant_rt/boom_design.py's constraint 6
-CASE = dict(load_kg=200.0, speed="medium", direction="ccw", hold_s=0.5)
+CASE = dict(load_kg=200.0, speed="medium", direction="cw", hold_s=0.5)
 
 
 def run_with_plant_accounts(spec):
