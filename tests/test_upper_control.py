@@ -57,7 +57,7 @@ def test_feedforward_follows_a_ramp_with_gain_0p6():
     assert v[-1] == pytest.approx(0.6 * 0.05)
 
 
-def test_circle_is_round_at_constant_speed_and_turns_the_right_way():
+def test_circle_is_round_at_constant_speed_and_turns_the_thesis_way():
     circ = Circle.from_params(P, "medium", "cw", hold_before=0.0, hold_after=0.0)
     c = P["boom"]["circle"]
     t = np.linspace(0, circ.period, 301)
@@ -68,9 +68,16 @@ def test_circle_is_round_at_constant_speed_and_turns_the_right_way():
     assert np.allclose(speed, 2 * math.pi * c["radius_m"] / circ.period, rtol=1e-3)
     def cross(a, b):
         return a[0] * b[1] - a[1] * b[0]
-    assert cross(pts[1] - c["centre_m"], pts[2] - c["centre_m"]) < 0   # clockwise
+    # the thesis's CW runs counter-clockwise in the tip frame (boom.toml [circle] thesis_cw_sense = "ccw")
+    assert c["thesis_cw_sense"] == "ccw"
+    assert cross(pts[1] - c["centre_m"], pts[2] - c["centre_m"]) > 0
     ccw = Circle.from_params(P, "medium", "ccw", hold_before=0.0, hold_after=0.0)
-    assert cross(np.subtract(ccw.tip(0.1), c["centre_m"]), np.subtract(ccw.tip(0.2), c["centre_m"])) > 0
+    assert cross(np.subtract(ccw.tip(0.1), c["centre_m"]), np.subtract(ccw.tip(0.2), c["centre_m"])) < 0
+    mirrored = {**P, "boom": {**P["boom"], "circle": {**c, "thesis_cw_sense": "cw"}}}
+    cw_frame = Circle.from_params(mirrored, "medium", "cw", hold_before=0.0, hold_after=0.0)
+    assert np.allclose(cw_frame.tip(0.3), ccw.tip(0.3))                 # the same path, named from the other side
+    with pytest.raises(ValueError, match="thesis_cw_sense"):
+        Circle.from_params({**P, "boom": {**P["boom"], "circle": {**c, "thesis_cw_sense": "left"}}}, "medium")
     assert circ.period == c["medium_period_s"]
     with pytest.raises(ValueError, match="direction"):
         Circle.from_params(P, "medium", "up")

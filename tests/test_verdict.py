@@ -184,6 +184,7 @@ duration_s = 2.0
 
 [trajectory]
 hold_s = 0.3
+direction = "ccw"             # the tip frame's clockwise sense, the one the checks' bounds are set on
 
 [[faults]]
 kind = "load_change"
