@@ -425,9 +425,11 @@ def report(P: dict) -> str:
             *fig["tilt_offset_range_m"], -fig["tilt_drop_at_crossing_m"]),
         "5. peak cylinder inflow: fast {:.2f}, medium {:.2f}, slow {:.2f} l/min; DHPMS maximum {:.2f} l/min".format(
             *flows, fig["dhpms_max_lpm"]),
-        "6. tilt retracting on the {} circle with {:.0f} kg: compression above {:.0f} N over {:.0f} deg; above "
-        "the PPr force {:.0f} N over {:.0f} deg".format(
-            b["design"]["recuperation_direction"].upper(), b["design"]["recuperation_load_kg"],
+        "6. tilt retracting on the tip frame's {} circle (the thesis's {}) with {:.0f} kg: compression above {:.0f} N "
+        "over {:.0f} deg; above the PPr force {:.0f} N over {:.0f} deg".format(
+            b["design"]["recuperation_direction"].upper(),
+            "CW" if b["design"]["recuperation_direction"] == b["circle"]["thesis_cw_sense"] else "CCW",
+            b["design"]["recuperation_load_kg"],
             fig["F_tilt_recuperation_N"], b["design"]["recuperation_arc_deg"], fig["F_ppr_N"],
             fig["tilt_recuperation_arc_deg"]),
     ]
