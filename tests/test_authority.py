@@ -39,7 +39,8 @@ def test_a_rogue_nodes_correct_commands_are_not_applied_and_are_reported(tmp_pat
     assert safety["foreign_command_frames"] == {rogue: sent}
     assert len(safety["violations"]) == 1 and rogue in safety["violations"][0] and safety["violation_count"] == 1
     assert s["bus"]["plant"]["errors"].get("unknown_id") == 1
-    assert s["tracking"]["lift_max_mm"] < 15.0 and s["pressure_MPa"]["max"] < 12.0   # the boom never saw them
+    # the boom never saw them: the healthy circle's (lift max 12.8 mm, 13.0 MPa); 48 open valves short the lines
+    assert s["tracking"]["lift_max_mm"] < 15.0 and s["pressure_MPa"]["max"] < 14.0
     events = [e for e in Reader(out / "run.mcap").events() if e["kind"] == "foreign_command"]
     assert events and events[0]["sender"] == rogue and events[0]["frame"] == "ValveCommand"
     assert events[0]["why"] == "not the run's controller"

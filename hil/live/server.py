@@ -194,6 +194,10 @@ class LiveServer:
         return foxglove.Service(name, schema=schema, handler=handler)
 
     def parameters(self, names=None) -> list[Parameter]:
+        """The controller's live parameters; asked of it first if it has not answered yet (a client that asks
+        before the node's own once-a-second refresh got through)."""
+        if self.params is not None and not self.params.answered:
+            self.params.refresh(self.params.timeout_s)
         values = self.params.values() if self.params is not None else {}
         kinds = self.params.kinds() if self.params is not None else {}
         return [_parameter(n, v, kinds.get(n)) for n, v in values.items() if not names or n in names]
