@@ -7,7 +7,6 @@ import json
 import os
 import pathlib
 import socket
-import threading
 from dataclasses import asdict, dataclass, field
 
 from hil.run import topics
@@ -37,8 +36,6 @@ class RunConfig:
     startup_timeout_s: float = 180.0      # a cold numba cache compiles the plant for ~40-60 s
     safe_run_s: float = 0.5               # after a watchdog trip the plant keeps running this long in safe state
     rt_priority: int = 50                 # realtime: SCHED_FIFO priority of the plant (controller: 10 less), 0: off
-    rt_io_priority: int = 30              # realtime: of the plant's and controller's other threads (Zenoh I/O; 0: the
-    #                                       loop's), the controller's motion worker 10 less
     motion_worker: str = "process"        # realtime: the controller's slower tasks in a forked "process" or a "thread"
     scenario_text: str = ""               # the same scenario, carried along for a process on another machine
     links: str = "direct"                 # direct: peers that find each other through the hub (gossip) and
@@ -80,28 +77,23 @@ class RunConfig:
         return pathlib.Path(self.out_dir) / f"{role}.json"
 
 
-def realtime_priority(priority: int, io_priority: int = 0) -> str:
-    """Run this process under SCHED_FIFO (Linux; needs CAP_SYS_NICE): what a HIL bench's real-time tasks get,
-    so that the recorder and the rest of the machine cannot delay a 1 ms period. The calling thread (the 1 ms
-    loop) at ``priority``, every other thread (Zenoh's I/O threads, which carry the frames and heartbeats) at
-    ``io_priority`` (0: ``priority``): below both processes' loops, the other process's I/O never preempts a
-    loop on a two-core machine, and still comes before everything not real-time. Returns what was done."""
+def realtime_priority(priority: int) -> str:
+    """Run this process under SCHED_FIFO at ``priority`` (Linux; needs CAP_SYS_NICE): what a HIL bench's
+    real-time tasks get, so that the recorder and the rest of the machine cannot delay a 1 ms period.
+    Returns what was done, for the result."""
     if priority <= 0:
         return "normal scheduling (rt_priority 0)"
-    io_priority = io_priority if io_priority > 0 else priority
-    me, threads = threading.get_native_id(), 0
-    try:
+    threads = 0
+    try:                                    # every thread: Zenoh's I/O threads carry the frames and heartbeats
         for tid in sorted(int(t) for t in os.listdir("/proc/self/task")):
             try:
-                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority if tid == me else io_priority))
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
                 threads += 1
             except ProcessLookupError:
                 continue
     except (AttributeError, PermissionError, OSError) as exc:
         return f"normal scheduling: SCHED_FIFO refused ({exc})"
-    if io_priority == priority:
-        return f"SCHED_FIFO priority {priority} ({threads} threads)"
-    return f"SCHED_FIFO priority {priority}, its {threads - 1} other threads {io_priority}"
+    return f"SCHED_FIFO priority {priority} ({threads} threads)"
 
 
 def cpu_seconds() -> float:

@@ -9,8 +9,7 @@ on ``drivers.can_backend.CanLink`` (nothing of the controllers changes; only the
 * realtime: the stack runs on its own 1 ms timer on the latest frame received, commands are sent at once,
   the heartbeat every ``heartbeat_s``; period jitter, compute time and overruns are measured. The controller's
   slower task (the thesis controllers' motion step, ``controllers.base.SlowTask``) runs in a worker process
-  beside the 1 ms periods, under SCHED_FIFO below them and the I/O threads; its compute time and late steps are
-  counted.
+  beside the 1 ms periods, one SCHED_FIFO priority below them; its compute time and late steps are counted.
 
 The controller stops with a clear error (exit 1) when the board's frames stop for ``frame_timeout_s`` (lockstep:
 and the plant process is gone, or silent for ``stall_limit_s``).
@@ -193,7 +192,7 @@ class ControllerNode(Node):
                 if self.lockstep:
                     self._lockstep()
                 else:
-                    self.scheduling = realtime_priority(max(0, self.cfg.rt_priority - 10), self.cfg.rt_io_priority)
+                    self.scheduling = realtime_priority(max(0, self.cfg.rt_priority - 10))
                     self.stack.ctx.start_tasks()
                     self._slow_tasks_below()
                     with realtime_loop():
@@ -208,18 +207,17 @@ class ControllerNode(Node):
             self.finish()
 
     def _slow_tasks_below(self) -> None:
-        """The slow tasks' workers (processes or threads) under SCHED_FIFO below the 1 ms loop and the I/O
-        threads (``rt_io_priority`` - 10, when the loop has SCHED_FIFO): a motion step never preempts a period
-        or delays a frame."""
+        """The slow tasks' workers (processes or threads) one SCHED_FIFO priority below the 1 ms loop (when it
+        has SCHED_FIFO): a motion step never preempts a period."""
         try:
             if os.sched_getscheduler(0) != os.SCHED_FIFO:
                 return
-            prio = self.cfg.rt_io_priority or os.sched_getparam(0).sched_priority
+            prio = os.sched_getparam(0).sched_priority
             for task in self.stack.ctx.tasks:
                 worker = task.thread.native_id if task.thread is not None else \
                     task.process.pid if task.process is not None else None
-                if worker is not None:               # below the I/O threads: the frames go first
-                    os.sched_setscheduler(worker, os.SCHED_FIFO, os.sched_param(max(1, prio - 10)))
+                if worker is not None:
+                    os.sched_setscheduler(worker, os.SCHED_FIFO, os.sched_param(max(1, prio - 1)))
         except (AttributeError, OSError):
             return
 

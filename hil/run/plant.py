@@ -268,7 +268,7 @@ class PlantNode(Node):
             if self.lockstep:
                 self._lockstep()
             else:
-                self.scheduling = realtime_priority(cfg.rt_priority, cfg.rt_io_priority)
+                self.scheduling = realtime_priority(cfg.rt_priority)
                 with realtime_loop():
                     self._realtime()
         finally:
