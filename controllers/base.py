@@ -245,7 +245,7 @@ class SlowTask:
     def start(self) -> None:
         """Fork the worker process (the bench, once the controller is built; else at the first step)."""
         if self.in_process and self.process is None:
-            self.process = WorkerProcess(self.step, self.name)
+            self.process = WorkerProcess(self.step)
 
     def starts(self, k: int) -> bool:
         """A step starts at period ``k``."""

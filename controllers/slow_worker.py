@@ -30,8 +30,8 @@ PR_SET_PDEATHSIG = 1
 class WorkerProcess:
     """A forked process that runs ``step(t, snapshot)`` for each ``submit`` and sends back its results."""
 
-    def __init__(self, step: Callable[[float, Any], Any], name: str):
-        self.step, self.name = step, name
+    def __init__(self, step: Callable[[float, Any], Any]):
+        self.step = step
         self.owner = getattr(step, "__self__", None)
         jobs_r, jobs_w = os.pipe()
         res_r, res_w = os.pipe()

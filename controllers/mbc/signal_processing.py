@@ -32,8 +32,8 @@ class SecondOrderLowPass:
         self._a = (float(self.a[1]), float(self.a[2]))
         self.n = n
         self.start_at_first = start_at_first
-        self.z1 = np.zeros(n)
-        self.z2 = np.zeros(n)
+        self._z1 = [0.0] * n                 # the two states per signal, floats (update's 1 ms path)
+        self._z2 = [0.0] * n
         self.y = np.zeros(n)
         self.started = False
 
@@ -43,8 +43,8 @@ class SecondOrderLowPass:
         b0, b1, b2 = self.b
         _, a1, a2 = self.a
         # steady state y = x: z2 = (b2 - a2) x, z1 = (b1 - a1) x + z2
-        self.z2 = (b2 - a2) * x0
-        self.z1 = (b1 - a1) * x0 + self.z2
+        z2 = (b2 - a2) * x0
+        self._z1, self._z2 = ((b1 - a1) * x0 + z2).tolist(), z2.tolist()
         self.y = x0.copy()
         self.started = True
 
@@ -66,22 +66,6 @@ class SecondOrderLowPass:
         self._z2 = [b2 * xi - a2 * yi for xi, yi in zip(xs, y)]
         self.y = out = np.array(y)
         return out
-
-    @property
-    def z1(self) -> np.ndarray:
-        return np.array(self._z1)
-
-    @z1.setter
-    def z1(self, v) -> None:
-        self._z1 = np.asarray(v, dtype=float).reshape(self.n).tolist()
-
-    @property
-    def z2(self) -> np.ndarray:
-        return np.array(self._z2)
-
-    @z2.setter
-    def z2(self, v) -> None:
-        self._z2 = np.asarray(v, dtype=float).reshape(self.n).tolist()
 
 
 class NonlinearLoadForceFilter:
