@@ -145,6 +145,7 @@ P_FC = _p("fric_Fc")
 P_FB = _p("fric_b")
 P_FVS = _p("fric_vs")
 P_FK = _p("fric_K")
+P_FMU = _p("fric_load")          # Coulomb friction per newton of the pressure force
 P_C_RCRACK = _p("cyl_relief_crack")
 P_C_RGRAD = _p("cyl_relief_gradient")
 # DVS coil and armature

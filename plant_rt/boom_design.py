@@ -204,7 +204,8 @@ def dhpms_max_flow(P: dict) -> float:
 
 def ppr_force(P: dict) -> float:
     """Smallest tilt load force [N] at which the MBC can enter PPr (A->P, P->B, retracting), plus the
-    Coulomb friction that the retraction must overcome (5.3.2, Table 3; mbc.toml, eq. 6).
+    Coulomb friction that the retraction must overcome (5.3.2, Table 3; mbc.toml, eq. 6 with its load term:
+    Fc + load_coefficient |F|, F the pressure force).
 
     Inlet B at p_S - dp_in, outlet A at p_S + dp_out, inlet not below p_chamber_min, so p_S >=
     p_chamber_min + dp_in and F = p_A A_A - p_B A_B >= p_chamber_min (A_A - A_B) + (dp_in + dp_out) A_A.
@@ -213,7 +214,8 @@ def ppr_force(P: dict) -> float:
     area_a, area_b = boom.cylinder_areas(P)
     dp_in, dp_out = m["dp"]["target_Pa"], m["dp"]["outflow_target_Pa"]
     force = m["pressure"]["chamber_min_Pa"] * (area_a - area_b) + (dp_in + dp_out) * area_a
-    return force + P["cylinders"]["friction"]["Fc_N"]
+    fr = P["cylinders"]["friction"]
+    return force * (1.0 + fr["load_coefficient"]) + fr["Fc_N"]
 
 
 def _recuperation(velocity, force, arc_deg: float, needed: float) -> tuple[float, float]:

@@ -59,12 +59,14 @@ WK_SIZE = WK_V_PIST + N_PIST
 
 
 @njit(cache=True, inline="always")
-def friction(v, prm):
-    """Cylinder friction eq. 6 and its slope dF/dv (negative Stribeck slope clipped to 0 for stability)."""
+def friction(v, fp, prm):
+    """Cylinder friction eq. 6 and its slope dF/dv (negative Stribeck slope clipped to 0 for stability). ``fp``:
+    the chamber pressures' net force [N]; the Coulomb and static levels grow by ``P_FMU`` |fp| (the measured
+    machine's load-dependent friction, cylinders.toml [friction]; 0 is eq. 6 as printed)."""
     K = prm[P_FK]
     th = math.tanh(K * v)
     e = math.exp(-(v / prm[P_FVS]) ** 2)
-    fcs = prm[P_FC] + (prm[P_FS] - prm[P_FC]) * e
+    fcs = prm[P_FC] + prm[P_FMU] * abs(fp) + (prm[P_FS] - prm[P_FC]) * e
     f = th * fcs + prm[P_FB] * v
     df = K * (1.0 - th * th) * fcs + th * (prm[P_FS] - prm[P_FC]) * e * (-2.0 * v / prm[P_FVS] ** 2) + prm[P_FB]
     return f, (df if df > 0.0 else 0.0)
@@ -443,8 +445,8 @@ def advance(s, u, prm, rows, g):
         v1, v2 = j1 * qd1, j2 * qd2
         f1 = s[S_P_CYL + 0] * aa - s[S_P_CYL + 1] * ab
         f2 = s[S_P_CYL + 2] * aa - s[S_P_CYL + 3] * ab
-        ff1, c1 = friction(v1, prm)
-        ff2, c2 = friction(v2, prm)
+        ff1, c1 = friction(v1, f1, prm)
+        ff2, c2 = friction(v2, f2, prm)
         m11, m12, m22 = boom.mass_matrix(g, q2, m)
         hb1, hb2 = boom.bias_torques(g, q1, q2, qd1, qd2, m)
         r1 = m11 * qd1 + m12 * qd2 + h * (j1 * (f1 - ff1 + c1 * v1) - hb1)

@@ -141,6 +141,7 @@ class Plant:
         fr = cy["friction"]
         prm[L.P_FS], prm[L.P_FC], prm[L.P_FB] = fr["Fs_N"], fr["Fc_N"], fr["b_Ns_m"]
         prm[L.P_FVS], prm[L.P_FK] = fr["vs_m_s"], fr["K_s_m"]
+        prm[L.P_FMU] = fr["load_coefficient"]
         prm[L.P_C_RCRACK] = cy["relief"]["crack_Pa"]
         prm[L.P_C_RGRAD] = cy["relief"]["gradient_m3_s_Pa"]
         coil, dyn = dv["coil"], dv["dynamics"]

@@ -368,7 +368,8 @@ def test_6_tilt_load_allows_recuperation():
     recuperative PPr mode, with the friction of the retraction on top (eq. 6), over the design arc."""
     from plant_rt import boom_design
 
-    needed = ppr_entry_force() + CYL["friction"]["Fc_N"]
+    fr = CYL["friction"]
+    needed = ppr_entry_force() * (1.0 + fr["load_coefficient"]) + fr["Fc_N"]
     assert boom_design.ppr_force(P) == pytest.approx(needed, rel=1e-9)
     sense = {"ccw": 1.0, "cw": -1.0}[D["recuperation_direction"]]
     c = B["circle"]

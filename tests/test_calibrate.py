@@ -171,7 +171,7 @@ def test_command_writes_an_overlay_that_runs_apply(linear_problem, capsys):
 
 def test_loss_figure_is_the_shaft_energy_not_delivered_to_the_lines():
     cal = calfile.load("thesis")
-    assert cal.figures == ("E_LOSS",) and cal.shown == ("E_LOSS", "E_PM", "E_IN")
+    assert cal.figures == ("E_LOSS",) and cal.shown == ("E_LOSS", "E_PM", "E_IN", "E_OUT")
     m = cal.measured[("slow", "ccw", "200", "proportional", "independent")]
     assert m["E_LOSS"] == pytest.approx(22.56 - 12.46)                  # thesis Table 7
 
@@ -214,6 +214,21 @@ def test_builtin_prop_calibration_fits_the_proportional_cells_cw_and_validates_c
     bounds = {p.key: (p.lo, p.hi) for p in cal.parameters}
     # the LS margin's least value leaves the compensator its largest setting plus 0.8 MPa (hoses, DHPMS ripple)
     assert bounds["control.proportional.ls_margin_Pa"][0] >= bounds["proportional.compensator.dp_set_Pa"][1] + 0.8e6
+
+
+def test_builtin_friction_calibration_fits_e_out_of_every_system_cw_and_validates_ccw():
+    cal = calfile.load("thesis-friction")
+    fit, val = cal.fit_cases(), cal.validation_cases()
+    assert len(fit) == len(val) == 36                  # 3 speeds x 3 loads x 2 valve systems x 2 supplies
+    idir = cal.cases.index("trajectory.direction")
+    assert {c[idir] for c in fit} == {"cw"} and {c[idir] for c in val} == {"ccw"}
+    assert cal.figures == ("E_OUT",) and "E_OUT" in cal.shown
+    assert cal.measured[("fast", "cw", "200", "mbc_orig", "common")]["E_OUT"] == pytest.approx(2.07)   # Table 7
+    keys = {p.key for p in cal.parameters}
+    assert keys == {"cylinders.friction.Fc_N", "cylinders.friction.b_Ns_m", "cylinders.friction.load_coefficient"}
+    for p in cal.parameters:
+        lo, hi, what = params.range_of(p.key)
+        assert what == "its declared range" and lo <= p.lo < p.hi <= hi
 
 
 def test_load_sensitivity_is_the_mean_heavy_minus_light_difference_per_system():

@@ -1,4 +1,4 @@
-"""Cylinder + DFCU steady states solved by hand (eq. 3, eq. 5, eq. 6), cavitation, end stops."""
+"""Cylinder + DFCU steady states solved by hand (eq. 3, eq. 5, eq. 6 with its load term), cavitation, end stops."""
 
 import math
 
@@ -26,9 +26,15 @@ def q_eq3(v, bit, p1, p2):
     return kv * (min(p1 - p2, (1 - b) * p1)) ** x
 
 
-def friction(vel):
-    return (math.tanh(FR["K_s_m"] * vel) * (FR["Fc_N"] + (FR["Fs_N"] - FR["Fc_N"]) * math.exp(-(vel / FR["vs_m_s"]) ** 2))
-            + FR["b_Ns_m"] * vel)
+def pressure_force(vel, f_load):
+    """F_p = pA AA - pB AB at a steady velocity: the load plus eq. 6's friction, whose Coulomb and static levels
+    grow by load_coefficient |F_p| (cylinders.toml [friction]); F_p on both sides, solved by iteration."""
+    th = math.tanh(FR["K_s_m"] * vel)
+    levels = FR["Fc_N"] + (FR["Fs_N"] - FR["Fc_N"]) * math.exp(-(vel / FR["vs_m_s"]) ** 2)
+    f = f_load
+    for _ in range(50):
+        f = f_load + th * (levels + FR["load_coefficient"] * abs(f)) + FR["b_Ns_m"] * vel
+    return f
 
 
 def hold_line(p, line, gauge):
@@ -80,7 +86,7 @@ def test_steady_velocity_equals_orifice_equations_solved_by_hand(in_bit, out_bit
 
     def p_in_from_forces(v, p_out):
         # pA AA - pB AB = F_load + friction(signed v)
-        f = f_load + friction(sign * v)
+        f = pressure_force(sign * v, f_load)
         return (f + p_out * AB) / AA if extend else (p_out * AA - f) / AB
 
     # choked inlet (p_in <= b1 pS, absolute): the inflow, hence v, is fixed; p_in follows from the forces
@@ -126,3 +132,35 @@ def test_a_pose_outside_the_strokes_is_refused_with_the_reason():
     q = boom.joints_from_cylinders(p.geometry, 0.4, P["cylinders"]["tilt"]["stroke_m"] + 0.01)
     with pytest.raises(params.ParameterError, match=r"tilt cylinder at x = 70\d\.\d mm, outside its stroke 0..700 mm"):
         p.set_pose(*q)
+
+
+@pytest.mark.parametrize("vel,fp", [(0.05, 0.0), (0.05, 12e3), (-0.12, -8e3), (0.003, 20e3), (-0.2, 5e3)])
+def test_kernel_friction_is_eq6_with_the_load_term_at_chosen_points(vel, fp):
+    """kernel.friction against eq. 6 written out, its Coulomb and static levels raised by load_coefficient |F_p|
+    (cylinders.toml [friction]); the slope it returns is the derivative in v (the Stribeck part's negative
+    slope clipped to 0, where that makes the whole slope negative)."""
+    from plant_rt import kernel
+
+    prm = Plant(PlantConfig()).prm
+    mu = FR["load_coefficient"]
+    assert mu > 0.0 and prm[L.P_FMU] == mu
+
+    def by_hand(v):
+        th = math.tanh(FR["K_s_m"] * v)
+        return th * (FR["Fc_N"] + mu * abs(fp) + (FR["Fs_N"] - FR["Fc_N"]) * math.exp(-(v / FR["vs_m_s"]) ** 2)) \
+            + FR["b_Ns_m"] * v
+
+    f, df = kernel.friction(vel, fp, prm)
+    assert f == pytest.approx(by_hand(vel), rel=1e-12)
+    h = 1e-7
+    slope = (by_hand(vel + h) - by_hand(vel - h)) / (2 * h)
+    assert df == pytest.approx(max(slope, 0.0), rel=1e-5, abs=1e-6)
+
+
+def test_simulation_overlay_restores_appendix_c_friction_without_the_load_term():
+    """6.1's simulation model is eq. 6 with App. C's Fric.* (machine/data/overlays/simulation.toml)."""
+    from importlib import resources
+
+    path = resources.files("machine.data").joinpath("overlays", "simulation.toml")
+    sim = params.load(params.read_overlay(str(path)))["cylinders"]["friction"]
+    assert (sim["Fs_N"], sim["Fc_N"], sim["b_Ns_m"], sim["load_coefficient"]) == (800.0, 750.0, 300.0, 0.0)

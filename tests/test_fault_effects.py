@@ -92,9 +92,12 @@ def test_a_load_change_raises_the_lift_rod_side_pressure_by_the_static_force_ove
     def force(r):
         return (r.log["pA"][window, 0] * a_a - r.log["pB"][window, 0] * a_b).mean()
     assert dF < 0.0                                                           # more load, more pull
-    # within static friction, plus 10 % for an average over a window that is not a whole number of the boom's
-    # oscillation periods (the load change sets it ringing at its ~3 Hz)
-    assert force(heavy) - force(healthy) == pytest.approx(dF, abs=P["cylinders"]["friction"]["Fs_N"] + 0.1 * abs(dF))
+    # within static friction (eq. 6's Fs and its load term on the heavier pull), plus 10 % for an average over a
+    # window that is not a whole number of the boom's oscillation periods (the load change sets it ringing at
+    # its ~3 Hz)
+    fr = P["cylinders"]["friction"]
+    stick = fr["Fs_N"] + fr["load_coefficient"] * abs(force(heavy))
+    assert force(heavy) - force(healthy) == pytest.approx(dF, abs=stick + 0.1 * abs(dF))
     dp_b = heavy.log["pB"][window, 0].mean() - healthy.log["pB"][window, 0].mean()
     assert 0.6 * -dF / a_b < dp_b < -dF / a_b
     assert np.abs(heavy.log["x"][window, 0] - healthy.log["x"][window, 0]).max() < 2e-3   # held in place

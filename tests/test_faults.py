@@ -255,10 +255,11 @@ def test_load_change_moves_the_holding_pressure_and_is_restored():
     events, rec = run(b, inj, 2000, force)
     s = b.plant.s
     static = [boom.static_cylinder_forces(P, s[L.S_Q], s[L.S_Q + 1], m)[0] for m in (100.0, 250.0)]
-    fs = P["cylinders"]["friction"]["Fs_N"]
+    fr = P["cylinders"]["friction"]
+    fs = [fr["Fs_N"] + fr["load_coefficient"] * abs(f) for f in static]       # static friction, eq. 6 + load term
     assert rec[50, 1] == 100.0 and rec[1000, 1] == 250.0 and rec[-1, 1] == 100.0
-    assert abs(rec[1000:1550, 0].mean() - static[1]) < fs                     # the pull grew by 150 kg's share
-    assert abs(rec[50:99, 0].mean() - static[0]) < fs
+    assert abs(rec[1000:1550, 0].mean() - static[1]) < fs[1]                  # the pull grew by 150 kg's share
+    assert abs(rec[50:99, 0].mean() - static[0]) < fs[0]
     assert events[0].details["was"] == 100.0 and events[0].details["now"] == 250.0
     assert events[1].edge == "end" and events[1].details["now"] == 100.0
 

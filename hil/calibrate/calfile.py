@@ -23,7 +23,7 @@ A calibration file is TOML (built-ins: ``hil/calibrations/*.toml``)::
     step = 0.2                       # rerun parameters: the finite-difference step, relative to the value
 
 A measured CSV has one row per case: the ``cases`` columns (scenario field paths) and ``FIGURE_kJ`` per figure
-(E_LOSS from E_PM_kJ and E_IN_kJ). The reports show E_PM, E_IN and E_LOSS where measured, fitted or not.
+(E_LOSS from E_PM_kJ and E_IN_kJ). The reports show E_PM, E_IN, E_LOSS and E_OUT where measured, fitted or not.
 A case is the tuple of its ``cases`` field values; the campaign's runs of one case (repeats, seeds) are averaged.
 """
 
@@ -49,7 +49,7 @@ TOP_FIELDS = ("description", "campaign", "measured", "figures", "bench", "cases"
               "fit", "validate", "parameters", "simulation")
 PARAM_FIELDS = ("bounds", "start", "step")
 FIGURES = ("E_PM", "E_IN", "E_OUT", "E_LOSS")      # E_LOSS = E_PM - E_IN: the losses upstream of the valves
-SHOWN = ("E_PM", "E_IN", "E_LOSS")
+SHOWN = ("E_PM", "E_IN", "E_LOSS", "E_OUT")
 BENCH = ("measured", "plant")
 BUILTIN_MEASURED = ("thesis-table7",)
 DEFAULT_CASES = ("trajectory.speed", "trajectory.direction", "load.mass_kg", "system.controller", "system.supply")
@@ -93,7 +93,7 @@ class Calibration:
 
     @property
     def shown(self) -> tuple[str, ...]:
-        """The figures the reports show: those in the cost, then E_PM, E_IN, E_LOSS where measured."""
+        """The figures the reports show: those in the cost, then E_PM, E_IN, E_LOSS, E_OUT where measured."""
         have = set(next(iter(self.measured.values()))) if self.measured else set()
         return tuple(dict.fromkeys([*self.figures, *(f for f in SHOWN if f in have)]))
 

@@ -160,8 +160,9 @@ def by_system(cal: Calibration, figures: dict, cases: list) -> list[str]:
 def load_sensitivity(cal: Calibration, figures: dict, cases: list) -> dict[str, dict]:
     """Per system: the mean over speeds and directions of E(heaviest load) - E(lightest load) [kJ] for E_IN and
     E_PM, bench and measured: how fast the energies grow with the load (the boom geometry's load pressure per
-    kg, 7.3). A case counts where the same speed and direction has both loads. Returns per system
-    ``{"loads": (light, heavy), "pairs": n, "E_IN": (bench, measured), "E_PM": (bench, measured)}``."""
+    kg, 7.3), and for E_OUT where measured (the cylinders' friction, which grows with the load). A case counts
+    where the same speed and direction has both loads. Returns per system ``{"loads": (light, heavy), "pairs":
+    n, "E_IN": (bench, measured), "E_PM": (bench, measured)}`` (and "E_OUT")."""
     need = ("load.mass_kg", "system.controller", "system.supply")
     if not all(k in cal.cases for k in need) or not {"E_IN", "E_PM"} <= set(cal.shown):
         return {}
@@ -171,6 +172,7 @@ def load_sensitivity(cal: Calibration, figures: dict, cases: list) -> dict[str, 
     if len(loads) < 2:
         return {}
     light, heavy = loads[0], loads[-1]
+    figs = ("E_IN", "E_PM", "E_OUT") if "E_OUT" in cal.shown else ("E_IN", "E_PM")
     by_case = set(cases)
     diffs: dict[str, list] = {}
     for c in cases:
@@ -181,10 +183,10 @@ def load_sensitivity(cal: Calibration, figures: dict, cases: list) -> dict[str, 
             continue
         s = systems.get((c[ic], c[isup]), f"{c[ic]} {c[isup]}")
         diffs.setdefault(s, []).append({f: (figures[h][f] - figures[c][f], cal.measured[h][f] - cal.measured[c][f])
-                                        for f in ("E_IN", "E_PM")})
+                                        for f in figs})
     return {s: {"loads": (light, heavy), "pairs": len(ds),
                 **{f: (float(np.mean([d[f][0] for d in ds])), float(np.mean([d[f][1] for d in ds])))
-                   for f in ("E_IN", "E_PM")}} for s, ds in diffs.items()}
+                   for f in figs}} for s, ds in diffs.items()}
 
 
 def load_sensitivity_markdown(cal: Calibration, figures: dict, cases: list) -> list[str]:
@@ -193,18 +195,21 @@ def load_sensitivity_markdown(cal: Calibration, figures: dict, cases: list) -> l
     if not sens:
         return []
     light, heavy = next(iter(sens.values()))["loads"]
+    figs = [f for f in ("E_IN", "E_PM", "E_OUT") if f in next(iter(sens.values()))]
     lines = ["", "## Load sensitivity per system", "",
              (f"Mean over the speeds and directions of E({heavy} kg) - E({light} kg): how fast the energies grow "
               f"with the load on the bench and in the thesis's measurements. E_IN's follows the load pressure per "
               f"kg (the boom geometry) and how each valve system meets it; the proportional valves' LS margin "
               f"and compensator setting add to every load alike (hil/calibrations/thesis-prop.toml), the DHPMS's "
-              f"pressure-dependent friction adds to E_PM's."), "",
-             (f"| system | pairs | E_IN({heavy} kg) - E_IN({light} kg) bench / measured [kJ] | bench / measured | "
-              f"E_PM({heavy} kg) - E_PM({light} kg) bench / measured [kJ] | bench / measured |"),
-             "|---|---|---|---|---|---|"]
+              f"pressure-dependent friction adds to E_PM's, the cylinders' load-dependent friction to E_OUT's "
+              f"(hil/calibrations/thesis-friction.toml) and, through what the valves and the DHPMS pass on, to "
+              f"E_IN's and E_PM's."), "",
+             "| system | pairs | " + " | ".join(f"{f}({heavy} kg) - {f}({light} kg) bench / measured [kJ] | "
+                                               f"bench / measured" for f in figs) + " |",
+             "|---|---|" + "---|---|" * len(figs)]
     for s, v in sens.items():
         cells = []
-        for f in ("E_IN", "E_PM"):
+        for f in figs:
             b, m = v[f]
             cells.append(f"{b:.2f} / {m:.2f} | {b / m:.2f}" if m != 0 else f"{b:.2f} / {m:.2f} | -")
         lines.append(f"| {s} | {v['pairs']} | " + " | ".join(cells) + " |")
