@@ -6,7 +6,10 @@ In one thread, period by period and interleaved (so that the machine's drift hit
 loop (``hil.lockstep.ClosedLoop``: stack + board) and the same stack and board with the CAN path between them
 (``drivers.can_backend.CanLink`` <-> ``hil.board.can_board.CanBoard`` on two ``ZenohBus`` objects whose Zenoh
 publisher and FIFO are replaced by a direct hand-over of the sample bytes): everything the processes do per
-period but the transport. Prints thread CPU time per period and where the CAN path's share goes.
+period but the transport. Prints thread CPU time per period and where the CAN path's share goes: the
+controller's period split into ``io.poll()``, the controller and the meter (``hil.meter.Meter.period`` with the
+'/sensors' frame of a recording run), and apart from the totals what a recording run adds per period: the
+controller node's ``_publish`` and the plant node's ``_record`` (records encoded and staged, nothing sent).
 """
 import collections
 import sys
@@ -57,6 +60,45 @@ def fake_bus(clock):
     b._pub_id = _ID
     return b
 
+class _Staged:                       # a recording link's publisher: the batches are dropped
+    def put(self, b): pass
+
+
+def fake_recorder(role):
+    """A ``RecordingLink`` that stages and batches records as in a run, without a session."""
+    from hil.run.topics import RecordingLink
+    rec = RecordingLink.__new__(RecordingLink)
+    rec.session, rec.role, rec.enabled = None, role, True
+    rec.counts = collections.Counter(); rec._staged = []; rec._periods = 0; rec._pub = _Staged()
+    return rec
+
+
+def recording_nodes(spec, P, stack, plant, cb, dt):
+    """(controller publish, plant record): the nodes' per-period recording methods on fake recorders."""
+    import types
+    from hil.board.truth import TruthSampler
+    from hil.run import faulting
+    from hil.run.controller import ControllerNode
+    from hil.run.plant import PlantNode
+    from machine.faults import TimingFaults
+    from recordings import channels as C
+    import threading
+    import numpy as np
+    c = ControllerNode.__new__(ControllerNode)
+    c.live = None; c.timing_faults = TimingFaults([], spec.seed, "motion"); c.io_faults = TimingFaults([], spec.seed, "io")
+    c._timing_lock = threading.Lock(); c.io = stack.io; c.events = []; c.rec = fake_recorder("controller")
+    c.stack = stack; c.dt = dt; c.mode_switches = 0; c.lockstep = True; c.k = 0
+    c.cfg = types.SimpleNamespace(record=True)
+    c.loop_layout = C.STANDARD[C.LOOP].layout
+    c.record_layouts = {t: C.STANDARD[t].layout for t in (C.CONTROLLER_MBC, C.CONTROLLER_DHPMS)}
+    n = PlantNode.__new__(PlantNode)
+    n.plant = plant; n.cfg = types.SimpleNamespace(record=True); n.truth = TruthSampler(plant)
+    n.truth_layout = C.STANDARD[C.PLANT_TRUTH].layout; n.timing_layout = C.STANDARD[C.TIMING].layout
+    n.p_max = -np.inf; n.p_min_chamber = np.inf; n.windows = faulting.WindowStats(); n.foreign_controller = False
+    n.joints = []; n.rec = fake_recorder("plant"); n.cb = cb; n.periods_run = 0; n.lockstep = True
+    return c, n
+
+
 def main(n=6000):
     from drivers.base import BoardIO
     from drivers.can_backend import CanLink
@@ -66,10 +108,12 @@ def main(n=6000):
     from hil.stack import ControllerStack, trajectory_of
     from plant_rt.board import MockIOBoard
     from plant_rt.sensors import SensorBoard
+    from hil.meter import SensorFrame
     scn = scenario.load("circle", [])
     spec = scn.run_spec()
     # in-process reference
     loop = ClosedLoop(spec)
+    loop.stack.meter.sensors = SensorFrame(loop.stack.io)
     tt = time.thread_time_ns
     ref_ns = 0
     # over the fake CAN pair
@@ -85,7 +129,11 @@ def main(n=6000):
     cb.publish()
     io.link.wait_frame(None, 1.0)
     stack = ControllerStack(spec, P, io, home=traj(0.0), io_period=plant.io_period)
+    stack.meter.sensors = SensorFrame(io)
+    cnode, pnode = recording_nodes(spec, P, stack, plant, cb, plant.io_period)
+    ctl, meter = stack.controller, stack.meter
     T = collections.Counter()
+    R = collections.Counter()
     tot_ns = 0
     for k in range(n):
         r0 = tt()
@@ -93,8 +141,11 @@ def main(n=6000):
         r1 = tt(); ref_ns += r1 - r0; T["ref stack.period"] += rm - r0; T["ref board.step"] += r1 - rm
         kk[0] = k
         a = tt()
-        with io.link.snapshot(seq=k):
-            stack.period(k)
+        with io.link.snapshot(seq=k):                # stack.period(k), timed by part
+            stack._t_ns = int(round(k * stack.dt * 1e9))
+            io.poll(); a1 = tt()
+            ctl.period(k); a2 = tt()
+            row = meter.period(k, ctl)
         b = tt()
         if k % 10 == 0: io.link.heartbeat(1)
         io.link.pump(); io.link.sync(k)
@@ -105,7 +156,10 @@ def main(n=6000):
         board.step(); e = tt()
         cb.publish(); f = tt()
         io.link.wait_frame(k, 1.0); g = tt()
-        T["ctl period"] += b - a; T["ctl send"] += c - b; T["plant wait_sync"] += d - c
+        cnode.k = k; cnode._publish(k, row); h = tt()
+        pnode.periods_run = k + 1; pnode._record(0.0, 0.0, float("nan"), 0.0, False); i = tt()
+        R["ctl _publish"] += h - g; R["plant _record"] += i - h
+        T["ctl io.poll"] += a1 - a; T["ctl controller"] += a2 - a1; T["ctl meter"] += b - a2; T["ctl send"] += c - b; T["plant wait_sync"] += d - c
         T["plant board.step"] += e - d; T["plant publish"] += f - e; T["ctl wait_frame"] += g - f
         tot_ns += g - a
     tot, ref = tot_ns / n / 1e3, ref_ns / n / 1e3
@@ -114,6 +168,9 @@ def main(n=6000):
     print(f"  in-process (stack + board) {ref:6.1f} us;  with the CAN path {tot:6.1f} us  (x{tot / ref:.2f}, "
           f"+{tot - ref:.1f} us)")
     for k, v in T.items():
+        print(f"   {k:<18} {v / n / 1e3:6.1f} us")
+    print("  recording (a recording run's records, encoded and staged; not in the totals above):")
+    for k, v in R.items():
         print(f"   {k:<18} {v / n / 1e3:6.1f} us")
 
 if __name__ == "__main__":
