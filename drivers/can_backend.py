@@ -69,6 +69,7 @@ class CanLink(base.BoardLink):
         self.ignored: Counter = Counter()
         self.sensors = SensorAssembler(self.codec, self.errors)
         self._FrameError, self._Heartbeat, self._parts = FrameError, Heartbeat, frozenset(SensorAssembler.PARTS)
+        self._part_of = self.codec.meas.part_of
         self.first_frame_timeout = float(first_frame_timeout)
         self.batch = bool(batch)
         self.raw = None
@@ -95,13 +96,17 @@ class CanLink(base.BoardLink):
     # ------------------------------------------------------------------ receiving
     def _dispatch(self, msg) -> None:
         self.frames_received += 1
+        part = self._part_of.get(msg.arbitration_id)
         try:
-            name, vals = self.codec.decode(msg)
+            if part is not None and not (msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame):
+                name, raw = None, self.sensors.feed_frame(part, msg.data)     # a measurement frame: bytes to RawFrame
+            else:
+                name, vals = self.codec.decode(msg)
+                raw = self.sensors.feed(name, vals) if name in self._parts else None
         except self._FrameError as exc:
             self.errors[exc.kind] += 1
             return
-        if name in self._parts:
-            raw = self.sensors.feed(name, vals)
+        if name is None or name in self._parts:
             if raw is not None:
                 self.raw = raw
                 self.raw_time = time.monotonic()
@@ -177,7 +182,7 @@ class CanLink(base.BoardLink):
                 raise BoardTimeout(f"no {what} from the I/O board within {timeout:g} s on "
                                    f"{getattr(self.bus, 'channel_info', self.bus)}; {seen}")
             if self._batch is not None:                  # lockstep: the board's next period is not seen before it
-                at_boundary = self._read_until(self.bus, left, take) is not None
+                at_boundary = self._read_until(self.bus, left, take, self._batch) is not None
                 continue
             m = self.bus.recv(left)
             if m is not None:

@@ -8,7 +8,7 @@ drivers decode and encode them.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
@@ -33,6 +33,18 @@ class RawFrame:
     shaft_index_us: int             # board time of the last reference pulse [us]; -1 before the first
     temperature_code: np.ndarray    # uint16[2] RTD converter codes (R / R_ref * 2^bits), TEMPERATURE_NAMES order
     coil_code: np.ndarray           # uint16[48] coil current ADC codes, COIL_NAMES order
+
+
+RAW_FIELDS = tuple(f.name for f in fields(RawFrame))
+
+
+def raw_frame(values: dict) -> RawFrame:
+    """A ``RawFrame`` from a dict of all its fields (``RAW_FIELDS``, none else: the caller's duty), the object
+    the dataclass builds, without its frozen per-field ``__setattr__`` calls (a third of the time: a receiver
+    builds one every I/O period)."""
+    frame = object.__new__(RawFrame)
+    frame.__dict__.update(values)
+    return frame
 
 
 @dataclass

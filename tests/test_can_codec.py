@@ -7,6 +7,7 @@ within the documented quantisation for commands.
 """
 
 import binascii
+import dataclasses
 import math
 import zlib
 
@@ -171,6 +172,75 @@ def test_a_frame_is_complete_only_with_all_three_parts_of_one_period():
     assert asm.feed(*C.decode(m2[0])) is None and asm.feed(*C.decode(m2[1])) is None
     assert_raw_equal(asm.feed(*C.decode(m2[2])), r2)
     assert asm.errors["incomplete"] == 1                  # period 10 never completed
+
+
+def _sealed_noise(rng, lay) -> bytes:
+    """Random bytes of a frame's length with a valid CRC (what a board with any register contents sends)."""
+    return lay._sealed(bytes(rng.integers(0, 256, lay.length, dtype=np.uint8)))
+
+
+def _generic_raw(parts) -> RawFrame:
+    """The per-signal way: Codec.decode of each frame, SensorAssembler.feed."""
+    asm = SensorAssembler(C)
+    out = None
+    for lay, data in zip(C.meas.layouts, parts):
+        out = asm.feed(*C.decode(can.Message(arbitration_id=lay.frame_id, data=data, is_fd=True,
+                                                      is_extended_id=False))) or out
+    return out
+
+
+def _fast_raw(parts) -> RawFrame:
+    asm = SensorAssembler(C)
+    out = None
+    for i, data in enumerate(parts):
+        out = asm.feed_frame(i, data) or out
+    return out
+
+
+def test_the_fast_measurement_path_agrees_with_the_per_signal_one_on_random_frames():
+    """MeasurementFrames (what every period sends and receives) against Layout.pack / Codec.decode: the same
+    bytes from random RawFrames, the same RawFrame (dtypes, read-only arrays) from them and from random
+    frame contents with a valid CRC."""
+    rng = np.random.default_rng(21)
+    for k in range(300):
+        raw = random_raw(rng)
+        data = C.encode_raw_data(raw)
+        assert data == tuple(lay.pack(v) for lay, v in zip(C.meas.layouts, C.raw_values(raw)))
+        assert [bytes(m.data) for m in C.encode_raw(raw)] == list(data)
+        fast, generic = _fast_raw(data), _generic_raw(data)
+        assert_raw_equal(fast, raw)
+        assert_raw_equal(fast, generic)
+        assert list(vars(fast)) == list(vars(generic))
+        assert all(not getattr(fast, f).flags.writeable for f in RAW_FIELDS if isinstance(getattr(fast, f), np.ndarray))
+        noise = [_sealed_noise(rng, lay) for lay in C.meas.layouts]
+        noise = [lay._sealed(noise[0][:4] + d[4:]) for lay, d in zip(C.meas.layouts, noise)]   # one Seq, CRCs anew
+        try:
+            want = _generic_raw(noise)
+        except FrameError as exc:                                        # a board time beyond int64 edge times
+            with pytest.raises(FrameError) as got:
+                _fast_raw(noise)
+            assert got.value.kind == exc.kind == "bad_value"
+            continue
+        assert_raw_equal(_fast_raw(noise), want)
+
+
+def test_the_fast_measurement_path_checks_frames_as_decode_does_and_leaves_odd_values_to_the_generic_one():
+    rng = np.random.default_rng(22)
+    raw = random_raw(rng)
+    data = C.encode_raw_data(raw)
+    asm = SensorAssembler(C)
+    for part, bad, kind in ((0, data[0][:48], "bad_length"), (1, data[1][:10] + bytes([data[1][10] ^ 1]) + data[1][11:],
+                                                               "bad_crc")):
+        with pytest.raises(FrameError) as exc:
+            asm.feed_frame(part, bad)
+        assert exc.value.kind == kind
+    assert_raw_equal(_fast_raw([bytearray(d) for d in data]), raw)       # python-can's bytearray data
+    coil = raw.coil_code.copy()
+    coil[47] = 4096                                                       # 13 bits: the per-signal error
+    with pytest.raises(ValueError, match="12 bits"):
+        C.encode_raw_data(dataclasses.replace(raw, coil_code=coil))
+    wide = dataclasses.replace(raw, coil_code=raw.coil_code.astype(np.int64))   # not the RawFrame dtype
+    assert C.encode_raw_data(wide) == data
 
 
 # ---- commands ------------------------------------------------------------------------------------------------

@@ -72,6 +72,31 @@ def test_recv_batch_gives_a_sample_s_frames_and_unread_puts_them_back(pair):
     assert st.rx_frames == 3 and st.tx_frames == 0 and b.statistics().tx_frames == 3
 
 
+def test_recv_frames_and_send_fd_carry_what_messages_carry(pair):
+    """The I/O loops' ways: RxFrame records (recv_frames) hold what recv_batch's messages hold; send_fd's
+    (id, data) pairs make the sample send_batch makes of the same CAN FD frames (payloads padded alike)."""
+    a, b = pair
+    samples = []
+    b.tap = lambda sample, ts: samples.append(sample)
+    b.clock = lambda: 12.5
+    pairs = [(0x200, bytes(range(64))), (0x11, b"\x01\x02\x03\x04\x05\x06"), (0x21, bytes(9))]
+    b.send_batch([fd(i, d) for i, d in pairs])
+    b.send_fd(pairs)
+    assert samples[0] == samples[1]
+    got = a.recv_batch(5.0)                       # the first sample, as can.Messages
+    a.unread(got)
+    first = a.recv_frames(0.0)                    # put back: the same messages
+    assert first == got
+    second = a.recv_frames(5.0)                   # the second sample, as RxFrames
+    for m, f in zip(got, second):
+        assert (m.arbitration_id, bytes(m.data), m.is_extended_id, m.is_fd, m.bitrate_switch, m.is_remote_frame,
+                m.is_error_frame, m.error_state_indicator, m.dlc, m.timestamp) == tuple(f)
+    assert [f.arbitration_id for f in first] == [f.arbitration_id for f in second] == [0x200, 0x11, 0x21]
+    assert len(second[2].data) == 12 and type(second[0].data) is bytes
+    st = b.statistics()
+    assert st.tx_frames == 6 and st.tx_bytes == 2 * (64 + 6 + 12)
+
+
 def test_lockstep_board_stops_at_the_sync_and_keeps_the_next_period_s_commands():
     """Two periods' commands in one transport sample: wait_sync applies the first period's and returns its
     Sync; the rest stays on the bus for the next call (ZenohBus.unread)."""

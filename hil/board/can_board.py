@@ -32,7 +32,15 @@ from collections import Counter
 
 import numpy as np
 
-from machine.can.codec import CommandAssembler, FrameError, batch_reader, default_codec, read_until, send_frames
+from machine.can.codec import (
+    CommandAssembler,
+    FrameError,
+    batch_reader,
+    default_codec,
+    fd_sender,
+    read_until,
+    send_frames,
+)
 from machine.frames import ActuatorCommands
 from plant_rt.board import MockIOBoard
 
@@ -62,6 +70,7 @@ class CanBoard:
         self._fields: set[str] = set()
         self._pending = getattr(bus, "pending", None)
         self._batch = batch_reader(bus)                   # ZenohBus: a transport sample's frames per call
+        self._send_fd = fd_sender(bus)                    # ZenohBus: (id, data) pairs, no can.Message
         self.command_stamps: list | None = None           # a list: the sender stamps of command frames taken
         self.lockstep_ack = False                         # send SyncAck after each period's frames (lockstep)
         self.tx_filter = None                             # hil.can.netem.CanFaultFilter on what the board sends
@@ -143,7 +152,7 @@ class CanBoard:
                                        f"{getattr(self.bus, 'channel_info', self.bus)} (last: period "
                                        f"{self.last_sync})")
                 if batch is not None:                      # the next period's commands stay on the bus
-                    p = read_until(self.bus, left if left is None else max(left, 0.0), self._take)
+                    p = read_until(self.bus, left if left is None else max(left, 0.0), self._take, batch)
                     if p is not None:
                         return p
                     continue
@@ -162,6 +171,16 @@ class CanBoard:
         raw = self.board.raw if raw is None else raw
         if raw is None:
             raise RuntimeError("the board has no sensor board: build it as MockIOBoard(plant, SensorBoard(P, seed))")
+        if self._send_fd is not None and self.tx_filter is None:     # the same frames, as (id, data) pairs
+            codec = self.codec
+            frames = list(zip(codec.meas.ids, codec.encode_raw_data(raw)))
+            if self.heartbeat_every > 0 and raw.seq % self.heartbeat_every == 0:
+                hb = self._heartbeat_frame()
+                frames.append((hb.arbitration_id, hb.data))
+            if self.lockstep_ack:
+                frames.append(codec.frame("SyncAck", [int(raw.seq) & 0xFFFFFFFF]))
+            self._send_fd(frames)
+            return
         msgs = self.codec.encode_raw(raw)
         if self.heartbeat_every > 0 and raw.seq % self.heartbeat_every == 0:
             msgs.append(self._heartbeat_frame())

@@ -36,7 +36,9 @@ Close buses (``shutdown()``, a ``with`` block, python-can's tools do it): the se
 bus still open at interpreter exit is shut down by an ``atexit`` hook.
 
 Receiving: samples wait in a Zenoh FIFO (no Python runs on Zenoh's threads) and are parsed by the thread that
-reads (``hil.can.fifo``); a blocked ``recv`` waits inside Zenoh with the GIL released and is woken by the next
+reads (``hil.can.fifo``) into ``RxFrame`` records (a named tuple with ``can.Message``'s attribute names), which
+python-can's ``recv`` and ``recv_batch`` turn into ``can.Message``s and the I/O loops take as they are
+(``recv_frames``); ``send_fd`` sends (id, data) pairs without building messages; a blocked ``recv`` waits inside Zenoh with the GIL released and is woken by the next
 sample, at its timeout (to ~10 ms; shorter ones poll) or by ``shutdown``. With ``congestion="drop"`` the FIFO
 keeps the newest samples.
 """
@@ -50,7 +52,7 @@ import struct
 import threading
 import time
 import weakref
-from typing import Iterable
+from typing import Iterable, NamedTuple
 
 import can
 import zenoh
@@ -67,7 +69,7 @@ VERSION = 1
 _REC = struct.Struct("<BBId")
 F_EXT, F_FD, F_BRS, F_ESI, F_RTR, F_ERR = 1, 2, 4, 8, 16, 32
 _FLAG_BITS = tuple((bool(f & F_EXT), bool(f & F_FD), bool(f & F_BRS), bool(f & F_RTR), bool(f & F_ERR),
-                    bool(f & F_ESI)) for f in range(64))     # flags -> (ext, fd, brs, rtr, err, esi)
+                    bool(f & F_ESI)) for f in range(64))     # flags -> (ext, fd, brs, rtr, err, esi): RxFrame's order
 _FD_OK = frozenset((0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64))
 _PRIORITIES = ("real_time", "interactive_high", "interactive_low", "data_high", "data", "data_low", "background")
 _HEADER = bytes((VERSION,))          # a sample's first byte
@@ -75,6 +77,25 @@ _WAKE = _HEADER                      # a sample of no frames: wakes a blocked re
 _FIFO_SAMPLES = 4096                 # samples (periods) Zenoh holds for a reader; full: the link waits (block)
 _CONGESTION = {"block": lambda z: z.CongestionControl.BLOCK, "drop": lambda z: z.CongestionControl.DROP}
 _open_buses: "weakref.WeakSet[ZenohBus]" = weakref.WeakSet()
+
+
+class RxFrame(NamedTuple):
+    """A received frame as the I/O loops read it (``recv_frames``): ``can.Message``'s attribute names, so the
+    codec, the board and ``pack_frame`` take either; ``data`` is bytes."""
+
+    arbitration_id: int
+    data: bytes
+    is_extended_id: bool
+    is_fd: bool
+    bitrate_switch: bool
+    is_remote_frame: bool
+    is_error_frame: bool
+    error_state_indicator: bool
+    dlc: int
+    timestamp: float
+
+
+_new_tuple = tuple.__new__
 
 
 def fd_length(n: int) -> int:
@@ -243,17 +264,16 @@ class ZenohBus(can.BusABC):
         if guard is not None:
             sender, why = self._admitted(sample.source_info, records)
         counted, lat = [], []
-        Message, bits = can.Message, _FLAG_BITS
+        bits, new, rx = _FLAG_BITS, _new_tuple, RxFrame
         for flags, n, aid, ts, payload in records:
-            ext, fd, brs, rtr, err, esi = bits[flags]
+            b = bits[flags]
+            ext, fd, brs = b[0], b[1], b[2]
             if guard is not None and why and aid in guard:
-                self.foreign.append((sender, why, Message(
+                self.foreign.append((sender, why, can.Message(
                     timestamp=now, arbitration_id=aid, is_extended_id=ext, is_fd=fd, bitrate_switch=brs, dlc=n,
                     data=payload, channel=ch, is_rx=True, check=False)))
                 continue
-            out.append(Message(timestamp=now if rx_time else ts, arbitration_id=aid, is_extended_id=ext,
-                               is_remote_frame=rtr, is_error_frame=err, is_fd=fd, bitrate_switch=brs,
-                               error_state_indicator=esi, dlc=n, data=payload, channel=ch, is_rx=True, check=False))
+            out.append(new(rx, (aid, payload) + b + (n, now if rx_time else ts)))
             counted.append((n, ext, fd, brs))
             lat.append(now - ts)
         if counted:
@@ -342,15 +362,25 @@ class ZenohBus(can.BusABC):
                 self._take_sample(s)
         return True
 
+    def _message(self, f) -> can.Message:
+        """A frame of ``_frames`` (an RxFrame, or a message put back by ``unread``) as a ``can.Message``."""
+        if type(f) is not RxFrame:
+            return f
+        return can.Message(timestamp=f.timestamp, arbitration_id=f.arbitration_id, is_extended_id=f.is_extended_id,
+                           is_remote_frame=f.is_remote_frame, is_error_frame=f.is_error_frame, is_fd=f.is_fd,
+                           bitrate_switch=f.bitrate_switch, error_state_indicator=f.error_state_indicator,
+                           dlc=f.dlc, data=f.data, channel=self.channel, is_rx=True, check=False)
+
     def _recv_internal(self, timeout: float | None):
         if self._fill(timeout):
-            return self._frames.popleft(), False
+            return self._message(self._frames.popleft()), False
         return None, False
 
-    def recv_batch(self, timeout: float | None = None) -> list:
+    def recv_frames(self, timeout: float | None = None) -> list:
         """Every frame received and not read yet, or else the frames of the next sample, waiting up to
         ``timeout`` (None: no limit); [] on timeout. The I/O loops' reading path: one call per transport
-        sample instead of one ``recv`` per frame (no software filters are applied here)."""
+        sample instead of one ``recv`` per frame, ``RxFrame`` records instead of ``can.Message``s (no software
+        filters are applied here)."""
         frames = self._frames
         if not self._fill(timeout):
             return []
@@ -358,6 +388,10 @@ class ZenohBus(can.BusABC):
         out = list(frames)
         frames.clear()
         return out
+
+    def recv_batch(self, timeout: float | None = None) -> list[can.Message]:
+        """``recv_frames`` as ``can.Message``s."""
+        return [self._message(f) for f in self.recv_frames(timeout)]
 
     def unread(self, msgs) -> None:
         """Put frames back in front of the ones waiting (a reader that took a batch and stops at a frame)."""
@@ -400,7 +434,34 @@ class ZenohBus(can.BusABC):
                             bool(m.is_fd), bool(m.bitrate_switch)))
         if not counted:
             return
-        sample = b"".join(parts)
+        self._put(b"".join(parts), ts, counted)
+
+    def send_fd(self, frames) -> None:
+        """``send_batch`` for (arbitration id, data) pairs of CAN FD frames with bit rate switching and 11-bit
+        ids (every frame of the bench's catalogue), without building ``can.Message``s: the same sample."""
+        if self._closed:
+            raise can.CanOperationError(f"{self.channel_info} is shut down")
+        if not self._fd:
+            raise can.CanOperationError("CAN FD frame on a bus opened with fd=False")
+        ts = self.clock()
+        parts = [_HEADER]
+        counted = []
+        pack, flags = _REC.pack, F_FD | F_BRS
+        for aid, data in frames:
+            n = len(data)
+            if n not in _FD_OK:
+                data = bytes(data) + bytes(fd_length(n) - n)
+                n = len(data)
+            if not 0 <= aid < 1 << 11:
+                raise can.CanOperationError(f"arbitration id 0x{aid:X} out of range for a 11-bit identifier")
+            parts.append(pack(flags, n, aid, ts))
+            parts.append(data)
+            counted.append((n, False, True, True))
+        if not counted:
+            return
+        self._put(b"".join(parts), ts, counted)
+
+    def _put(self, sample: bytes, ts: float, counted: list) -> None:
         with self._send_lock:
             self._sn += 1
             self._pub.put(sample, source_info=zenoh.SourceInfo(self._pub_id, self._sn))

@@ -10,7 +10,9 @@ Received frames that are not in the catalogue, have the wrong length or carry va
 raise ``FrameError`` (with a ``kind`` the receivers count); nothing is applied from them.
 
 Measurement frames are assembled per I/O period: a ``RawFrame`` is complete when its three frames with the
-same ``Seq`` have arrived (``SensorAssembler``). DHPMS windows are applied as one set when both
+same ``Seq`` have arrived (``SensorAssembler``). They are what every period sends and receives, so they also
+go a way of their own (``MeasurementFrames``): bytes straight to the ``RawFrame``'s arrays and back, checked
+against the per-signal path on random frames by tests/test_can_codec.py. DHPMS windows are applied as one set when both
 ``DhpmsWindows`` frames with the same ``Update`` counter have arrived (``CommandAssembler``).
 
 Quantisation of the commands on the bus: window angles 2 pi / 65536 rad (96 urad), spool commands 1/32767,
@@ -31,7 +33,7 @@ import numpy as np
 
 from machine.can import catalogue as cat
 from machine.catalogue import N_DVS, N_PORT_VALVES
-from machine.frames import ActuatorCommands, RawFrame
+from machine.frames import ActuatorCommands, RawFrame, raw_frame
 
 TWO_PI = 2.0 * math.pi
 
@@ -109,6 +111,16 @@ class Layout:
         assert self.struct.size == self.length, (self.name, fmt)
         self.n = len(self.signals)
         self._simple = all(it[0] == "s" for it in self._items)
+        # where each signal's value is in ``struct.unpack``'s tuple (a packed run: its bytes), and its first byte
+        self.pos: dict[str, int] = {}
+        k = j = 0
+        for it in self._items:
+            for m in range(it[1]):
+                self.pos[sigs[j + m].name] = k + m if it[0] == "s" else k
+            k += it[1] if it[0] == "s" else 1
+            j += it[1]
+        self.byte = {s.name: s.start // 8 for s in sigs}
+        self.item_at = [it for it in self._items for _ in range(it[1] if it[0] == "s" else 1)]
         self.scale = {s.name: float(s.scale) for s in self.signals}
         # physical values as cantools reads them (decode_choices=False): in the DBC's signal order
         at = {s.name: i for i, s in enumerate(sigs)}
@@ -272,6 +284,7 @@ class Codec:
                    b.slice("I_lift_PA_0", 24))
         self._c = (c.index["Seq"], c.slice("I_tilt_PA_0", 24))
         self._check_layouts()
+        self.meas = MeasurementFrames(self)
         w = L["DhpmsWindows0"]
         self.angle_lsb = w.scale["On_P0_A"]
         self.spool_lsb = L["PropCommand"].scale["Spool_lift"]
@@ -301,9 +314,12 @@ class Codec:
 
     # ------------------------------------------------------------------ generic
     def message(self, name: str, values) -> can.Message:
+        return _message(self.layouts[name], self.layouts[name].pack(values))
+
+    def frame(self, name: str, values) -> tuple[int, bytes]:
+        """(arbitration id, data) of a frame: what ``fd_sender`` sends."""
         lay = self.layouts[name]
-        return can.Message(arbitration_id=lay.frame_id, is_extended_id=lay.is_extended, is_fd=lay.is_fd,
-                           bitrate_switch=lay.is_fd, data=lay.pack(values), check=False)
+        return lay.frame_id, lay.pack(values)
 
     def decode(self, msg: can.Message) -> tuple[str, list[int]]:
         """(frame name, raw values) of a received frame; FrameError if it is not a valid catalogue frame."""
@@ -320,19 +336,21 @@ class Codec:
     # ------------------------------------------------------------------ measurements
     def encode_raw(self, raw) -> list[can.Message]:
         """The three measurement frames of one ``RawFrame``."""
-        seq = int(raw.seq) & 0xFFFFFFFF
-        t = int(raw.t_us)
-        ages = _ages(t, (int(raw.encoder_edge_us[0]), int(raw.encoder_edge_us[1]), int(raw.shaft_edge_us),
-                         int(raw.shaft_index_us), int(raw.flow_edge_us[0]), int(raw.flow_edge_us[1])))
-        p = raw.pressure_code.tolist()
-        e = raw.encoder_count.tolist()
-        va = [seq, t, *p, int(raw.torque_code), *e, ages[0], ages[1], int(raw.shaft_count) & 0xFFFFFFFF, ages[2],
-              int(raw.shaft_index_count) & 0xFFFFFFFF, ages[3]]
-        coils = raw.coil_code.tolist()
-        vb = [seq, *raw.flow_count.tolist(), ages[4], ages[5], *raw.temperature_code.tolist(), *coils[:24]]
-        vc = [seq, *coils[24:]]
-        return [self.message("MeasPressCount", va), self.message("MeasFlowTempCoilLift", vb),
-                self.message("MeasCoilTilt", vc)]
+        return [_message(lay, data) for lay, data in zip(self.meas.layouts, self.encode_raw_data(raw))]
+
+    def encode_raw_data(self, raw) -> tuple[bytes, bytes, bytes]:
+        """The bytes of the three measurement frames of one ``RawFrame`` (``MeasurementFrames``; values it
+        does not take go the per-signal way, ``raw_values``, which raises the ValueError naming them)."""
+        data = self.meas.encode(raw)
+        if data is None:
+            data = tuple(lay.pack(v) for lay, v in zip(self.meas.layouts, self.raw_values(raw)))
+        return data
+
+    def raw_values(self, raw) -> tuple[list, list, list]:
+        """The raw signal values (CRC aside) of the three measurement frames of one ``RawFrame``."""
+        va, vb, coils = _raw_scalars(raw)
+        coils = coils.tolist() if hasattr(coils, "tolist") else list(coils)
+        return va, vb + coils[:24], [va[0], *coils[24:]]
 
     # ------------------------------------------------------------------ commands
     def encode_valves(self, on) -> can.Message:
@@ -398,6 +416,24 @@ class Codec:
                                                min(int(rx_errors), 0xFFFF)])
 
 
+def _message(lay: Layout, data: bytes) -> can.Message:
+    return can.Message(arbitration_id=lay.frame_id, is_extended_id=lay.is_extended, is_fd=lay.is_fd,
+                       bitrate_switch=lay.is_fd, data=data, check=False)
+
+
+def _raw_scalars(raw) -> tuple[list, list, object]:
+    """A RawFrame's values of MeasPressCount, of MeasFlowTempCoilLift before its coil currents, and its coil
+    codes (the order ``Codec._check_layouts`` pins)."""
+    seq = int(raw.seq) & 0xFFFFFFFF
+    t = int(raw.t_us)
+    ea, fa = raw.encoder_edge_us, raw.flow_edge_us
+    ages = _ages(t, (int(ea[0]), int(ea[1]), int(raw.shaft_edge_us), int(raw.shaft_index_us), int(fa[0]), int(fa[1])))
+    va = [seq, t, *raw.pressure_code.tolist(), int(raw.torque_code), *raw.encoder_count.tolist(), ages[0], ages[1],
+          int(raw.shaft_count) & 0xFFFFFFFF, ages[2], int(raw.shaft_index_count) & 0xFFFFFFFF, ages[3]]
+    vb = [seq, *raw.flow_count.tolist(), ages[4], ages[5], *raw.temperature_code.tolist()]
+    return va, vb, raw.coil_code
+
+
 def _ages(t_us: int, edges) -> list[int]:
     """Edge times -> ages relative to the board time (NO_EDGE: none, or too old to carry)."""
     out = []
@@ -413,24 +449,156 @@ def _edge(t_us: int, age: int) -> int:
     return -1 if age == cat.NO_EDGE else t_us - age
 
 
+_EDGES = struct.Struct("<4q")
+_U16 = np.dtype("<u2")
+# two 12-bit codes (3 bytes) <-> one 32-bit word of two 16-bit slots, for all 24 words of a RawFrame at once
+_LO12 = int.from_bytes(bytes.fromhex("ff0f0000") * 24, "little")      # the first code, in its slot
+_HI12 = int.from_bytes(bytes.fromhex("00f0ff00") * 24, "little")      # the second code, 4 bits low of its slot
+_HI16 = int.from_bytes(bytes.fromhex("0000ff0f") * 24, "little")      # the second code in its slot
+_OVER12 = int.from_bytes(bytes.fromhex("00f000f0") * 24, "little")    # bits above 12 in either slot
+
+
+def _coils_of(blob: bytes) -> np.ndarray:
+    """48 12-bit codes packed in 72 bytes -> a read-only uint16 array. With Python's big integers: a few C
+    calls in all, fewer than numpy's per-element ways take (this runs every I/O period)."""
+    w = bytearray(96)                                 # each 3 bytes to a 32-bit word
+    w[0::4], w[1::4], w[2::4] = blob[0::3], blob[1::3], blob[2::3]
+    z = int.from_bytes(w, "little")
+    return np.frombuffer(((z & _LO12) | ((z & _HI12) << 4)).to_bytes(96, "little"), _U16)
+
+
+def _coil_bytes(coil: np.ndarray) -> bytes | None:
+    """The reverse of ``_coils_of`` for a uint16 array; None if a code does not fit 12 bits."""
+    z = int.from_bytes(coil.astype(_U16, copy=False).tobytes(), "little")
+    if z & _OVER12:
+        return None
+    w = bytearray(((z & _LO12) | ((z & _HI16) >> 4)).to_bytes(96, "little"))
+    del w[3::4]
+    return bytes(w)
+
+
+class MeasurementFrames:
+    """The three measurement frames <-> ``RawFrame`` without per-signal work (every I/O period's sending and
+    receiving): one ``struct`` call per frame for the scalars, the byte-aligned runs read as arrays over the
+    received bytes (read-only, as a RawFrame's arrays are), the two runs of 24 12-bit coil currents as one
+    big integer (``_coils_of``, ``_coil_bytes``). Offsets and formats are the compiled layouts';
+    ``Codec._check_layouts`` pins the field order."""
+
+    PARTS = ("MeasPressCount", "MeasFlowTempCoilLift", "MeasCoilTilt")
+
+    def __init__(self, codec: Codec):
+        a, b, c = self.layouts = tuple(codec.layouts[n] for n in self.PARTS)
+        for lay in self.layouts:
+            if lay.is_extended or not lay.is_fd or lay.crc_byte is None or lay.pos["Seq"] != 0:
+                raise ValueError(f"{lay.name}: a measurement frame is CAN FD, 11-bit, starts with Seq and has a CRC")
+        self.ids = tuple(lay.frame_id for lay in self.layouts)
+        self.part_of = {i: k for k, i in enumerate(self.ids)}                    # 11-bit id -> part
+        pa, pb, pc = a.pos, b.pos, c.pos
+        self._a = (pa["BoardTime"], pa["Torque"], pa["EncEdgeAge_lift"], pa["EncEdgeAge_tilt"], pa["ShaftCount"],
+                   pa["ShaftEdgeAge"], pa["ShaftIndexCount"], pa["ShaftIndexAge"])
+        self._b = (pb["FlowEdgeAge_A"], pb["FlowEdgeAge_B"], pb["I_lift_PA_0"])
+        self._c = pc["I_tilt_PA_0"]
+        self._arrays = (_run(a, "P_line_A", 7, 16, True), _run(a, "EncCount_lift", 2, 32, False),
+                        _run(b, "FlowCount_A", 2, 32, False), _run(b, "Temp_tank", 2, 16, False))
+        for lay, first in ((b, "I_lift_PA_0"), (c, "I_tilt_PA_0")):
+            i = lay.index[first]
+            if lay.item_at[lay.pos[first]] != ("p", 24, 12, False) or lay.pos[lay.names[i + 23]] != lay.pos[first]:
+                raise ValueError(f"{lay.name}: the coil currents must be one run of 24 unsigned 12-bit signals")
+
+    def check(self, part: int, data) -> tuple:
+        """The unpacked values (CRC last) of a received frame of part 0, 1, 2 (``PARTS``); FrameError if its
+        length or CRC is wrong. ``data`` must be ``bytes``."""
+        lay = self.layouts[part]
+        if len(data) != lay.length:
+            raise FrameError("bad_length", f"{lay.name}: {len(data)} bytes, expected {lay.length}")
+        vals = lay.struct.unpack(data)
+        if vals[-1] != binascii.crc_hqx(data[:lay.crc_byte], lay._crc_seed):
+            raise FrameError("bad_crc", f"{lay.name}: end-to-end CRC mismatch")
+        return vals
+
+    def build(self, va: tuple, a: bytes, vb: tuple, b: bytes, vc: tuple) -> RawFrame:
+        """The RawFrame of three checked frames (``check``'s values and the bytes of the first two)."""
+        it, itq, iea0, iea1, isc, isa, iic, iia = self._a
+        ifa0, ifa1, ibc = self._b
+        (op, oe, of, ot), fb = self._arrays, np.frombuffer
+        t = va[it]
+        no = cat.NO_EDGE
+        sa, ia = va[isa], va[iia]
+        try:
+            edges = _EDGES.pack(*(-1 if age == no else t - age for age in (va[iea0], va[iea1], vb[ifa0], vb[ifa1])))
+        except struct.error:
+            raise FrameError("bad_value", f"board time {t} us out of range") from None
+        coil = _coils_of(vb[ibc] + vc[self._c])
+        return raw_frame({
+            "seq": va[0], "t_us": t, "pressure_code": fb(a, op[0], 7, op[1]), "encoder_count": fb(a, oe[0], 2, oe[1]),
+            "encoder_edge_us": fb(edges, np.int64, 2, 0), "flow_count": fb(b, of[0], 2, of[1]),
+            "flow_edge_us": fb(edges, np.int64, 2, 16), "torque_code": va[itq], "shaft_count": va[isc],
+            "shaft_edge_us": -1 if sa == no else t - sa, "shaft_index_count": va[iic],
+            "shaft_index_us": -1 if ia == no else t - ia, "temperature_code": fb(b, ot[0], 2, ot[1]),
+            "coil_code": coil})
+
+    def encode(self, raw) -> tuple[bytes, bytes, bytes] | None:
+        """The three frames' bytes; None where a value is not what a RawFrame holds (the caller then goes the
+        per-signal way, whose error names it)."""
+        coil = raw.coil_code
+        if type(coil) is not np.ndarray or coil.dtype != np.uint16 or coil.shape != (48,):
+            return None
+        blob = _coil_bytes(coil)
+        if blob is None:
+            return None
+        a, b, c = self.layouts
+        va, vb, _ = _raw_scalars(raw)
+        try:
+            return (a._sealed(a.struct.pack(*va, 0)), b._sealed(b.struct.pack(*vb, blob[:36], 0)),
+                    c._sealed(c.struct.pack(va[0], blob[36:], 0)))
+        except struct.error:
+            return None
+
+
+def _run(lay: Layout, first: str, count: int, bits: int, signed: bool) -> tuple[np.dtype, int]:
+    """(little-endian dtype, byte offset) of a byte-aligned run of ``count`` signals from ``first``."""
+    i = lay.index[first]
+    sigs = lay.signals[i:i + count]
+    if any(s.length != bits or bool(s.is_signed) != signed or s.start != sigs[0].start + k * bits
+           for k, s in enumerate(sigs)) or sigs[0].start % 8 or len(sigs) != count:
+        raise ValueError(f"{lay.name}: {count} {'' if signed else 'un'}signed {bits}-bit signals from {first} expected")
+    return np.dtype(f"<{'i' if signed else 'u'}{bits // 8}"), sigs[0].start // 8
+
+
 class SensorAssembler:
     """Measurement frames -> ``RawFrame``s: complete when the three frames of one ``Seq`` have arrived."""
 
-    PARTS = ("MeasPressCount", "MeasFlowTempCoilLift", "MeasCoilTilt")
+    PARTS = MeasurementFrames.PARTS
 
     def __init__(self, codec: Codec, errors: Counter | None = None, max_pending: int = 8):
         self.codec = codec
         self.errors = Counter() if errors is None else errors
         self.max_pending = max_pending
-        self._pending: dict[int, dict[str, list[int]]] = {}
+        self._meas = codec.meas
+        self._part = {name: i for i, name in enumerate(self.PARTS)}
+        self._pending: dict[int, list] = {}        # seq -> [the three parts' values (or bytes), parts there]
 
     def feed(self, name: str, values: list[int]):
         """Take one decoded measurement frame; returns the RawFrame it completes, or None."""
         c = self.codec
         seq = values[c._a[8] if name == "MeasPressCount" else (c._b[0] if name == "MeasFlowTempCoilLift" else c._c[0])]
-        parts = self._pending.setdefault(seq, {})
-        parts[name] = values
-        if len(parts) < 3:
+        return self._put(seq, self._part[name], values)
+
+    def feed_frame(self, part: int, data) -> RawFrame | None:
+        """Take one received measurement frame's bytes (``part``: its index in ``PARTS``), checked as
+        ``Codec.decode`` checks them (FrameError); returns the RawFrame it completes, or None. The receivers'
+        way: ``MeasurementFrames``, with no per-signal work."""
+        if type(data) is not bytes:
+            data = bytes(data)
+        vals = self._meas.check(part, data)
+        return self._put(vals[0], part, (vals, data))
+
+    def _put(self, seq: int, part: int, item):
+        parts = self._pending.setdefault(seq, [None, None, None, 0])
+        if parts[part] is None:
+            parts[3] += 1
+        parts[part] = item
+        if parts[3] < 3:
             if len(self._pending) > self.max_pending:
                 oldest = next(iter(self._pending))
                 del self._pending[oldest]
@@ -442,9 +610,14 @@ class SensorAssembler:
             del self._pending[k]
             self.errors["incomplete"] += 1
         del self._pending[seq]
-        return self.build(parts["MeasPressCount"], parts["MeasFlowTempCoilLift"], parts["MeasCoilTilt"])
+        a, b, c = parts[:3]
+        if type(a) is tuple and type(b) is tuple and type(c) is tuple:
+            return self._meas.build(a[0], a[1], b[0], b[1], c[0])
+        va, vb, vc = (lay.values(p[1])[:-1] if type(p) is tuple else p for lay, p in zip(self._meas.layouts, parts))
+        return self.build(va, vb, vc)
 
     def build(self, va, vb, vc):
+        """The RawFrame of three frames' decoded values (the per-signal way)."""
 
         sp, itq, se, sea, isc, isa, iic, iia, iseq, it = self.codec._a
         bseq, sf, sfa, stemp, sci = self.codec._b
@@ -452,13 +625,18 @@ class SensorAssembler:
         t = va[it]
         ea = va[sea]
         fa = vb[sfa]
+        try:
+            edges = (np.array([_edge(t, ea[0]), _edge(t, ea[1])], dtype=np.int64),
+                     np.array([_edge(t, fa[0]), _edge(t, fa[1])], dtype=np.int64))
+        except OverflowError:
+            raise FrameError("bad_value", f"board time {t} us out of range") from None
         frame = RawFrame(
             seq=va[iseq], t_us=t,
             pressure_code=np.array(va[sp], dtype=np.int16),
             encoder_count=np.array(va[se], dtype=np.uint32),
-            encoder_edge_us=np.array([_edge(t, ea[0]), _edge(t, ea[1])], dtype=np.int64),
+            encoder_edge_us=edges[0],
             flow_count=np.array(vb[sf], dtype=np.uint32),
-            flow_edge_us=np.array([_edge(t, fa[0]), _edge(t, fa[1])], dtype=np.int64),
+            flow_edge_us=edges[1],
             torque_code=va[itq], shaft_count=va[isc], shaft_edge_us=_edge(t, va[isa]),
             shaft_index_count=va[iic], shaft_index_us=_edge(t, va[iia]),
             temperature_code=np.array(vb[stemp], dtype=np.uint16),
@@ -563,16 +741,20 @@ def default_codec() -> Codec:
 
 
 def batch_reader(bus):
-    """Whether ``bus`` reads a transport sample's frames in one call and can put frames back
-    (``ZenohBus.recv_batch`` / ``unread``): the I/O loops' reading path; None for any other python-can bus."""
-    return bus.recv_batch if hasattr(bus, "recv_batch") and hasattr(bus, "unread") else None
+    """The reader of a bus that gives a transport sample's frames in one call and can put frames back
+    (``ZenohBus.recv_frames``, or ``recv_batch``, and ``unread``): the I/O loops' reading path; None for any
+    other python-can bus. Its frames have ``can.Message``'s attributes (id, flags, data, timestamp)."""
+    if not hasattr(bus, "unread"):
+        return None
+    return getattr(bus, "recv_frames", None) or getattr(bus, "recv_batch", None)
 
 
-def read_until(bus, timeout: float | None, take):
-    """The frames of the next transport sample through ``take`` (frame -> None to go on, or a value at the
-    frame that ends what the reader wants); the frames after that one are put back on the bus, for the next
-    reader. Returns that value, or None (all taken, or nothing within ``timeout``). Needs ``batch_reader``."""
-    msgs = bus.recv_batch(timeout)
+def read_until(bus, timeout: float | None, take, read=None):
+    """The frames of the next transport sample (``read``: the bus's ``batch_reader``) through ``take``
+    (frame -> None to go on, or a value at the frame that ends what the reader wants); the frames after that
+    one are put back on the bus, for the next reader. Returns that value, or None (all taken, or nothing
+    within ``timeout``)."""
+    msgs = (read or batch_reader(bus))(timeout)
     for i, m in enumerate(msgs):
         r = take(m)
         if r is not None:
@@ -580,6 +762,12 @@ def read_until(bus, timeout: float | None, take):
                 bus.unread(msgs[i + 1:])
             return r
     return None
+
+
+def fd_sender(bus):
+    """The bus's way to send (id, data) pairs of the catalogue's frames (CAN FD, bit rate switching, 11-bit ids)
+    in one transport sample without ``can.Message``s (``ZenohBus.send_fd``); None for any other bus."""
+    return getattr(bus, "send_fd", None)
 
 
 def send_frames(bus, msgs) -> None:
