@@ -6,7 +6,8 @@ In one thread, period by period and interleaved (so that the machine's drift hit
 loop (``hil.lockstep.ClosedLoop``: stack + board) and the same stack and board with the CAN path between them
 (``drivers.can_backend.CanLink`` <-> ``hil.board.can_board.CanBoard`` on two ``ZenohBus`` objects whose Zenoh
 publisher and FIFO are replaced by a direct hand-over of the sample bytes): everything the processes do per
-period but the transport. Prints thread CPU time per period and where the CAN path's share goes: the
+period but the transport, with the cyclic garbage collector off as in the nodes' loops
+(``hil.run.process.realtime_loop``). Prints thread CPU time per period and where the CAN path's share goes: the
 controller's period split into ``io.poll()``, the controller and the meter (``hil.meter.Meter.period`` with the
 '/sensors' frame of a recording run), and apart from the totals what a recording run adds per period: the
 controller node's ``_publish`` and the plant node's ``_record`` (records encoded and staged, nothing sent).
@@ -109,13 +110,12 @@ def main(n=6000):
     from plant_rt.board import MockIOBoard
     from plant_rt.sensors import SensorBoard
     from hil.meter import SensorFrame
+    from hil.run.process import realtime_loop
     scn = scenario.load("circle", [])
     spec = scn.run_spec()
     # in-process reference
     loop = ClosedLoop(spec)
     loop.stack.meter.sensors = SensorFrame(loop.stack.io)
-    tt = time.thread_time_ns
-    ref_ns = 0
     # over the fake CAN pair
     P = loop.P
     traj = trajectory_of(spec, P)
@@ -134,11 +134,27 @@ def main(n=6000):
     ctl, meter = stack.controller, stack.meter
     T = collections.Counter()
     R = collections.Counter()
-    tot_ns = 0
+    with realtime_loop():                           # as the nodes' 1 ms loops run: no cyclic GC
+        _periods(n, loop, io, stack, ctl, meter, cb, board, cnode, pnode, kk, T, R)
+    ref_ns, tot_ns = T.pop("ref"), T.pop("total")
+    tot, ref = tot_ns / n / 1e3, ref_ns / n / 1e3
+    print(f"thread CPU per I/O period over the first {n} periods of the circle (load average "
+          f"{__import__('os').getloadavg()[0]:.2f}):")
+    print(f"  in-process (stack + board) {ref:6.1f} us;  with the CAN path {tot:6.1f} us  (x{tot / ref:.2f}, "
+          f"+{tot - ref:.1f} us)")
+    for k, v in T.items():
+        print(f"   {k:<18} {v / n / 1e3:6.1f} us")
+    print("  recording (a recording run's records, encoded and staged; not in the totals above):")
+    for k, v in R.items():
+        print(f"   {k:<18} {v / n / 1e3:6.1f} us")
+
+
+def _periods(n, loop, io, stack, ctl, meter, cb, board, cnode, pnode, kk, T, R):
+    tt = time.thread_time_ns
     for k in range(n):
         r0 = tt()
         loop.stack.period(k); rm = tt(); loop.board.step(); loop.board.commit()
-        r1 = tt(); ref_ns += r1 - r0; T["ref stack.period"] += rm - r0; T["ref board.step"] += r1 - rm
+        r1 = tt(); T["ref"] += r1 - r0; T["ref stack.period"] += rm - r0; T["ref board.step"] += r1 - rm
         kk[0] = k
         a = tt()
         with io.link.snapshot(seq=k):                # stack.period(k), timed by part
@@ -161,17 +177,7 @@ def main(n=6000):
         R["ctl _publish"] += h - g; R["plant _record"] += i - h
         T["ctl io.poll"] += a1 - a; T["ctl controller"] += a2 - a1; T["ctl meter"] += b - a2; T["ctl send"] += c - b; T["plant wait_sync"] += d - c
         T["plant board.step"] += e - d; T["plant publish"] += f - e; T["ctl wait_frame"] += g - f
-        tot_ns += g - a
-    tot, ref = tot_ns / n / 1e3, ref_ns / n / 1e3
-    print(f"thread CPU per I/O period over the first {n} periods of the circle (load average "
-          f"{__import__('os').getloadavg()[0]:.2f}):")
-    print(f"  in-process (stack + board) {ref:6.1f} us;  with the CAN path {tot:6.1f} us  (x{tot / ref:.2f}, "
-          f"+{tot - ref:.1f} us)")
-    for k, v in T.items():
-        print(f"   {k:<18} {v / n / 1e3:6.1f} us")
-    print("  recording (a recording run's records, encoded and staged; not in the totals above):")
-    for k, v in R.items():
-        print(f"   {k:<18} {v / n / 1e3:6.1f} us")
+        T["total"] += g - a
 
 if __name__ == "__main__":
     main(int(sys.argv[1]) if len(sys.argv) > 1 else 6000)
