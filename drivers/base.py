@@ -105,13 +105,11 @@ class _Polled(ABC):
 
     def _rates(self, t_us: int, raw: np.ndarray, edge: np.ndarray) -> np.ndarray:
         """Unwrap a frame's counter registers (last edge times [us], -1: none yet); returns the rates [counts/s]."""
-        rates = np.empty(len(self._rate))
-        for i in range(len(self._rate)):
-            c = self._unwrap[i].update(int(raw[i]))
-            self._count[i] = c
-            e = int(edge[i])
-            rates[i] = self._rate[i].update(c, e * 1e-6 if e >= 0 else None, t_us * 1e-6)
-        return rates
+        counts = [u.update(r) for u, r in zip(self._unwrap, raw.tolist())]
+        self._count[:] = counts
+        now = t_us * 1e-6
+        return np.array([r.update(c, e * 1e-6 if e >= 0 else None, now)
+                         for r, c, e in zip(self._rate, counts, edge.tolist())])
 
 
 # ---- sensors -----------------------------------------------------------------------------------------------
@@ -126,7 +124,7 @@ class PressureTransducers(_Polled):
         self._k, self._c = _linear(lambda code: self.cal.pressure.value(self.cal.pressure_adc.volts(code)))
 
     def _decode(self, frame) -> None:
-        self._p = self._k * np.asarray(frame.pressure_code, dtype=float) + self._c
+        self._p = self._k * frame.pressure_code + self._c        # int16 codes: exact in float64
 
     def read_array(self) -> np.ndarray:
         self.poll()
@@ -320,7 +318,7 @@ class Thermometers(_Polled):
 
     def _decode(self, frame) -> None:
         codes = frame.temperature_code
-        key = tuple(int(c) for c in codes)
+        key = tuple(codes.tolist())
         if key != self._key:                             # a converter result every 20 ms: decode only news
             self._key = key
             self._T = self.cal.rtd.celsius(codes)
@@ -365,7 +363,7 @@ class ValveDrivers(_Polled):
 
     def _decode(self, frame) -> None:
         t_us = frame.t_us
-        self._i = self._ik * np.asarray(frame.coil_code, dtype=float) + self._ic
+        self._i = self._ik * frame.coil_code + self._ic           # uint16 codes: exact in float64
         if not self._pending:
             return
         d, on = self.cal.coil, self._cmd.valves_on

@@ -31,11 +31,13 @@ class CounterUnwrap:
         return d - self.mod if d >= self.half else d
 
     def update(self, raw: int) -> int:
-        raw = int(raw) % self.mod
+        mod = self.mod
+        raw = int(raw) % mod
         if self.raw is None:
-            self.count = raw - self.mod if raw >= self.half else raw
+            self.count = raw - mod if raw >= self.half else raw
         else:
-            self.count += self.delta(raw, self.raw)
+            d = (raw - self.raw) % mod                       # delta(raw, self.raw), inline (every period)
+            self.count += d - mod if d >= self.half else d
         self.raw = raw
         return self.count
 
@@ -87,25 +89,33 @@ class EdgeRate:
         """
         w = self.window_s if window_s is None else float(window_s)
         e = self.edges
-        if len(e) < 2 or self.now - e[-1][0] > self.timeout_s:
+        if len(e) < 2:
             return 0.0
-        t_last, c_last = e[-1]
+        t_last, c_last = last = e[-1]
+        since = self.now - t_last
+        if since > self.timeout_s:
+            return 0.0
         t_start = t_last - w
-        j = len(e) - 2
-        while j >= 0 and e[j][0] > t_start:
-            j -= 1
-        # e[j] is the newest record at or before the window start (j = -1: the history is shorter than w)
-        if j < 0:
-            t_a, c_a = e[0]
+        # a: the newest record at or before the window start, b the one after it (a None: the history is
+        # shorter than w); the records from the newest back, without indexing the deque
+        a, b = None, last
+        records = reversed(e)
+        next(records)
+        for r in records:
+            if r[0] <= t_start:
+                a = r
+                break
+            b = r
+        if a is None:
+            t_a, c_a = b
             rate = (c_last - c_a) / (t_last - t_a) if t_last > t_a else 0.0
         else:
-            (t_a, c_a), (t_b, c_b) = e[j], e[j + 1]
+            (t_a, c_a), (t_b, c_b) = a, b
             if t_b - t_a > self.timeout_s:                 # at rest before t_b: start there
                 rate = (c_last - c_b) / (t_last - t_b) if t_last > t_b else 0.0
             else:
                 c_start = c_a + (c_b - c_a) * (t_start - t_a) / (t_b - t_a)
                 rate = (c_last - c_start) / w
-        since = self.now - t_last
         if since > 0.0 and abs(rate) * since > 1.0:      # no edge for longer than a count period: slower now
             rate = (1.0 if rate > 0 else -1.0) / since
         return rate

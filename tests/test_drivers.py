@@ -448,6 +448,52 @@ def test_counter_unwrap_across_the_32_bit_wrap():
     assert u2.update((2 ** 31 + 20) % 2 ** 32) == 2 ** 31 + 20
 
 
+def _window_rate(edges, now, w, timeout):
+    """The M/T estimate of drivers/estimators.py written plainly, with indices: the reference for EdgeRate."""
+    e = list(edges)
+    if len(e) < 2 or now - e[-1][0] > timeout:
+        return 0.0
+    t_last, c_last = e[-1]
+    t_start = t_last - w
+    j = max([i for i in range(len(e) - 1) if e[i][0] <= t_start], default=-1)
+    if j < 0:
+        rate = (c_last - e[0][1]) / (t_last - e[0][0]) if t_last > e[0][0] else 0.0
+    elif e[j + 1][0] - e[j][0] > timeout:
+        rate = (c_last - e[j + 1][1]) / (t_last - e[j + 1][0]) if t_last > e[j + 1][0] else 0.0
+    else:
+        (t_a, c_a), (t_b, c_b) = e[j], e[j + 1]
+        rate = (c_last - (c_a + (c_b - c_a) * (t_start - t_a) / (t_b - t_a))) / w
+    since = now - t_last
+    return (1.0 if rate > 0 else -1.0) / since if since > 0.0 and abs(rate) * since > 1.0 else rate
+
+
+def test_edge_rate_is_the_plain_estimate_exactly_on_random_edges():
+    """Random counters (bursts, rests longer than the timeout, repeated edge times, restarts): every update
+    and any window give exactly the plain indexed formula's value. Half the trials on a binary time grid,
+    where window starts fall exactly on edge times."""
+    rng = np.random.default_rng(5)
+    for trial in range(20):
+        dt, us = (1e-3, 1e-6) if trial % 2 else (2.0 ** -10, 2.0 ** -12)
+        r = EdgeRate(window_s=5 * dt, timeout_s=50 * dt, history_s=200 * dt)
+        count, t_edge, now = 0, None, 0.0
+        for k in range(600):
+            now += dt
+            u = rng.random()
+            if u < 0.5:                                       # counts in this period, the last edge inside it
+                count += int(rng.integers(-3, 8))
+                t_edge = now - float(rng.integers(0, 4 if trial % 2 == 0 else 1000)) * us
+            elif u < 0.52 and t_edge is not None:             # another count at the same edge time
+                count += 1
+            elif u < 0.53:                                    # the board restarts: edge times start over
+                now, t_edge = dt, None
+            elif u < 0.58:                                    # a rest longer than the timeout
+                now += 60 * dt
+            got = r.update(count, t_edge, now)
+            assert got == _window_rate(r.edges, now, 5 * dt, 50 * dt)
+            w = float(rng.choice([1, 4, 5, 20, 300])) * dt
+            assert r.estimate(w) == _window_rate(r.edges, now, w, 50 * dt)
+
+
 def test_edge_rate_by_hand():
     r = EdgeRate(window_s=5e-3, timeout_s=0.2)
     assert r.update(0, None, 0.0) == 0.0                 # no edge yet
