@@ -101,12 +101,11 @@ class _Polled(ABC):
     def _init_counters(self, n: int, window) -> None:
         self._unwrap = [CounterUnwrap(self.cal.counter_bits) for _ in range(n)]
         self._rate = [EdgeRate(window.window_s, window.timeout_s) for _ in range(n)]
-        self._count = np.zeros(n, dtype=np.int64)
+        self._count = [0] * n                       # unwrapped counts (Python ints: two channels, every period)
 
     def _rates(self, t_us: int, raw: np.ndarray, edge: np.ndarray) -> np.ndarray:
         """Unwrap a frame's counter registers (last edge times [us], -1: none yet); returns the rates [counts/s]."""
-        counts = [u.update(r) for u, r in zip(self._unwrap, raw.tolist())]
-        self._count[:] = counts
+        self._count = counts = [u.update(r) for u, r in zip(self._unwrap, raw.tolist())]
         now = t_us * 1e-6
         return np.array([r.update(c, e * 1e-6 if e >= 0 else None, now)
                          for r, c, e in zip(self._rate, counts, edge.tolist())])
@@ -153,10 +152,11 @@ class Encoders(_Polled):
         n = len(self.channels)
         self._init_counters(n, self.cal.encoder_window)
         self._v = np.zeros(n)
-        self._ref_count = np.zeros(n, dtype=np.int64)
-        self._ref_x = np.zeros(n)
+        self._ref_count = [0] * n
+        self._ref_x = [0.0] * n
         self._referenced = np.zeros(n, dtype=bool)
         self._dir = np.asarray(self.cal.encoder_direction, dtype=float)
+        self._dirs = self._dir.tolist()
 
     def _decode(self, frame) -> None:
         rates = self._rates(frame.t_us, frame.encoder_count, frame.encoder_edge_us)
@@ -168,13 +168,13 @@ class Encoders(_Polled):
     def counts(self, name) -> int:
         """Unwrapped count since the board started."""
         self.poll()
-        return int(self._count[self._i(name)])
+        return self._count[self._i(name)]
 
     def set_reference(self, name, position_m: float) -> None:
         i = self._i(name)
         self.poll()
         self._ref_count[i] = self._count[i]
-        self._ref_x[i] = position_m
+        self._ref_x[i] = float(position_m)
         self._referenced[i] = True
 
     def is_referenced(self, name) -> bool:
@@ -182,7 +182,8 @@ class Encoders(_Polled):
 
     def positions(self) -> np.ndarray:
         self.poll()
-        return self._ref_x + self._dir * (self._count - self._ref_count) * self.cal.encoder_m_per_count
+        m = self.cal.encoder_m_per_count
+        return np.array([x + d * (c - c0) * m for x, d, c, c0 in zip(self._ref_x, self._dirs, self._count, self._ref_count)])
 
     def position(self, name) -> float:
         return float(self.positions()[self._i(name)])
@@ -263,7 +264,7 @@ class FlowMeters(_Polled):
         super().__init__(link, datasheet)
         n = len(self.channels)
         self._init_counters(n, self.cal.flow_window)
-        self._origin = np.zeros(n, dtype=np.int64)
+        self._origin = [0] * n
         self._q = np.zeros(n)
 
     def _decode(self, frame) -> None:
@@ -290,14 +291,15 @@ class FlowMeters(_Polled):
     def volumes(self) -> np.ndarray:
         """Volume through each meter since the board started or the last ``reset_volume`` [m^3]."""
         self.poll()
-        return (self._count - self._origin) * self.cal.flow_m3_per_count
+        m = self.cal.flow_m3_per_count
+        return np.array([(c - c0) * m for c, c0 in zip(self._count, self._origin)])
 
     def volume(self, name) -> float:
         return float(self.volumes()[self._i(name)])
 
     def counts(self, name) -> int:
         self.poll()
-        return int(self._count[self._i(name)])
+        return self._count[self._i(name)]
 
     def reset_volume(self, name=None) -> None:
         self.poll()

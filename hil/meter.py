@@ -44,46 +44,67 @@ class Meter:
         self.hold, self.t_end_move = moving
         aa = math.pi / 4 * P["cylinders"]["common"]["bore_m"] ** 2
         self.areas = (aa, aa - math.pi / 4 * P["cylinders"]["common"]["rod_m"] ** 2)
-        self.e_meas = {"E_PM": 0.0, "E_IN": np.zeros(2), "E_OUT": np.zeros(2)}
+        self._e_pm = 0.0                                  # Python floats: a few products a period, no numpy calls
+        self._e_in = [0.0, 0.0]
+        self._e_out = [0.0, 0.0]
         self._vol_prev = None
         self.row = np.zeros(LOOP_WIDTH)
         self.sensors: SensorFrame | None = None           # set to record '/sensors' (a recording run)
+
+    @property
+    def e_meas(self) -> dict:
+        """The energies so far per line and cylinder [J]: E_PM, E_IN and E_OUT (arrays of two)."""
+        return {"E_PM": self._e_pm, "E_IN": np.array(self._e_in), "E_OUT": np.array(self._e_out)}
 
     def period(self, k: int, ctl) -> np.ndarray:
         """Measure I/O period ``k`` after the controller ``ctl`` ran it; returns its record (``LOOP_SIGNALS``
         order; reused: copy it to keep it)."""
         io, t, dt = self.io, k * self.dt, self.dt
-        p = io.pressures.read_array()
-        x = io.encoders.positions()
-        v = io.encoders.velocities()
+        p = io.pressures.read_array().tolist()
+        x = io.encoders.positions().tolist()
+        v = io.encoders.velocities().tolist()
         speed = io.torque_speed.speed()
-        flows = io.flow.flows()
-        volumes = io.flow.volumes()
+        flows = io.flow.flows().tolist()
+        volumes = io.flow.volumes().tolist()
         torque = io.torque_speed.torque()
-        p_line = p[0:2]
-        e = self.e_meas
-        e["E_PM"] += torque * speed * dt
-        if self._vol_prev is not None:                    # counted volume: exact to one pulse count
-            e["E_IN"] += p_line * (volumes - self._vol_prev)
+        self._e_pm += torque * speed * dt
+        prev, e_in, e_out = self._vol_prev, self._e_in, self._e_out
+        if prev is not None:                              # counted volume: exact to one pulse count
+            e_in[0] += p[0] * (volumes[0] - prev[0])
+            e_in[1] += p[1] * (volumes[1] - prev[1])
         self._vol_prev = volumes
-        force = np.array([p[2] * self.areas[0] - p[3] * self.areas[1], p[4] * self.areas[0] - p[5] * self.areas[1]])
-        e["E_OUT"] += force * v * dt
-        r, s = self.row, LOOP_SLICES
+        a_a, a_b = self.areas
+        e_out[0] += (p[2] * a_a - p[3] * a_b) * v[0] * dt
+        e_out[1] += (p[4] * a_a - p[5] * a_b) * v[1] * dt
         x_ref = ctl.x_ref if ctl.x_ref is not None else self.reference.position(t)
-        r[s["x_ref"]], r[s["x"]], r[s["v"]], r[s["v_cst"]] = x_ref, x, v, ctl.v_cst
-        r[s["pA"]] = (p[2], p[4])
-        r[s["pB"]] = (p[3], p[5])
-        r[s["p_line"]], r[s["p_ref"]], r[s["q_line"]] = p_line, ctl.p_ref, flows
-        r[s["mode_t"]], r[s["mode_a"]] = ctl.mode_target, ctl.mode_actual
-        r[s["moving"]] = float(self.hold <= t <= self.t_end_move)
+        theirs = (x_ref, ctl.v_cst, ctl.p_ref, ctl.mode_target, ctl.mode_actual)
+        moving = float(self.hold <= t <= self.t_end_move)
+        r = self.row
+        if _pairs(theirs):                                # the record in one assignment
+            r[:] = (*x_ref, *x, *v, *theirs[1], p[2], p[4], p[3], p[5], p[0], p[1], *theirs[2], *flows, *theirs[3],
+                    *theirs[4], moving)
+        else:                                             # a controller's own kinds of value: numpy's broadcasting
+            s = LOOP_SLICES
+            r[s["x_ref"]], r[s["x"]], r[s["v"]], r[s["v_cst"]] = x_ref, x, v, ctl.v_cst
+            r[s["pA"]], r[s["pB"]] = (p[2], p[4]), (p[3], p[5])
+            r[s["p_line"]], r[s["p_ref"]], r[s["q_line"]] = p[0:2], ctl.p_ref, flows
+            r[s["mode_t"]], r[s["mode_a"]] = ctl.mode_target, ctl.mode_actual
+            r[s["moving"]] = moving
         if self.sensors is not None:
             self.sensors.take(p, x, v, speed, torque, flows, volumes)
         return r
 
     def energy(self) -> dict:
         """The measured energies so far [J]: E_PM, E_IN (both lines), E_OUT (both cylinders)."""
-        e = self.e_meas
-        return {"E_PM": e["E_PM"], "E_IN": float(e["E_IN"].sum()), "E_OUT": float(e["E_OUT"].sum())}
+        return {"E_PM": self._e_pm, "E_IN": self._e_in[0] + self._e_in[1], "E_OUT": self._e_out[0] + self._e_out[1]}
+
+
+def _pairs(values) -> bool:
+    """Every value is a sequence of two (what the thesis controllers report)."""
+    try:
+        return all(len(a) == 2 for a in values)
+    except TypeError:
+        return False
 
 
 class SensorFrame:
@@ -107,20 +128,13 @@ class SensorFrame:
         self.seq = 0
 
     def take(self, p, x, v, speed: float, torque: float, flows, volumes) -> None:
-        """This period's frame: the values ``Meter.period`` read, and the rest read here (offsets of ORDER)."""
+        """This period's frame: the values ``Meter.period`` read (sequences), and the rest read here (in the
+        order of ORDER)."""
         io, val = self.io, self.values
         frame = io.link.receive()
         self.seq = frame.seq if frame is not None else 0
-        val[0] = io.pressures.timestamp
-        val[1:8] = p
-        val[8:10] = x
-        val[10:12] = v
-        val[12] = speed
-        val[13] = io.torque_speed.angle()
-        val[14] = torque
-        val[15:17] = flows
-        val[17:19] = volumes
-        val[19:21] = io.thermometers.temperatures()
+        val[:21] = (io.pressures.timestamp, *p, *x, *v, speed, io.torque_speed.angle(), torque, *flows, *volumes,
+                    *io.thermometers.temperatures().tolist())
         val[21:] = io.valves.currents()
 
     def message(self) -> bytes:

@@ -59,6 +59,43 @@ def test_the_meter_records_the_controllers_signals_beside_its_measurements_and_i
     assert e_pm != 0.0 and meter.energy()["E_PM"] == e_pm
 
 
+def test_the_meter_s_energies_are_7_3_s_sums_on_the_drivers_arrays_exactly():
+    """A moving boom under the MBC: E_IN = sum p_line dV and E_OUT = sum F v dt, taken here with numpy on the
+    drivers' arrays, equal the meter's to the last bit."""
+    loop = ClosedLoop(RunSpec(controller="mbc_orig", duration_s=1.5), P)
+    stack, io = loop.stack, loop.stack.io
+    aa, ab = stack.meter.areas
+    e_in, e_out, vol_prev = np.zeros(2), np.zeros(2), None
+    for k in range(stack.n_periods):
+        stack.period(k)
+        p, vol = io.pressures.read_array(), io.flow.volumes()
+        if vol_prev is not None:
+            e_in += p[0:2] * (vol - vol_prev)
+        vol_prev = vol
+        e_out += np.array([p[2] * aa - p[3] * ab, p[4] * aa - p[5] * ab]) * io.encoders.velocities() * stack.dt
+        loop.board.step()
+        loop.board.commit()
+    e = stack.meter.energy()
+    assert e_in.all() and e_out.all()
+    assert e["E_IN"] == float(e_in.sum()) and e["E_OUT"] == float(e_out.sum())
+    assert np.array_equal(stack.meter.e_meas["E_IN"], e_in) and np.array_equal(stack.meter.e_meas["E_OUT"], e_out)
+
+
+def test_the_meter_records_what_numpy_broadcasts_of_a_controller_s_own_kinds_of_value():
+    spec = RunSpec(controller="mbc_orig")
+    plant = build_plant(spec, P, (0.40, 0.35))
+    io = BoardIO(MemoryLink(MockIOBoard(plant, SensorBoard(P, 3))))
+    ref = Reference(lambda t: (0.40, 0.35))
+    ctx = Context("closed_valves", io, {}, plant.io_period, ref, P, "independent", 0.02, 0.04)
+    ctl, meter = ClosedValves(ctx), Meter(io, P, plant.io_period, (0.01, 0.02), ref)
+    ctl.x_ref, ctl.v_cst, ctl.mode_target = 0.5, np.float64(0.25), np.array(7)     # one value for both actuators
+    io.poll()
+    row = meter.period(0, ctl)
+    assert row[LOOP_SLICES["x_ref"]].tolist() == [0.5, 0.5] and row[LOOP_SLICES["v_cst"]].tolist() == [0.25, 0.25]
+    assert row[LOOP_SLICES["mode_t"]].tolist() == [7, 7] and row[LOOP_SLICES["p_ref"]].tolist() == [5e6, 6e6]
+    assert np.array_equal(row[LOOP_SLICES["x"]], io.encoders.positions())
+
+
 @pytest.mark.parametrize("controller", ["mbc_orig", "proportional"])
 def test_the_thesis_controllers_records_are_each_applied_motion_step_and_each_new_dhpms_decision(controller):
     loop = ClosedLoop(RunSpec(controller=controller, load_kg=100.0, duration_s=0.5), P)
