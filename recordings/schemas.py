@@ -207,6 +207,10 @@ class PackedLayout:
         self.homogeneous = len(codes) == 1
         self.scalar_dtype = np.dtype(PRIMITIVES[next(iter(codes))][1]) if self.homogeneous else None
         self._slot_codes = [f.code for f in out for _ in range(f.count)]
+        # float64 fields, then only bool ones (no padding between): a float array's bytes and its flags' bytes
+        n_f8 = next((i for i, c in enumerate(self._slot_codes) if c != "f8"), len(self._slot_codes))
+        tail = set(self._slot_codes[n_f8:])
+        self._f8_then_bool = n_f8 if n_f8 and tail == {"bool"} and PRIMITIVES["bool"][3] == "?" else None
 
     # ---- schema -------------------------------------------------------------------------------
     @property
@@ -259,7 +263,14 @@ class PackedLayout:
         * a sequence with one entry per field (arrays as sequences), or
         * a dict name -> value (every field required).
         """
-        if isinstance(values, np.ndarray):
+        if type(values) is list or type(values) is tuple:        # the common case first (no ABC checks)
+            if len(values) == self.n_scalars:
+                return self._pack_flat(values)
+        elif isinstance(values, np.ndarray):
+            nf = self._f8_then_bool
+            if nf is not None and values.dtype == np.float64 and values.shape == (self.n_scalars,):
+                # what struct packs: each float's bytes, 1 for a true flag (any non-zero value, NaN too)
+                return CDR_LE_HEADER + values[:nf].tobytes() + (values[nf:] != 0.0).tobytes()
             if values.dtype.names is not None:
                 if values.dtype != self.dtype:
                     raise ValueError(f"{self.schema_name}: record dtype differs from the channel's layout")

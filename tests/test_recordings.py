@@ -324,6 +324,25 @@ def test_cdr_layout_matches_schema_independent_decoder(tmp_path):
         assert list(L.decode_flat(msg)) == vals
 
 
+def test_a_float_vector_of_floats_then_flags_encodes_as_its_scalars_do():
+    """The '/plant/truth' way (float64 fields, then bool ones, from one float vector): the bytes struct packs
+    from the vector's scalars, for any float in a flag's place (NaN and -0.0 too)."""
+    lay = C.STANDARD[C.PLANT_TRUTH].layout
+    nf = lay._f8_then_bool
+    assert nf is not None and 0 < nf < lay.n_scalars
+    rng = np.random.default_rng(4)
+    odd = np.array([0.0, -0.0, 1.0, 2.0, -1.5, np.nan, np.inf, 1e-300])
+    for _ in range(50):
+        v = rng.standard_normal(lay.n_scalars)
+        v[rng.random(lay.n_scalars) < 0.1] = np.nan
+        v[nf:] = rng.choice(odd, lay.n_scalars - nf)
+        assert lay.encode(v) == CDR_LE_HEADER + lay.struct.pack(*v.tolist()) == lay.encode(v.tolist())
+    assert C.STANDARD[C.LOOP].layout._f8_then_bool is None               # all floats: its own way
+    timing = C.STANDARD[C.TIMING].layout
+    assert timing._f8_then_bool is None and timing.encode((1, 2.0, 3.0, 4.0, 5.0, True, 6.0, False)) == \
+        timing.encode([1, 2.0, 3.0, 4.0, 5.0, True, 6.0, False]) == timing.encode(np.array([1, 2, 3, 4, 5, 1, 6, 0.0]))
+
+
 def test_idl_parser_reads_classic_spellings_and_rejects_the_rest():
     text = """
     // comment

@@ -17,11 +17,12 @@ WIDTH = max(s.stop for s in SLICES.values())
 class TruthSampler:
     """``sample(plant) -> np.ndarray`` (reused buffer). ``relief_open``: oil went through the relief valves
     (DHPMS, cylinders, lines) during the period; the fourth flag is any of them. The fields that are state
-    entries are gathered with one precomputed index (this runs every I/O period in the plant process)."""
+    entries are gathered with one precomputed index and the rest set in one assignment (this runs every I/O
+    period in the plant process)."""
 
     def __init__(self, plant):
         self.buf = np.zeros(WIDTH)
-        self._relief_prev = plant.s[L.S_RELIEF:L.S_RELIEF + 3].copy()
+        self._relief_prev = plant.s[L.S_RELIEF:L.S_RELIEF + 3].tolist()
         self._pvap = float(plant.prm[L.P_PVAP])
         self.relief_events = 0
         self._was_open = False
@@ -40,36 +41,48 @@ class TruthSampler:
         vo = S["valve_opening"]
         dst += range(vo.start, vo.stop)
         src += [*range(L.S_DV_Y, L.S_DV_Y + L.N_DVS), *range(L.S_DH_Y, L.S_DH_Y + L.N_DHV)]
-        self._dst, self._src = np.array(dst), np.array(src)
+        # one gather over all the float fields (the ones that are no state entry take entry 0, then ``_rest``)
         cav = S["cavitating"]
-        self._cav_dst = np.arange(cav.start, cav.stop)
+        self._n_state = cav.start
+        if sorted(dst) != [i for i in range(cav.start) if i not in self._computed(S)] or \
+                S["relief_open"].start != cav.stop or WIDTH != S["relief_open"].stop:
+            raise ValueError("/plant/truth fields: the floats first, then cavitating and relief_open")
+        self._src = np.zeros(cav.start, dtype=np.intp)
+        self._src[dst] = src
+        self._cav = cav
         self._cav_src = np.array([*range(L.S_P_CYL, L.S_P_CYL + 4), *range(L.S_P_CH, L.S_P_CH + L.N_PIST)])
-        self._xv = np.array([S["x_cyl"].start, S["x_cyl"].start + 1, S["v_cyl"].start, S["v_cyl"].start + 1])
-        self._tip = S["tip"]
-        self._relief = S["relief_open"]
-        self.buf[S["q_cyl"]] = np.nan                 # not integrated per chamber by the kernel
-        self.buf[S["stored"]] = np.nan                # the stored-energy sum costs more than a period: at the end
+        # x_cyl, v_cyl, tip (computed), q_cyl (not integrated per chamber by the kernel), stored (its sum costs
+        # more than a period: at the end) and relief_open, in one assignment
+        self._rest = np.array([*range(S["x_cyl"].start, S["x_cyl"].stop), *range(S["v_cyl"].start, S["v_cyl"].stop),
+                               *range(S["tip"].start, S["tip"].stop), *range(S["q_cyl"].start, S["q_cyl"].stop),
+                               S["stored"].start, *range(S["relief_open"].start, S["relief_open"].stop)])
+        self._nan = (np.nan,) * (S["q_cyl"].stop - S["q_cyl"].start + 1)
+        self.buf[S["q_cyl"]] = np.nan
+        self.buf[S["stored"]] = np.nan
+
+    @staticmethod
+    def _computed(S) -> set:
+        return {i for name in ("x_cyl", "v_cyl", "tip", "q_cyl", "stored") for i in range(S[name].start, S[name].stop)}
 
     def sample(self, plant) -> np.ndarray:
         s, b = plant.s, self.buf
-        b[self._dst] = s[self._src]
+        np.take(s, self._src, out=b[:self._n_state], mode="clip")
         q1, q2 = s[L.S_Q], s[L.S_Q + 1]
         g = plant.geometry
         x1, j1, x2, j2 = boom.cylinder_positions(g, q1, q2)
-        b[self._xv] = (x1, x2, j1 * s[L.S_QD], j2 * s[L.S_QD + 1])
-        b[self._tip] = boom.tip_position(g, q1, q2)
-        b[self._cav_dst] = s[self._cav_src] <= self._pvap + 1.0
+        tip = boom.tip_position(g, q1, q2)
+        b[self._cav] = s.take(self._cav_src) <= self._pvap + 1.0
         opened, any_open = self.relief(plant)
-        b[self._relief] = (*opened, any_open)
+        b[self._rest] = (x1, x2, j1 * s[L.S_QD], j2 * s[L.S_QD + 1], *tip, *self._nan, *opened, any_open)
         return b
 
-    def relief(self, plant) -> tuple[np.ndarray, bool]:
+    def relief(self, plant) -> tuple[list[bool], bool]:
         """Which relief valves passed oil during the period (DHPMS, cylinders, lines) and whether any did;
         counts the events (a relief opening after a period without)."""
-        rel = plant.s[L.S_RELIEF:L.S_RELIEF + 3]
-        opened = rel > self._relief_prev
-        self._relief_prev = rel.copy()
-        any_open = bool(opened.any())
+        rel = plant.s[L.S_RELIEF:L.S_RELIEF + 3].tolist()
+        opened = [r > r0 for r, r0 in zip(rel, self._relief_prev)]
+        self._relief_prev = rel
+        any_open = any(opened)
         if any_open and not self._was_open:
             self.relief_events += 1
         self._was_open = any_open

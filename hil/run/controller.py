@@ -152,7 +152,8 @@ class ControllerNode(Node):
     def _mode_events(self, k: int, row) -> None:
         """A 'mode_switch' event when an actuator's actual mode changes, a 'mode_target' event when its target
         mode does (Table 3 names)."""
-        modes = (tuple(int(m) for m in row[LOOP_SLICES["mode_a"]]), tuple(int(m) for m in row[LOOP_SLICES["mode_t"]]))
+        modes = (tuple(map(int, row[LOOP_SLICES["mode_a"]].tolist())),
+                 tuple(map(int, row[LOOP_SLICES["mode_t"]].tolist())))
         prev = getattr(self, "_modes", None)
         self._modes = modes
         if prev is None or prev == modes:

@@ -27,6 +27,7 @@ truth against the scenario's reference, since no controller process reports them
 
 from __future__ import annotations
 
+import math
 import sys
 import time
 from collections import Counter
@@ -56,6 +57,15 @@ from recordings import channels as C
 
 STOPPING = 2
 HEARTBEAT_ID = next(f.frame_id for f in FRAMES if f.name == "ControllerHeartbeat")
+
+
+def _has_nan(values) -> bool:
+    return any(map(math.isnan, values))
+
+
+def _max(values) -> float:
+    """numpy's max of a few floats (NaN if any is), on a list."""
+    return math.nan if _has_nan(values) else max(values)
 
 
 class PlantNode(Node):
@@ -225,10 +235,10 @@ class PlantNode(Node):
             vec = self.truth.sample(self.plant)
         else:
             self.truth.relief(self.plant)                  # the relief events count in any case
-        p_cyl = s[L.S_P_CYL:L.S_P_CYL + 4]
-        p_now = max(float(p_cyl.max()), float(s[L.S_P_LINE:L.S_P_LINE + 2].max()))
+        p_cyl = s[L.S_P_CYL:L.S_P_CYL + 4].tolist()
+        p_now = max(_max(p_cyl), _max(s[L.S_P_LINE:L.S_P_LINE + 2].tolist()))
         self.p_max = max(self.p_max, p_now)
-        self.p_min_chamber = min(self.p_min_chamber, float(p_cyl.min()))
+        self.p_min_chamber = min(self.p_min_chamber, math.nan if _has_nan(p_cyl) else min(p_cyl))
         if self.windows.active:
             self.windows.sample(p_now / 1e6)
         if self.foreign_controller:
@@ -240,7 +250,7 @@ class PlantNode(Node):
         age = self.cb.heartbeat_age()
         self.rec.publish("/timing", t, self.timing_layout.encode(
             [self.periods_run, period_us, jitter_us, latency_us, compute_us, overrun,
-             age * 1e3 if np.isfinite(age) else -1.0, self.lockstep]))
+             age * 1e3 if math.isfinite(age) else -1.0, self.lockstep]))
         self.rec.end_period()                              # the records (and events) go out in batches
 
     def _watchdog(self) -> None:
