@@ -12,7 +12,7 @@ rate over its window: the rate about half a window before the last edge.
 
 from __future__ import annotations
 
-from collections import deque
+from bisect import bisect_right
 
 
 class CounterUnwrap:
@@ -47,7 +47,8 @@ class EdgeRate:
 
     ``update`` feeds one observation per poll and returns the rate over the default window; ``estimate``
     gives the rate over any window up to ``history_s`` (a 1 s window gives the mean of the second before
-    the last edge).
+    the last edge). The edge records (``edges``: (time, count), oldest first, at most ``max_history``) are
+    kept as two lists from ``_lo`` on, so that a window's start is one binary search (``bisect``).
     """
 
     def __init__(self, window_s: float, timeout_s: float, history_s: float = 2.0, max_history: int = 8192):
@@ -56,24 +57,42 @@ class EdgeRate:
         self.window_s = window_s
         self.timeout_s = timeout_s
         self.history_s = max(history_s, window_s + timeout_s)
-        self.edges: deque[tuple[float, int]] = deque(maxlen=max_history)
+        self.max_history = int(max_history)
+        self._t: list[float] = []                 # edge times [s], non-decreasing (an earlier one clears them)
+        self._c: list[int] = []                   # the count at each
+        self._lo = 0                              # the oldest record kept
         self.now = None
         self.rate = 0.0
 
+    @property
+    def edges(self) -> list[tuple[float, int]]:
+        """The edge records kept, oldest first."""
+        return list(zip(self._t[self._lo:], self._c[self._lo:]))
+
     def reset(self) -> None:
-        self.edges.clear()
+        self._t, self._c, self._lo = [], [], 0
         self.now = None
         self.rate = 0.0
 
     def update(self, count: int, edge_s: float | None, now_s: float) -> float:
         """Feed one observation: the count now, the time its last edge came (None: no edge yet), the time now."""
-        e = self.edges
-        if edge_s is not None and (not e or edge_s != e[-1][0] or count != e[-1][1]):
-            if e and edge_s < e[-1][0]:          # the board restarted: forget the past
-                e.clear()
-            e.append((edge_s, int(count)))
-        while len(e) > 1 and now_s - e[0][0] > self.history_s:
-            e.popleft()
+        t, c, lo = self._t, self._c, self._lo
+        if edge_s is not None and (len(t) == lo or edge_s != t[-1] or count != c[-1]):
+            if len(t) > lo and edge_s < t[-1]:     # the board restarted: forget the past
+                t.clear()
+                c.clear()
+                lo = 0
+            t.append(edge_s)
+            c.append(int(count))
+            if len(t) - lo > self.max_history:
+                lo += 1
+        n, h = len(t), self.history_s
+        while n - lo > 1 and now_s - t[lo] > h:
+            lo += 1
+        if lo > 1024 and 2 * lo > n:              # drop the forgotten records now and then
+            del t[:lo], c[:lo]
+            lo = 0
+        self._lo = lo
         self.now = now_s
         self.rate = self.estimate()
         return self.rate
@@ -88,29 +107,22 @@ class EdgeRate:
         starts at the first edge after the rest (a single edge after rest gives no rate).
         """
         w = self.window_s if window_s is None else float(window_s)
-        e = self.edges
-        if len(e) < 2:
+        t, c, lo = self._t, self._c, self._lo
+        n = len(t)
+        if n - lo < 2:
             return 0.0
-        t_last, c_last = last = e[-1]
+        t_last, c_last = t[-1], c[-1]
         since = self.now - t_last
         if since > self.timeout_s:
             return 0.0
         t_start = t_last - w
-        # a: the newest record at or before the window start, b the one after it (a None: the history is
-        # shorter than w); the records from the newest back, without indexing the deque
-        a, b = None, last
-        records = reversed(e)
-        next(records)
-        for r in records:
-            if r[0] <= t_start:
-                a = r
-                break
-            b = r
-        if a is None:
-            t_a, c_a = b
+        j = bisect_right(t, t_start, lo, n - 1) - 1
+        # t[j] is the newest record at or before the window start (j < lo: the history is shorter than w)
+        if j < lo:
+            t_a, c_a = t[lo], c[lo]
             rate = (c_last - c_a) / (t_last - t_a) if t_last > t_a else 0.0
         else:
-            (t_a, c_a), (t_b, c_b) = a, b
+            t_a, c_a, t_b, c_b = t[j], c[j], t[j + 1], c[j + 1]
             if t_b - t_a > self.timeout_s:                 # at rest before t_b: start there
                 rate = (c_last - c_b) / (t_last - t_b) if t_last > t_b else 0.0
             else:

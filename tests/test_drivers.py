@@ -470,13 +470,15 @@ def _window_rate(edges, now, w, timeout):
 def test_edge_rate_is_the_plain_estimate_exactly_on_random_edges():
     """Random counters (bursts, rests longer than the timeout, repeated edge times, restarts): every update
     and any window give exactly the plain indexed formula's value. Half the trials on a binary time grid,
-    where window starts fall exactly on edge times."""
+    where window starts fall exactly on edge times; a quarter with a short history limit."""
     rng = np.random.default_rng(5)
     for trial in range(20):
         dt, us = (1e-3, 1e-6) if trial % 2 else (2.0 ** -10, 2.0 ** -12)
-        r = EdgeRate(window_s=5 * dt, timeout_s=50 * dt, history_s=200 * dt)
+        r = EdgeRate(window_s=5 * dt, timeout_s=50 * dt, history_s=200 * dt, max_history=7 if trial % 4 == 1 else 8192)
         count, t_edge, now = 0, None, 0.0
-        for k in range(600):
+        for k in range(600 if trial else 3000):              # trial 0: long enough to drop old records
+            if trial == 0 and k == 2999:                      # ~1500 edges, the forgotten ones dropped on the way
+                assert len(r._t) < 1000 and r._lo < 1024
             now += dt
             u = rng.random()
             if u < 0.5:                                       # counts in this period, the last edge inside it
@@ -484,7 +486,7 @@ def test_edge_rate_is_the_plain_estimate_exactly_on_random_edges():
                 t_edge = now - float(rng.integers(0, 4 if trial % 2 == 0 else 1000)) * us
             elif u < 0.52 and t_edge is not None:             # another count at the same edge time
                 count += 1
-            elif u < 0.53:                                    # the board restarts: edge times start over
+            elif u < 0.53 and trial:                          # the board restarts: edge times start over
                 now, t_edge = dt, None
             elif u < 0.58:                                    # a rest longer than the timeout
                 now += 60 * dt
