@@ -81,18 +81,18 @@ def test_recv_frames_and_send_fd_carry_what_messages_carry(pair):
     b.clock = lambda: 12.5
     pairs = [(0x200, bytes(range(64))), (0x11, b"\x01\x02\x03\x04\x05\x06"), (0x21, bytes(9))]
     b.send_batch([fd(i, d) for i, d in pairs])
+    got = a.recv_batch(5.0)                       # as can.Messages
     b.send_fd(pairs)
     assert samples[0] == samples[1]
-    got = a.recv_batch(5.0)                       # the first sample, as can.Messages
-    a.unread(got)
-    first = a.recv_frames(0.0)                    # put back: the same messages
-    assert first == got
-    second = a.recv_frames(5.0)                   # the second sample, as RxFrames
-    for m, f in zip(got, second):
+    frames = a.recv_frames(5.0)                   # as RxFrames
+    assert len(got) == len(frames) == 3
+    for m, f in zip(got, frames):
         assert (m.arbitration_id, bytes(m.data), m.is_extended_id, m.is_fd, m.bitrate_switch, m.is_remote_frame,
                 m.is_error_frame, m.error_state_indicator, m.dlc, m.timestamp) == tuple(f)
-    assert [f.arbitration_id for f in first] == [f.arbitration_id for f in second] == [0x200, 0x11, 0x21]
-    assert len(second[2].data) == 12 and type(second[0].data) is bytes
+    assert [f.arbitration_id for f in frames] == [0x200, 0x11, 0x21]
+    assert len(frames[2].data) == 12 and type(frames[0].data) is bytes
+    a.unread(got)
+    assert a.recv_frames(0.0) == got              # put back: the same messages
     st = b.statistics()
     assert st.tx_frames == 6 and st.tx_bytes == 2 * (64 + 6 + 12)
 

@@ -5,7 +5,6 @@ with their worst case).
 
 from __future__ import annotations
 
-import collections
 import threading
 import time
 from dataclasses import dataclass
@@ -58,7 +57,7 @@ class StatisticsCounter:
         self.malformed = 0
         self.overruns = 0
         self._times: dict[tuple, tuple[float, float]] = {}   # (length, ext, fd, brs) -> bus time, worst
-        self._log: collections.deque = collections.deque()     # count_many's samples not folded yet
+        self._samples: dict[tuple, tuple] = {}                 # a sample's frames -> its totals
 
     def _time(self, length: int, extended: bool, fd: bool, brs: bool) -> tuple[float, float]:
         nb, db, nbw, dbw = frame_bits(length, extended, fd, brs)
@@ -83,30 +82,17 @@ class StatisticsCounter:
 
     def count_many(self, tx: bool, frames, latencies=None, now: float | None = None) -> None:
         """``count`` for the frames of one transport sample: ``frames`` holds (length, extended, fd, brs) per
-        frame, ``latencies`` (received frames) their one-way latencies [s]. Only logged here (a deque append,
-        about a microsecond: this runs every I/O period on both sides of the bus); ``snapshot`` folds the log
-        into the buckets and totals."""
-        log = self._log
-        log.append((time.monotonic() if now is None else now, tx, frames, latencies))
-        if len(log) >= 4096:
-            with self._lock:
-                self._fold()
-
-    def _fold(self) -> None:
-        """The logged samples -> buckets and totals (under the lock)."""
-        log, times = self._log, self._times
-        while log:
-            now, tx, frames, latencies = log.popleft()
-            t = tw = 0.0
-            nbytes = 0
-            for f in frames:
-                tt = times.get(f)
-                if tt is None:
-                    tt = times[f] = self._time(*f)
-                t += tt[0]
-                tw += tt[1]
-                nbytes += f[0]
-            n = len(frames)
+        frame, ``latencies`` (received frames) their one-way latencies [s]. Counted at once, the same small
+        work every call (this runs every I/O period on both sides of the bus: work put off to every n-th call
+        would make that period late): a sample's totals are computed once per kind of sample."""
+        if now is None:
+            now = time.monotonic()
+        key = frames if type(frames) is tuple else tuple(frames)
+        agg = self._samples.get(key)
+        if agg is None:
+            agg = self._sample_totals(key)
+        n, nbytes, t, tw = agg
+        with self._lock:
             b = self._bucket(now)
             if tx:
                 b[0] += n
@@ -123,6 +109,23 @@ class StatisticsCounter:
             b[4] += t
             b[5] += tw
 
+    def _sample_totals(self, key: tuple) -> tuple[int, int, float, float]:
+        """(frames, bytes, bus time, worst-case bus time) of a sample of these frames (kept: a bus carries few
+        kinds of sample)."""
+        t = tw = 0.0
+        nbytes = 0
+        for f in key:
+            tt = self._times.get(f)
+            if tt is None:
+                tt = self._times[f] = self._time(*f)
+            t += tt[0]
+            tw += tt[1]
+            nbytes += f[0]
+        if len(self._samples) >= 4096:
+            self._samples.clear()
+        agg = self._samples[key] = (len(key), nbytes, t, tw)
+        return agg
+
     def count_malformed(self) -> None:
         with self._lock:
             self.malformed += 1
@@ -135,7 +138,6 @@ class StatisticsCounter:
         """Totals, and rates over the last ``window_s`` of completed buckets (or since opening, if shorter)."""
         now = time.monotonic()
         with self._lock:
-            self._fold()
             cur = int((now - self._t0) / self.bucket_s)
             n = max(1, min(int(round(window_s / self.bucket_s)), self.n_buckets - 1))
             first = max(0, cur - n)
