@@ -37,6 +37,7 @@ from machine.can.codec import (
     SensorAssembler,
     batch_reader,
     default_codec,
+    fd_sender,
     read_until,
     send_frames,
 )
@@ -64,6 +65,8 @@ class CanLink(base.BoardLink):
         self.own_bus = own_bus
         self.codec = codec if codec is not None else default_codec()
         self._send_frames = send_frames
+        self._send_fd = fd_sender(bus, self.codec)        # ZenohBus: (id, data) pairs, no can.Message
+        self._ids = self.codec.ids
         self._read_until = read_until
         self.errors: Counter = Counter()
         self.ignored: Counter = Counter()
@@ -226,27 +229,35 @@ class CanLink(base.BoardLink):
     def send(self, commands, parts: int) -> None:
         """The command frames of ``parts``: ValveCommand, PropCommand, the DhpmsWindows frames (with a new
         update counter), SpeedSetpoint (if a setpoint is set)."""
-        codec = self.codec
+        codec, ids = self.codec, self._ids
         out = self._out if self.batch else []
         if parts & VALVES:
-            out.append(codec.encode_valves(commands.valves_on))
+            out.append((ids["ValveCommand"], codec.valves_data(commands.valves_on)))
         if parts & SPOOL:
-            out.append(codec.encode_prop(commands.spool))
+            out.append((ids["PropCommand"], codec.prop_data(commands.spool)))
         if parts & DHPMS:
             self.dh_update = (self.dh_update + 1) & 0xFF
-            out += codec.encode_dhpms(commands.dhpms_mode, commands.dhpms_on, commands.dhpms_off, self.dh_update)
+            d0, d1 = codec.dhpms_data(commands.dhpms_mode, commands.dhpms_on, commands.dhpms_off, self.dh_update)
+            out += ((ids["DhpmsWindows0"], d0), (ids["DhpmsWindows1"], d1))
         if parts & SPEED and commands.speed_ref is not None:
-            out.append(codec.encode_speed(commands.speed_ref))
+            out.append((ids["SpeedSetpoint"], codec.speed_data(commands.speed_ref)))
         if not self.batch:
             self._send(out)
 
-    def _put(self, msg) -> None:
+    def _put(self, frame: tuple[int, bytes]) -> None:
         if self.batch:
-            self._out.append(msg)
+            self._out.append(frame)
         else:
-            self._send([msg])
+            self._send([frame])
 
-    def _send(self, msgs) -> None:
+    def _send(self, frames) -> None:
+        """Send (id, data) pairs of catalogue frames: as they are on a bus that takes them (``fd_sender``),
+        else as ``can.Message``s (and through ``tx_filter``, which acts on messages)."""
+        if self.tx_filter is None and self._send_fd is not None:
+            if frames:
+                self._send_fd(frames)
+            return
+        msgs = [self.codec.data_message(i, d) for i, d in frames]
         if self.tx_filter is not None:
             sync = [m for m in msgs if m.arbitration_id == self.codec.SYNC_ID]
             msgs = self.tx_filter.process([m for m in msgs if m.arbitration_id != self.codec.SYNC_ID],
@@ -269,13 +280,13 @@ class CanLink(base.BoardLink):
 
     def sync(self, period: int) -> None:
         """Lockstep: the commands of ``period`` are all sent; the board may advance through it."""
-        self._put(self.codec.encode_sync(period))
+        self._put((self.codec.SYNC_ID, self.codec.sync_data(period)))
         self.flush()
 
     def heartbeat(self, state: int = RUNNING) -> None:
         """Send the controller heartbeat (every 10 ms: the board's watchdog trips after 50 ms without)."""
         self._hb = (self._hb + 1) & 0xFFFFFFFF
-        self._put(self.codec.encode_controller_heartbeat(self._hb, state))
+        self._put((self.codec.HEARTBEAT_ID, self.codec.controller_heartbeat_data(self._hb, state)))
 
     def close(self) -> None:
         try:

@@ -285,6 +285,34 @@ def test_actuator_commands_round_trip_within_the_quantisation():
             assert dh[0]["Update"] == dh[1]["Update"] == k % 256
 
 
+def test_command_frames_are_the_per_signal_packing_of_the_numpy_codes():
+    """valves_data, prop_data, dhpms_data (on lists, numpy's packbits) against the codes taken with numpy
+    (np.clip, angle_code's remainder and rint) and packed signal by signal, on random commands: angles far
+    out of [0, 2 pi), negative, on the half-LSB boundaries; spools beyond the limits, -0.0."""
+    rng = np.random.default_rng(31)
+    lsb = C.angle_lsb
+    for k in range(300):
+        on = rng.random(48) < 0.5
+        assert C.valves_data(on) == C.layouts["ValveCommand"].pack(on.astype(np.int64))
+        spool = rng.choice([rng.uniform(-3, 3), -0.0, 1.0, -1.0, (rng.integers(-32767, 32768) + 0.5) / 32767.0], 2)
+        want = [int(round(x / C.spool_lsb)) for x in np.clip(spool, -1.0, 1.0)]
+        assert C.prop_data(spool) == C.layouts["PropCommand"].pack(want)
+        ang = lambda: np.where(rng.random(18) < 0.3, (rng.integers(-200000, 200000, 18) + 0.5) * lsb,
+                               rng.uniform(-1e4, 1e4, 18) * rng.choice([1e-3, 1.0, 1e3], 18))
+        mode, a_on, a_off = rng.integers(0, 3, 18).astype(float), ang(), ang()
+        m, c_on, c_off = mode.astype(np.int64).tolist(), C.angle_code(a_on).tolist(), C.angle_code(a_off).tolist()
+        want = tuple(C.layouts[f"DhpmsWindows{p}"].pack([k % 256, *m[9 * p:9 * p + 9], *c_on[9 * p:9 * p + 9],
+                                                         *c_off[9 * p:9 * p + 9]]) for p in (0, 1))
+        assert C.dhpms_data(mode, a_on, a_off, k) == want
+    for bad in ([np.nan, 0.0], [0.1], [np.inf, np.nan]):
+        with pytest.raises(ValueError, match="2 finite spool"):
+            C.prop_data(bad)
+    with pytest.raises(ValueError, match="modes must be 0, 1 or 2"):
+        C.dhpms_data(np.full(18, 0.5), np.zeros(18), np.zeros(18))
+    with pytest.raises(ValueError, match="finite"):
+        C.dhpms_data(np.zeros(18), np.full(18, np.inf), np.zeros(18))
+
+
 def test_dhpms_windows_apply_only_as_a_complete_set():
     asm = CommandAssembler(C)
     a = C.encode_dhpms(np.full(18, 2.0), np.full(18, 1.0), np.full(18, 2.0), update=1)

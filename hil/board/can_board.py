@@ -70,7 +70,7 @@ class CanBoard:
         self._fields: set[str] = set()
         self._pending = getattr(bus, "pending", None)
         self._batch = batch_reader(bus)                   # ZenohBus: a transport sample's frames per call
-        self._send_fd = fd_sender(bus)                    # ZenohBus: (id, data) pairs, no can.Message
+        self._send_fd = fd_sender(bus, self.codec)        # ZenohBus: (id, data) pairs, no can.Message
         self.command_stamps: list | None = None           # a list: the sender stamps of command frames taken
         self.lockstep_ack = False                         # send SyncAck after each period's frames (lockstep)
         self.tx_filter = None                             # hil.can.netem.CanFaultFilter on what the board sends

@@ -285,11 +285,17 @@ class Codec:
         self._c = (c.index["Seq"], c.slice("I_tilt_PA_0", 24))
         self._check_layouts()
         self.meas = MeasurementFrames(self)
+        v = L["ValveCommand"]
+        self._valve_bits = v._items[0] == ("p", N_DVS, 1, False) and v.struct.format.startswith(f"<{N_DVS // 8}s")
         w = L["DhpmsWindows0"]
         self.angle_lsb = w.scale["On_P0_A"]
         self.spool_lsb = L["PropCommand"].scale["Spool_lift"]
         self.speed_lsb = L["SpeedSetpoint"].scale["Speed"]
         self.SYNC_ID = L["Sync"].frame_id
+        self.HEARTBEAT_ID = L["ControllerHeartbeat"].frame_id
+        self.ids = {name: lay.frame_id for name, lay in L.items()}
+        # every frame CAN FD with bit rate switching and an 11-bit id: (id, data) pairs say it all (fd_sender)
+        self.all_fd = all(lay.is_fd and not lay.is_extended for lay in L.values())
         self.SYNC_ACK_ID = L["SyncAck"].frame_id
 
     def _check_layouts(self) -> None:
@@ -320,6 +326,10 @@ class Codec:
         """(arbitration id, data) of a frame: what ``fd_sender`` sends."""
         lay = self.layouts[name]
         return lay.frame_id, lay.pack(values)
+
+    def data_message(self, frame_id: int, data: bytes) -> can.Message:
+        """The ``can.Message`` of a catalogue frame's (id, data) pair."""
+        return _message(self.by_id[(frame_id, False)], data)
 
     def decode(self, msg: can.Message) -> tuple[str, list[int]]:
         """(frame name, raw values) of a received frame; FrameError if it is not a valid catalogue frame."""
@@ -354,44 +364,66 @@ class Codec:
 
     # ------------------------------------------------------------------ commands
     def encode_valves(self, on) -> can.Message:
+        return _message(self.layouts["ValveCommand"], self.valves_data(on))
+
+    def valves_data(self, on) -> bytes:
+        """The ValveCommand frame's bytes (``encode_valves``'s data)."""
         on = np.asarray(on, dtype=bool).reshape(-1)
         if on.size != N_DVS:
             raise ValueError(f"need {N_DVS} valve commands, got {on.size}")
-        return self.message("ValveCommand", on.astype(np.int64))
+        lay = self.layouts["ValveCommand"]
+        if self._valve_bits:                    # the 48 1-bit signals from bit 0: numpy packs them, LSB first
+            return lay._sealed(lay.struct.pack(np.packbits(on, bitorder="little").tobytes(), 0))
+        return lay.pack(on.astype(np.int64))
 
     def encode_prop(self, spool) -> can.Message:
-        s = np.clip(np.asarray(spool, dtype=float).reshape(-1), -1.0, 1.0)
-        if s.size != 2 or not np.all(np.isfinite(s)):
+        return _message(self.layouts["PropCommand"], self.prop_data(spool))
+
+    def prop_data(self, spool) -> bytes:
+        """The PropCommand frame's bytes (``encode_prop``'s data): the commands clipped to -1..1, as np.clip."""
+        s = [min(max(x, -1.0), 1.0) for x in np.asarray(spool, dtype=float).reshape(-1).tolist()]
+        if len(s) != 2 or not all(map(math.isfinite, s)):
             raise ValueError(f"need 2 finite spool commands, got {spool!r}")
-        return self.message("PropCommand", [int(round(x / self.spool_lsb)) for x in s])
+        return self.layouts["PropCommand"].pack([int(round(x / self.spool_lsb)) for x in s])
 
     def encode_speed(self, rad_s: float) -> can.Message:
+        return self.message("SpeedSetpoint", self._speed_values(rad_s))
+
+    def _speed_values(self, rad_s: float) -> list[int]:
         if not (math.isfinite(rad_s) and rad_s >= 0.0):
             raise ValueError(f"speed setpoint must be finite and >= 0, got {rad_s}")
-        return self.message("SpeedSetpoint", [int(round(rad_s / self.speed_lsb))])
+        return [int(round(rad_s / self.speed_lsb))]
+
+    def speed_data(self, rad_s: float) -> bytes:
+        return self.layouts["SpeedSetpoint"].pack(self._speed_values(rad_s))
 
     def angle_code(self, angle) -> np.ndarray:
         a = np.asarray(angle, dtype=float) % TWO_PI
         return np.rint(a / self.angle_lsb).astype(np.int64) % 65536
 
     def encode_dhpms(self, mode, on, off, update: int = 0) -> list[can.Message]:
-        mode = np.asarray(mode, dtype=float).reshape(-1)
-        on = np.asarray(on, dtype=float).reshape(-1)
-        off = np.asarray(off, dtype=float).reshape(-1)
-        if not (mode.size == on.size == off.size == N_PORT_VALVES):
+        return [_message(self.layouts[f"DhpmsWindows{part}"], d)
+                for part, d in enumerate(self.dhpms_data(mode, on, off, update))]
+
+    def dhpms_data(self, mode, on, off, update: int = 0) -> tuple[bytes, bytes]:
+        """The two DhpmsWindows frames' bytes (``encode_dhpms``'s data). The angle codes as ``angle_code``
+        gives them (Python's float % and round are numpy's remainder and rint), on lists."""
+        m = np.asarray(mode, dtype=float).reshape(-1).tolist()
+        on = np.asarray(on, dtype=float).reshape(-1).tolist()
+        off = np.asarray(off, dtype=float).reshape(-1).tolist()
+        if not (len(m) == len(on) == len(off) == N_PORT_VALVES):
             raise ValueError(f"need {N_PORT_VALVES} modes and window angles")
-        if not ((mode == 0.0) | (mode == 1.0) | (mode == 2.0)).all():
-            raise ValueError(f"modes must be 0, 1 or 2; got {mode}")
-        if not (np.isfinite(on).all() and np.isfinite(off).all()):
+        if not all(x == 0.0 or x == 1.0 or x == 2.0 for x in m):
+            raise ValueError(f"modes must be 0, 1 or 2; got {np.asarray(m)}")
+        if not (all(map(math.isfinite, on)) and all(map(math.isfinite, off))):
             raise ValueError("window angles must be finite")
-        m = mode.astype(np.int64)
-        a_on, a_off = self.angle_code(on), self.angle_code(off)
+        lsb = self.angle_lsb
+        m = [int(x) for x in m]
+        a_on = [int(round((x % TWO_PI) / lsb)) % 65536 for x in on]
+        a_off = [int(round((x % TWO_PI) / lsb)) % 65536 for x in off]
         u = int(update) & 0xFF
-        out = []
-        for part in (0, 1):
-            s = slice(9 * part, 9 * part + 9)
-            out.append(self.message(f"DhpmsWindows{part}", [u, *m[s].tolist(), *a_on[s].tolist(), *a_off[s].tolist()]))
-        return out
+        return tuple(self.layouts[f"DhpmsWindows{part}"].pack([u, *m[9 * part:9 * part + 9], *a_on[9 * part:9 * part + 9],
+                                                              *a_off[9 * part:9 * part + 9]]) for part in (0, 1))
 
     def encode_commands(self, cmd, update: int = 0) -> list[can.Message]:
         """Every command frame of an ``ActuatorCommands`` (the speed setpoint only if it is set)."""
@@ -403,6 +435,12 @@ class Codec:
 
     def encode_sync(self, period: int) -> can.Message:
         return self.message("Sync", [int(period) & 0xFFFFFFFF])
+
+    def sync_data(self, period: int) -> bytes:
+        return self.layouts["Sync"].pack([int(period) & 0xFFFFFFFF])
+
+    def controller_heartbeat_data(self, counter: int, state: int = 1) -> bytes:
+        return self.layouts["ControllerHeartbeat"].pack([int(counter) & 0xFFFFFFFF, int(state)])
 
     def encode_sync_ack(self, seq: int) -> can.Message:
         return self.message("SyncAck", [int(seq) & 0xFFFFFFFF])
@@ -764,10 +802,11 @@ def read_until(bus, timeout: float | None, take, read=None):
     return None
 
 
-def fd_sender(bus):
-    """The bus's way to send (id, data) pairs of the catalogue's frames (CAN FD, bit rate switching, 11-bit ids)
-    in one transport sample without ``can.Message``s (``ZenohBus.send_fd``); None for any other bus."""
-    return getattr(bus, "send_fd", None)
+def fd_sender(bus, codec: Codec):
+    """The bus's way to send (id, data) pairs of the catalogue's frames in one transport sample without
+    ``can.Message``s (``ZenohBus.send_fd``: CAN FD, bit rate switching, 11-bit ids, as every frame of the
+    codec's catalogue must then be); None for any other bus or catalogue."""
+    return getattr(bus, "send_fd", None) if codec.all_fd else None
 
 
 def send_frames(bus, msgs) -> None:
