@@ -103,12 +103,11 @@ class _Polled(ABC):
         self._rate = [EdgeRate(window.window_s, window.timeout_s) for _ in range(n)]
         self._count = [0] * n                       # unwrapped counts (Python ints: two channels, every period)
 
-    def _rates(self, t_us: int, raw: np.ndarray, edge: np.ndarray) -> np.ndarray:
+    def _rates(self, t_us: int, raw: np.ndarray, edge: np.ndarray) -> list[float]:
         """Unwrap a frame's counter registers (last edge times [us], -1: none yet); returns the rates [counts/s]."""
         self._count = counts = [u.update(r) for u, r in zip(self._unwrap, raw.tolist())]
         now = t_us * 1e-6
-        return np.array([r.update(c, e * 1e-6 if e >= 0 else None, now)
-                         for r, c, e in zip(self._rate, counts, edge.tolist())])
+        return [r.update(c, e * 1e-6 if e >= 0 else None, now) for r, c, e in zip(self._rate, counts, edge.tolist())]
 
 
 # ---- sensors -----------------------------------------------------------------------------------------------
@@ -119,15 +118,16 @@ class PressureTransducers(_Polled):
 
     def __init__(self, link, datasheet):
         super().__init__(link, datasheet)
-        self._p = np.full(len(self.channels), np.nan)
+        self._p = [math.nan] * len(self.channels)          # Python floats: seven channels, every period
         self._k, self._c = _linear(lambda code: self.cal.pressure.value(self.cal.pressure_adc.volts(code)))
 
     def _decode(self, frame) -> None:
-        self._p = self._k * frame.pressure_code + self._c        # int16 codes: exact in float64
+        k, c = self._k, self._c
+        self._p = [k * x + c for x in frame.pressure_code.tolist()]
 
     def read_array(self) -> np.ndarray:
         self.poll()
-        return self._p.copy()
+        return np.array(self._p)
 
     def read(self, name: str | int) -> float:
         self.poll()
@@ -135,7 +135,7 @@ class PressureTransducers(_Polled):
 
     def read_all(self) -> dict[str, float]:
         self.poll()
-        return dict(zip(self.channels, self._p.tolist()))
+        return dict(zip(self.channels, self._p))
 
 
 class Encoders(_Polled):
@@ -151,7 +151,7 @@ class Encoders(_Polled):
         super().__init__(link, datasheet)
         n = len(self.channels)
         self._init_counters(n, self.cal.encoder_window)
-        self._v = np.zeros(n)
+        self._v = [0.0] * n
         self._ref_count = [0] * n
         self._ref_x = [0.0] * n
         self._referenced = np.zeros(n, dtype=bool)
@@ -160,7 +160,8 @@ class Encoders(_Polled):
 
     def _decode(self, frame) -> None:
         rates = self._rates(frame.t_us, frame.encoder_count, frame.encoder_edge_us)
-        self._v = self._dir * rates * self.cal.encoder_m_per_count
+        m = self.cal.encoder_m_per_count
+        self._v = [d * r * m for d, r in zip(self._dirs, rates)]
 
     def _i(self, name) -> int:
         return ch.lookup(name, self.channels, "encoder.")
@@ -192,7 +193,7 @@ class Encoders(_Polled):
         """M/T velocities [m/s] over the configured window, or over ``window_s``."""
         self.poll()
         if window_s is None:
-            return self._v.copy()
+            return np.array(self._v)
         return np.array([d * r.estimate(window_s) * self.cal.encoder_m_per_count for d, r in zip(self._dir, self._rate)])
 
     def velocity(self, name, window_s: float | None = None) -> float:
@@ -265,10 +266,11 @@ class FlowMeters(_Polled):
         n = len(self.channels)
         self._init_counters(n, self.cal.flow_window)
         self._origin = [0] * n
-        self._q = np.zeros(n)
+        self._q = [0.0] * n
 
     def _decode(self, frame) -> None:
-        self._q = self._rates(frame.t_us, frame.flow_count, frame.flow_edge_us) * self.cal.flow_m3_per_count
+        m = self.cal.flow_m3_per_count
+        self._q = [r * m for r in self._rates(frame.t_us, frame.flow_count, frame.flow_edge_us)]
 
     def _i(self, name) -> int:
         return ch.lookup(name, self.channels, "flow.line.")
@@ -282,7 +284,7 @@ class FlowMeters(_Polled):
         """
         self.poll()
         if window_s is None:
-            return self._q.copy()
+            return np.array(self._q)
         return np.array([r.estimate(window_s) * self.cal.flow_m3_per_count for r in self._rate])
 
     def flow(self, name, window_s: float | None = None) -> float:
