@@ -127,35 +127,40 @@ def pack_frame(msg: can.Message, timestamp: float) -> bytes:
     return _REC.pack(flags, len(data), aid, timestamp) + data
 
 
+_CLASSIC_OK = frozenset(range(9))
+# flags -> (lengths allowed, identifiers below, remote) for the known flags, None for the others
+_RULES = tuple(None if f & ~(F_EXT | F_FD | F_BRS | F_ESI | F_RTR | F_ERR) else
+               (_FD_OK if f & F_FD else _CLASSIC_OK, 1 << 29 if f & F_EXT else 1 << 11, bool(f & F_RTR))
+               for f in range(256))
+
+
 def unpack_frames(payload: bytes) -> list[tuple[int, int, int, float, bytes]]:
     """Records of a sample: (flags, length, id, timestamp, data). Raises ValueError if it does not parse."""
     if not payload or payload[0] != VERSION:
         raise ValueError("not a bench CAN sample (version byte)")
     out = []
     pos, end = 1, len(payload)
-    size = _REC.size
+    size, unpack, rules = _REC.size, _REC.unpack_from, _RULES
     while pos < end:
         if end - pos < size:
             raise ValueError("truncated frame header")
-        flags, n, aid, ts = _REC.unpack_from(payload, pos)
+        flags, n, aid, ts = rec = unpack(payload, pos)
         pos += size
-        if flags & ~(F_EXT | F_FD | F_BRS | F_ESI | F_RTR | F_ERR):
+        rule = rules[flags]
+        if rule is None:
             raise ValueError("unknown flags")
-        if flags & F_FD:
-            if n not in _FD_OK:
-                raise ValueError(f"invalid CAN FD length {n}")
-        elif n > 8:
-            raise ValueError(f"classic frame of {n} bytes")
-        if aid >= (1 << 29 if flags & F_EXT else 1 << 11):
+        lengths, id_end, remote = rule
+        if n not in lengths:
+            raise ValueError(f"invalid CAN FD length {n}" if flags & F_FD else f"classic frame of {n} bytes")
+        if aid >= id_end:
             raise ValueError("identifier out of range")
-        if flags & F_RTR:
-            data = b""
+        if remote:
+            out.append(rec + (b"",))
+        elif end - pos < n:
+            raise ValueError("truncated frame data")
         else:
-            if end - pos < n:
-                raise ValueError("truncated frame data")
-            data = payload[pos:pos + n]
+            out.append(rec + (payload[pos:pos + n],))
             pos += n
-        out.append((flags, n, aid, ts, data))
     return out
 
 

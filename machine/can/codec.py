@@ -464,7 +464,7 @@ def _raw_scalars(raw) -> tuple[list, list, object]:
     codes (the order ``Codec._check_layouts`` pins)."""
     seq = int(raw.seq) & 0xFFFFFFFF
     t = int(raw.t_us)
-    ea, fa = raw.encoder_edge_us, raw.flow_edge_us
+    ea, fa = raw.encoder_edge_us.tolist(), raw.flow_edge_us.tolist()
     ages = _ages(t, (int(ea[0]), int(ea[1]), int(raw.shaft_edge_us), int(raw.shaft_index_us), int(fa[0]), int(fa[1])))
     va = [seq, t, *raw.pressure_code.tolist(), int(raw.torque_code), *raw.encoder_count.tolist(), ages[0], ages[1],
           int(raw.shaft_count) & 0xFFFFFFFF, ages[2], int(raw.shaft_index_count) & 0xFFFFFFFF, ages[3]]
@@ -543,19 +543,9 @@ class MeasurementFrames:
             if lay.item_at[lay.pos[first]] != ("p", 24, 12, False) or lay.pos[lay.names[i + 23]] != lay.pos[first]:
                 raise ValueError(f"{lay.name}: the coil currents must be one run of 24 unsigned 12-bit signals")
 
-    def check(self, part: int, data) -> tuple:
-        """The unpacked values (CRC last) of a received frame of part 0, 1, 2 (``PARTS``); FrameError if its
-        length or CRC is wrong. ``data`` must be ``bytes``."""
-        lay = self.layouts[part]
-        if len(data) != lay.length:
-            raise FrameError("bad_length", f"{lay.name}: {len(data)} bytes, expected {lay.length}")
-        vals = lay.struct.unpack(data)
-        if vals[-1] != binascii.crc_hqx(data[:lay.crc_byte], lay._crc_seed):
-            raise FrameError("bad_crc", f"{lay.name}: end-to-end CRC mismatch")
-        return vals
-
     def build(self, va: tuple, a: bytes, vb: tuple, b: bytes, vc: tuple) -> RawFrame:
-        """The RawFrame of three checked frames (``check``'s values and the bytes of the first two)."""
+        """The RawFrame of three checked frames (their ``struct`` values, the CRC last, and the bytes of the
+        first two: ``SensorAssembler.feed_frame``)."""
         it, itq, iea0, iea1, isc, isa, iic, iia = self._a
         ifa0, ifa1, ibc = self._b
         (op, oe, of, ot), fb = self._arrays, np.frombuffer
@@ -628,11 +618,18 @@ class SensorAssembler:
         way: ``MeasurementFrames``, with no per-signal work."""
         if type(data) is not bytes:
             data = bytes(data)
-        vals = self._meas.check(part, data)
+        lay = self._meas.layouts[part]                   # the checks of Codec.decode
+        if len(data) != lay.length:
+            raise FrameError("bad_length", f"{lay.name}: {len(data)} bytes, expected {lay.length}")
+        vals = lay.struct.unpack(data)
+        if vals[-1] != binascii.crc_hqx(data[:lay.crc_byte], lay._crc_seed):
+            raise FrameError("bad_crc", f"{lay.name}: end-to-end CRC mismatch")
         return self._put(vals[0], part, (vals, data))
 
     def _put(self, seq: int, part: int, item):
-        parts = self._pending.setdefault(seq, [None, None, None, 0])
+        parts = self._pending.get(seq)
+        if parts is None:
+            parts = self._pending[seq] = [None, None, None, 0]
         if parts[part] is None:
             parts[3] += 1
         parts[part] = item
