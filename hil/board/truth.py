@@ -73,7 +73,8 @@ class TruthSampler:
         tip = boom.tip_position(g, q1, q2)
         b[self._cav] = s.take(self._cav_src) <= self._pvap + 1.0
         opened, any_open = self.relief(plant)
-        b[self._rest] = (x1, x2, j1 * s[L.S_QD], j2 * s[L.S_QD + 1], *tip, *self._nan, *opened, any_open)
+        b[self._rest] = np.array((x1, x2, j1 * s[L.S_QD], j2 * s[L.S_QD + 1], *tip, *self._nan, *opened, any_open),
+                                 dtype=np.float64)
         return b
 
     def relief(self, plant) -> tuple[list[bool], bool]:
