@@ -46,6 +46,9 @@ from recordings import channels as C
 from recordings.schemas import PackedLayout
 
 RUNNING, STOPPING = 1, 2
+_MODES = slice(LOOP_SLICES["mode_t"].start, LOOP_SLICES["mode_a"].stop)
+if LOOP_SLICES["mode_t"].stop != LOOP_SLICES["mode_a"].start or _MODES.stop - _MODES.start != 4:
+    raise AssertionError("hil.meter LOOP_SIGNALS: mode_t and mode_a (two each) must be adjacent")
 
 
 def lockstep_period(io, stack, k: int, rows, io_faults, hb_every: int, seq: int | None = None):
@@ -152,8 +155,11 @@ class ControllerNode(Node):
     def _mode_events(self, k: int, row) -> None:
         """A 'mode_switch' event when an actuator's actual mode changes, a 'mode_target' event when its target
         mode does (Table 3 names)."""
-        modes = (tuple(map(int, row[LOOP_SLICES["mode_a"]].tolist())),
-                 tuple(map(int, row[LOOP_SLICES["mode_t"]].tolist())))
+        now = row[_MODES].tolist()                     # mode_t, mode_a: most periods, as the last period's
+        if now == getattr(self, "_mode_values", None):
+            return
+        self._mode_values = now
+        modes = (tuple(map(int, now[2:4])), tuple(map(int, now[0:2])))
         prev = getattr(self, "_modes", None)
         self._modes = modes
         if prev is None or prev == modes:

@@ -83,8 +83,14 @@ def unpack(data: bytes) -> tuple[int, bytes]:
 
 def pack_record(topic: str, t_ns: int, payload: bytes) -> bytes:
     """One record of a batch sample."""
-    name = topic.encode()
-    return bytes((len(name),)) + name + _REC_HDR.pack(int(t_ns), len(payload)) + payload
+    head = _TOPIC_HEAD.get(topic)
+    if head is None:
+        name = topic.encode()
+        head = _TOPIC_HEAD[topic] = bytes((len(name),)) + name
+    return head + _REC_HDR.pack(int(t_ns), len(payload)) + payload
+
+
+_TOPIC_HEAD: dict[str, bytes] = {}           # topic -> its record's first bytes (length, name)
 
 
 def unpack_batch(data: bytes) -> list[tuple[str, int, bytes]]:
