@@ -61,6 +61,8 @@ class EdgeRate:
         self._t: list[float] = []                 # edge times [s], non-decreasing (an earlier one clears them)
         self._c: list[int] = []                   # the count at each
         self._lo = 0                              # the oldest record kept
+        self._version = 0                         # counts the changes of the records
+        self._window = (-1, 0.0, 0.0)             # (version, window, its rate before the no-edge bound)
         self.now = None
         self.rate = 0.0
 
@@ -71,6 +73,7 @@ class EdgeRate:
 
     def reset(self) -> None:
         self._t, self._c, self._lo = [], [], 0
+        self._version += 1
         self.now = None
         self.rate = 0.0
 
@@ -86,13 +89,16 @@ class EdgeRate:
             c.append(int(count))
             if len(t) - lo > self.max_history:
                 lo += 1
+            self._version += 1
         n, h = len(t), self.history_s
         while n - lo > 1 and now_s - t[lo] > h:
             lo += 1
         if lo > 1024 and 2 * lo > n:              # drop the forgotten records now and then
             del t[:lo], c[:lo]
             lo = 0
-        self._lo = lo
+        if lo != self._lo:
+            self._lo = lo
+            self._version += 1
         self.now = now_s
         self.rate = self.estimate()
         return self.rate
@@ -106,15 +112,30 @@ class EdgeRate:
         records farther apart than the timeout mean the counter was at rest between them: the window then
         starts at the first edge after the rest (a single edge after rest gives no rate).
         """
-        w = self.window_s if window_s is None else float(window_s)
-        t, c, lo = self._t, self._c, self._lo
+        t, lo = self._t, self._lo
         n = len(t)
         if n - lo < 2:
             return 0.0
-        t_last, c_last = t[-1], c[-1]
-        since = self.now - t_last
+        since = self.now - t[-1]
         if since > self.timeout_s:
             return 0.0
+        if window_s is None:                      # the default window's rate changes with the records only
+            version, w, rate = self._window
+            if version != self._version or w != self.window_s:
+                rate = self._over(self.window_s)
+                self._window = (self._version, self.window_s, rate)
+        else:
+            rate = self._over(float(window_s))
+        if since > 0.0 and abs(rate) * since > 1.0:      # no edge for longer than a count period: slower now
+            rate = (1.0 if rate > 0 else -1.0) / since
+        return rate
+
+    def _over(self, w: float) -> float:
+        """The rate over the window of ``w`` ending at the last edge, before the no-edge bound (two records at
+        least)."""
+        t, c, lo = self._t, self._c, self._lo
+        n = len(t)
+        t_last, c_last = t[-1], c[-1]
         t_start = t_last - w
         j = bisect_right(t, t_start, lo, n - 1) - 1
         # t[j] is the newest record at or before the window start (j < lo: the history is shorter than w)
@@ -128,6 +149,4 @@ class EdgeRate:
             else:
                 c_start = c_a + (c_b - c_a) * (t_start - t_a) / (t_b - t_a)
                 rate = (c_last - c_start) / w
-        if since > 0.0 and abs(rate) * since > 1.0:      # no edge for longer than a count period: slower now
-            rate = (1.0 if rate > 0 else -1.0) / since
         return rate
