@@ -362,24 +362,38 @@ class ValveDrivers(_Polled):
         self._checked = np.zeros(n, dtype=bool)
         self._no_pull_in = np.zeros(n, dtype=bool)
         self._pending = False                # valves whose boost is still to be checked
+        self._watch: list[int] = []          # the valves switched on and not judged yet (the others stay as they are)
         self._i = np.zeros(n)
         self._ik, self._ic = _linear(self.cal.coil_adc.volts)
+        self._boost_us = round(self.cal.coil.boost_s * 1e6)
 
     def _decode(self, frame) -> None:
         t_us = frame.t_us
         self._i = self._ik * frame.coil_code + self._ic           # uint16 codes: exact in float64
         if not self._pending:
             return
-        d, on = self.cal.coil, self._cmd.valves_on
-        age = t_us - self._t_on
-        boost_us = round(d.boost_s * 1e6)
-        in_boost = on & (age > 0) & (age <= boost_us)
-        self._peak = np.where(in_boost, np.maximum(self._peak, self._i), self._peak)
-        self._seen_boost |= in_boost
-        judge = on & (age > boost_us) & self._seen_boost & ~self._checked
-        self._no_pull_in |= judge & (self._peak < d.pull_in_min_A)
-        self._checked |= judge
-        self._pending = bool(np.any(on & ~self._checked & (age <= boost_us)))
+        # per valve switched on: its peak current while in boost (age in (0, boost]), then once after the boost
+        # whether the peak reached the pull-in current; pending while one is on, not judged and in its boost
+        on, i, peak, seen, checked, t_on = self._cmd.valves_on, self._i, self._peak, self._seen_boost, \
+            self._checked, self._t_on
+        boost_us, pull_in, pending, watch = self._boost_us, self.cal.coil.pull_in_min_A, False, []
+        for j in self._watch:
+            if not on[j]:                    # off: nothing to judge until it is switched on again
+                continue
+            age = t_us - int(t_on[j])
+            if 0 < age <= boost_us:
+                p, x = peak[j], i[j]
+                peak[j] = p if p >= x or p != p else x          # np.maximum (NaN wins)
+                seen[j] = True
+            elif age > boost_us and seen[j] and not checked[j]:
+                if peak[j] < pull_in:
+                    self._no_pull_in[j] = True
+                checked[j] = True
+            if not checked[j]:
+                watch.append(j)
+                pending = pending or age <= boost_us
+        self._watch = watch
+        self._pending = pending
 
     # commands
     def set_all(self, on) -> None:
@@ -395,7 +409,9 @@ class ValveDrivers(_Polled):
         self._t_off[falling] = now
         for a in (self._peak, self._seen_boost, self._checked, self._no_pull_in):
             a[rising] = 0
-        self._pending = self._pending or bool(rising.any())
+        switched = np.flatnonzero(rising).tolist()
+        self._watch += [j for j in switched if j not in self._watch]
+        self._pending = self._pending or bool(switched)
         self._cmd.valves_on = on.copy()
         self._link.send(self._cmd, VALVES)
 

@@ -20,6 +20,7 @@ from machine import boom, params
 from machine import catalogue as ch
 from machine import layout as L
 from machine.calibration import Calibration
+from machine.frames import ActuatorCommands
 from plant_rt.board import MockIOBoard
 from plant_rt.exercise import dhpms_windows
 from plant_rt.fluid import oil_for_pressure
@@ -337,6 +338,54 @@ def test_valve_driver_reads_back_boost_then_hold():
     io.valves.set(valve, False)
     run(plant, board, io, 10)
     assert io.valves.state(valve) == base.ValveState.OFF and io.valves.current(valve) < 0.05
+
+
+class _NumpyValveDrivers(base.ValveDrivers):
+    """The boost check written on the 48-valve arrays at once: the reference for ValveDrivers' per-valve one."""
+
+    def _decode(self, frame):
+        self._i = self._ik * np.asarray(frame.coil_code, dtype=float) + self._ic
+        if not self._pending:
+            return
+        d, on = self.cal.coil, self._cmd.valves_on
+        age = frame.t_us - self._t_on
+        boost_us = round(d.boost_s * 1e6)
+        in_boost = on & (age > 0) & (age <= boost_us)
+        self._peak = np.where(in_boost, np.maximum(self._peak, self._i), self._peak)
+        self._seen_boost |= in_boost
+        judge = on & (age > boost_us) & self._seen_boost & ~self._checked
+        self._no_pull_in |= judge & (self._peak < d.pull_in_min_A)
+        self._checked |= judge
+        self._pending = bool(np.any(on & ~self._checked & (age <= boost_us)))
+
+
+def test_valve_driver_boost_check_is_the_array_formulation_exactly():
+    """Random valve commands, poll gaps and coil currents around the pull-in current: the states and the
+    no-pull-in verdicts of ValveDrivers equal the array formulation's every period."""
+    rng = np.random.default_rng(12)
+    cal = Calibration.from_datasheet(S)
+    links = FrameLink(), FrameLink()
+    drivers = [cls(link, cal, ActuatorCommands()) for cls, link in zip((base.ValveDrivers, _NumpyValveDrivers), links)]
+    ik, ic = drivers[0]._ik, drivers[0]._ic
+    code_of = lambda amps: np.clip(np.rint((amps - ic) / ik), 0, 4095)
+    t = 0
+    for k in range(3000):
+        t += 1000 * int(rng.choice([1, 1, 1, 2, 7]))                 # poll gaps: some boosts go unseen
+        amps = rng.uniform(0.0, 5.0, 48)
+        frame = types.SimpleNamespace(t_us=t, coil_code=code_of(amps).astype(np.uint16))
+        for link in links:
+            link.frame = frame
+        if rng.random() < 0.08:                                        # a new command: some valves switch
+            on = drivers[0].command
+            flip = rng.random(48) < rng.choice([0.05, 0.5])
+            for d in drivers:
+                d.set_all(on ^ flip)
+        got, want = (d.states() for d in drivers)
+        assert np.array_equal(got, want), k
+        assert np.array_equal(drivers[0]._no_pull_in, drivers[1]._no_pull_in)
+        assert np.array_equal(drivers[0]._checked, drivers[1]._checked)
+        assert drivers[0]._pending == drivers[1]._pending
+    assert drivers[1]._no_pull_in.any() and drivers[1]._checked.sum() > drivers[1]._no_pull_in.sum()
 
 
 @pytest.mark.parametrize("fault", ["no_boost", "hold_lost"])
