@@ -383,7 +383,7 @@ class ValveDrivers(_Polled):
             age = t_us - int(t_on[j])
             if 0 < age <= boost_us:
                 p, x = peak[j], i[j]
-                peak[j] = p if p >= x or p != p else x          # np.maximum (NaN wins)
+                peak[j] = p if p >= x or math.isnan(p) else x     # np.maximum (NaN wins)
                 seen[j] = True
             elif age > boost_us and seen[j] and not checked[j]:
                 if peak[j] < pull_in:

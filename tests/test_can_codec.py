@@ -295,7 +295,7 @@ def test_command_frames_are_the_per_signal_packing_of_the_numpy_codes():
         on = rng.random(48) < 0.5
         assert C.valves_data(on) == C.layouts["ValveCommand"].pack(on.astype(np.int64))
         spool = rng.choice([rng.uniform(-3, 3), -0.0, 1.0, -1.0, (rng.integers(-32767, 32768) + 0.5) / 32767.0], 2)
-        want = [int(round(x / C.spool_lsb)) for x in np.clip(spool, -1.0, 1.0)]
+        want = [round(x / C.spool_lsb) for x in np.clip(spool, -1.0, 1.0)]
         assert C.prop_data(spool) == C.layouts["PropCommand"].pack(want)
         ang = lambda: np.where(rng.random(18) < 0.3, (rng.integers(-200000, 200000, 18) + 0.5) * lsb,
                                rng.uniform(-1e4, 1e4, 18) * rng.choice([1e-3, 1.0, 1e3], 18))

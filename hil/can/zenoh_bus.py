@@ -144,7 +144,7 @@ def unpack_frames(payload: bytes) -> list[tuple[int, int, int, float, bytes]]:
     while pos < end:
         if end - pos < size:
             raise ValueError("truncated frame header")
-        flags, n, aid, ts = rec = unpack(payload, pos)
+        flags, n, aid, _ = rec = unpack(payload, pos)
         pos += size
         rule = rules[flags]
         if rule is None:

@@ -384,7 +384,7 @@ class Codec:
         s = [min(max(x, -1.0), 1.0) for x in np.asarray(spool, dtype=float).reshape(-1).tolist()]
         if len(s) != 2 or not all(map(math.isfinite, s)):
             raise ValueError(f"need 2 finite spool commands, got {spool!r}")
-        return self.layouts["PropCommand"].pack([int(round(x / self.spool_lsb)) for x in s])
+        return self.layouts["PropCommand"].pack([round(x / self.spool_lsb) for x in s])
 
     def encode_speed(self, rad_s: float) -> can.Message:
         return self.message("SpeedSetpoint", self._speed_values(rad_s))
@@ -419,8 +419,8 @@ class Codec:
             raise ValueError("window angles must be finite")
         lsb = self.angle_lsb
         m = [int(x) for x in m]
-        a_on = [int(round((x % TWO_PI) / lsb)) % 65536 for x in on]
-        a_off = [int(round((x % TWO_PI) / lsb)) % 65536 for x in off]
+        a_on = [round((x % TWO_PI) / lsb) % 65536 for x in on]
+        a_off = [round((x % TWO_PI) / lsb) % 65536 for x in off]
         u = int(update) & 0xFF
         return tuple(self.layouts[f"DhpmsWindows{part}"].pack([u, *m[9 * part:9 * part + 9], *a_on[9 * part:9 * part + 9],
                                                               *a_off[9 * part:9 * part + 9]]) for part in (0, 1))
