@@ -86,7 +86,8 @@ def recording_nodes(spec, P, stack, plant, cb, dt):
     import threading
     import numpy as np
     c = ControllerNode.__new__(ControllerNode)
-    c.live = None; c.timing_faults = TimingFaults([], spec.seed, "motion"); c.io_faults = TimingFaults([], spec.seed, "io")
+    c.live = None; c.timing_faults = TimingFaults([], spec.seed, "motion")
+    c.io_faults = TimingFaults([], spec.seed, "io")
     c._timing_lock = threading.Lock(); c.io = stack.io; c.events = []; c.rec = fake_recorder("controller")
     c.stack = stack; c.dt = dt; c.mode_switches = 0; c.lockstep = True; c.k = 0
     c.cfg = types.SimpleNamespace(record=True)
@@ -175,7 +176,8 @@ def _periods(n, loop, io, stack, ctl, meter, cb, board, cnode, pnode, kk, T, R):
         cnode.k = k; cnode._publish(k, row); h = tt()
         pnode.periods_run = k + 1; pnode._record(0.0, 0.0, float("nan"), 0.0, False); i = tt()
         R["ctl _publish"] += h - g; R["plant _record"] += i - h
-        T["ctl io.poll"] += a1 - a; T["ctl controller"] += a2 - a1; T["ctl meter"] += b - a2; T["ctl send"] += c - b; T["plant wait_sync"] += d - c
+        T["ctl io.poll"] += a1 - a; T["ctl controller"] += a2 - a1; T["ctl meter"] += b - a2; T["ctl send"] += c - b
+        T["plant wait_sync"] += d - c
         T["plant board.step"] += e - d; T["plant publish"] += f - e; T["ctl wait_frame"] += g - f
         T["total"] += g - a
 

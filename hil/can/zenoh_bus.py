@@ -38,9 +38,9 @@ bus still open at interpreter exit is shut down by an ``atexit`` hook.
 Receiving: samples wait in a Zenoh FIFO (no Python runs on Zenoh's threads) and are parsed by the thread that
 reads (``hil.can.fifo``) into ``RxFrame`` records (a named tuple with ``can.Message``'s attribute names), which
 python-can's ``recv`` and ``recv_batch`` turn into ``can.Message``s and the I/O loops take as they are
-(``recv_frames``); ``send_fd`` sends (id, data) pairs without building messages; a blocked ``recv`` waits inside Zenoh with the GIL released and is woken by the next
+(``recv_frames``); a blocked ``recv`` waits inside Zenoh with the GIL released and is woken by the next
 sample, at its timeout (to ~10 ms; shorter ones poll) or by ``shutdown``. With ``congestion="drop"`` the FIFO
-keeps the newest samples.
+keeps the newest samples. Sending: ``send_fd`` puts (id, data) pairs in a sample without building messages.
 """
 
 from __future__ import annotations
