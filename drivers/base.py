@@ -101,17 +101,13 @@ class _Polled(ABC):
     def _init_counters(self, n: int, window) -> None:
         self._unwrap = [CounterUnwrap(self.cal.counter_bits) for _ in range(n)]
         self._rate = [EdgeRate(window.window_s, window.timeout_s) for _ in range(n)]
-        self._count = np.zeros(n, dtype=np.int64)
+        self._count = [0] * n                       # unwrapped counts (Python ints: two channels, every period)
 
-    def _rates(self, t_us: int, raw: np.ndarray, edge: np.ndarray) -> np.ndarray:
+    def _rates(self, t_us: int, raw: np.ndarray, edge: np.ndarray) -> list[float]:
         """Unwrap a frame's counter registers (last edge times [us], -1: none yet); returns the rates [counts/s]."""
-        rates = np.empty(len(self._rate))
-        for i in range(len(self._rate)):
-            c = self._unwrap[i].update(int(raw[i]))
-            self._count[i] = c
-            e = int(edge[i])
-            rates[i] = self._rate[i].update(c, e * 1e-6 if e >= 0 else None, t_us * 1e-6)
-        return rates
+        self._count = counts = [u.update(r) for u, r in zip(self._unwrap, raw.tolist())]
+        now = t_us * 1e-6
+        return [r.update(c, e * 1e-6 if e >= 0 else None, now) for r, c, e in zip(self._rate, counts, edge.tolist())]
 
 
 # ---- sensors -----------------------------------------------------------------------------------------------
@@ -122,15 +118,16 @@ class PressureTransducers(_Polled):
 
     def __init__(self, link, datasheet):
         super().__init__(link, datasheet)
-        self._p = np.full(len(self.channels), np.nan)
+        self._p = [math.nan] * len(self.channels)          # Python floats: seven channels, every period
         self._k, self._c = _linear(lambda code: self.cal.pressure.value(self.cal.pressure_adc.volts(code)))
 
     def _decode(self, frame) -> None:
-        self._p = self._k * np.asarray(frame.pressure_code, dtype=float) + self._c
+        k, c = self._k, self._c
+        self._p = [k * x + c for x in frame.pressure_code.tolist()]
 
     def read_array(self) -> np.ndarray:
         self.poll()
-        return self._p.copy()
+        return np.array(self._p)
 
     def read(self, name: str | int) -> float:
         self.poll()
@@ -138,7 +135,7 @@ class PressureTransducers(_Polled):
 
     def read_all(self) -> dict[str, float]:
         self.poll()
-        return dict(zip(self.channels, self._p.tolist()))
+        return dict(zip(self.channels, self._p))
 
 
 class Encoders(_Polled):
@@ -154,15 +151,17 @@ class Encoders(_Polled):
         super().__init__(link, datasheet)
         n = len(self.channels)
         self._init_counters(n, self.cal.encoder_window)
-        self._v = np.zeros(n)
-        self._ref_count = np.zeros(n, dtype=np.int64)
-        self._ref_x = np.zeros(n)
+        self._v = [0.0] * n
+        self._ref_count = [0] * n
+        self._ref_x = [0.0] * n
         self._referenced = np.zeros(n, dtype=bool)
         self._dir = np.asarray(self.cal.encoder_direction, dtype=float)
+        self._dirs = self._dir.tolist()
 
     def _decode(self, frame) -> None:
         rates = self._rates(frame.t_us, frame.encoder_count, frame.encoder_edge_us)
-        self._v = self._dir * rates * self.cal.encoder_m_per_count
+        m = self.cal.encoder_m_per_count
+        self._v = [d * r * m for d, r in zip(self._dirs, rates)]
 
     def _i(self, name) -> int:
         return ch.lookup(name, self.channels, "encoder.")
@@ -170,13 +169,13 @@ class Encoders(_Polled):
     def counts(self, name) -> int:
         """Unwrapped count since the board started."""
         self.poll()
-        return int(self._count[self._i(name)])
+        return self._count[self._i(name)]
 
     def set_reference(self, name, position_m: float) -> None:
         i = self._i(name)
         self.poll()
         self._ref_count[i] = self._count[i]
-        self._ref_x[i] = position_m
+        self._ref_x[i] = float(position_m)
         self._referenced[i] = True
 
     def is_referenced(self, name) -> bool:
@@ -184,7 +183,8 @@ class Encoders(_Polled):
 
     def positions(self) -> np.ndarray:
         self.poll()
-        return self._ref_x + self._dir * (self._count - self._ref_count) * self.cal.encoder_m_per_count
+        m = self.cal.encoder_m_per_count
+        return np.array([x + d * (c - c0) * m for x, d, c, c0 in zip(self._ref_x, self._dirs, self._count, self._ref_count)])
 
     def position(self, name) -> float:
         return float(self.positions()[self._i(name)])
@@ -193,7 +193,7 @@ class Encoders(_Polled):
         """M/T velocities [m/s] over the configured window, or over ``window_s``."""
         self.poll()
         if window_s is None:
-            return self._v.copy()
+            return np.array(self._v)
         return np.array([d * r.estimate(window_s) * self.cal.encoder_m_per_count for d, r in zip(self._dir, self._rate)])
 
     def velocity(self, name, window_s: float | None = None) -> float:
@@ -265,11 +265,12 @@ class FlowMeters(_Polled):
         super().__init__(link, datasheet)
         n = len(self.channels)
         self._init_counters(n, self.cal.flow_window)
-        self._origin = np.zeros(n, dtype=np.int64)
-        self._q = np.zeros(n)
+        self._origin = [0] * n
+        self._q = [0.0] * n
 
     def _decode(self, frame) -> None:
-        self._q = self._rates(frame.t_us, frame.flow_count, frame.flow_edge_us) * self.cal.flow_m3_per_count
+        m = self.cal.flow_m3_per_count
+        self._q = [r * m for r in self._rates(frame.t_us, frame.flow_count, frame.flow_edge_us)]
 
     def _i(self, name) -> int:
         return ch.lookup(name, self.channels, "flow.line.")
@@ -283,7 +284,7 @@ class FlowMeters(_Polled):
         """
         self.poll()
         if window_s is None:
-            return self._q.copy()
+            return np.array(self._q)
         return np.array([r.estimate(window_s) * self.cal.flow_m3_per_count for r in self._rate])
 
     def flow(self, name, window_s: float | None = None) -> float:
@@ -292,14 +293,15 @@ class FlowMeters(_Polled):
     def volumes(self) -> np.ndarray:
         """Volume through each meter since the board started or the last ``reset_volume`` [m^3]."""
         self.poll()
-        return (self._count - self._origin) * self.cal.flow_m3_per_count
+        m = self.cal.flow_m3_per_count
+        return np.array([(c - c0) * m for c, c0 in zip(self._count, self._origin)])
 
     def volume(self, name) -> float:
         return float(self.volumes()[self._i(name)])
 
     def counts(self, name) -> int:
         self.poll()
-        return int(self._count[self._i(name)])
+        return self._count[self._i(name)]
 
     def reset_volume(self, name=None) -> None:
         self.poll()
@@ -320,7 +322,7 @@ class Thermometers(_Polled):
 
     def _decode(self, frame) -> None:
         codes = frame.temperature_code
-        key = tuple(int(c) for c in codes)
+        key = tuple(codes.tolist())
         if key != self._key:                             # a converter result every 20 ms: decode only news
             self._key = key
             self._T = self.cal.rtd.celsius(codes)
@@ -360,24 +362,38 @@ class ValveDrivers(_Polled):
         self._checked = np.zeros(n, dtype=bool)
         self._no_pull_in = np.zeros(n, dtype=bool)
         self._pending = False                # valves whose boost is still to be checked
+        self._watch: list[int] = []          # the valves switched on and not judged yet (the others stay as they are)
         self._i = np.zeros(n)
         self._ik, self._ic = _linear(self.cal.coil_adc.volts)
+        self._boost_us = round(self.cal.coil.boost_s * 1e6)
 
     def _decode(self, frame) -> None:
         t_us = frame.t_us
-        self._i = self._ik * np.asarray(frame.coil_code, dtype=float) + self._ic
+        self._i = self._ik * frame.coil_code + self._ic           # uint16 codes: exact in float64
         if not self._pending:
             return
-        d, on = self.cal.coil, self._cmd.valves_on
-        age = t_us - self._t_on
-        boost_us = round(d.boost_s * 1e6)
-        in_boost = on & (age > 0) & (age <= boost_us)
-        self._peak = np.where(in_boost, np.maximum(self._peak, self._i), self._peak)
-        self._seen_boost |= in_boost
-        judge = on & (age > boost_us) & self._seen_boost & ~self._checked
-        self._no_pull_in |= judge & (self._peak < d.pull_in_min_A)
-        self._checked |= judge
-        self._pending = bool(np.any(on & ~self._checked & (age <= boost_us)))
+        # per valve switched on: its peak current while in boost (age in (0, boost]), then once after the boost
+        # whether the peak reached the pull-in current; pending while one is on, not judged and in its boost
+        on, i, peak, seen, checked, t_on = self._cmd.valves_on, self._i, self._peak, self._seen_boost, \
+            self._checked, self._t_on
+        boost_us, pull_in, pending, watch = self._boost_us, self.cal.coil.pull_in_min_A, False, []
+        for j in self._watch:
+            if not on[j]:                    # off: nothing to judge until it is switched on again
+                continue
+            age = t_us - int(t_on[j])
+            if 0 < age <= boost_us:
+                p, x = peak[j], i[j]
+                peak[j] = p if p >= x or math.isnan(p) else x     # np.maximum (NaN wins)
+                seen[j] = True
+            elif age > boost_us and seen[j] and not checked[j]:
+                if peak[j] < pull_in:
+                    self._no_pull_in[j] = True
+                checked[j] = True
+            if not checked[j]:
+                watch.append(j)
+                pending = pending or age <= boost_us
+        self._watch = watch
+        self._pending = pending
 
     # commands
     def set_all(self, on) -> None:
@@ -393,7 +409,9 @@ class ValveDrivers(_Polled):
         self._t_off[falling] = now
         for a in (self._peak, self._seen_boost, self._checked, self._no_pull_in):
             a[rising] = 0
-        self._pending = self._pending or bool(rising.any())
+        switched = np.flatnonzero(rising).tolist()
+        self._watch += [j for j in switched if j not in self._watch]
+        self._pending = self._pending or bool(switched)
         self._cmd.valves_on = on.copy()
         self._link.send(self._cmd, VALVES)
 

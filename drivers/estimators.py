@@ -12,7 +12,7 @@ rate over its window: the rate about half a window before the last edge.
 
 from __future__ import annotations
 
-from collections import deque
+from bisect import bisect_right
 
 
 class CounterUnwrap:
@@ -31,11 +31,13 @@ class CounterUnwrap:
         return d - self.mod if d >= self.half else d
 
     def update(self, raw: int) -> int:
-        raw = int(raw) % self.mod
+        mod = self.mod
+        raw = int(raw) % mod
         if self.raw is None:
-            self.count = raw - self.mod if raw >= self.half else raw
+            self.count = raw - mod if raw >= self.half else raw
         else:
-            self.count += self.delta(raw, self.raw)
+            d = (raw - self.raw) % mod                       # delta(raw, self.raw), inline (every period)
+            self.count += d - mod if d >= self.half else d
         self.raw = raw
         return self.count
 
@@ -45,7 +47,8 @@ class EdgeRate:
 
     ``update`` feeds one observation per poll and returns the rate over the default window; ``estimate``
     gives the rate over any window up to ``history_s`` (a 1 s window gives the mean of the second before
-    the last edge).
+    the last edge). The edge records (``edges``: (time, count), oldest first, at most ``max_history``) are
+    kept as two lists from ``_lo`` on, so that a window's start is one binary search (``bisect``).
     """
 
     def __init__(self, window_s: float, timeout_s: float, history_s: float = 2.0, max_history: int = 8192):
@@ -54,24 +57,48 @@ class EdgeRate:
         self.window_s = window_s
         self.timeout_s = timeout_s
         self.history_s = max(history_s, window_s + timeout_s)
-        self.edges: deque[tuple[float, int]] = deque(maxlen=max_history)
+        self.max_history = int(max_history)
+        self._t: list[float] = []                 # edge times [s], non-decreasing (an earlier one clears them)
+        self._c: list[int] = []                   # the count at each
+        self._lo = 0                              # the oldest record kept
+        self._version = 0                         # counts the changes of the records
+        self._window = (-1, 0.0, 0.0)             # (version, window, its rate before the no-edge bound)
         self.now = None
         self.rate = 0.0
 
+    @property
+    def edges(self) -> list[tuple[float, int]]:
+        """The edge records kept, oldest first."""
+        return list(zip(self._t[self._lo:], self._c[self._lo:]))
+
     def reset(self) -> None:
-        self.edges.clear()
+        self._t, self._c, self._lo = [], [], 0
+        self._version += 1
         self.now = None
         self.rate = 0.0
 
     def update(self, count: int, edge_s: float | None, now_s: float) -> float:
         """Feed one observation: the count now, the time its last edge came (None: no edge yet), the time now."""
-        e = self.edges
-        if edge_s is not None and (not e or edge_s != e[-1][0] or count != e[-1][1]):
-            if e and edge_s < e[-1][0]:          # the board restarted: forget the past
-                e.clear()
-            e.append((edge_s, int(count)))
-        while len(e) > 1 and now_s - e[0][0] > self.history_s:
-            e.popleft()
+        t, c, lo = self._t, self._c, self._lo
+        if edge_s is not None and (len(t) == lo or edge_s != t[-1] or count != c[-1]):
+            if len(t) > lo and edge_s < t[-1]:     # the board restarted: forget the past
+                t.clear()
+                c.clear()
+                lo = 0
+            t.append(edge_s)
+            c.append(int(count))
+            if len(t) - lo > self.max_history:
+                lo += 1
+            self._version += 1
+        n, h = len(t), self.history_s
+        while n - lo > 1 and now_s - t[lo] > h:
+            lo += 1
+        if lo > 1024 and 2 * lo > n:              # drop the forgotten records now and then
+            del t[:lo], c[:lo]
+            lo = 0
+        if lo != self._lo:
+            self._lo = lo
+            self._version += 1
         self.now = now_s
         self.rate = self.estimate()
         return self.rate
@@ -85,27 +112,41 @@ class EdgeRate:
         records farther apart than the timeout mean the counter was at rest between them: the window then
         starts at the first edge after the rest (a single edge after rest gives no rate).
         """
-        w = self.window_s if window_s is None else float(window_s)
-        e = self.edges
-        if len(e) < 2 or self.now - e[-1][0] > self.timeout_s:
+        t, lo = self._t, self._lo
+        n = len(t)
+        if n - lo < 2:
             return 0.0
-        t_last, c_last = e[-1]
+        since = self.now - t[-1]
+        if since > self.timeout_s:
+            return 0.0
+        if window_s is None:                      # the default window's rate changes with the records only
+            version, w, rate = self._window
+            if version != self._version or w != self.window_s:
+                rate = self._over(self.window_s)
+                self._window = (self._version, self.window_s, rate)
+        else:
+            rate = self._over(float(window_s))
+        if since > 0.0 and abs(rate) * since > 1.0:      # no edge for longer than a count period: slower now
+            rate = (1.0 if rate > 0 else -1.0) / since
+        return rate
+
+    def _over(self, w: float) -> float:
+        """The rate over the window of ``w`` ending at the last edge, before the no-edge bound (two records at
+        least)."""
+        t, c, lo = self._t, self._c, self._lo
+        n = len(t)
+        t_last, c_last = t[-1], c[-1]
         t_start = t_last - w
-        j = len(e) - 2
-        while j >= 0 and e[j][0] > t_start:
-            j -= 1
-        # e[j] is the newest record at or before the window start (j = -1: the history is shorter than w)
-        if j < 0:
-            t_a, c_a = e[0]
+        j = bisect_right(t, t_start, lo, n - 1) - 1
+        # t[j] is the newest record at or before the window start (j < lo: the history is shorter than w)
+        if j < lo:
+            t_a, c_a = t[lo], c[lo]
             rate = (c_last - c_a) / (t_last - t_a) if t_last > t_a else 0.0
         else:
-            (t_a, c_a), (t_b, c_b) = e[j], e[j + 1]
+            t_a, c_a, t_b, c_b = t[j], c[j], t[j + 1], c[j + 1]
             if t_b - t_a > self.timeout_s:                 # at rest before t_b: start there
                 rate = (c_last - c_b) / (t_last - t_b) if t_last > t_b else 0.0
             else:
                 c_start = c_a + (c_b - c_a) * (t_start - t_a) / (t_b - t_a)
                 rate = (c_last - c_start) / w
-        since = self.now - t_last
-        if since > 0.0 and abs(rate) * since > 1.0:      # no edge for longer than a count period: slower now
-            rate = (1.0 if rate > 0 else -1.0) / since
         return rate

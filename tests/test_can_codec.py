@@ -7,6 +7,7 @@ within the documented quantisation for commands.
 """
 
 import binascii
+import dataclasses
 import math
 import zlib
 
@@ -173,6 +174,75 @@ def test_a_frame_is_complete_only_with_all_three_parts_of_one_period():
     assert asm.errors["incomplete"] == 1                  # period 10 never completed
 
 
+def _sealed_noise(rng, lay) -> bytes:
+    """Random bytes of a frame's length with a valid CRC (what a board with any register contents sends)."""
+    return lay._sealed(bytes(rng.integers(0, 256, lay.length, dtype=np.uint8)))
+
+
+def _generic_raw(parts) -> RawFrame:
+    """The per-signal way: Codec.decode of each frame, SensorAssembler.feed."""
+    asm = SensorAssembler(C)
+    out = None
+    for lay, data in zip(C.meas.layouts, parts):
+        out = asm.feed(*C.decode(can.Message(arbitration_id=lay.frame_id, data=data, is_fd=True,
+                                                      is_extended_id=False))) or out
+    return out
+
+
+def _fast_raw(parts) -> RawFrame:
+    asm = SensorAssembler(C)
+    out = None
+    for i, data in enumerate(parts):
+        out = asm.feed_frame(i, data) or out
+    return out
+
+
+def test_the_fast_measurement_path_agrees_with_the_per_signal_one_on_random_frames():
+    """MeasurementFrames (what every period sends and receives) against Layout.pack / Codec.decode: the same
+    bytes from random RawFrames, the same RawFrame (dtypes, read-only arrays) from them and from random
+    frame contents with a valid CRC."""
+    rng = np.random.default_rng(21)
+    for k in range(300):
+        raw = random_raw(rng)
+        data = C.encode_raw_data(raw)
+        assert data == tuple(lay.pack(v) for lay, v in zip(C.meas.layouts, C.raw_values(raw)))
+        assert [bytes(m.data) for m in C.encode_raw(raw)] == list(data)
+        fast, generic = _fast_raw(data), _generic_raw(data)
+        assert_raw_equal(fast, raw)
+        assert_raw_equal(fast, generic)
+        assert list(vars(fast)) == list(vars(generic))
+        assert all(not getattr(fast, f).flags.writeable for f in RAW_FIELDS if isinstance(getattr(fast, f), np.ndarray))
+        noise = [_sealed_noise(rng, lay) for lay in C.meas.layouts]
+        noise = [lay._sealed(noise[0][:4] + d[4:]) for lay, d in zip(C.meas.layouts, noise)]   # one Seq, CRCs anew
+        try:
+            want = _generic_raw(noise)
+        except FrameError as exc:                                        # a board time beyond int64 edge times
+            with pytest.raises(FrameError) as got:
+                _fast_raw(noise)
+            assert got.value.kind == exc.kind == "bad_value"
+            continue
+        assert_raw_equal(_fast_raw(noise), want)
+
+
+def test_the_fast_measurement_path_checks_frames_as_decode_does_and_leaves_odd_values_to_the_generic_one():
+    rng = np.random.default_rng(22)
+    raw = random_raw(rng)
+    data = C.encode_raw_data(raw)
+    asm = SensorAssembler(C)
+    for part, bad, kind in ((0, data[0][:48], "bad_length"), (1, data[1][:10] + bytes([data[1][10] ^ 1]) + data[1][11:],
+                                                               "bad_crc")):
+        with pytest.raises(FrameError) as exc:
+            asm.feed_frame(part, bad)
+        assert exc.value.kind == kind
+    assert_raw_equal(_fast_raw([bytearray(d) for d in data]), raw)       # python-can's bytearray data
+    coil = raw.coil_code.copy()
+    coil[47] = 4096                                                       # 13 bits: the per-signal error
+    with pytest.raises(ValueError, match="12 bits"):
+        C.encode_raw_data(dataclasses.replace(raw, coil_code=coil))
+    wide = dataclasses.replace(raw, coil_code=raw.coil_code.astype(np.int64))   # not the RawFrame dtype
+    assert C.encode_raw_data(wide) == data
+
+
 # ---- commands ------------------------------------------------------------------------------------------------
 def random_commands(rng, on_grid: bool) -> ActuatorCommands:
     ang = lambda: (rng.integers(0, 65536, 18) * cat.ANGLE_LSB) if on_grid else rng.uniform(-10, 20, 18)
@@ -213,6 +283,34 @@ def test_actuator_commands_round_trip_within_the_quantisation():
             assert [dh[i // 9][f"Off_{p}"] for i, p in enumerate(ports)] == pytest.approx(got.dhpms_off.tolist())
             assert phys[0x102]["Speed"] == pytest.approx(got.speed_ref)
             assert dh[0]["Update"] == dh[1]["Update"] == k % 256
+
+
+def test_command_frames_are_the_per_signal_packing_of_the_numpy_codes():
+    """valves_data, prop_data, dhpms_data (on lists, numpy's packbits) against the codes taken with numpy
+    (np.clip, angle_code's remainder and rint) and packed signal by signal, on random commands: angles far
+    out of [0, 2 pi), negative, on the half-LSB boundaries; spools beyond the limits, -0.0."""
+    rng = np.random.default_rng(31)
+    lsb = C.angle_lsb
+    for k in range(300):
+        on = rng.random(48) < 0.5
+        assert C.valves_data(on) == C.layouts["ValveCommand"].pack(on.astype(np.int64))
+        spool = rng.choice([rng.uniform(-3, 3), -0.0, 1.0, -1.0, (rng.integers(-32767, 32768) + 0.5) / 32767.0], 2)
+        want = [round(x / C.spool_lsb) for x in np.clip(spool, -1.0, 1.0)]
+        assert C.prop_data(spool) == C.layouts["PropCommand"].pack(want)
+        ang = lambda: np.where(rng.random(18) < 0.3, (rng.integers(-200000, 200000, 18) + 0.5) * lsb,
+                               rng.uniform(-1e4, 1e4, 18) * rng.choice([1e-3, 1.0, 1e3], 18))
+        mode, a_on, a_off = rng.integers(0, 3, 18).astype(float), ang(), ang()
+        m, c_on, c_off = mode.astype(np.int64).tolist(), C.angle_code(a_on).tolist(), C.angle_code(a_off).tolist()
+        want = tuple(C.layouts[f"DhpmsWindows{p}"].pack([k % 256, *m[9 * p:9 * p + 9], *c_on[9 * p:9 * p + 9],
+                                                         *c_off[9 * p:9 * p + 9]]) for p in (0, 1))
+        assert C.dhpms_data(mode, a_on, a_off, k) == want
+    for bad in ([np.nan, 0.0], [0.1], [np.inf, np.nan]):
+        with pytest.raises(ValueError, match="2 finite spool"):
+            C.prop_data(bad)
+    with pytest.raises(ValueError, match="modes must be 0, 1 or 2"):
+        C.dhpms_data(np.full(18, 0.5), np.zeros(18), np.zeros(18))
+    with pytest.raises(ValueError, match="finite"):
+        C.dhpms_data(np.zeros(18), np.full(18, np.inf), np.zeros(18))
 
 
 def test_dhpms_windows_apply_only_as_a_complete_set():

@@ -20,6 +20,7 @@ from machine import boom, params
 from machine import catalogue as ch
 from machine import layout as L
 from machine.calibration import Calibration
+from machine.frames import ActuatorCommands
 from plant_rt.board import MockIOBoard
 from plant_rt.exercise import dhpms_windows
 from plant_rt.fluid import oil_for_pressure
@@ -339,6 +340,54 @@ def test_valve_driver_reads_back_boost_then_hold():
     assert io.valves.state(valve) == base.ValveState.OFF and io.valves.current(valve) < 0.05
 
 
+class _NumpyValveDrivers(base.ValveDrivers):
+    """The boost check written on the 48-valve arrays at once: the reference for ValveDrivers' per-valve one."""
+
+    def _decode(self, frame):
+        self._i = self._ik * np.asarray(frame.coil_code, dtype=float) + self._ic
+        if not self._pending:
+            return
+        d, on = self.cal.coil, self._cmd.valves_on
+        age = frame.t_us - self._t_on
+        boost_us = round(d.boost_s * 1e6)
+        in_boost = on & (age > 0) & (age <= boost_us)
+        self._peak = np.where(in_boost, np.maximum(self._peak, self._i), self._peak)
+        self._seen_boost |= in_boost
+        judge = on & (age > boost_us) & self._seen_boost & ~self._checked
+        self._no_pull_in |= judge & (self._peak < d.pull_in_min_A)
+        self._checked |= judge
+        self._pending = bool(np.any(on & ~self._checked & (age <= boost_us)))
+
+
+def test_valve_driver_boost_check_is_the_array_formulation_exactly():
+    """Random valve commands, poll gaps and coil currents around the pull-in current: the states and the
+    no-pull-in verdicts of ValveDrivers equal the array formulation's every period."""
+    rng = np.random.default_rng(12)
+    cal = Calibration.from_datasheet(S)
+    links = FrameLink(), FrameLink()
+    drivers = [cls(link, cal, ActuatorCommands()) for cls, link in zip((base.ValveDrivers, _NumpyValveDrivers), links)]
+    ik, ic = drivers[0]._ik, drivers[0]._ic
+    code_of = lambda amps: np.clip(np.rint((amps - ic) / ik), 0, 4095)
+    t = 0
+    for k in range(3000):
+        t += 1000 * int(rng.choice([1, 1, 1, 2, 7]))                 # poll gaps: some boosts go unseen
+        amps = rng.uniform(0.0, 5.0, 48)
+        frame = types.SimpleNamespace(t_us=t, coil_code=code_of(amps).astype(np.uint16))
+        for link in links:
+            link.frame = frame
+        if rng.random() < 0.08:                                        # a new command: some valves switch
+            on = drivers[0].command
+            flip = rng.random(48) < rng.choice([0.05, 0.5])
+            for d in drivers:
+                d.set_all(on ^ flip)
+        got, want = (d.states() for d in drivers)
+        assert np.array_equal(got, want), k
+        assert np.array_equal(drivers[0]._no_pull_in, drivers[1]._no_pull_in)
+        assert np.array_equal(drivers[0]._checked, drivers[1]._checked)
+        assert drivers[0]._pending == drivers[1]._pending
+    assert drivers[1]._no_pull_in.any() and drivers[1]._checked.sum() > drivers[1]._no_pull_in.sum()
+
+
 @pytest.mark.parametrize("fault", ["no_boost", "hold_lost"])
 def test_valve_driver_reports_driver_stage_faults(fault):
     plant, board, io = rig(seed=11)
@@ -446,6 +495,54 @@ def test_counter_unwrap_across_the_32_bit_wrap():
     u2 = CounterUnwrap(32)
     u2.update(2 ** 31 - 10)
     assert u2.update((2 ** 31 + 20) % 2 ** 32) == 2 ** 31 + 20
+
+
+def _window_rate(edges, now, w, timeout):
+    """The M/T estimate of drivers/estimators.py written plainly, with indices: the reference for EdgeRate."""
+    e = list(edges)
+    if len(e) < 2 or now - e[-1][0] > timeout:
+        return 0.0
+    t_last, c_last = e[-1]
+    t_start = t_last - w
+    j = max([i for i in range(len(e) - 1) if e[i][0] <= t_start], default=-1)
+    if j < 0:
+        rate = (c_last - e[0][1]) / (t_last - e[0][0]) if t_last > e[0][0] else 0.0
+    elif e[j + 1][0] - e[j][0] > timeout:
+        rate = (c_last - e[j + 1][1]) / (t_last - e[j + 1][0]) if t_last > e[j + 1][0] else 0.0
+    else:
+        (t_a, c_a), (t_b, c_b) = e[j], e[j + 1]
+        rate = (c_last - (c_a + (c_b - c_a) * (t_start - t_a) / (t_b - t_a))) / w
+    since = now - t_last
+    return (1.0 if rate > 0 else -1.0) / since if since > 0.0 and abs(rate) * since > 1.0 else rate
+
+
+def test_edge_rate_is_the_plain_estimate_exactly_on_random_edges():
+    """Random counters (bursts, rests longer than the timeout, repeated edge times, restarts): every update
+    and any window give exactly the plain indexed formula's value. Half the trials on a binary time grid,
+    where window starts fall exactly on edge times; a quarter with a short history limit."""
+    rng = np.random.default_rng(5)
+    for trial in range(20):
+        dt, us = (1e-3, 1e-6) if trial % 2 else (2.0 ** -10, 2.0 ** -12)
+        r = EdgeRate(window_s=5 * dt, timeout_s=50 * dt, history_s=200 * dt, max_history=7 if trial % 4 == 1 else 8192)
+        count, t_edge, now = 0, None, 0.0
+        for k in range(600 if trial else 3000):              # trial 0: long enough to drop old records
+            if trial == 0 and k == 2999:                      # ~1500 edges, the forgotten ones dropped on the way
+                assert len(r._t) < 1000 and r._lo < 1024
+            now += dt
+            u = rng.random()
+            if u < 0.5:                                       # counts in this period, the last edge inside it
+                count += int(rng.integers(-3, 8))
+                t_edge = now - float(rng.integers(0, 4 if trial % 2 == 0 else 1000)) * us
+            elif u < 0.52 and t_edge is not None:             # another count at the same edge time
+                count += 1
+            elif u < 0.53 and trial:                          # the board restarts: edge times start over
+                now, t_edge = dt, None
+            elif u < 0.58:                                    # a rest longer than the timeout
+                now += 60 * dt
+            got = r.update(count, t_edge, now)
+            assert got == _window_rate(r.edges, now, 5 * dt, 50 * dt)
+            w = float(rng.choice([1, 4, 5, 20, 300])) * dt
+            assert r.estimate(w) == _window_rate(r.edges, now, w, 50 * dt)
 
 
 def test_edge_rate_by_hand():

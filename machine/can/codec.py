@@ -10,7 +10,9 @@ Received frames that are not in the catalogue, have the wrong length or carry va
 raise ``FrameError`` (with a ``kind`` the receivers count); nothing is applied from them.
 
 Measurement frames are assembled per I/O period: a ``RawFrame`` is complete when its three frames with the
-same ``Seq`` have arrived (``SensorAssembler``). DHPMS windows are applied as one set when both
+same ``Seq`` have arrived (``SensorAssembler``). They are what every period sends and receives, so they also
+go a way of their own (``MeasurementFrames``): bytes straight to the ``RawFrame``'s arrays and back, checked
+against the per-signal path on random frames by tests/test_can_codec.py. DHPMS windows are applied as one set when both
 ``DhpmsWindows`` frames with the same ``Update`` counter have arrived (``CommandAssembler``).
 
 Quantisation of the commands on the bus: window angles 2 pi / 65536 rad (96 urad), spool commands 1/32767,
@@ -31,7 +33,7 @@ import numpy as np
 
 from machine.can import catalogue as cat
 from machine.catalogue import N_DVS, N_PORT_VALVES
-from machine.frames import ActuatorCommands, RawFrame
+from machine.frames import ActuatorCommands, RawFrame, raw_frame
 
 TWO_PI = 2.0 * math.pi
 
@@ -109,6 +111,16 @@ class Layout:
         assert self.struct.size == self.length, (self.name, fmt)
         self.n = len(self.signals)
         self._simple = all(it[0] == "s" for it in self._items)
+        # where each signal's value is in ``struct.unpack``'s tuple (a packed run: its bytes), and its first byte
+        self.pos: dict[str, int] = {}
+        k = j = 0
+        for it in self._items:
+            for m in range(it[1]):
+                self.pos[sigs[j + m].name] = k + m if it[0] == "s" else k
+            k += it[1] if it[0] == "s" else 1
+            j += it[1]
+        self.byte = {s.name: s.start // 8 for s in sigs}
+        self.item_at = [it for it in self._items for _ in range(it[1] if it[0] == "s" else 1)]
         self.scale = {s.name: float(s.scale) for s in self.signals}
         # physical values as cantools reads them (decode_choices=False): in the DBC's signal order
         at = {s.name: i for i, s in enumerate(sigs)}
@@ -272,11 +284,18 @@ class Codec:
                    b.slice("I_lift_PA_0", 24))
         self._c = (c.index["Seq"], c.slice("I_tilt_PA_0", 24))
         self._check_layouts()
+        self.meas = MeasurementFrames(self)
+        v = L["ValveCommand"]
+        self._valve_bits = v._items[0] == ("p", N_DVS, 1, False) and v.struct.format.startswith(f"<{N_DVS // 8}s")
         w = L["DhpmsWindows0"]
         self.angle_lsb = w.scale["On_P0_A"]
         self.spool_lsb = L["PropCommand"].scale["Spool_lift"]
         self.speed_lsb = L["SpeedSetpoint"].scale["Speed"]
         self.SYNC_ID = L["Sync"].frame_id
+        self.HEARTBEAT_ID = L["ControllerHeartbeat"].frame_id
+        self.ids = {name: lay.frame_id for name, lay in L.items()}
+        # every frame CAN FD with bit rate switching and an 11-bit id: (id, data) pairs say it all (fd_sender)
+        self.all_fd = all(lay.is_fd and not lay.is_extended for lay in L.values())
         self.SYNC_ACK_ID = L["SyncAck"].frame_id
 
     def _check_layouts(self) -> None:
@@ -301,9 +320,16 @@ class Codec:
 
     # ------------------------------------------------------------------ generic
     def message(self, name: str, values) -> can.Message:
+        return _message(self.layouts[name], self.layouts[name].pack(values))
+
+    def frame(self, name: str, values) -> tuple[int, bytes]:
+        """(arbitration id, data) of a frame: what ``fd_sender`` sends."""
         lay = self.layouts[name]
-        return can.Message(arbitration_id=lay.frame_id, is_extended_id=lay.is_extended, is_fd=lay.is_fd,
-                           bitrate_switch=lay.is_fd, data=lay.pack(values), check=False)
+        return lay.frame_id, lay.pack(values)
+
+    def data_message(self, frame_id: int, data: bytes) -> can.Message:
+        """The ``can.Message`` of a catalogue frame's (id, data) pair."""
+        return _message(self.by_id[(frame_id, False)], data)
 
     def decode(self, msg: can.Message) -> tuple[str, list[int]]:
         """(frame name, raw values) of a received frame; FrameError if it is not a valid catalogue frame."""
@@ -320,60 +346,84 @@ class Codec:
     # ------------------------------------------------------------------ measurements
     def encode_raw(self, raw) -> list[can.Message]:
         """The three measurement frames of one ``RawFrame``."""
-        seq = int(raw.seq) & 0xFFFFFFFF
-        t = int(raw.t_us)
-        ages = _ages(t, (int(raw.encoder_edge_us[0]), int(raw.encoder_edge_us[1]), int(raw.shaft_edge_us),
-                         int(raw.shaft_index_us), int(raw.flow_edge_us[0]), int(raw.flow_edge_us[1])))
-        p = raw.pressure_code.tolist()
-        e = raw.encoder_count.tolist()
-        va = [seq, t, *p, int(raw.torque_code), *e, ages[0], ages[1], int(raw.shaft_count) & 0xFFFFFFFF, ages[2],
-              int(raw.shaft_index_count) & 0xFFFFFFFF, ages[3]]
-        coils = raw.coil_code.tolist()
-        vb = [seq, *raw.flow_count.tolist(), ages[4], ages[5], *raw.temperature_code.tolist(), *coils[:24]]
-        vc = [seq, *coils[24:]]
-        return [self.message("MeasPressCount", va), self.message("MeasFlowTempCoilLift", vb),
-                self.message("MeasCoilTilt", vc)]
+        return [_message(lay, data) for lay, data in zip(self.meas.layouts, self.encode_raw_data(raw))]
+
+    def encode_raw_data(self, raw) -> tuple[bytes, bytes, bytes]:
+        """The bytes of the three measurement frames of one ``RawFrame`` (``MeasurementFrames``; values it
+        does not take go the per-signal way, ``raw_values``, which raises the ValueError naming them)."""
+        data = self.meas.encode(raw)
+        if data is None:
+            data = tuple(lay.pack(v) for lay, v in zip(self.meas.layouts, self.raw_values(raw)))
+        return data
+
+    def raw_values(self, raw) -> tuple[list, list, list]:
+        """The raw signal values (CRC aside) of the three measurement frames of one ``RawFrame``."""
+        va, vb, coils = _raw_scalars(raw)
+        coils = coils.tolist() if hasattr(coils, "tolist") else list(coils)
+        return va, vb + coils[:24], [va[0], *coils[24:]]
 
     # ------------------------------------------------------------------ commands
     def encode_valves(self, on) -> can.Message:
+        return _message(self.layouts["ValveCommand"], self.valves_data(on))
+
+    def valves_data(self, on) -> bytes:
+        """The ValveCommand frame's bytes (``encode_valves``'s data)."""
         on = np.asarray(on, dtype=bool).reshape(-1)
         if on.size != N_DVS:
             raise ValueError(f"need {N_DVS} valve commands, got {on.size}")
-        return self.message("ValveCommand", on.astype(np.int64))
+        lay = self.layouts["ValveCommand"]
+        if self._valve_bits:                    # the 48 1-bit signals from bit 0: numpy packs them, LSB first
+            return lay._sealed(lay.struct.pack(np.packbits(on, bitorder="little").tobytes(), 0))
+        return lay.pack(on.astype(np.int64))
 
     def encode_prop(self, spool) -> can.Message:
-        s = np.clip(np.asarray(spool, dtype=float).reshape(-1), -1.0, 1.0)
-        if s.size != 2 or not np.all(np.isfinite(s)):
+        return _message(self.layouts["PropCommand"], self.prop_data(spool))
+
+    def prop_data(self, spool) -> bytes:
+        """The PropCommand frame's bytes (``encode_prop``'s data): the commands clipped to -1..1, as np.clip."""
+        s = [min(max(x, -1.0), 1.0) for x in np.asarray(spool, dtype=float).reshape(-1).tolist()]
+        if len(s) != 2 or not all(map(math.isfinite, s)):
             raise ValueError(f"need 2 finite spool commands, got {spool!r}")
-        return self.message("PropCommand", [int(round(x / self.spool_lsb)) for x in s])
+        return self.layouts["PropCommand"].pack([round(x / self.spool_lsb) for x in s])
 
     def encode_speed(self, rad_s: float) -> can.Message:
+        return self.message("SpeedSetpoint", self._speed_values(rad_s))
+
+    def _speed_values(self, rad_s: float) -> list[int]:
         if not (math.isfinite(rad_s) and rad_s >= 0.0):
             raise ValueError(f"speed setpoint must be finite and >= 0, got {rad_s}")
-        return self.message("SpeedSetpoint", [int(round(rad_s / self.speed_lsb))])
+        return [int(round(rad_s / self.speed_lsb))]
+
+    def speed_data(self, rad_s: float) -> bytes:
+        return self.layouts["SpeedSetpoint"].pack(self._speed_values(rad_s))
 
     def angle_code(self, angle) -> np.ndarray:
         a = np.asarray(angle, dtype=float) % TWO_PI
         return np.rint(a / self.angle_lsb).astype(np.int64) % 65536
 
     def encode_dhpms(self, mode, on, off, update: int = 0) -> list[can.Message]:
-        mode = np.asarray(mode, dtype=float).reshape(-1)
-        on = np.asarray(on, dtype=float).reshape(-1)
-        off = np.asarray(off, dtype=float).reshape(-1)
-        if not (mode.size == on.size == off.size == N_PORT_VALVES):
+        return [_message(self.layouts[f"DhpmsWindows{part}"], d)
+                for part, d in enumerate(self.dhpms_data(mode, on, off, update))]
+
+    def dhpms_data(self, mode, on, off, update: int = 0) -> tuple[bytes, bytes]:
+        """The two DhpmsWindows frames' bytes (``encode_dhpms``'s data). The angle codes as ``angle_code``
+        gives them (Python's float % and round are numpy's remainder and rint), on lists."""
+        m = np.asarray(mode, dtype=float).reshape(-1).tolist()
+        on = np.asarray(on, dtype=float).reshape(-1).tolist()
+        off = np.asarray(off, dtype=float).reshape(-1).tolist()
+        if not (len(m) == len(on) == len(off) == N_PORT_VALVES):
             raise ValueError(f"need {N_PORT_VALVES} modes and window angles")
-        if not ((mode == 0.0) | (mode == 1.0) | (mode == 2.0)).all():
-            raise ValueError(f"modes must be 0, 1 or 2; got {mode}")
-        if not (np.isfinite(on).all() and np.isfinite(off).all()):
+        if not all(x == 0.0 or x == 1.0 or x == 2.0 for x in m):
+            raise ValueError(f"modes must be 0, 1 or 2; got {np.asarray(m)}")
+        if not (all(map(math.isfinite, on)) and all(map(math.isfinite, off))):
             raise ValueError("window angles must be finite")
-        m = mode.astype(np.int64)
-        a_on, a_off = self.angle_code(on), self.angle_code(off)
+        lsb = self.angle_lsb
+        m = [int(x) for x in m]
+        a_on = [round((x % TWO_PI) / lsb) % 65536 for x in on]
+        a_off = [round((x % TWO_PI) / lsb) % 65536 for x in off]
         u = int(update) & 0xFF
-        out = []
-        for part in (0, 1):
-            s = slice(9 * part, 9 * part + 9)
-            out.append(self.message(f"DhpmsWindows{part}", [u, *m[s].tolist(), *a_on[s].tolist(), *a_off[s].tolist()]))
-        return out
+        return tuple(self.layouts[f"DhpmsWindows{part}"].pack([u, *m[9 * part:9 * part + 9], *a_on[9 * part:9 * part + 9],
+                                                              *a_off[9 * part:9 * part + 9]]) for part in (0, 1))
 
     def encode_commands(self, cmd, update: int = 0) -> list[can.Message]:
         """Every command frame of an ``ActuatorCommands`` (the speed setpoint only if it is set)."""
@@ -386,6 +436,12 @@ class Codec:
     def encode_sync(self, period: int) -> can.Message:
         return self.message("Sync", [int(period) & 0xFFFFFFFF])
 
+    def sync_data(self, period: int) -> bytes:
+        return self.layouts["Sync"].pack([int(period) & 0xFFFFFFFF])
+
+    def controller_heartbeat_data(self, counter: int, state: int = 1) -> bytes:
+        return self.layouts["ControllerHeartbeat"].pack([int(counter) & 0xFFFFFFFF, int(state)])
+
     def encode_sync_ack(self, seq: int) -> can.Message:
         return self.message("SyncAck", [int(seq) & 0xFFFFFFFF])
 
@@ -396,6 +452,24 @@ class Codec:
                                rx_errors: int = 0) -> can.Message:
         return self.message("BoardHeartbeat", [int(counter) & 0xFFFFFFFF, int(state), min(int(watchdog_trips), 255),
                                                min(int(rx_errors), 0xFFFF)])
+
+
+def _message(lay: Layout, data: bytes) -> can.Message:
+    return can.Message(arbitration_id=lay.frame_id, is_extended_id=lay.is_extended, is_fd=lay.is_fd,
+                       bitrate_switch=lay.is_fd, data=data, check=False)
+
+
+def _raw_scalars(raw) -> tuple[list, list, object]:
+    """A RawFrame's values of MeasPressCount, of MeasFlowTempCoilLift before its coil currents, and its coil
+    codes (the order ``Codec._check_layouts`` pins)."""
+    seq = int(raw.seq) & 0xFFFFFFFF
+    t = int(raw.t_us)
+    ea, fa = raw.encoder_edge_us.tolist(), raw.flow_edge_us.tolist()
+    ages = _ages(t, (int(ea[0]), int(ea[1]), int(raw.shaft_edge_us), int(raw.shaft_index_us), int(fa[0]), int(fa[1])))
+    va = [seq, t, *raw.pressure_code.tolist(), int(raw.torque_code), *raw.encoder_count.tolist(), ages[0], ages[1],
+          int(raw.shaft_count) & 0xFFFFFFFF, ages[2], int(raw.shaft_index_count) & 0xFFFFFFFF, ages[3]]
+    vb = [seq, *raw.flow_count.tolist(), ages[4], ages[5], *raw.temperature_code.tolist()]
+    return va, vb, raw.coil_code
 
 
 def _ages(t_us: int, edges) -> list[int]:
@@ -413,24 +487,153 @@ def _edge(t_us: int, age: int) -> int:
     return -1 if age == cat.NO_EDGE else t_us - age
 
 
+_EDGES = struct.Struct("<4q")
+_U16 = np.dtype("<u2")
+# two 12-bit codes (3 bytes) <-> one 32-bit word of two 16-bit slots, for all 24 words of a RawFrame at once
+_LO12 = int.from_bytes(bytes.fromhex("ff0f0000") * 24, "little")      # the first code, in its slot
+_HI12 = int.from_bytes(bytes.fromhex("00f0ff00") * 24, "little")      # the second code, 4 bits low of its slot
+_HI16 = int.from_bytes(bytes.fromhex("0000ff0f") * 24, "little")      # the second code in its slot
+_OVER12 = int.from_bytes(bytes.fromhex("00f000f0") * 24, "little")    # bits above 12 in either slot
+
+
+def _coils_of(blob: bytes) -> np.ndarray:
+    """48 12-bit codes packed in 72 bytes -> a read-only uint16 array. With Python's big integers: a few C
+    calls in all, fewer than numpy's per-element ways take (this runs every I/O period)."""
+    w = bytearray(96)                                 # each 3 bytes to a 32-bit word
+    w[0::4], w[1::4], w[2::4] = blob[0::3], blob[1::3], blob[2::3]
+    z = int.from_bytes(w, "little")
+    return np.frombuffer(((z & _LO12) | ((z & _HI12) << 4)).to_bytes(96, "little"), _U16)
+
+
+def _coil_bytes(coil: np.ndarray) -> bytes | None:
+    """The reverse of ``_coils_of`` for a uint16 array; None if a code does not fit 12 bits."""
+    z = int.from_bytes(coil.astype(_U16, copy=False).tobytes(), "little")
+    if z & _OVER12:
+        return None
+    w = bytearray(((z & _LO12) | ((z & _HI16) >> 4)).to_bytes(96, "little"))
+    del w[3::4]
+    return bytes(w)
+
+
+class MeasurementFrames:
+    """The three measurement frames <-> ``RawFrame`` without per-signal work (every I/O period's sending and
+    receiving): one ``struct`` call per frame for the scalars, the byte-aligned runs read as arrays over the
+    received bytes (read-only, as a RawFrame's arrays are), the two runs of 24 12-bit coil currents as one
+    big integer (``_coils_of``, ``_coil_bytes``). Offsets and formats are the compiled layouts';
+    ``Codec._check_layouts`` pins the field order."""
+
+    PARTS = ("MeasPressCount", "MeasFlowTempCoilLift", "MeasCoilTilt")
+
+    def __init__(self, codec: Codec):
+        a, b, c = self.layouts = tuple(codec.layouts[n] for n in self.PARTS)
+        for lay in self.layouts:
+            if lay.is_extended or not lay.is_fd or lay.crc_byte is None or lay.pos["Seq"] != 0:
+                raise ValueError(f"{lay.name}: a measurement frame is CAN FD, 11-bit, starts with Seq and has a CRC")
+        self.ids = tuple(lay.frame_id for lay in self.layouts)
+        self.part_of = {i: k for k, i in enumerate(self.ids)}                    # 11-bit id -> part
+        pa, pb, pc = a.pos, b.pos, c.pos
+        self._a = (pa["BoardTime"], pa["Torque"], pa["EncEdgeAge_lift"], pa["EncEdgeAge_tilt"], pa["ShaftCount"],
+                   pa["ShaftEdgeAge"], pa["ShaftIndexCount"], pa["ShaftIndexAge"])
+        self._b = (pb["FlowEdgeAge_A"], pb["FlowEdgeAge_B"], pb["I_lift_PA_0"])
+        self._c = pc["I_tilt_PA_0"]
+        self._arrays = (_run(a, "P_line_A", 7, 16, True), _run(a, "EncCount_lift", 2, 32, False),
+                        _run(b, "FlowCount_A", 2, 32, False), _run(b, "Temp_tank", 2, 16, False))
+        for lay, first in ((b, "I_lift_PA_0"), (c, "I_tilt_PA_0")):
+            i = lay.index[first]
+            if lay.item_at[lay.pos[first]] != ("p", 24, 12, False) or lay.pos[lay.names[i + 23]] != lay.pos[first]:
+                raise ValueError(f"{lay.name}: the coil currents must be one run of 24 unsigned 12-bit signals")
+
+    def build(self, va: tuple, a: bytes, vb: tuple, b: bytes, vc: tuple) -> RawFrame:
+        """The RawFrame of three checked frames (their ``struct`` values, the CRC last, and the bytes of the
+        first two: ``SensorAssembler.feed_frame``)."""
+        it, itq, iea0, iea1, isc, isa, iic, iia = self._a
+        ifa0, ifa1, ibc = self._b
+        (op, oe, of, ot), fb = self._arrays, np.frombuffer
+        t = va[it]
+        no = cat.NO_EDGE
+        sa, ia = va[isa], va[iia]
+        try:
+            edges = _EDGES.pack(*(-1 if age == no else t - age for age in (va[iea0], va[iea1], vb[ifa0], vb[ifa1])))
+        except struct.error:
+            raise FrameError("bad_value", f"board time {t} us out of range") from None
+        coil = _coils_of(vb[ibc] + vc[self._c])
+        return raw_frame({
+            "seq": va[0], "t_us": t, "pressure_code": fb(a, op[0], 7, op[1]), "encoder_count": fb(a, oe[0], 2, oe[1]),
+            "encoder_edge_us": fb(edges, np.int64, 2, 0), "flow_count": fb(b, of[0], 2, of[1]),
+            "flow_edge_us": fb(edges, np.int64, 2, 16), "torque_code": va[itq], "shaft_count": va[isc],
+            "shaft_edge_us": -1 if sa == no else t - sa, "shaft_index_count": va[iic],
+            "shaft_index_us": -1 if ia == no else t - ia, "temperature_code": fb(b, ot[0], 2, ot[1]),
+            "coil_code": coil})
+
+    def encode(self, raw) -> tuple[bytes, bytes, bytes] | None:
+        """The three frames' bytes; None where a value is not what a RawFrame holds (the caller then goes the
+        per-signal way, whose error names it)."""
+        coil = raw.coil_code
+        if type(coil) is not np.ndarray or coil.dtype != np.uint16 or coil.shape != (48,):
+            return None
+        blob = _coil_bytes(coil)
+        if blob is None:
+            return None
+        a, b, c = self.layouts
+        va, vb, _ = _raw_scalars(raw)
+        try:
+            return (a._sealed(a.struct.pack(*va, 0)), b._sealed(b.struct.pack(*vb, blob[:36], 0)),
+                    c._sealed(c.struct.pack(va[0], blob[36:], 0)))
+        except struct.error:
+            return None
+
+
+def _run(lay: Layout, first: str, count: int, bits: int, signed: bool) -> tuple[np.dtype, int]:
+    """(little-endian dtype, byte offset) of a byte-aligned run of ``count`` signals from ``first``."""
+    i = lay.index[first]
+    sigs = lay.signals[i:i + count]
+    if any(s.length != bits or bool(s.is_signed) != signed or s.start != sigs[0].start + k * bits
+           for k, s in enumerate(sigs)) or sigs[0].start % 8 or len(sigs) != count:
+        raise ValueError(f"{lay.name}: {count} {'' if signed else 'un'}signed {bits}-bit signals from {first} expected")
+    return np.dtype(f"<{'i' if signed else 'u'}{bits // 8}"), sigs[0].start // 8
+
+
 class SensorAssembler:
     """Measurement frames -> ``RawFrame``s: complete when the three frames of one ``Seq`` have arrived."""
 
-    PARTS = ("MeasPressCount", "MeasFlowTempCoilLift", "MeasCoilTilt")
+    PARTS = MeasurementFrames.PARTS
 
     def __init__(self, codec: Codec, errors: Counter | None = None, max_pending: int = 8):
         self.codec = codec
         self.errors = Counter() if errors is None else errors
         self.max_pending = max_pending
-        self._pending: dict[int, dict[str, list[int]]] = {}
+        self._meas = codec.meas
+        self._part = {name: i for i, name in enumerate(self.PARTS)}
+        self._pending: dict[int, list] = {}        # seq -> [the three parts' values (or bytes), parts there]
 
     def feed(self, name: str, values: list[int]):
         """Take one decoded measurement frame; returns the RawFrame it completes, or None."""
         c = self.codec
         seq = values[c._a[8] if name == "MeasPressCount" else (c._b[0] if name == "MeasFlowTempCoilLift" else c._c[0])]
-        parts = self._pending.setdefault(seq, {})
-        parts[name] = values
-        if len(parts) < 3:
+        return self._put(seq, self._part[name], values)
+
+    def feed_frame(self, part: int, data) -> RawFrame | None:
+        """Take one received measurement frame's bytes (``part``: its index in ``PARTS``), checked as
+        ``Codec.decode`` checks them (FrameError); returns the RawFrame it completes, or None. The receivers'
+        way: ``MeasurementFrames``, with no per-signal work."""
+        if type(data) is not bytes:
+            data = bytes(data)
+        lay = self._meas.layouts[part]                   # the checks of Codec.decode
+        if len(data) != lay.length:
+            raise FrameError("bad_length", f"{lay.name}: {len(data)} bytes, expected {lay.length}")
+        vals = lay.struct.unpack(data)
+        if vals[-1] != binascii.crc_hqx(data[:lay.crc_byte], lay._crc_seed):
+            raise FrameError("bad_crc", f"{lay.name}: end-to-end CRC mismatch")
+        return self._put(vals[0], part, (vals, data))
+
+    def _put(self, seq: int, part: int, item):
+        parts = self._pending.get(seq)
+        if parts is None:
+            parts = self._pending[seq] = [None, None, None, 0]
+        if parts[part] is None:
+            parts[3] += 1
+        parts[part] = item
+        if parts[3] < 3:
             if len(self._pending) > self.max_pending:
                 oldest = next(iter(self._pending))
                 del self._pending[oldest]
@@ -442,9 +645,14 @@ class SensorAssembler:
             del self._pending[k]
             self.errors["incomplete"] += 1
         del self._pending[seq]
-        return self.build(parts["MeasPressCount"], parts["MeasFlowTempCoilLift"], parts["MeasCoilTilt"])
+        a, b, c = parts[:3]
+        if type(a) is tuple and type(b) is tuple and type(c) is tuple:
+            return self._meas.build(a[0], a[1], b[0], b[1], c[0])
+        va, vb, vc = (lay.values(p[1])[:-1] if type(p) is tuple else p for lay, p in zip(self._meas.layouts, parts))
+        return self.build(va, vb, vc)
 
     def build(self, va, vb, vc):
+        """The RawFrame of three frames' decoded values (the per-signal way)."""
 
         sp, itq, se, sea, isc, isa, iic, iia, iseq, it = self.codec._a
         bseq, sf, sfa, stemp, sci = self.codec._b
@@ -452,13 +660,18 @@ class SensorAssembler:
         t = va[it]
         ea = va[sea]
         fa = vb[sfa]
+        try:
+            edges = (np.array([_edge(t, ea[0]), _edge(t, ea[1])], dtype=np.int64),
+                     np.array([_edge(t, fa[0]), _edge(t, fa[1])], dtype=np.int64))
+        except OverflowError:
+            raise FrameError("bad_value", f"board time {t} us out of range") from None
         frame = RawFrame(
             seq=va[iseq], t_us=t,
             pressure_code=np.array(va[sp], dtype=np.int16),
             encoder_count=np.array(va[se], dtype=np.uint32),
-            encoder_edge_us=np.array([_edge(t, ea[0]), _edge(t, ea[1])], dtype=np.int64),
+            encoder_edge_us=edges[0],
             flow_count=np.array(vb[sf], dtype=np.uint32),
-            flow_edge_us=np.array([_edge(t, fa[0]), _edge(t, fa[1])], dtype=np.int64),
+            flow_edge_us=edges[1],
             torque_code=va[itq], shaft_count=va[isc], shaft_edge_us=_edge(t, va[isa]),
             shaft_index_count=va[iic], shaft_index_us=_edge(t, va[iia]),
             temperature_code=np.array(vb[stemp], dtype=np.uint16),
@@ -563,16 +776,20 @@ def default_codec() -> Codec:
 
 
 def batch_reader(bus):
-    """Whether ``bus`` reads a transport sample's frames in one call and can put frames back
-    (``ZenohBus.recv_batch`` / ``unread``): the I/O loops' reading path; None for any other python-can bus."""
-    return bus.recv_batch if hasattr(bus, "recv_batch") and hasattr(bus, "unread") else None
+    """The reader of a bus that gives a transport sample's frames in one call and can put frames back
+    (``ZenohBus.recv_frames``, or ``recv_batch``, and ``unread``): the I/O loops' reading path; None for any
+    other python-can bus. Its frames have ``can.Message``'s attributes (id, flags, data, timestamp)."""
+    if not hasattr(bus, "unread"):
+        return None
+    return getattr(bus, "recv_frames", None) or getattr(bus, "recv_batch", None)
 
 
-def read_until(bus, timeout: float | None, take):
-    """The frames of the next transport sample through ``take`` (frame -> None to go on, or a value at the
-    frame that ends what the reader wants); the frames after that one are put back on the bus, for the next
-    reader. Returns that value, or None (all taken, or nothing within ``timeout``). Needs ``batch_reader``."""
-    msgs = bus.recv_batch(timeout)
+def read_until(bus, timeout: float | None, take, read=None):
+    """The frames of the next transport sample (``read``: the bus's ``batch_reader``) through ``take``
+    (frame -> None to go on, or a value at the frame that ends what the reader wants); the frames after that
+    one are put back on the bus, for the next reader. Returns that value, or None (all taken, or nothing
+    within ``timeout``)."""
+    msgs = (read or batch_reader(bus))(timeout)
     for i, m in enumerate(msgs):
         r = take(m)
         if r is not None:
@@ -580,6 +797,13 @@ def read_until(bus, timeout: float | None, take):
                 bus.unread(msgs[i + 1:])
             return r
     return None
+
+
+def fd_sender(bus, codec: Codec):
+    """The bus's way to send (id, data) pairs of the catalogue's frames in one transport sample without
+    ``can.Message``s (``ZenohBus.send_fd``: CAN FD, bit rate switching, 11-bit ids, as every frame of the
+    codec's catalogue must then be); None for any other bus or catalogue."""
+    return getattr(bus, "send_fd", None) if codec.all_fd else None
 
 
 def send_frames(bus, msgs) -> None:
