@@ -88,12 +88,13 @@ def test_after_a_trip_from_the_circle_the_lift_rings_down_instead_of_creeping():
             w_closed = plant.s[LIFT_OIL].copy()
         v.append(plant.cylinders()["v"][0])
     c = plant.cylinders()
-    assert w_closed is not None and c["pB"][0] > 10e6
+    assert w_closed is not None and c["pB"][0] > 6e6       # the weight on the rod side, less what friction holds
     # from the moment its valves are shut, the lift's oil is conserved: nothing leaks ...
     np.testing.assert_allclose(plant.s[LIFT_OIL], w_closed, rtol=0.0, atol=1e-15)
-    # ... so the motion after the trip is the boom ringing down, not a creep: the last 0.5 s average is
-    # far below the ~2 mm/s a leak at 12 MPa would give
-    assert abs(np.mean(v[-500:])) < 1e-5
+    # ... so the motion after the trip is the boom ringing down, not a creep: the last 0.5 s average (the boom
+    # still settling on its oil springs against the viscous friction, ~0.02 mm/s) is far below the ~2 mm/s a
+    # leak at 12 MPa would give
+    assert abs(np.mean(v[-500:])) < 1e-4
 
 
 @pytest.mark.parametrize("load_kg", [200.0, 300.0])
@@ -118,5 +119,6 @@ def test_proportional_spool_leakage_creep_matches_the_hand_computation(load_kg):
     x = 0.5 * (c0["x"][0] + c1["x"][0])
     v_hand = (q_net + rod_side_compliance(x, pb) * dpdt) / (A_B * (1.0 + pb / B_OIL))
     assert v_sim == pytest.approx(v_hand, rel=0.01)
-    # the plain estimate leak flow / area is within a few percent (compressibility terms are small)
-    assert v_sim == pytest.approx(q_net / A_B, rel=0.04)
+    # the plain estimate leak flow / area is within several percent (the compressibility terms are small; the rod
+    # side's pressure still settles under the load-dependent friction, cylinders.toml)
+    assert v_sim == pytest.approx(q_net / A_B, rel=0.08)

@@ -272,9 +272,9 @@ def test_the_hold_still_example_holds_the_boom(plugin_path):
 def test_the_lift_position_example_follows_the_lift_trapezoid(plugin_path):
     s = _loop("trapezoid-lift", "lift_position:LiftPosition")
     held = _loop("trapezoid-lift", "hold_still:HoldStill")
-    # 9.3 against 59 mm: a DFCU state per mm of error, without a velocity estimate or a flow feedforward to the
-    # supply manager, is sensitive to the line's pressure ripple (5.9 mm with the DHPMS's pressure release off,
-    # the line pressures the same within 0.5 MPa)
-    assert s["tracking"]["lift_rms_mm"] < 0.2 * held["tracking"]["lift_rms_mm"]
+    # 13.3 against 59 mm: a DFCU state per mm of error, without a velocity estimate or a flow feedforward to the
+    # supply manager, is sensitive to the line's pressure ripple and lags against the measured machine's
+    # friction (cylinders.toml; 9.3 mm with App. C's)
+    assert s["tracking"]["lift_rms_mm"] < 0.25 * held["tracking"]["lift_rms_mm"]
     # the tilt, held on closed valves, moves only on its oil springs as the lift's motion loads it
     assert s["tracking"]["lift_max_mm"] < 35 and s["tracking"]["tilt_max_mm"] < 8

@@ -25,8 +25,10 @@ CASES = [("low_frequency_m", 0, 0.004), ("low_frequency_m", 0, -0.004), ("low_fr
 def test_step_settles_inside_the_hysteresis_band(point, actuator, offset):
     kin = Kinematics(P)
     pt = tuple(P["boom"]["test_points"][point])
-    tr = Steps(kin, pt, actuator, offset, t_step=0.5, duration=3.0)
-    r = ClosedLoop(RunSpec(controller="mbc_orig", load_kg=200.0, trajectory=tr, duration_s=3.0), P).run()
+    # 4 s after the step: with the measured machine's viscous friction (cylinders.toml) the 16 mm lift step at
+    # the low-frequency point comes within 1.2 mm in 2 s and within 0.4 mm in 3.5 s
+    tr = Steps(kin, pt, actuator, offset, t_step=0.5, duration=4.5)
+    r = ClosedLoop(RunSpec(controller="mbc_orig", load_kg=200.0, trajectory=tr, duration_s=4.5), P).run()
     err = r.log["x_ref"] - r.log["x"]
     e, other = err[:, actuator], err[:, 1 - actuator]
     after = e[500:]                                        # from the step on (the reference jumps by -offset)
