@@ -9,7 +9,8 @@ A calibration file is TOML (built-ins: ``hil/calibrations/*.toml``)::
                                      # E_PM - E_IN (the DHPMS and the lines: the shaft's energy not delivered)
     bench = "measured"               # measured: from the bench's sensors (as the thesis measured) | plant
     cases = ["trajectory.speed", "trajectory.direction", "load.mass_kg", "system.controller", "system.supply"]
-    max_evaluations = 6              # with rerun parameters: least_squares' max_nfev (each a campaign evaluation)
+    max_evaluations = 6              # with rerun parameters: least_squares' max_nfev, the values tried; each is a
+                                     # campaign evaluation, each accepted one one more per parameter (its Jacobian)
     params = ["base.toml"]           # optional overlay files under every run (relative to this file)
 
     [fit]                            # the fit set: case selectors, scenario field path -> values
