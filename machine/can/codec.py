@@ -111,7 +111,7 @@ class Layout:
         assert self.struct.size == self.length, (self.name, fmt)
         self.n = len(self.signals)
         self._simple = all(it[0] == "s" for it in self._items)
-        # where each signal's value is in ``struct.unpack``'s tuple (a packed run: its bytes), and its first byte
+        # where each signal's value is in ``struct.unpack``'s tuple (a packed run: its bytes)
         self.pos: dict[str, int] = {}
         k = j = 0
         for it in self._items:
@@ -119,7 +119,6 @@ class Layout:
                 self.pos[sigs[j + m].name] = k + m if it[0] == "s" else k
             k += it[1] if it[0] == "s" else 1
             j += it[1]
-        self.byte = {s.name: s.start // 8 for s in sigs}
         self.item_at = [it for it in self._items for _ in range(it[1] if it[0] == "s" else 1)]
         self.scale = {s.name: float(s.scale) for s in self.signals}
         # physical values as cantools reads them (decode_choices=False): in the DBC's signal order
