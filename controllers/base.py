@@ -264,7 +264,8 @@ class SlowTask:
             raise job.error
 
     def release(self) -> None:
-        """The steps submitted since the last call to the worker (the bench, after its period's work)."""
+        """The steps submitted since the last call to the worker, and the worker's results ready now (the bench,
+        after its period's work: receiving and unpickling a result then keeps it off the period it is due in)."""
         if self.in_process:
             self.start()
             for job in self._held:
@@ -274,9 +275,12 @@ class SlowTask:
                 else:
                     job.done = True
                 job.snapshot = None
-        else:
-            for job in self._held:
-                self._jobs.put(job)
+            self._held.clear()
+            if any(not job.done for job in self._pending):
+                self._collect(self.process.results())
+            return
+        for job in self._held:
+            self._jobs.put(job)
         self._held.clear()
 
     def settle(self, timeout_s: float = 10.0) -> bool:

@@ -494,17 +494,21 @@ class DHPMSPortDrive:
         self._cmd = commands
 
     def set_windows(self, mode, on=None, off=None) -> None:
-        mode = np.asarray(mode, dtype=float).reshape(-1)
-        on = np.zeros(self.n) if on is None else np.asarray(on, dtype=float).reshape(-1)
-        off = np.zeros(self.n) if off is None else np.asarray(off, dtype=float).reshape(-1)
-        if not (mode.size == on.size == off.size == self.n):
-            raise ValueError(f"need {self.n} modes and window angles")
-        if not ((mode == self.CLOSED) | (mode == self.OPEN) | (mode == self.WINDOW)).all():
-            raise ValueError(f"modes must be {self.CLOSED} closed, {self.OPEN} open or {self.WINDOW} window; got {mode}")
-        if not (np.isfinite(on).all() and np.isfinite(off).all()):
+        n = self.n
+        m = np.asarray(mode, dtype=float).reshape(-1).tolist()       # checked on lists: 18 values, every period
+        a = [0.0] * n if on is None else np.asarray(on, dtype=float).reshape(-1).tolist()
+        b = [0.0] * n if off is None else np.asarray(off, dtype=float).reshape(-1).tolist()
+        if not (len(m) == len(a) == len(b) == n):
+            raise ValueError(f"need {n} modes and window angles")
+        if not all(x == 0.0 or x == 1.0 or x == 2.0 for x in m):
+            raise ValueError(f"modes must be {self.CLOSED} closed, {self.OPEN} open or {self.WINDOW} window; "
+                             f"got {np.asarray(m)}")
+        if not (all(map(math.isfinite, a)) and all(map(math.isfinite, b))):
             raise ValueError("window angles must be finite")
         cmd = self._cmd
-        cmd.dhpms_mode, cmd.dhpms_on, cmd.dhpms_off = mode.copy(), on % TWO_PI, off % TWO_PI
+        cmd.dhpms_mode = np.array(m)
+        cmd.dhpms_on = np.array([x % TWO_PI for x in a])           # Python's float % is numpy's remainder
+        cmd.dhpms_off = np.array([x % TWO_PI for x in b])
         self._link.send(cmd, DHPMS)
 
     def idle(self) -> None:

@@ -272,6 +272,11 @@ class CanLink(base.BoardLink):
             if due:
                 self._send_frames(self.bus, due)
 
+    @property
+    def queued(self) -> bool:
+        """Frames wait for ``flush`` (``batch=True``)."""
+        return bool(self._out)
+
     def flush(self) -> None:
         """Send the frames queued with ``batch=True``."""
         if self._out:
@@ -283,10 +288,15 @@ class CanLink(base.BoardLink):
         self._put((self.codec.SYNC_ID, self.codec.sync_data(period)))
         self.flush()
 
-    def heartbeat(self, state: int = RUNNING) -> None:
-        """Send the controller heartbeat (every 10 ms: the board's watchdog trips after 50 ms without)."""
+    def heartbeat(self, state: int = RUNNING, first: bool = False) -> None:
+        """Send the controller heartbeat (every 10 ms: the board's watchdog trips after 50 ms without).
+        ``first``: ahead of the frames queued (``batch=True``), as the board applies commands only after it."""
         self._hb = (self._hb + 1) & 0xFFFFFFFF
-        self._put((self.codec.HEARTBEAT_ID, self.codec.controller_heartbeat_data(self._hb, state)))
+        frame = (self.codec.HEARTBEAT_ID, self.codec.controller_heartbeat_data(self._hb, state))
+        if first and self.batch:
+            self._out.insert(0, frame)
+        else:
+            self._put(frame)
 
     def close(self) -> None:
         try:

@@ -441,6 +441,12 @@ class ZenohBus(can.BusABC):
             return
         self._put(b"".join(parts), ts, counted)
 
+    @property
+    def samples_sent(self) -> int:
+        """Zenoh samples this bus has sent (each carries one or more frames): the transport's count, which
+        costs CPU per sample on both sides, not per frame."""
+        return self._sn
+
     def send_fd(self, frames) -> None:
         """``send_batch`` for (arbitration id, data) pairs of CAN FD frames with bit rate switching and 11-bit
         ids (every frame of the bench's catalogue), without building ``can.Message``s: the same sample."""

@@ -271,9 +271,19 @@ class ControllerNode(Node):
         io.link.sync(self.n)
 
     def _realtime(self) -> None:
+        io = self.io
+        io.link.batch = True                      # a period's command frames and heartbeat go in one sample
+        try:
+            self._realtime_periods(time.monotonic() + 0.002, -self.hb_every)
+        finally:
+            io.link.batch = False
+            io.link.flush()
+        self.k = self.n
+        io.link.heartbeat(STOPPING)
+
+    def _realtime_periods(self, t0: float, last_hb: int) -> None:
         io, stack, cfg, dt = self.io, self.stack, self.cfg, self.dt
         tm = self.timing
-        t0 = time.monotonic() + 0.002
         for k in range(self.n):
             self.k = k
             deadline = t0 + k * dt
@@ -291,8 +301,10 @@ class ControllerNode(Node):
             else:
                 with io.link.snapshot():
                     self.rows[k] = row = stack.period(k)
-            if k % self.hb_every == 0:
-                io.link.heartbeat(RUNNING)
+            if io.link.queued or k - last_hb >= self.hb_every:   # with the period's commands, else every 10 ms
+                io.link.heartbeat(RUNNING, first=True)
+                last_hb = k
+            io.link.flush()
             io.link.pump()
             end = time.monotonic()
             tm["jitter_us"].append((start - deadline) * 1e6)
@@ -302,8 +314,6 @@ class ControllerNode(Node):
             self._publish(k, row)
             self._progress(k)
             stack.ctx.release_tasks()             # a motion step submitted in this period starts here
-        self.k = self.n
-        io.link.heartbeat(STOPPING)
 
     def result(self) -> dict:
         done = self.rows[:max(self.k, 1)]
@@ -322,7 +332,8 @@ class ControllerNode(Node):
             "tracking": meter.tracking(log), "modes": meter.mode_times(log, self.dt, self.stack.controller.mode_name),
             "energy_measured_kJ": {k: v / 1e3 for k, v in self.stack.meter.energy().items()},
             **self.stack.counts(), "mode_switches": self.mode_switches,
-            "bus": {"errors": dict(self.io.link.errors), "frames_received": self.io.link.frames_received},
+            "bus": {"errors": dict(self.io.link.errors), "frames_received": self.io.link.frames_received,
+                    "samples_sent": getattr(self.bus, "samples_sent", None)},
             "timing": {"period_jitter_us_p99": p99(tm["jitter_us"]), "compute_us_p99": p99(tm["compute_us"]),
                        "compute_us_mean": float(np.mean(tm["compute_us"])) if tm["compute_us"] else None,
                        "wait_us_mean": float(np.mean(tm["wait_us"])) if tm["wait_us"] else None,
