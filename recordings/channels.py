@@ -210,7 +210,9 @@ STANDARD: dict[str, ChannelSpec] = {s.topic: s for s in (
                 description="controller stack per I/O period: references, measured positions, velocities, "
                             "pressures, supply references, flows, target and actual modes"),
     ChannelSpec(CONTROLLER_TIMING, "packed", TIMING_FIELDS, schema_name="ControllerTiming", rate_hz=1000.0,
-                description="controller cycle timing (realtime)"),
+                description="controller cycle timing (realtime): its 1 ms period, jitter, compute time and overrun; "
+                            "latency NaN (the plant's '/timing' has the command latency); heartbeat_age_ms: the "
+                            "board's heartbeat, as the controller last saw it"),
     ChannelSpec(EVENTS, "json", json_schema=None, rate_hz=None,
                 description="faults, watchdog, mode switches: Recorder.event()"),
     ChannelSpec(LOG, "json", json_schema=S.FOXGLOVE_LOG_SCHEMA, rate_hz=None,

@@ -231,6 +231,15 @@ def test_realtime_run_measures_its_timing(tmp_path):
     wall = (truth[-1][0] - truth[1][0]) / 1e9
     sim = truth[-1][1] - truth[1][1]
     assert sim == pytest.approx(wall, abs=0.05)
+    # the controller's own cycles: one record per period, in order; an overrun is a cycle that ended more than a
+    # period after its deadline; its count is the controller's
+    ct = r.to_arrays("/controller/timing")
+    ctl = json.loads((out / "controller.json").read_text())
+    assert ct["cycle"].tolist() == list(range(ctl["periods"]))
+    assert (ct["compute_us"] > 0.0).all() and (ct["jitter_us"] >= 0.0).all()
+    assert (ct["overrun"] == (ct["jitter_us"] + ct["compute_us"] > 1000.0)).mean() > 0.999   # float rounding
+    assert int(ct["overrun"].sum()) == ctl["timing"]["overruns"]
+    assert not ct["lockstep"].any()
 
 
 def test_a_process_started_elsewhere_joins_the_run(tmp_path):

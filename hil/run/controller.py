@@ -23,6 +23,7 @@ watchdog puts the machine in its safe state.
 
 from __future__ import annotations
 
+import math
 import os
 import sys
 import threading
@@ -175,7 +176,8 @@ class ControllerNode(Node):
                         self.mode_switches += 1
                     self.rec.publish_json("/events", self._stamp(k), ev)
 
-    def _publish(self, k: int, row) -> None:
+    def _publish(self, k: int, row, timing=None) -> None:
+        """Period ``k``'s records; ``timing`` (realtime): its '/controller/timing' values."""
         if self.live is not None:
             self.live.poll(k + 1)
         self._fault_events()
@@ -188,6 +190,8 @@ class ControllerNode(Node):
             self.rec.publish("/sensors", t, self.stack.meter.sensors.message())
         for topic, values in self.stack.controller.records(k).items():   # '/controller/mbc', '/controller/dhpms'
             self.rec.publish(topic, t, self.record_layouts[topic].encode(values))
+        if timing is not None:
+            self.rec.publish(C.CONTROLLER_TIMING, t, self.timing_layout.encode(timing))
         self.rec.end_period()                              # the records (and events) go out in batches
 
     def run(self) -> None:
@@ -284,6 +288,7 @@ class ControllerNode(Node):
     def _realtime_periods(self, t0: float, last_hb: int) -> None:
         io, stack, cfg, dt = self.io, self.stack, self.cfg, self.dt
         tm = self.timing
+        last_start = t0 - dt
         for k in range(self.n):
             self.k = k
             deadline = t0 + k * dt
@@ -307,11 +312,14 @@ class ControllerNode(Node):
             io.link.flush()
             io.link.pump()
             end = time.monotonic()
-            tm["jitter_us"].append((start - deadline) * 1e6)
-            tm["compute_us"].append((end - start) * 1e6)
-            if end > deadline + dt:
-                tm["overruns"] += 1
-            self._publish(k, row)
+            jitter_us, compute_us, overrun = (start - deadline) * 1e6, (end - start) * 1e6, end > deadline + dt
+            tm["jitter_us"].append(jitter_us)
+            tm["compute_us"].append(compute_us)
+            tm["overruns"] += overrun
+            hb = io.link.board_heartbeat_time
+            self._publish(k, row, (k, (start - last_start) * 1e6, jitter_us, math.nan, compute_us, overrun,
+                                   (end - hb) * 1e3 if hb is not None else -1.0, False))
+            last_start = start
             self._progress(k)
             stack.ctx.release_tasks()             # a motion step submitted in this period starts here
 

@@ -74,9 +74,10 @@ class RecorderNode:
         self.rec = Recorder(self.path, epoch="sim" if self.lockstep else "unix", metadata=meta)
         self.rec.attach("scenario.toml", scenario_text.encode(), "application/toml")
         self.rec.attach("catalogue.dbc", CATALOGUE_PATH.read_bytes(), "text/plain")
-        # the channels a run writes ('/controller/timing' is not produced by the processes yet); '/log' is
-        # written with every event (Recorder.event)
-        self.handles = C.declare(self.rec, [t for t in C.STANDARD if t not in (C.CONTROLLER_TIMING, C.LOG)])
+        # the channels a run writes ('/controller/timing': realtime, the controller's own cycle timing); '/log'
+        # is written with every event (Recorder.event)
+        skip = (C.LOG, C.CONTROLLER_TIMING) if self.lockstep else (C.LOG,)
+        self.handles = C.declare(self.rec, [t for t in C.STANDARD if t not in skip])
         self.raw_layout = C.STANDARD[C.CAN_RAW].layout
         # the boom in 3D at 50 Hz from '/loop' (recordings/scene.py)
         self.handles.update(boom_scene.declare(self.rec))
