@@ -12,7 +12,8 @@
    command latency (a controller frame's send time to its application at a plant period start), overruns.
    Goals: p99 jitter <= 100 us, 0 overruns, p99 latency <= 1 ms, the processes' CPU per second of realtime
    <= 0.7 core, no sample lost by the recorder. Side by side, what the machine itself allows: a bare 1 ms
-   sleep loop alone in a process (SCHED_FIFO where allowed, 1 us timer slack), just before.
+   sleep loop alone in a process (SCHED_FIFO where allowed, 1 us timer slack), just before; and from the
+   controller's /controller/timing, the phases of the motion period whose cycles are heavy, with their overruns.
 3. the table: every figure above in one summary with its goal. CPU per second of realtime is given twice: the
    whole processes' (start-up included) and the steady state (the slope of the processes' CPU time, sampled
    from /proc every 0.5 s, over the middle of the run): the table's goal is on the steady state.
@@ -30,6 +31,10 @@ import sys
 import tempfile
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+import numpy as np
+
+import controller_cycles  # benchmarks/controller_cycles.py
 
 
 def in_process(duration: float | None) -> float:
@@ -131,8 +136,12 @@ def full_stack(duration: float | None, realtime: bool = False, record: bool = Tr
             from recordings.reader import Reader
 
             s["timing"]["cpu_s"]["recorder"] = json.loads((run / "recorder.json").read_text()).get("cpu_s")
-            status = Reader(run / "run.mcap", warn=False).metadata.get("recording_status", {})
+            r = Reader(run / "run.mcap", warn=False)
+            status = r.metadata.get("recording_status", {})
             s["lost_samples"] = json.loads(status.get("lost_samples", "{}"))
+            if realtime and "/controller/timing" in r.channels:
+                s["controller_cycles"] = r.to_arrays("/controller/timing")
+                s["motion_every"] = controller_cycles.motion_every(r)
     s["mcap_MB"] = size / 1e6
     return s
 
@@ -250,6 +259,17 @@ def main(argv=None) -> int:
         if steady:
             print("  CPU per second of realtime, steady state: " + " + ".join(f"{k} {v:.2f}" for k, v in steady.items())
                   + f" = {sum(steady.values()):.2f} core")
+        if "controller_cycles" in s:                  # where the controller's cycles go (/controller/timing)
+            d, every = s["controller_cycles"], s["motion_every"]
+            c, k, ov = d["compute_us"], d["cycle"].astype(int) % every, d["overrun"].astype(bool)
+            base = float(np.median(c))
+            heavy = [(i, c[k == i].mean(), int(ov[k == i].sum())) for i in range(every) if (k == i).any()]
+            heavy = [h for h in heavy if h[1] > 1.5 * base]
+            print(f"  controller cycles: compute p50 {base:.0f} us; overruns {int(ov.sum())}, of which in the phases "
+                  f"of the {every}-cycle motion period whose mean compute exceeds 1.5 x p50: "
+                  f"{sum(h[2] for h in heavy)}" + "".join(f"; phase {i}: mean {m:.0f} us, {n} overruns"
+                                                     for i, m, n in heavy)
+                  + " (benchmarks/controller_cycles.py reads a run's recording)")
         io_p99, motion_p99 = _split(s["controller_timing"])
         n_lost = sum(lost.values())
         jit, lat50, lat99 = tm["period_jitter_us_p99"], tm["latency_us_p50"], tm["latency_us_p99"]
