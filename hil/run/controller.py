@@ -110,7 +110,7 @@ class ControllerNode(Node):
         self.hb_every = max(1, int(round(cfg.heartbeat_s / self.dt)))
         self.loop_layout = C.STANDARD[C.LOOP].layout
         self.record_layouts = {topic: C.STANDARD[topic].layout for topic in (C.CONTROLLER_MBC, C.CONTROLLER_DHPMS)}
-        self.timing_layout = C.STANDARD[C.TIMING].layout
+        self.timing_layout = C.STANDARD[C.CONTROLLER_TIMING].layout
         self.rows = np.zeros((self.n, meter.LOOP_WIDTH))
         self.timing = {"jitter_us": [], "compute_us": [], "wait_us": [], "overruns": 0}
         self.status = "ok"
