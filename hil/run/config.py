@@ -35,7 +35,7 @@ class RunConfig:
     stall_limit_s: float = 300.0          # lockstep: how long a peer whose process is alive may be silent
     startup_timeout_s: float = 180.0      # a cold numba cache compiles the plant for ~40-60 s
     safe_run_s: float = 0.5               # after a watchdog trip the plant keeps running this long in safe state
-    rt_priority: int = 50                 # realtime: SCHED_FIFO priority of the plant (controller: 10 less), 0: off
+    rt_priority: int = 50                 # SCHED_FIFO priority of the plant (controller: 10 less; lockstep: from period 1), 0: off
     motion_worker: str = "process"        # realtime: the controller's slower tasks in a forked "process" or a "thread"
     scenario_text: str = ""               # the same scenario, carried along for a process on another machine
     links: str = "direct"                 # direct: peers that find each other through the hub (gossip) and
@@ -79,7 +79,8 @@ class RunConfig:
 
 def realtime_priority(priority: int) -> str:
     """Run this process under SCHED_FIFO at ``priority`` (Linux; needs CAP_SYS_NICE): what a HIL bench's
-    real-time tasks get, so that the recorder and the rest of the machine cannot delay a 1 ms period.
+    real-time tasks get, so that the recorder and the rest of the machine cannot delay a 1 ms period (realtime)
+    or a wake-up of the lockstep ping-pong between plant and controller.
     Returns what was done, for the result."""
     if priority <= 0:
         return "normal scheduling (rt_priority 0)"

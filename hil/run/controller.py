@@ -270,6 +270,8 @@ class ControllerNode(Node):
                         cfg.stall_limit_s)
             tm["compute_us"].append((t1 - t0) * 1e6)
             tm["wait_us"].append((clock() - t1) * 1e6)
+            if k == 0 and self.live is None:      # after the first period (a cold numba cache compiles the MBC);
+                self.scheduling = realtime_priority(max(0, cfg.rt_priority - 10))   # --live: the view keeps pace
         self.k = self.n
         io.link.heartbeat(STOPPING)
         io.link.sync(self.n)
@@ -336,7 +338,7 @@ class ControllerNode(Node):
         return {
             "status": self.status, "periods": int(self.k), "sim_s": self.k * self.dt,
             "loop_wall_s": getattr(self, "loop_wall_s", None),
-            "scheduling": getattr(self, "scheduling", "normal scheduling (lockstep)"),
+            "scheduling": getattr(self, "scheduling", "normal scheduling"),
             "tracking": meter.tracking(log), "modes": meter.mode_times(log, self.dt, self.stack.controller.mode_name),
             "energy_measured_kJ": {k: v / 1e3 for k, v in self.stack.meter.energy().items()},
             **self.stack.counts(), "mode_switches": self.mode_switches,

@@ -313,6 +313,8 @@ class PlantNode(Node):
             now = time.perf_counter()
             self._record((now - wall) * 1e6, 0.0, float("nan"), (now - t0) * 1e6, False)
             wall = now
+            if k == 0 and not cfg.extra.get("live"):      # after the first step (a cold numba cache compiles it);
+                self.scheduling = realtime_priority(cfg.rt_priority)   # --live: the live view keeps pace
         try:
             for _ in range(lag + 1):                       # the controller's last syncs: it has every frame
                 self._wait_sync(cfg.frame_timeout_s)
@@ -392,7 +394,7 @@ class PlantNode(Node):
 
         return {
             "status": self.status, "sim_s": self.plant.t, "periods": self.periods_run,
-            "scheduling": getattr(self, "scheduling", "normal scheduling (lockstep)"),
+            "scheduling": getattr(self, "scheduling", "normal scheduling"),
             "energy_kJ": {"E_PM": e["E_PM"] / 1e3, "E_IN": float(e["E_IN"].sum()) / 1e3,
                           "E_OUT": float(e["E_OUT"].sum()) / 1e3, "E_IN_lines": (e["E_IN"] / 1e3).tolist(),
                           "E_OUT_cylinders": (e["E_OUT"] / 1e3).tolist()},
