@@ -278,6 +278,7 @@ class ControllerNode(Node):
 
     def _realtime(self) -> None:
         io = self.io
+        io.link.drain()                           # the frames the board sent while this process set up: not in period 0
         io.link.batch = True                      # a period's command frames and heartbeat go in one sample
         try:
             self._realtime_periods(time.monotonic() + 0.002, -self.hb_every)
