@@ -145,10 +145,13 @@ def test_killing_the_controller_trips_the_watchdog_into_the_safe_state(tmp_path)
     dvs = truth["valve_opening"][after][:, :48]
     assert dvs.max() == 0.0                                # every DVS valve closed
     x = truth["x_cyl"][after]
-    # held by closed valves: the oil spring stops the boom (at most v / omega_n, omega_n >= 2 pi 2.7 Hz: a few
-    # tenths of a mm); the closed seat valves do not leak (tests/test_leakage_creep.py), what still moves in
-    # the first 0.5 s is the boom ringing on its oil springs (mm/s, dying out) against the circle's tens of mm/s
-    assert np.ptp(x, axis=0).max() < 2e-3
+    # held by closed valves: the oil spring stops the boom, each piston swinging at most v / omega_n either way
+    # from where it was when its valves closed (omega_n >= 2 pi 2.7 Hz, v its speed then: a few mm at the
+    # circle's tens of mm/s, wherever on the circle the controller died); the closed seat valves do not leak
+    # (tests/test_leakage_creep.py): what still moves is the boom ringing on its oil springs, dying out
+    closing = (truth["t"] >= t_trip) & ~after
+    v_close = np.abs(truth["v_cyl"][closing]).max(axis=0)
+    assert (np.ptp(x, axis=0) <= 2.0 * v_close / (2.0 * np.pi * 2.7) + 0.3e-3).all()
     last = truth["t"][after] > truth["t"][after][-1] - 0.2
     assert np.abs(truth["v_cyl"][after][last].mean(axis=0)).max() < 5e-3
 
