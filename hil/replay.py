@@ -17,6 +17,7 @@ import os
 import re
 import signal
 import sys
+import threading
 import time
 from collections import Counter
 from typing import Iterable
@@ -208,7 +209,10 @@ def _replay(a, reader: Reader) -> int:
               flush=True)
     player = Player(source, publish, origin_ns=origin, start_ns=start_ns, end_ns=end_ns, rate=a.rate, loop=a.loop,
                     paused=a.paused)
-    old_term = signal.signal(signal.SIGTERM, lambda *_: player.quit())
+    # the handler runs on the main thread, which may hold the player's or an Event's lock just then (a quit taken
+    # there waited for ever on that lock): quit from a thread of its own, which takes them once the main thread
+    # lets go
+    old_term = signal.signal(signal.SIGTERM, lambda *_: threading.Thread(target=player.quit, daemon=True).start())
     try:
         if reader.truncated:
             print(f"hil replay: {reader.note}", file=sys.stderr)

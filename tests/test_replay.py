@@ -3,6 +3,9 @@ command's errors, and one real replay onto Zenoh on loopback. No timing assertio
 
 import io
 import os
+import signal
+import subprocess
+import sys
 import time
 
 import pytest
@@ -419,3 +422,24 @@ def test_replay_onto_zenoh_delivers_every_message_in_order(tmp_path):
         sub.undeclare()
         tx.shutdown()
         rx.shutdown()
+
+
+def test_sigterm_stops_a_replay_whatever_it_is_doing(tmp_path):
+    """SIGTERM (a CI runner, systemd, a test's terminate()) ends a looping replay: its handler quits from a thread
+    of its own, so a signal that lands while the player's main thread holds one of its locks cannot deadlock."""
+    path = tmp_path / "r.mcap"
+    _record(path)
+    proc = subprocess.Popen([sys.executable, "-m", "hil.cli", "replay", str(path), "--loop", "--rate", "20", "-q",
+                             "--wait", "0"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        time.sleep(2.0)                                  # playing: started, looping over the 60 ms recording
+        assert proc.poll() is None, proc.stderr.read()
+        for _ in range(5):                               # several signals in a row, at random points of its work
+            proc.send_signal(signal.SIGTERM)
+            time.sleep(0.003)
+        proc.wait(20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode in (0, -signal.SIGTERM)       # quit and done, or a later signal after the handler went
