@@ -261,14 +261,12 @@ def main(argv=None) -> int:
                   + f" = {sum(steady.values()):.2f} core")
         if "controller_cycles" in s:                  # where the controller's cycles go (/controller/timing)
             d, every = s["controller_cycles"], s["motion_every"]
-            c, k, ov = d["compute_us"], d["cycle"].astype(int) % every, d["overrun"].astype(bool)
-            base = float(np.median(c))
-            heavy = [(i, c[k == i].mean(), int(ov[k == i].sum())) for i in range(every) if (k == i).any()]
-            heavy = [h for h in heavy if h[1] > 1.5 * base]
-            print(f"  controller cycles: compute p50 {base:.0f} us; overruns {int(ov.sum())}, of which in the phases "
-                  f"of the {every}-cycle motion period whose mean compute exceeds 1.5 x p50: "
-                  f"{sum(h[2] for h in heavy)}" + "".join(f"; phase {i}: mean {m:.0f} us, {n} overruns"
-                                                     for i, m, n in heavy)
+            base = float(np.median(d["compute_us"]))
+            heavy = [h for h in controller_cycles.phases(d, every) if h[1] > 1.5 * base]
+            print(f"  controller cycles: compute p50 {base:.0f} us; overruns {int(d['overrun'].sum())}, of which in "
+                  f"the phases of the {every}-cycle motion period whose mean compute exceeds 1.5 x p50: "
+                  f"{sum(h[3] for h in heavy)}" + "".join(f"; phase {i}: mean {m:.0f} us, {n} overruns"
+                                                         for i, m, _, n in heavy)
                   + " (benchmarks/controller_cycles.py reads a run's recording)")
         io_p99, motion_p99 = _split(s["controller_timing"])
         n_lost = sum(lost.values())

@@ -76,6 +76,14 @@ class RunConfig:
     def result_path(self, role: str) -> pathlib.Path:
         return pathlib.Path(self.out_dir) / f"{role}.json"
 
+    def fifo_priority(self, role: str) -> int:
+        """The SCHED_FIFO priority of ``role``'s loop, 0 for normal scheduling: the plant ``rt_priority``, the
+        controller 10 below it. Lockstep with --live: 0, as the live node keeps pace with the run only when the
+        plant and controller ping-pong does not run ahead of it."""
+        if self.time == "lockstep" and self.extra.get("live"):
+            return 0
+        return max(0, self.rt_priority - (10 if role == "controller" else 0))
+
 
 def realtime_priority(priority: int) -> str:
     """Run this process under SCHED_FIFO at ``priority`` (Linux; needs CAP_SYS_NICE): what a HIL bench's

@@ -203,7 +203,7 @@ class ControllerNode(Node):
                 if self.lockstep:
                     self._lockstep()
                 else:
-                    self.scheduling = realtime_priority(max(0, self.cfg.rt_priority - 10))
+                    self.scheduling = realtime_priority(self.cfg.fifo_priority("controller"))
                     self.stack.ctx.start_tasks()
                     self._slow_tasks_below()
                     with realtime_loop():
@@ -270,8 +270,8 @@ class ControllerNode(Node):
                         cfg.stall_limit_s)
             tm["compute_us"].append((t1 - t0) * 1e6)
             tm["wait_us"].append((clock() - t1) * 1e6)
-            if k == 0 and self.live is None:      # after the first period (a cold numba cache compiles the MBC);
-                self.scheduling = realtime_priority(max(0, cfg.rt_priority - 10))   # --live: the view keeps pace
+            if k == 0 and cfg.fifo_priority("controller"):   # after the first period (a cold cache compiles the MBC)
+                self.scheduling = realtime_priority(cfg.fifo_priority("controller"))
         self.k = self.n
         io.link.heartbeat(STOPPING)
         io.link.sync(self.n)
@@ -281,17 +281,17 @@ class ControllerNode(Node):
         io.link.drain()                           # the frames the board sent while this process set up: not in period 0
         io.link.batch = True                      # a period's command frames and heartbeat go in one sample
         try:
-            self._realtime_periods(time.monotonic() + 0.002, -self.hb_every)
+            self._realtime_periods(time.monotonic() + 0.002)
         finally:
             io.link.batch = False
             io.link.flush()
         self.k = self.n
         io.link.heartbeat(STOPPING)
 
-    def _realtime_periods(self, t0: float, last_hb: int) -> None:
+    def _realtime_periods(self, t0: float) -> None:
         io, stack, cfg, dt = self.io, self.stack, self.cfg, self.dt
         tm = self.timing
-        last_start = t0 - dt
+        last_start, last_hb = t0 - dt, -self.hb_every
         for k in range(self.n):
             self.k = k
             deadline = t0 + k * dt

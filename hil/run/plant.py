@@ -278,7 +278,7 @@ class PlantNode(Node):
             if self.lockstep:
                 self._lockstep()
             else:
-                self.scheduling = realtime_priority(cfg.rt_priority)
+                self.scheduling = realtime_priority(cfg.fifo_priority("plant"))
                 with realtime_loop():
                     self._realtime()
         finally:
@@ -313,8 +313,8 @@ class PlantNode(Node):
             now = time.perf_counter()
             self._record((now - wall) * 1e6, 0.0, float("nan"), (now - t0) * 1e6, False)
             wall = now
-            if k == 0 and not cfg.extra.get("live"):      # after the first step (a cold numba cache compiles it);
-                self.scheduling = realtime_priority(cfg.rt_priority)   # --live: the live view keeps pace
+            if k == 0 and cfg.fifo_priority("plant"):     # after the first step (a cold numba cache compiles it)
+                self.scheduling = realtime_priority(cfg.fifo_priority("plant"))
         try:
             for _ in range(lag + 1):                       # the controller's last syncs: it has every frame
                 self._wait_sync(cfg.frame_timeout_s)
