@@ -10,8 +10,8 @@ slower control step: controller-timing faults act there), ``slow_task`` (a slowe
 ``SlowTask``), ``supply_manager`` (the thesis's DHPMS controller, 5.5, as a component) and ``velocity_maps``
 (the proportional valves' maps the bench measures on the machine).
 
-Per I/O period the bench polls the drivers, calls ``period(k)`` (t = k dt_s), then measures on the same
-sensor frame (``hil.meter``); ``close()`` at the end. The bench owns the timing of these calls. For the
+Per I/O period the bench polls the drivers, calls ``period(k)`` (t = k dt_s), sends its commands, then calls
+``after_send(k)`` and measures on the same sensor frame (``hil.meter``); ``close()`` at the end. The bench owns the timing of these calls. For the
 bench's '/loop' record a controller reports a few signals, attributes held between its updates (defaults:
 none reported); ``mode_name``, ``records`` and ``counts`` add what the bench's records and result show of it.
 """
@@ -525,6 +525,11 @@ class Controller(ABC):
     @abstractmethod
     def period(self, k: int) -> None:
         """I/O period ``k``: read the sensor frame the drivers hold, send the commands."""
+
+    def after_send(self, k: int) -> None:
+        """The work of period ``k`` that makes none of its commands (filters, a slower task's submission): the
+        bench calls it once the period's commands are on their way, on the same sensor frame, so that it does
+        not delay them (default: nothing)."""
 
     def close(self) -> None:
         """The run is over (the bench stops calling ``period``)."""

@@ -2,12 +2,13 @@
 the bench registers (pyproject.toml, entry points ``dh_hil.controllers``): mbc_orig, mbc_two_act,
 mbc_pres_tank (the MBC variants of 5.3, 6.1.6-6.1.8), emulated_prop (6.1.5), proportional (5.2).
 
-Per I/O period (``period(k)``, t = k dt), on the sensor frame the drivers hold: valve controller signal
-processing (5.3.1); DHPMS controller (5.5) on the measured shaft angle and line pressures with the valve
-controller's supply pressure references and flow estimates; the motion step's result due in the period
-applied (valve commands, supply pressure references, flow estimates, modes). Every motion-control step (20
-ms, or 40 ms) the motion step, a ``controllers.base.SlowTask`` beside the I/O period (the thesis's motion
-controller, 4.4), on the measurements of its period: the reference (trajectory after inverse kinematics) ->
+Per I/O period (``period(k)``, t = k dt), on the sensor frame the drivers hold: DHPMS controller (5.5) on
+the measured shaft angle and line pressures with the valve controller's supply pressure references and flow
+estimates; the motion step's result due in the period applied (valve commands, supply pressure references,
+flow estimates, modes). Once the period's commands are sent (``after_send(k)``): valve controller signal
+processing (5.3.1) and, every motion-control step (20 ms, or 40 ms), the motion step submitted, a
+``controllers.base.SlowTask`` beside the I/O period (the thesis's motion controller, 4.4), on the
+measurements of its period: the reference (trajectory after inverse kinematics) ->
 upper-level position control (5.1) -> valve controller (MBC 5.3, emulated proportional 6.1.5 or proportional
 5.2) -> valve commands, applied control.rates.motion_latency_s later.
 """
@@ -145,6 +146,7 @@ class ThesisController(Controller):
             self.live_params = {**type(self).live_params, **MBC_LIVE_PARAMS}
         self.motion = ctx.slow_task(self._motion_step)
         self.every = self.motion.every
+        self._inline = self.motion.delay == 0
         self.p_ref = np.full(2, P["mbc"]["pressure"]["supply_standby_Pa"])
         self.q_est = np.zeros(2)
         self.x_ref = self.reference.position(0.0)
@@ -185,26 +187,37 @@ class ThesisController(Controller):
         return variant.name_of(number)
 
     def period(self, k: int) -> None:
+        """The commands of period ``k``: the DHPMS controller's, the motion result due. With a motion latency
+        of 0 the step runs in its own period, so the filters and the submission come first; else they wait
+        for ``after_send``, which gives the motion step the same measurements."""
+        if self._inline:
+            self._filters_and_step(k)
+        self.supply.period(self.p_ref, self.q_est)
+        result = self.motion.due(k)
+        if result is not None:
+            self._apply(result, k)
+
+    def after_send(self, k: int) -> None:
+        if not self._inline:
+            self._filters_and_step(k)
+
+    def _filters_and_step(self, k: int) -> None:
+        """The valve controller's signal processing (5.3.1) on the period's frame, the motion step submitted
+        when it starts (its reference sampled at t, a snapshot of the measurements)."""
         io, t = self.io, k * self.dt
         p = io.pressures.read_array()
         x = io.encoders.positions()
         v = io.encoders.velocities()
-        angle = io.torque_speed.angle()
         p_line = p[0:2]
-        pt = p[6]
-        self._measured = (x, v, p_line, angle)
+        self._measured = (x, v, p_line, io.torque_speed.angle())
         if self.signals is not None:
-            s = self.signals
+            s, pt = self.signals, p[6]
             s["lift"].update(p_line[0], pt, p[2], p[3], v[0], t)
             s["tilt"].update(p_line[0] if self.common else p_line[1], pt, p[4], p[5], v[1], t)
-        self.supply.period(self.p_ref, self.q_est)
         if self.motion.starts(k):
             self.x_ref = self.reference.position(t)
             sig = None if self.signals is None else {a: s.values() for a, s in self.signals.items()}
             self.motion.submit(k, (self.x_ref, np.array(x, float), np.array(v, float), np.array(p, float), sig))
-        result = self.motion.due(k)
-        if result is not None:
-            self._apply(result, k)
 
     def _motion_step(self, t: float, snapshot) -> MotionResult:
         """The motion step (in the bench's worker in realtime): the reference sampled at ``t``, position

@@ -4,9 +4,11 @@ One object, the same in every runner (in-process lockstep, the controller proces
 rerun``): it sees a ``drivers.base.BoardIO`` and nothing else (on a MemoryLink to a board in this process,
 a CanLink on the bench bus, a ReplayLink on a recording). The bench's set-up: the scenario's reference, the
 encoders referenced at the start pose, the controller the scenario names (``controllers.registry``) built
-with its ``controllers.base.Context``. Per 1 ms I/O period (``period(k)``): ``io.poll()``, the
-controller's ``period(k)``, the meter's ``period(k)`` (``hil.meter``: energies, the '/loop' record) on the
-same sensor frame.
+with its ``controllers.base.Context``. Per 1 ms I/O period (``period(k)``): the controller's
+``period(k)`` (``command(k)``: what makes the period's commands; the drivers it reads take the frame), then,
+once they are sent, ``io.poll()`` (every other driver takes it), the controller's ``after_send(k)`` and the
+meter's ``period(k)`` (``hil.meter``: energies, the '/loop' record) on the same sensor frame
+(``measure(k)``).
 """
 
 from __future__ import annotations
@@ -80,12 +82,24 @@ class ControllerStack:
         return lambda values: send(self._t_ns, values)
 
     def period(self, k: int):
-        """Run I/O period ``k`` (t = k dt) on the sensor frame the drivers hold now; the controller's commands
-        go to the drivers. Returns this period's record (``hil.meter.LOOP_SIGNALS`` order; reused: copy it
-        to keep it)."""
+        """Run I/O period ``k`` (t = k dt) on the sensor frame the drivers hold now: ``command(k)``, then
+        ``measure(k)``. Returns this period's record (``hil.meter.LOOP_SIGNALS`` order; reused: copy it to
+        keep it)."""
+        self.command(k)
+        return self.measure(k)
+
+    def command(self, k: int) -> None:
+        """The part of period ``k`` that makes its commands: the controller's ``period(k)`` (every getter it
+        calls takes the frame first); a runner whose link queues the commands sends them after it."""
         self._t_ns = int(round(k * self.dt * 1e9))
-        self.io.poll()
         self.controller.period(k)
+
+    def measure(self, k: int):
+        """The rest of period ``k``, on the same sensor frame once its commands are sent: every driver takes
+        the frame (those ``period(k)`` did not read: their estimators see every frame), the controller's
+        ``after_send(k)``, the meter; the period's record."""
+        self.io.poll()
+        self.controller.after_send(k)
         return self.meter.period(k, self.controller)
 
     def counts(self) -> dict[str, int]:

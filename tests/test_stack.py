@@ -126,3 +126,73 @@ def test_the_thesis_controllers_records_are_each_applied_motion_step_and_each_ne
     assert 0 < dhpms <= ctl.dhpms.decisions
     assert stack.counts() == {"motion_steps": len(mbc_at), "skipped_steps": 0, "late_motion_steps": 0}
     assert C.CONTROLLER_DHPMS not in ctl.records(stack.n_periods - 1)   # no new decision since the last call
+
+
+def test_a_lockstep_period_sends_its_commands_and_sync_before_the_period_is_measured_on_the_same_frame():
+    """The controller process's lockstep period (also ``hil rerun``'s): the command part, the heartbeat and
+    ``Sync(k)`` (the board may step on), then ``measure(k)``, all inside the snapshot of frame k."""
+    import contextlib
+    import types
+
+    from hil.run.controller import lockstep_period
+    from machine.faults import TimingFaults
+
+    log = []
+
+    class Link:
+        @contextlib.contextmanager
+        def snapshot(self, seq=None):
+            log.append(f"frame {seq}")
+            yield
+            log.append("frame released")
+
+        def heartbeat(self, state):
+            log.append("heartbeat")
+
+        def pump(self):
+            log.append("pump")
+
+        def sync(self, k):
+            log.append(f"sync {k}")
+
+    class Stack:
+        dt, row = 1e-3, np.zeros(3)
+
+        def command(self, k):
+            log.append("command")
+
+        def measure(self, k):
+            log.append("measure")
+            return np.full(3, float(k))
+
+    rows = np.zeros((20, 3))
+    io = types.SimpleNamespace(link=Link())
+    for k in (9, 10):
+        log.clear()
+        lockstep_period(io, Stack(), k, rows, TimingFaults([], 1, loop="io"), 10, seq=k)
+        beat = ["heartbeat"] if k == 10 else []
+        assert log == [f"frame {k}", "command", *beat, "pump", f"sync {k}", "measure", "frame released"]
+        assert rows[k].tolist() == [k, k, k]
+
+
+@pytest.mark.parametrize("latency_s, submitted_in", [(5e-3, "measure"), (0.0, "command")])
+def test_the_thesis_controller_submits_its_motion_step_after_the_period_s_commands_unless_it_runs_inline(
+        latency_s, submitted_in):
+    """With a motion latency the MBC's filters and its step's submission wait for ``after_send`` (off the
+    commands' path); with latency 0 the step's result is due in its own period, so both come first."""
+    p = params.load()
+    p["control"]["rates"]["motion_latency_s"] = latency_s
+    loop = ClosedLoop(RunSpec(controller="mbc_orig", duration_s=0.1), p)
+    stack, ctl = loop.stack, loop.stack.controller
+    steps = stack.ctx.steps                      # inline (lockstep, in process): a step runs at its submission
+    for k in range(2 * ctl.every + 1):
+        before = steps["motion_steps"]
+        stack.command(k)
+        in_command = steps["motion_steps"] - before
+        stack.measure(k)
+        in_measure = steps["motion_steps"] - before - in_command
+        starts = k % ctl.every == 0
+        assert (in_command, in_measure) == ((starts, 0) if submitted_in == "command" else (0, starts))
+        loop.board.step()
+        loop.board.commit()
+    assert steps["motion_steps"] == 3

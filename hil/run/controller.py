@@ -3,11 +3,14 @@
 ``python -m hil.run.controller DIR/run.json``. The same ``hil.stack.ControllerStack`` as the in-process loop,
 on ``drivers.can_backend.CanLink`` (nothing of the controllers changes; only the drivers' link):
 
-* lockstep: per I/O period, run the stack on the board's frame of the period, send the commands, the
-  heartbeat (every ``heartbeat_s`` of simulated time) and ``Sync(k)`` in one transport message, wait for
-  the board's next frame; frames are stamped with simulated time, so a rerun sends identical frames;
-* realtime: the stack runs on its own 1 ms timer on the latest frame received, commands are sent at once,
-  the heartbeat every ``heartbeat_s``; period jitter, compute time and overruns are measured. The controller's
+* lockstep: per I/O period, run the stack's command part on the board's frame of the period, send the
+  commands, the heartbeat (every ``heartbeat_s`` of simulated time) and ``Sync(k)`` in one transport message,
+  measure the period (``ControllerStack.measure``, beside the plant's next step), wait for the board's next
+  frame; frames are stamped with simulated time, so a rerun sends identical frames;
+* realtime: the stack runs on its own 1 ms timer on the latest frame received, the period's commands go in
+  one sample as soon as they are made, then the period is measured; the heartbeat with every period that
+  sends commands, else every ``heartbeat_s``; period jitter, compute time (frames drained to commands sent)
+  and overruns are measured. The controller's
   slower task (the thesis controllers' motion step, ``controllers.base.SlowTask``) runs in a worker process
   beside the 1 ms periods, one SCHED_FIFO priority below them; its compute time and late steps are counted.
 
@@ -60,14 +63,20 @@ def lockstep_period(io, stack, k: int, rows, io_faults, hb_every: int, seq: int 
     link = io.link
     if io_faults.faults and io_faults.skip_step(k * stack.dt):
         row = rows[k] = rows[k - 1] if k else stack.row
-    else:
-        with link.snapshot(seq=seq):                    # frame k, even if frame k+1 is already here
-            rows[k] = row = stack.period(k)
+        _close_period(link, k, hb_every)
+        return row
+    with link.snapshot(seq=seq):                        # frame k, even if frame k+1 is already here
+        stack.command(k)
+        _close_period(link, k, hb_every)                # the board may step on while the period is measured
+        rows[k] = row = stack.measure(k)
+    return row
+
+
+def _close_period(link, k: int, hb_every: int) -> None:
     if k % hb_every == 0:
         link.heartbeat(RUNNING)
     link.pump()
     link.sync(k)
-    return row
 
 
 class ControllerNode(Node):
@@ -304,17 +313,17 @@ class ControllerNode(Node):
                 delay = self.io_faults.delay_s(k * dt)
                 if delay > 0.0:
                     time.sleep(delay)
-            if self.io_faults.faults and self.io_faults.skip_step(k * dt):
-                row = self.rows[k] = self.rows[k - 1] if k else stack.row
-            else:
-                with io.link.snapshot():
-                    self.rows[k] = row = stack.period(k)
-            if io.link.queued or k - last_hb >= self.hb_every:   # with the period's commands, else every 10 ms
-                io.link.heartbeat(RUNNING, first=True)
-                last_hb = k
-            io.link.flush()
-            io.link.pump()
-            end = time.monotonic()
+            skip = self.io_faults.faults and self.io_faults.skip_step(k * dt)
+            with io.link.snapshot():
+                if not skip:
+                    stack.command(k)
+                if io.link.queued or k - last_hb >= self.hb_every:   # with the period's commands, else every 10 ms
+                    io.link.heartbeat(RUNNING, first=True)
+                    last_hb = k
+                io.link.flush()
+                io.link.pump()
+                end = time.monotonic()
+                row = self.rows[k] = (self.rows[k - 1] if k else stack.row) if skip else stack.measure(k)
             jitter_us, compute_us, overrun = (start - deadline) * 1e6, (end - start) * 1e6, end > deadline + dt
             tm["jitter_us"].append(jitter_us)
             tm["compute_us"].append(compute_us)

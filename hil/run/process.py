@@ -160,6 +160,7 @@ def _run(role: str, node) -> None:
     try:
         prof.runcall(node.run)
     finally:
+        os.makedirs(prof_dir, exist_ok=True)
         prof.dump_stats(os.path.join(prof_dir, f"{role}.prof"))
 
 
