@@ -45,7 +45,8 @@ class MotionResult:
     measured positions and velocities it ran on, the position controller's velocity command, the valve
     controller's output and from it the valve commands (``on``: the 48 DVS valves; ``spool``: the
     proportional valves), the supply pressure references and flow estimates of the lines, the target and
-    actual modes."""
+    actual modes; ``record``: its '/controller/mbc' values (``mbc_record``). ``out`` does not cross to the
+    controller process from a worker (None there): what the bench records of it is in ``record``."""
 
     t: float
     x_ref: np.ndarray
@@ -59,21 +60,53 @@ class MotionResult:
     q_est: np.ndarray
     mode_target: tuple
     mode_actual: tuple
+    record: list | None = None
+
+    def __post_init__(self):
+        if self.record is None:
+            object.__setattr__(self, "record", mbc_record(self))
 
     def __reduce__(self):
-        """Pickled as plain lists (a worker process sends one per motion step: 4x faster to load than arrays)."""
+        """Pickled as plain lists, the record for the output (a worker process sends one per motion step: lists
+        load 4x faster than arrays, and the MBC's output objects 20x slower than its record)."""
         return (_motion_result, (self.t, *(None if a is None else (a.dtype.str, a.tolist()) for a in
-                                           (self.x_ref, self.x, self.v, self.v_cst)), self.out,
+                                           (self.x_ref, self.x, self.v, self.v_cst)),
                                  *(None if a is None else (a.dtype.str, a.tolist()) for a in
-                                   (self.on, self.spool, self.p_ref, self.q_est)), self.mode_target, self.mode_actual))
+                                   (self.on, self.spool, self.p_ref, self.q_est)), self.mode_target, self.mode_actual,
+                                 self.record))
 
 
-def _motion_result(t, x_ref, x, v, v_cst, out, on, spool, p_ref, q_est, mode_target, mode_actual) -> MotionResult:
+def _motion_result(t, x_ref, x, v, v_cst, on, spool, p_ref, q_est, mode_target, mode_actual, record) -> MotionResult:
     def a(packed):
         return None if packed is None else np.array(packed[1], dtype=packed[0])
 
-    return MotionResult(t, a(x_ref), a(x), a(v), a(v_cst), out, a(on), a(spool), a(p_ref), a(q_est), mode_target,
-                        mode_actual)
+    return MotionResult(t, a(x_ref), a(x), a(v), a(v_cst), None, a(on), a(spool), a(p_ref), a(q_est), mode_target,
+                        mode_actual, record)
+
+
+def mbc_record(r: MotionResult) -> list:
+    """'/controller/mbc' fields (recordings.channels.CONTROLLER_MBC_FIELDS) of a motion step's result, plain
+    Python numbers: 't' the time of the measurements it ran on; what a controller does not have is NaN (0 for
+    integers)."""
+    out = r.out
+    acts = (out["lift"], out["tilt"]) if not hasattr(out, "spool") else (None, None)
+
+    def g(o, name, default=math.nan):
+        return float(getattr(o, name, default)) if o is not None else default
+
+    vec = [float(r.t)]
+    vec += [int(g(o, "mode_target", 0)) for o in acts] + [int(g(o, "mode_actual", 0)) for o in acts]
+    vec += r.x_ref.tolist() + [g(o, "v_ref", c) for o, c in zip(acts, r.v_cst.tolist())]
+    vec += r.x.tolist() + r.v.tolist()
+    for o in acts:
+        vec += [g(o, "pA_est"), g(o, "pB_est")]
+    vec += r.p_ref.tolist()
+    vec += [math.nan, math.nan]                                     # no flow reference as such (5.3)
+    vec += [g(o, "Q_est") for o in acts]
+    for o in acts:
+        vec += [int(u) for u in o.states] if o is not None else [0, 0, 0, 0]
+    vec += [g(o, "cost") for o in acts] + [0, 0]
+    return vec
 
 
 #: the MBC's cost weights a client may change during a run (5.3.2 mode choice, 5.3.3 state search):
@@ -106,7 +139,7 @@ class ThesisController(Controller):
     The MBC's filtered signals (5.3.1) are updated every period on the controller's own ``signals`` and
     handed to the step as a copy. 'proportional' takes the bench's velocity maps of the valves
     (``ctx.velocity_maps``). ``position``, ``valve_ctl``, ``supply`` (``dhpms`` its algorithm) are its parts,
-    ``out`` the valve controller's last applied output.
+    ``out`` the valve controller's last applied output (None when it came from a worker process).
     """
 
     kind = ""
@@ -217,12 +250,13 @@ class ThesisController(Controller):
         if self.motion.starts(k):
             self.x_ref = self.reference.position(t)
             sig = None if self.signals is None else {a: s.values() for a, s in self.signals.items()}
-            self.motion.submit(k, (self.x_ref, np.array(x, float), np.array(v, float), np.array(p, float), sig))
+            self.motion.submit(k, (self.x_ref.tolist(), x.tolist(), v.tolist(), p.tolist(), sig))   # lists: cheap to pickle
 
     def _motion_step(self, t: float, snapshot) -> MotionResult:
         """The motion step (in the bench's worker in realtime): the reference sampled at ``t``, position
         control (5.1) and the valve controller on the snapshot's measurements; the valve commands."""
-        x_ref, x, v, p, signals = snapshot
+        x_ref, x, v, p = (np.array(a, float) for a in snapshot[:4])
+        signals = snapshot[4]
         v_cst = self.position.step(x_ref, x)
         ctl = self.valve_ctl
         if self.kind == "proportional":
@@ -266,34 +300,11 @@ class ThesisController(Controller):
         the last period run)."""
         out = {}
         if self._applied_at == k:
-            out["/controller/mbc"] = self._mbc_vector(self.applied)
+            out["/controller/mbc"] = self.applied.record
         if self.dhpms.decisions != self._decisions:
             self._decisions = self.dhpms.decisions
             out["/controller/dhpms"] = self._dhpms_vector(k * self.dt)
         return out
-
-    def _mbc_vector(self, r: MotionResult) -> list:
-        """'/controller/mbc' fields (recordings.channels.CONTROLLER_MBC_FIELDS) of a motion step's result:
-        't' the time of the measurements it ran on; what a controller does not have is NaN (0 for integers)."""
-        out = r.out
-        acts = (out["lift"], out["tilt"]) if not hasattr(out, "spool") else (None, None)
-
-        def g(o, name, default=math.nan):
-            return float(getattr(o, name, default)) if o is not None else default
-
-        vec = [r.t]
-        vec += [int(g(o, "mode_target", 0)) for o in acts] + [int(g(o, "mode_actual", 0)) for o in acts]
-        vec += list(r.x_ref) + [g(o, "v_ref", c) for o, c in zip(acts, r.v_cst)]
-        vec += list(r.x) + list(r.v)
-        for o in acts:
-            vec += [g(o, "pA_est"), g(o, "pB_est")]
-        vec += list(r.p_ref)
-        vec += [math.nan, math.nan]                                     # no flow reference as such (5.3)
-        vec += [g(o, "Q_est") for o in acts]
-        for o in acts:
-            vec += list(o.states) if o is not None else [0, 0, 0, 0]
-        vec += [g(o, "cost") for o in acts] + [0, 0]
-        return vec
 
     def _dhpms_vector(self, t: float) -> list:
         """'/controller/dhpms' fields (CONTROLLER_DHPMS_FIELDS): per piston its current stroke's line (+1/+2

@@ -196,3 +196,28 @@ def test_the_thesis_controller_submits_its_motion_step_after_the_period_s_comman
         loop.board.step()
         loop.board.commit()
     assert steps["motion_steps"] == 3
+
+
+@pytest.mark.parametrize("controller", ["mbc_orig", "proportional"])
+def test_a_motion_result_crosses_from_the_worker_with_its_commands_and_record_intact(controller):
+    """What the worker process sends per motion step (pickled) gives the controller process the same
+    commands, references and '/controller/mbc' values as the result in hand; the valve controller's output
+    objects stay behind."""
+    import pickle
+
+    loop = ClosedLoop(RunSpec(controller=controller, load_kg=100.0, duration_s=0.1), P)
+    stack = loop.stack
+    for k in range(3 * stack.controller.every):
+        stack.period(k)
+        loop.board.step()
+        loop.board.commit()
+    r = stack.controller.applied
+    back = pickle.loads(pickle.dumps(r, protocol=pickle.HIGHEST_PROTOCOL))
+    assert r.out is not None and back.out is None
+    for name in ("x_ref", "x", "v", "v_cst", "on", "spool", "p_ref", "q_est"):
+        a, b = getattr(r, name), getattr(back, name)
+        assert (a is None and b is None) or (a.dtype == b.dtype and np.array_equal(a, b)), name
+    assert (back.t, back.mode_target, back.mode_actual) == (r.t, r.mode_target, r.mode_actual)
+    layout = C.STANDARD[C.CONTROLLER_MBC].layout
+    assert all(type(x) in (int, float) for x in r.record)                  # plain numbers: cheap to pickle
+    assert layout.encode(back.record) == layout.encode(r.record)          # the bytes recorded (NaN included)
