@@ -18,6 +18,7 @@ from __future__ import annotations
 import ctypes
 import os
 import pickle
+import select
 import signal
 import time
 import traceback
@@ -51,6 +52,8 @@ class WorkerProcess:
         self.pid = pid
         self._jobs = Connection(jobs_w, readable=False)
         self._results = Connection(res_r, writable=False)
+        self._ready = select.poll()                   # registered once: Connection.poll builds a selector per call
+        self._ready.register(res_r, select.POLLIN)
         self.exitcode: int | None = None
 
     # ------------------------------------------------------------------------------------------ the worker
@@ -63,7 +66,7 @@ class WorkerProcess:
             pass
         while True:
             try:
-                msg = jobs.recv()
+                msg = _loads(jobs.recv_bytes())
             except EOFError:
                 return
             if msg is None:
@@ -81,23 +84,23 @@ class WorkerProcess:
                 result, error = self.step(t, snapshot), None
             except Exception as exc:                # noqa: BLE001 - the step's error raises in the controller process
                 result, error = None, _portable(exc)
-            results.send((k, result, time.perf_counter() - t0, error))
+            results.send_bytes(_dumps((k, result, time.perf_counter() - t0, error)))
 
     # ---------------------------------------------------------------------------- the controller process
     def submit(self, k: int, t: float, snapshot: Any, delay: float) -> None:
         """The step of period ``k`` at time ``t`` on ``snapshot``, started ``delay`` s late (a timing fault)."""
-        self._jobs.send(("step", k, t, snapshot, delay))
+        self._jobs.send_bytes(_dumps(("step", k, t, snapshot, delay)))
 
     def call(self, method: str, *args) -> None:
         """``owner.method(*args)`` in the worker, before the steps submitted after it."""
-        self._jobs.send(("call", method, args))
+        self._jobs.send_bytes(_dumps(("call", method, args)))
 
     def results(self):
         """The results ready now: (k, result, compute_s, error) each."""
         out = []
-        while self._results.poll():
+        while self._ready.poll(0):
             try:
-                out.append(self._results.recv())
+                out.append(_loads(self._results.recv_bytes()))
             except EOFError:
                 break
         return out
@@ -106,7 +109,7 @@ class WorkerProcess:
         """Stop the worker after the step it runs; the results it sent meanwhile. A worker that does not end
         within ``timeout_s`` is killed."""
         try:
-            self._jobs.send(None)
+            self._jobs.send_bytes(_dumps(None))
         except OSError:
             pass
         self._jobs.close()
@@ -116,7 +119,7 @@ class WorkerProcess:
         while time.monotonic() < deadline:
             if not eof and self._results.poll(0.05):
                 try:
-                    out.append(self._results.recv())
+                    out.append(_loads(self._results.recv_bytes()))
                     continue
                 except EOFError:
                     eof = True
@@ -135,6 +138,15 @@ class WorkerProcess:
             self.exitcode = os.waitstatus_to_exitcode(status)
         self._results.close()
         return out
+
+
+def _dumps(obj) -> bytes:
+    """What crosses the pipes: plain pickles (``Connection.send`` goes through multiprocessing's
+    ForkingPickler, built per call, for reducers of fds and sockets a step never sends)."""
+    return pickle.dumps(obj, pickle.HIGHEST_PROTOCOL)
+
+
+_loads = pickle.loads
 
 
 def _portable(exc: Exception) -> Exception:

@@ -25,7 +25,6 @@ see in a period does not depend on what else has arrived by then. Bus faults: ``
 
 from __future__ import annotations
 
-import contextlib
 import time
 from collections import Counter
 
@@ -192,11 +191,15 @@ class CanLink(base.BoardLink):
                 self._dispatch(m)
         return self.raw
 
-    @contextlib.contextmanager
-    def snapshot(self, seq: int | None = None):
-        """Take the frames waiting now and give only that sensor frame inside the block. ``seq``: the frame
-        of that I/O period instead of the latest (lockstep, where the board may already have sent the next
-        one), or the newest before it when it was lost."""
+    def snapshot(self, seq: int | None = None) -> "_Snapshot":
+        """``with link.snapshot():`` takes the frames waiting now and gives only that sensor frame inside the
+        block. ``seq``: the frame of that I/O period instead of the latest (lockstep, where the board may
+        already have sent the next one), or the newest before it when it was lost. (A class, not a generator:
+        every period enters one.)"""
+        return _Snapshot(self, seq)
+
+    def _pin(self, seq: int | None):
+        """Enter a snapshot: the frame it holds (None: none yet)."""
         if not self._held:
             self.drain()
         pinned = None
@@ -207,12 +210,7 @@ class CanLink(base.BoardLink):
                 pinned = self.recent[max(older, key=lambda s: (s - seq) & 0xFFFFFFFF)] if older else self.raw
             self._pinned = pinned
         self._held += 1
-        try:
-            yield pinned if pinned is not None else self.raw
-        finally:
-            self._held -= 1
-            if pinned is not None:
-                self._pinned = None
+        return pinned
 
     def frame_age(self) -> float:
         """Seconds since the latest sensor frame completed (inf before the first)."""
@@ -304,6 +302,26 @@ class CanLink(base.BoardLink):
         finally:
             if self.own_bus:
                 self.bus.shutdown()
+
+
+class _Snapshot:
+    """The context of ``CanLink.snapshot``."""
+
+    __slots__ = ("link", "seq", "pinned")
+
+    def __init__(self, link: CanLink, seq: int | None):
+        self.link, self.seq, self.pinned = link, seq, None
+
+    def __enter__(self):
+        self.pinned = self.link._pin(self.seq)
+        return self.pinned if self.pinned is not None else self.link.raw
+
+    def __exit__(self, *exc) -> bool:
+        link = self.link
+        link._held -= 1
+        if self.pinned is not None:
+            link._pinned = None
+        return False
 
 
 __all__ = ["CanLink", "BoardTimeout", "RUNNING", "STOPPING", "FAULT"]
