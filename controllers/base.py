@@ -10,9 +10,10 @@ slower control step: controller-timing faults act there), ``slow_task`` (a slowe
 ``SlowTask``), ``supply_manager`` (the thesis's DHPMS controller, 5.5, as a component) and ``velocity_maps``
 (the proportional valves' maps the bench measures on the machine).
 
-Per I/O period the bench polls the drivers, calls ``period(k)`` (t = k dt_s), sends its commands, then calls
-``after_send(k)`` and measures on the same sensor frame (``hil.meter``); ``close()`` at the end. The bench owns the timing of these calls. For the
-bench's '/loop' record a controller reports a few signals, attributes held between its updates (defaults:
+Per I/O period the bench calls ``period(k)`` (t = k dt_s; every driver getter takes the period's sensor
+frame), sends its commands, then polls the other drivers, calls ``after_send(k)`` and measures on the same
+frame (``hil.meter``); ``close()`` at the end. The bench owns the timing of these calls. For the bench's
+'/loop' record a controller reports a few signals, attributes held between its updates (defaults:
 none reported); ``mode_name``, ``records`` and ``counts`` add what the bench's records and result show of it.
 """
 

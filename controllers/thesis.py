@@ -250,7 +250,8 @@ class ThesisController(Controller):
         if self.motion.starts(k):
             self.x_ref = self.reference.position(t)
             sig = None if self.signals is None else {a: s.values() for a, s in self.signals.items()}
-            self.motion.submit(k, (self.x_ref.tolist(), x.tolist(), v.tolist(), p.tolist(), sig))   # lists: cheap to pickle
+            # lists: cheap to pickle for the worker process
+            self.motion.submit(k, (self.x_ref.tolist(), x.tolist(), v.tolist(), p.tolist(), sig))
 
     def _motion_step(self, t: float, snapshot) -> MotionResult:
         """The motion step (in the bench's worker in realtime): the reference sampled at ``t``, position
