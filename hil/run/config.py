@@ -105,6 +105,20 @@ def realtime_priority(priority: int) -> str:
     return f"SCHED_FIFO priority {priority} ({threads} threads)"
 
 
+def normal_priority() -> None:
+    """Every thread of this process back to normal scheduling: a node that is done with its loop does not
+    keep SCHED_FIFO while it closes its sessions (a thread that spun there would starve the recorder and
+    the supervisor)."""
+    try:
+        for tid in sorted(int(t) for t in os.listdir("/proc/self/task")):
+            try:
+                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+            except ProcessLookupError:
+                continue
+    except (AttributeError, PermissionError, OSError):
+        return
+
+
 def cpu_seconds() -> float:
     """CPU time this process has used (user + system, all threads, and its children waited for: the
     controller's motion worker process): the cost of a run that does not depend on what else the machine is

@@ -18,7 +18,7 @@ import can
 from hil import scenario as scn_mod
 from hil.can import zenoh_bus
 from hil.run import topics
-from hil.run.config import RunConfig
+from hil.run.config import RunConfig, normal_priority
 from machine import params
 
 SUPERVISOR_PID_ENV = "HIL_SUPERVISOR_PID"
@@ -219,5 +219,6 @@ def node_main(role: str, make, argv=None) -> int:
         print(f"{role}: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 1
     finally:                                             # a node that failed before closing its bus
+        normal_priority()
         zenoh_bus.shutdown_all()
     return 0

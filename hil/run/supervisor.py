@@ -222,7 +222,11 @@ class Supervisor:
             p.wait(grace)
         except subprocess.TimeoutExpired:
             p.kill()
-            p.wait(5.0)
+            try:
+                p.wait(30.0)
+            except subprocess.TimeoutExpired:               # the summary is written all the same
+                print(f"hil run: the {role} process (pid {p.pid}) has not ended 30 s after SIGKILL",
+                      file=sys.stderr, flush=True)
 
     def run(self) -> dict:
         """Run to the end; returns the summary. Raises RunFailure, or Stopped when a signal (KeyboardInterrupt,
