@@ -66,7 +66,7 @@ class WorkerProcess:
             pass
         while True:
             try:
-                msg = _loads(jobs.recv_bytes())
+                msg = pickle.loads(jobs.recv_bytes())
             except EOFError:
                 return
             if msg is None:
@@ -100,7 +100,7 @@ class WorkerProcess:
         out = []
         while self._ready.poll(0):
             try:
-                out.append(_loads(self._results.recv_bytes()))
+                out.append(pickle.loads(self._results.recv_bytes()))
             except EOFError:
                 break
         return out
@@ -119,7 +119,7 @@ class WorkerProcess:
         while time.monotonic() < deadline:
             if not eof and self._results.poll(0.05):
                 try:
-                    out.append(_loads(self._results.recv_bytes()))
+                    out.append(pickle.loads(self._results.recv_bytes()))
                     continue
                 except EOFError:
                     eof = True
@@ -145,8 +145,6 @@ def _dumps(obj) -> bytes:
     ForkingPickler, built per call, for reducers of fds and sockets a step never sends)."""
     return pickle.dumps(obj, pickle.HIGHEST_PROTOCOL)
 
-
-_loads = pickle.loads
 
 
 def _portable(exc: Exception) -> Exception:

@@ -85,6 +85,19 @@ class RunConfig:
         return max(0, self.rt_priority - (10 if role == "controller" else 0))
 
 
+def _schedule_threads(policy: int, priority: int) -> int:
+    """Every thread of this process (Zenoh's I/O threads carry the frames and heartbeats) under ``policy`` at
+    ``priority``; the number of threads set. OSError (e.g. PermissionError) when the kernel refuses."""
+    threads = 0
+    for tid in sorted(int(t) for t in os.listdir("/proc/self/task")):
+        try:
+            os.sched_setscheduler(tid, policy, os.sched_param(priority))
+            threads += 1
+        except ProcessLookupError:                 # a thread that ended meanwhile
+            continue
+    return threads
+
+
 def realtime_priority(priority: int) -> str:
     """Run this process under SCHED_FIFO at ``priority`` (Linux; needs CAP_SYS_NICE): what a HIL bench's
     real-time tasks get, so that the recorder and the rest of the machine cannot delay a 1 ms period (realtime)
@@ -92,15 +105,9 @@ def realtime_priority(priority: int) -> str:
     Returns what was done, for the result."""
     if priority <= 0:
         return "normal scheduling (rt_priority 0)"
-    threads = 0
-    try:                                    # every thread: Zenoh's I/O threads carry the frames and heartbeats
-        for tid in sorted(int(t) for t in os.listdir("/proc/self/task")):
-            try:
-                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
-                threads += 1
-            except ProcessLookupError:
-                continue
-    except (AttributeError, PermissionError, OSError) as exc:
+    try:
+        threads = _schedule_threads(os.SCHED_FIFO, priority)
+    except (AttributeError, OSError) as exc:
         return f"normal scheduling: SCHED_FIFO refused ({exc})"
     return f"SCHED_FIFO priority {priority} ({threads} threads)"
 
@@ -110,12 +117,8 @@ def normal_priority() -> None:
     keep SCHED_FIFO while it closes its sessions (a thread that spun there would starve the recorder and
     the supervisor)."""
     try:
-        for tid in sorted(int(t) for t in os.listdir("/proc/self/task")):
-            try:
-                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
-            except ProcessLookupError:
-                continue
-    except (AttributeError, PermissionError, OSError):
+        _schedule_threads(os.SCHED_OTHER, 0)
+    except (AttributeError, OSError):
         return
 
 
